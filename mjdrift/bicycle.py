@@ -1,0 +1,687 @@
+"""Bicycle design model with a Pacejka combined-slip tyre (paper section III, eqs. rbV, xypsi).
+
+The model is written once against a tiny backend dispatch (:func:`_ops`): every function takes
+numpy floats/arrays *or* CasADi symbols (SX/MX/DM) and returns the same kind, so the trajectory
+optimiser differentiates exactly the code that the numpy simulations run.
+
+Conventions (shared with :mod:`mjdrift.geometry`):
+
+- World frame: ``x, y`` (m), yaw ``psi`` (rad, counter-clockwise positive from +x).
+- Body frame: ``x_b`` forward along the heading, ``y_b`` to the left; wheel frames the same,
+  the front one turned by the steering angle ``delta`` (rad, positive to the left).
+- Full state ``X = (x, y, psi, xdot, ydot, psidot)`` (world frame), input ``U = (delta, omega)``
+  with ``omega`` (rad/s) the common speed of all four wheels (4WD, locked differential).
+- Reduced state ``(r, beta, V)``: yaw rate (rad/s), sideslip ``beta = atan2(ydot, xdot) - psi``
+  (rad, in (-pi, pi]) and speed (m/s).  The velocity points along ``psi + beta``.
+- Drift direction (paper): ``beta < 0`` with ``r > 0`` is a counter-clockwise drift (the
+  velocity points to the right of the heading, the nose into the circle); ``beta > 0`` with
+  ``r < 0`` is clockwise.  On a circle of radius ``R``: ``r = -sign(beta) V / R``.
+- Mirror symmetry: ``(r, beta, V; delta, omega) -> (-r, -beta, V; -delta, omega)``.
+
+Numpy arrays hold the components on the *last* axis (state ``(..., 3)``, inputs ``(..., 2)``,
+full state ``(..., 6)``), so a trajectory of shape ``(T, 3)`` is evaluated in one call; CasADi
+arguments are column vectors (or lists of scalars) and give column vectors back.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import numbers
+import os
+import tempfile
+from dataclasses import dataclass, fields
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from scipy.optimize import least_squares
+
+from mjdrift import params as _params
+from mjdrift.params import ParameterError
+
+__all__ = [
+    "BicycleParams",
+    "Equilibrium",
+    "NoEquilibriumError",
+    "EQUILIBRIUM_TOL",
+    "load_bicycle",
+    "load_bicycle_file",
+    "save_bicycle",
+    "magic_formula",
+    "friction_limit",
+    "normal_loads",
+    "wheel_force",
+    "tyre_forces",
+    "reduced_dynamics",
+    "pose_kinematics",
+    "full_dynamics",
+    "reduced_from_full",
+    "full_from_reduced",
+    "casadi_function",
+    "linearize",
+    "drift_equilibrium",
+]
+
+# Added under the square root of |s|^2: keeps |s| and mu(|s|)/|s| differentiable at zero slip
+# (pure rolling), where s/|s| would otherwise be 0/0.  Negligible for any slip above ~1e-4.
+_SLIP_TINY = 1e-10
+
+# Residual norm (SI units of (rdot, betadot, Vdot)) below which an equilibrium counts as exact.
+EQUILIBRIUM_TOL = 1e-9
+
+_CASADI_TYPES = (ca.SX, ca.MX, ca.DM)
+
+
+# --------------------------------------------------------------------------------------------
+# Parameters
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BicycleParams:
+    """Bicycle design model parameters (SI units)."""
+
+    mass: float  # kg
+    yaw_inertia: float  # kg m^2, about the vertical axis through the CoM
+    lf: float  # m, CoM to front axle
+    lr: float  # m, CoM to rear axle
+    wheel_radius: float  # m
+    B: float  # Pacejka stiffness factor (-)
+    C: float  # Pacejka shape factor (-)
+    D: float  # Pacejka peak friction coefficient (-)
+    E: float  # Pacejka curvature factor (-), <= 1
+    gravity: float  # m/s^2
+    slip_eps: float  # m/s, floor of the slip denominator (wheel surface speed) at lock
+    max_steer: float  # rad, |delta| limit
+    omega_max: float  # rad/s, wheel speed limit (0 <= omega <= omega_max)
+
+    def validate(self, where: str) -> None:
+        """Raise :class:`ParameterError` (prefixed by ``where``) for an unusable model."""
+        for name in (
+            "mass",
+            "yaw_inertia",
+            "lf",
+            "lr",
+            "wheel_radius",
+            "B",
+            "C",
+            "D",
+            "gravity",
+            "slip_eps",
+            "max_steer",
+            "omega_max",
+        ):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value <= 0:
+                raise ParameterError(f"{where}.{name}: must be finite and > 0, got {value}")
+        if not math.isfinite(self.E) or self.E > 1.0:
+            # E > 1 drives the magic formula's argument to -inf at large slip: mu < 0 there.
+            raise ParameterError(f"{where}.E: must be finite and <= 1, got {self.E}")
+        if self.max_steer >= math.pi / 2:
+            raise ParameterError(f"{where}.max_steer: must be < pi/2 rad, got {self.max_steer}")
+        if friction_limit(self) <= 0:
+            # A non-positive sliding limit makes locked wheels push forwards, which creates
+            # spurious zero-force equilibria for the optimiser.
+            raise ParameterError(
+                f"{where}: friction at large slip D sin(C atan(...)) = {friction_limit(self):.4g}"
+                f" is not positive; lower C (B={self.B}, C={self.C}, E={self.E})"
+            )
+
+    @property
+    def wheelbase(self) -> float:
+        """lf + lr (m)."""
+        return self.lf + self.lr
+
+
+def load_bicycle_file(path: str | Path | None = None) -> tuple[BicycleParams, dict[str, Any]]:
+    """Load and validate a bicycle TOML file (default ``params.BICYCLE_FILE``).
+
+    Returns ``(params, provenance)``; provenance is the optional ``[provenance]`` table.
+    """
+    path = Path(path) if path is not None else _params.BICYCLE_FILE
+    data = _params.read_toml(path)
+    _params.check_schema(data, path)
+    unknown = sorted(set(data) - {"schema_version", "bicycle", "provenance"})
+    if unknown:
+        raise ParameterError(
+            f"{path}: unknown top-level key(s) {', '.join(unknown)} "
+            "(known: schema_version, [bicycle], [provenance])"
+        )
+    if "bicycle" not in data:
+        raise ParameterError(f"{path}: missing section [bicycle]")
+    bike = _params.build_section(BicycleParams, data["bicycle"], f"{path}[bicycle]")
+    provenance = data.get("provenance", {})
+    if not isinstance(provenance, dict):
+        raise ParameterError(f"{path}[provenance]: expected a table, got {provenance!r}")
+    for key, value in provenance.items():
+        if isinstance(value, bool) or not isinstance(value, str | int | float):
+            raise ParameterError(
+                f"{path}[provenance].{key}: expected a string or a number, got {value!r}"
+            )
+    return bike, dict(provenance)
+
+
+def load_bicycle(path: str | Path | None = None) -> BicycleParams:
+    """Load and validate the bicycle parameters (default: the packaged ``bicycle.toml``)."""
+    return load_bicycle_file(path)[0]
+
+
+def save_bicycle(
+    params: BicycleParams, path: str | Path, provenance: dict[str, Any] | None = None
+) -> Path:
+    """Write ``params`` (validated) and ``provenance`` (str/number values) to a TOML file.
+
+    The file is written to a temporary sibling and moved into place with ``os.replace``, so a
+    reader never sees a half-written file.  Returns the path.
+    """
+    path = Path(path)
+    params.validate(f"save_bicycle({path})")
+    lines = [
+        "# Bicycle design model for mjdrift, generated by scripts/identify.py",
+        "# (mjdrift.bicycle.save_bicycle). Units: SI (kg, m, s, rad); omega_max in rad/s.",
+        f"schema_version = {_params.SCHEMA_VERSION}",
+        "",
+        "[bicycle]",
+    ]
+    for f in fields(BicycleParams):
+        lines.append(f"{f.name} = {_toml_value(getattr(params, f.name), f.name)}")
+    if provenance:
+        lines += ["", "[provenance]"]
+        for key, value in provenance.items():
+            lines.append(f"{_toml_key(str(key))} = {_toml_value(value, f'provenance.{key}')}")
+    text = "\n".join(lines) + "\n"
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        # Never leave a stray temporary next to the real file.
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _toml_key(key: str) -> str:
+    if key and all(c.isascii() and (c.isalnum() or c in "_-") for c in key):
+        return key
+    return _toml_string(key)
+
+
+def _toml_value(value: Any, name: str) -> str:
+    if isinstance(value, bool) or isinstance(value, np.bool_):
+        raise ParameterError(f"{name}: booleans are not stored, got {value!r}")
+    if isinstance(value, str):
+        return _toml_string(value)
+    if isinstance(value, numbers.Integral):
+        return str(int(value))
+    if isinstance(value, numbers.Real):
+        value = float(value)
+        if not math.isfinite(value):
+            raise ParameterError(f"{name}: must be finite, got {value!r}")
+        # repr() is the shortest string that round-trips the double exactly; it is valid TOML.
+        return repr(value)
+    raise ParameterError(f"{name}: expected a string or a number, got {value!r}")
+
+
+_TOML_ESCAPES = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n",
+                 "\f": "\\f", "\r": "\\r"}  # fmt: skip
+
+
+def _toml_string(text: str) -> str:
+    out = []
+    for ch in text:
+        if ch in _TOML_ESCAPES:
+            out.append(_TOML_ESCAPES[ch])
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04X}")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
+
+
+# --------------------------------------------------------------------------------------------
+# Backend dispatch
+# --------------------------------------------------------------------------------------------
+
+
+def _stack_numpy(parts: list[Any]) -> np.ndarray:
+    return np.stack(np.broadcast_arrays(*parts), axis=-1)
+
+
+_NUMPY = SimpleNamespace(
+    casadi=False,
+    sin=np.sin,
+    cos=np.cos,
+    atan=np.arctan,
+    atan2=np.arctan2,
+    sqrt=np.sqrt,
+    fmax=np.fmax,
+    fmin=np.fmin,
+    stack=_stack_numpy,
+)
+
+_CASADI = SimpleNamespace(
+    casadi=True,
+    sin=ca.sin,
+    cos=ca.cos,
+    atan=ca.atan,
+    atan2=ca.atan2,
+    sqrt=ca.sqrt,
+    fmax=ca.fmax,
+    fmin=ca.fmin,
+    stack=lambda parts: ca.vertcat(*parts),
+)
+
+
+def _has_casadi(obj: Any) -> bool:
+    if isinstance(obj, _CASADI_TYPES):
+        return True
+    if isinstance(obj, list | tuple):
+        return any(_has_casadi(o) for o in obj)
+    return False
+
+
+def _ops(*args: Any) -> SimpleNamespace:
+    """Math namespace: CasADi if any argument (or list element) is a CasADi type, else numpy."""
+    return _CASADI if any(_has_casadi(a) for a in args) else _NUMPY
+
+
+def _scalar(value: Any, ops: SimpleNamespace) -> Any:
+    if ops.casadi:
+        # A numpy scalar in front of an SX would turn the product into a numpy object array.
+        return value if isinstance(value, _CASADI_TYPES) else float(value)
+    return np.asarray(value, dtype=float)
+
+
+def _parts(value: Any, n: int, ops: SimpleNamespace, name: str) -> list[Any]:
+    """Split a length-``n`` vector (list, numpy ``(..., n)`` or CasADi ``n x 1``)."""
+    if ops.casadi:
+        if isinstance(value, _CASADI_TYPES):
+            if value.numel() != n:
+                raise ValueError(f"{name}: expected {n} elements, got shape {value.shape}")
+            return [value[i] for i in range(n)]
+        if isinstance(value, list | tuple):
+            if len(value) != n:
+                raise ValueError(f"{name}: expected {n} elements, got {len(value)}")
+            return [_scalar(v, ops) for v in value]
+        arr = np.asarray(value, dtype=float).reshape(-1)
+        if arr.size != n:
+            raise ValueError(f"{name}: expected {n} elements, got {arr.size}")
+        return [float(v) for v in arr]
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0 or arr.shape[-1] != n:
+        raise ValueError(f"{name}: expected a last axis of length {n}, got shape {arr.shape}")
+    return [arr[..., i] for i in range(n)]
+
+
+# --------------------------------------------------------------------------------------------
+# Tyre model
+# --------------------------------------------------------------------------------------------
+
+
+def magic_formula(slip: Any, p: BicycleParams) -> Any:
+    """Friction coefficient mu(|s|) = D sin(C atan(B s - E (B s - atan(B s)))) (-)."""
+    ops = _ops(slip)
+    bs = p.B * _scalar(slip, ops)
+    return p.D * ops.sin(p.C * ops.atan(bs - p.E * (bs - ops.atan(bs))))
+
+
+def friction_limit(p: BicycleParams) -> float:
+    """lim mu(s) as s -> inf (-): the friction of a locked or wildly spinning wheel."""
+    if p.E == 1.0:
+        return p.D * math.sin(p.C * math.atan(math.pi / 2))
+    if p.E < 1.0:
+        return p.D * math.sin(p.C * math.pi / 2)
+    return -p.D * math.sin(p.C * math.pi / 2)  # E > 1: argument -> -inf (rejected by validate)
+
+
+def normal_loads(p: BicycleParams) -> tuple[float, float]:
+    """Static normal loads (Fz_front, Fz_rear) in N; no load transfer is modelled."""
+    weight = p.mass * p.gravity
+    return weight * p.lr / p.wheelbase, weight * p.lf / p.wheelbase
+
+
+def _wheel_force(ops: SimpleNamespace, vx: Any, vy: Any, omega: Any, fz: float,
+                 p: BicycleParams) -> tuple[Any, Any]:  # fmt: skip
+    u = omega * p.wheel_radius  # wheel surface speed, m/s
+    # Smooth max(u, 0) floored at slip_eps/2: equals u up to slip_eps^2/(4u) when spinning,
+    # stays positive at lock (omega = 0), so the slip is finite and the force is pure braking.
+    den = 0.5 * (u + ops.sqrt(u * u + p.slip_eps**2))
+    sx = (vx - u) / den
+    sy = vy / den
+    smag = ops.sqrt(sx * sx + sy * sy + _SLIP_TINY)
+    bs = p.B * smag
+    mu = p.D * ops.sin(p.C * ops.atan(bs - p.E * (bs - ops.atan(bs))))
+    k = -mu * fz / smag  # the force points against the slip vector
+    return k * sx, k * sy
+
+
+def wheel_force(vx: Any, vy: Any, omega: Any, fz: float, p: BicycleParams) -> tuple[Any, Any]:
+    """Tyre force (fx, fy) in N, in the wheel frame, for the wheel-frame contact velocity
+    (vx forward, vy left; m/s), wheel speed ``omega`` (rad/s) and normal load ``fz`` (N).
+
+    Combined slip s = (vx - omega Rw, vy) / den(omega Rw); force = -mu(|s|) fz s / |s|.
+    """
+    ops = _ops(vx, vy, omega)
+    return _wheel_force(ops, _scalar(vx, ops), _scalar(vy, ops), _scalar(omega, ops), fz, p)
+
+
+def _axle_forces(ops: SimpleNamespace, vxb: Any, vyb: Any, r: Any, delta: Any, omega: Any,
+                 p: BicycleParams) -> tuple[Any, Any, Any, Any]:  # fmt: skip
+    """(f_fx, f_fy) in the front wheel frame, (f_rx, f_ry) in the body frame (N), from the
+    body-frame CoM velocity (vxb, vyb) and yaw rate r."""
+    fz_f, fz_r = normal_loads(p)
+    cd, sd = ops.cos(delta), ops.sin(delta)
+    vyf = vyb + p.lf * r  # front axle velocity, body frame
+    # Rotate by -delta into the front wheel frame.
+    ffx, ffy = _wheel_force(ops, cd * vxb + sd * vyf, -sd * vxb + cd * vyf, omega, fz_f, p)
+    frx, fry = _wheel_force(ops, vxb, vyb - p.lr * r, omega, fz_r, p)
+    return ffx, ffy, frx, fry
+
+
+def tyre_forces(state: Any, inputs: Any, p: BicycleParams) -> tuple[Any, Any, Any, Any]:
+    """Tyre forces (f_fx, f_fy, f_rx, f_ry) in N for reduced state (r, beta, V) and inputs
+    (delta, omega): front in the front wheel frame, rear in the body frame (as in eq. rbV)."""
+    ops = _ops(state, inputs)
+    r, beta, v = _parts(state, 3, ops, "state")
+    delta, omega = _parts(inputs, 2, ops, "inputs")
+    return _axle_forces(ops, v * ops.cos(beta), v * ops.sin(beta), r, delta, omega, p)
+
+
+# --------------------------------------------------------------------------------------------
+# Dynamics
+# --------------------------------------------------------------------------------------------
+
+
+def reduced_dynamics(state: Any, inputs: Any, p: BicycleParams) -> Any:
+    """Eq. rbV: (rdot [rad/s^2], betadot [rad/s], Vdot [m/s^2]) for state (r, beta, V) and
+    inputs (delta [rad], omega [rad/s]).  Needs V > 0."""
+    ops = _ops(state, inputs)
+    r, beta, v = _parts(state, 3, ops, "state")
+    delta, omega = _parts(inputs, 2, ops, "inputs")
+    ffx, ffy, frx, fry = _axle_forces(
+        ops, v * ops.cos(beta), v * ops.sin(beta), r, delta, omega, p
+    )
+    cd, sd = ops.cos(delta), ops.sin(delta)
+    cdb, sdb = ops.cos(delta - beta), ops.sin(delta - beta)
+    cb, sb = ops.cos(beta), ops.sin(beta)
+    rdot = (p.lf * (ffy * cd + ffx * sd) - p.lr * fry) / p.yaw_inertia
+    betadot = (ffy * cdb + ffx * sdb + fry * cb - frx * sb) / (p.mass * v) - r
+    vdot = (-ffy * sdb + ffx * cdb + fry * sb + frx * cb) / p.mass
+    return ops.stack([rdot, betadot, vdot])
+
+
+def pose_kinematics(psi: Any, state: Any) -> Any:
+    """Eq. xypsi: world-frame (xdot, ydot [m/s], psidot [rad/s]) from yaw psi and (r, beta, V)."""
+    ops = _ops(psi, state)
+    psi = _scalar(psi, ops)
+    r, beta, v = _parts(state, 3, ops, "state")
+    return ops.stack([v * ops.cos(beta + psi), v * ops.sin(beta + psi), r])
+
+
+def full_dynamics(X: Any, U: Any, p: BicycleParams) -> Any:
+    """Xdot for the world-frame state X = (x, y, psi, xdot, ydot, psidot) and U = (delta, omega),
+    from body-frame Newton-Euler with the same tyre forces, rotated into the world frame."""
+    ops = _ops(X, U)
+    _x, _y, psi, xd, yd, psid = _parts(X, 6, ops, "X")
+    delta, omega = _parts(U, 2, ops, "U")
+    cp, sp = ops.cos(psi), ops.sin(psi)
+    vxb = cp * xd + sp * yd  # world velocity rotated by -psi into the body frame
+    vyb = -sp * xd + cp * yd
+    ffx, ffy, frx, fry = _axle_forces(ops, vxb, vyb, psid, delta, omega, p)
+    cd, sd = ops.cos(delta), ops.sin(delta)
+    fxb = cd * ffx - sd * ffy + frx  # body-frame resultant
+    fyb = sd * ffx + cd * ffy + fry
+    mz = p.lf * (sd * ffx + cd * ffy) - p.lr * fry
+    return ops.stack([
+        xd,
+        yd,
+        psid,
+        (cp * fxb - sp * fyb) / p.mass,
+        (sp * fxb + cp * fyb) / p.mass,
+        mz / p.yaw_inertia,
+    ])  # fmt: skip
+
+
+def reduced_from_full(X: Any) -> Any:
+    """(r, beta, V) from X = (x, y, psi, xdot, ydot, psidot); beta in (-pi, pi]."""
+    ops = _ops(X)
+    _x, _y, psi, xd, yd, psid = _parts(X, 6, ops, "X")
+    cp, sp = ops.cos(psi), ops.sin(psi)
+    # atan2 of the body-frame velocity is atan2(ydot, xdot) - psi already wrapped to (-pi, pi].
+    beta = ops.atan2(-sp * xd + cp * yd, cp * xd + sp * yd)
+    return ops.stack([psid, beta, ops.sqrt(xd * xd + yd * yd)])
+
+
+def full_from_reduced(pose: Any, state: Any) -> Any:
+    """X = (x, y, psi, xdot, ydot, psidot) from a pose (x, y, psi) and (r, beta, V)."""
+    ops = _ops(pose, state)
+    x, y, psi = _parts(pose, 3, ops, "pose")
+    r, beta, v = _parts(state, 3, ops, "state")
+    return ops.stack([x, y, psi, v * ops.cos(psi + beta), v * ops.sin(psi + beta), r])
+
+
+def casadi_function(p: BicycleParams) -> ca.Function:
+    """``casadi.Function('rbv', [x(3), u(2)], [xdot(3)])`` of eq. rbV, built with SX."""
+    x = ca.SX.sym("x", 3)
+    u = ca.SX.sym("u", 2)
+    return ca.Function("rbv", [x, u], [reduced_dynamics(x, u, p)], ["x", "u"], ["xdot"])
+
+
+@functools.lru_cache(maxsize=16)
+def _jacobian_function(p: BicycleParams) -> ca.Function:
+    # Cached per (frozen, hashable) parameter set: the equilibrium solver calls it many times.
+    x = ca.SX.sym("x", 3)
+    u = ca.SX.sym("u", 2)
+    f = reduced_dynamics(x, u, p)
+    return ca.Function("rbv_jac", [x, u], [f, ca.jacobian(f, x), ca.jacobian(f, u)])
+
+
+def linearize(p: BicycleParams, state: Any, inputs: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians A = d(rbV)/d(r, beta, V) (3x3) and B = d(rbV)/d(delta, omega) (3x2)."""
+    _f, a, b = _jacobian_function(p)(np.asarray(state, float), np.asarray(inputs, float))
+    return np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+
+
+# --------------------------------------------------------------------------------------------
+# Drift equilibria
+# --------------------------------------------------------------------------------------------
+
+
+class NoEquilibriumError(ValueError):
+    """No steady drift exists for the requested state within the input limits."""
+
+
+@dataclass(frozen=True)
+class Equilibrium:
+    """A steady circular drift: state (r [rad/s], beta [rad], V [m/s]) held by constant inputs
+    (delta [rad], omega [rad/s]); ``residual`` is |(rdot, betadot, Vdot)| (SI units) there."""
+
+    r: float
+    beta: float
+    V: float
+    delta: float
+    omega: float
+    residual: float
+    exact: bool
+
+    @property
+    def radius(self) -> float:
+        """Radius of the CoM path, V / |r| (m)."""
+        return self.V / abs(self.r)
+
+    @property
+    def state(self) -> np.ndarray:
+        return np.array([self.r, self.beta, self.V])
+
+    @property
+    def inputs(self) -> np.ndarray:
+        return np.array([self.delta, self.omega])
+
+    def mirrored(self) -> Equilibrium:
+        """The same drift in the other direction."""
+        return Equilibrium(-self.r, -self.beta, self.V, -self.delta, self.omega,
+                           self.residual, self.exact)  # fmt: skip
+
+
+def _finite(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be a real number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return value
+
+
+def drift_equilibrium(
+    p: BicycleParams,
+    beta: float,
+    *,
+    V: float | None = None,
+    R: float | None = None,
+    r: float | None = None,
+) -> Equilibrium:
+    """Steady drift (rdot = betadot = Vdot = 0) at sideslip ``beta`` (rad, 0 < |beta| < pi/2).
+
+    Give exactly one of ``V`` (m/s), ``R`` (m, circle radius) or ``r`` (rad/s): the system is
+    square (unknowns delta, omega and the remaining one of V / r) and is solved exactly, or
+    :class:`NoEquilibriumError` is raised.  Give two (V and R, V and r, or R and r) to fix the
+    whole state: three equations in (delta, omega) are then overdetermined, and the
+    least-squares inputs are returned with ``exact`` telling whether the residual is below
+    :data:`EQUILIBRIUM_TOL` (generically not: e.g. the paper's target (r, beta, V) =
+    (-1.9, 1.0, 1.9) is only near an equilibrium of this model).
+
+    ``r = -sign(beta) V / R``; limits |delta| <= max_steer, 0 <= omega <= omega_max hold.  The
+    solve is done for beta > 0 and mirrored, so results at -beta are exact mirror images.
+    """
+    beta = _finite("beta", beta)
+    if beta == 0 or abs(beta) >= math.pi / 2:
+        raise ValueError(f"beta must be nonzero with |beta| < pi/2 rad for a drift, got {beta}")
+    given = {k: _finite(k, v) for k, v in (("V", V), ("R", R), ("r", r)) if v is not None}
+    if not given or len(given) == 3:
+        raise ValueError(
+            "give exactly one of V, R, r (square solve) or two of them (least squares); "
+            f"got {sorted(given) or 'none'}"
+        )
+    if given.get("V", 1.0) <= 0:
+        raise ValueError(f"V must be > 0 m/s, got {V}")
+    if given.get("R", 1.0) <= 0:
+        raise ValueError(f"R must be > 0 m, got {R}")
+    if "r" in given and (given["r"] == 0 or (given["r"] > 0) == (beta > 0)):
+        raise ValueError(
+            f"r must be nonzero with the opposite sign of beta (beta < 0 drifts "
+            f"counter-clockwise with r > 0), got r={r}, beta={beta}"
+        )
+
+    sign = 1.0 if beta > 0 else -1.0
+    b = abs(beta)
+    # Canonical (clockwise, beta > 0, r < 0) problem; mirrored back at the end.
+    spec = dict(given)
+    if "r" in spec:
+        spec["r"] = sign * spec["r"]
+    request = ", ".join(f"{k}={v:g}" for k, v in given.items())
+    found = _solve_canonical(p, b, spec, f"beta={beta:g}, {request}", sign)
+    return Equilibrium(
+        r=sign * found[0],
+        beta=beta,
+        V=found[2],
+        delta=sign * found[3],
+        omega=found[4],
+        residual=found[5],
+        exact=found[5] <= EQUILIBRIUM_TOL,
+    )
+
+
+def _solve_canonical(
+    p: BicycleParams, b: float, spec: dict[str, float], request: str, sign: float
+) -> tuple[float, float, float, float, float, float]:
+    """Solve the beta = b > 0 problem; returns (r, beta, V, delta, omega, residual).
+
+    ``sign`` (of the requested beta) only mirrors the values quoted in an error message."""
+    jac_fn = _jacobian_function(p)
+    mu_g = p.D * p.gravity  # point-mass rule of thumb: V^2 / R = mu g when all wheels slide
+
+    # state = base + dstate * q (q: the free state variable, or none when overdetermined).
+    if "V" in spec and "R" in spec:
+        base, dstate = np.array([-spec["V"] / spec["R"], b, spec["V"]]), None
+    elif "V" in spec and "r" in spec:
+        base, dstate = np.array([spec["r"], b, spec["V"]]), None
+    elif "R" in spec and "r" in spec:
+        base, dstate = np.array([spec["r"], b, -spec["r"] * spec["R"]]), None
+    elif "V" in spec:  # free yaw rate r <= 0
+        base, dstate = np.array([0.0, b, spec["V"]]), np.array([1.0, 0.0, 0.0])
+        q0, q_bounds = -mu_g / spec["V"], (-np.inf, 0.0)
+    elif "R" in spec:  # free speed, r = -V / R
+        base, dstate = np.array([0.0, b, 0.0]), np.array([-1.0 / spec["R"], 0.0, 1.0])
+        q0, q_bounds = math.sqrt(mu_g * spec["R"]), (1e-3, np.inf)
+    else:  # r given, free speed
+        base, dstate = np.array([spec["r"], b, 0.0]), np.array([0.0, 0.0, 1.0])
+        q0, q_bounds = mu_g / abs(spec["r"]), (1e-3, np.inf)
+
+    def unpack(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        state = base if dstate is None else base + dstate * z[2]
+        return state, z[:2]
+
+    def fun(z: np.ndarray) -> np.ndarray:
+        state, u = unpack(z)
+        return np.asarray(jac_fn(state, u)[0], dtype=float).ravel()
+
+    def jac(z: np.ndarray) -> np.ndarray:
+        state, u = unpack(z)
+        _f, jx, ju = (np.asarray(m, dtype=float) for m in jac_fn(state, u))
+        if dstate is None:
+            return ju
+        return np.column_stack([ju, jx @ dstate])
+
+    v0 = base[2] if dstate is None or dstate[2] == 0 else q0
+    lo = [-p.max_steer, 0.0]
+    hi = [p.max_steer, p.omega_max]
+    if dstate is not None:
+        lo.append(q_bounds[0])
+        hi.append(q_bounds[1])
+    lo_a, hi_a = np.array(lo), np.array(hi)
+    # Interior margin: the trust-region solver needs a strictly feasible start.
+    margin = 1e-6 * np.where(np.isfinite(hi_a - lo_a), hi_a - lo_a, 1.0)
+
+    # Drift needs the wheels to spin well above ground speed: in steady sliding the forces are
+    # normal to the velocity when omega Rw ~ V / cos(beta).  Try faster spins and both steering
+    # directions (into the turn: delta < 0 here; countersteer: delta > 0) around it.
+    omega_base = v0 / (p.wheel_radius * math.cos(b))
+    starts = []
+    for factor in (1.0, 1.3, 1.7, 2.3, 0.8):
+        for d0 in (0.0, -0.2, 0.2, -0.6, 0.6):
+            z0 = [d0 * p.max_steer, factor * omega_base]
+            if dstate is not None:
+                z0.append(q0)
+            starts.append(np.clip(np.array(z0), lo_a + margin, hi_a - margin))
+
+    best: tuple[float, np.ndarray] | None = None
+    for z0 in starts:
+        sol = least_squares(fun, z0, jac=jac, bounds=(lo_a, hi_a), method="trf",
+                            x_scale="jac", ftol=1e-15, xtol=1e-15, gtol=1e-15,
+                            max_nfev=200)  # fmt: skip
+        z = np.clip(sol.x, lo_a, hi_a)
+        res = float(np.linalg.norm(fun(z)))
+        if best is None or res < best[0]:
+            best = (res, z)
+        if dstate is not None and res <= EQUILIBRIUM_TOL:
+            break  # square case: the first exact root from the most plausible start wins
+    assert best is not None
+    res, z = best
+    state, u = unpack(z)
+    if dstate is not None and res > EQUILIBRIUM_TOL:
+        raise NoEquilibriumError(
+            f"no drift equilibrium at {request} within |delta| <= {p.max_steer:g} rad, "
+            f"0 <= omega <= {p.omega_max:g} rad/s; closest found: "
+            f"r={sign * state[0]:.4g} rad/s, V={state[2]:.4g} m/s, delta={sign * u[0]:.4g} rad, "
+            f"omega={u[1]:.4g} rad/s with residual {res:.3g} (tolerance {EQUILIBRIUM_TOL:g})"
+        )
+    return (float(state[0]), float(state[1]), float(state[2]), float(u[0]), float(u[1]), res)

@@ -1,0 +1,118 @@
+"""Sustained drift around a target circle.
+
+Structure (after Yang et al. 2022, with our own gains and an adaptive speed reference):
+
+- inner loop, steering holds the sideslip: ``delta = ff + kp e + ki int(e) - kr (r - V kappa)``
+  with ``e = beta - beta_ref``;
+- outer loop, curvature feedback on the circle errors, ``kappa = 1/R + kp_pos e_pos -
+  kd_dir e_dir`` (written for counter-clockwise, where e_dir > 0 points inward), realised through
+  the speed: with all four tyres sliding, ``V^2 kappa`` equals the lateral acceleration the
+  friction allows, which is estimated on line, so ``V_ref = sqrt(a_lat / kappa)``;
+- speed loop on wheel speed: ``omega = V_ref * slip_ratio(beta_ref) / r_wheel + PI(V_ref - V)``.
+
+The controller is written for a counter-clockwise drift (beta < 0, r > 0); a clockwise circle
+is handled by mirroring the measurements (beta, r, e_dir -> their negatives) and the steering
+command. It is never told the friction: the lateral-acceleration estimate adapts to it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mjdrift.geometry import Circle, drift_errors
+from mjdrift.params import Params
+
+
+@dataclass
+class SustainedStatus:
+    """Diagnostics of the last control step (normalised to counter-clockwise)."""
+
+    e_slip: float = 0.0
+    e_pos: float = 0.0
+    e_dir: float = 0.0
+    curvature: float = 0.0
+    speed_ref: float = 0.0
+    alat: float = 0.0
+
+
+class SustainedDriftController:
+    """Holds a drift at ``beta_ref`` on ``circle``; ``__call__(state) -> (delta, omega)``.
+
+    ``state`` is the full state (x, y, psi, xdot, ydot, psidot) the controller sees (true or
+    estimated), world frame, SI units.
+    """
+
+    def __init__(self, params: Params, circle: Circle, beta_ref: float = 1.0,
+                 wheel_radius: float = 0.05):
+        self.gains = params.sustained
+        self.dt = params.sim.control_dt
+        self.max_steer = params.steering.max_angle
+        self.omega_max = params.drive.omega_max
+        self.wheel_radius = wheel_radius
+        self.status = SustainedStatus()
+        self.alat = self.gains.alat_init
+        self.set_target(circle, beta_ref)
+        self.reset()
+
+    def set_target(self, circle: Circle, beta_ref: float = 1.0) -> None:
+        """Change the target circle; ``beta_ref`` is a magnitude, signed by the direction."""
+        if not (math.isfinite(beta_ref) and 0.0 < abs(beta_ref) < math.pi / 2):
+            raise ValueError(f"beta_ref magnitude must be in (0, pi/2) rad, got {beta_ref}")
+        self.circle = circle
+        self.beta_ref = circle.beta_ref(abs(beta_ref))
+        self.mirror = float(circle.beta_sign)  # +1 flips a clockwise drift to counter-clockwise
+
+    def reset(self, alat: float | None = None) -> None:
+        """Clear integrators; keep (or set) the lateral-acceleration estimate."""
+        self.beta_int = 0.0
+        self.speed_int = 0.0
+        if alat is not None:
+            self.alat = alat
+
+    def feedforward_omega(self, speed: float) -> float:
+        """Wheel speed (rad/s) that holds ``speed`` (m/s) at the reference sideslip."""
+        g = self.gains
+        ratio = g.slip_ratio + g.slip_ratio_slope * (abs(self.beta_ref) - 1.0)
+        return speed * ratio / self.wheel_radius
+
+    def __call__(self, state: np.ndarray) -> tuple[float, float]:
+        g = self.gains
+        x, y, psi, xdot, ydot, psidot = state
+        speed = math.hypot(xdot, ydot)
+        beta = math.remainder(math.atan2(ydot, xdot) - psi, 2 * math.pi)
+        e_slip, e_pos, e_dir = drift_errors(x, y, psi, beta, self.circle, self.beta_ref)
+        m = self.mirror
+        # Normalised (counter-clockwise) quantities: beta < 0, r > 0, e_dir > 0 inward.
+        e_n = -m * e_slip
+        r_n = -m * psidot
+        dir_n = -m * e_dir
+
+        radius = self.circle.radius
+        kappa = 1.0 / radius + g.pos_kp * e_pos - g.dir_kd * dir_n
+        kappa = min(max(kappa, g.curvature_min), g.curvature_max)
+
+        # Lateral acceleration actually achieved; only trusted while really drifting.
+        if speed > 0.5 and abs(e_slip) < 0.3:
+            alpha = self.dt / g.alat_tau
+            self.alat += alpha * (speed * abs(psidot) - self.alat)
+        speed_ref = math.sqrt(self.alat / kappa)
+
+        # Steering: sideslip loop with anti-windup.
+        self.beta_int = min(max(self.beta_int + g.beta_ki * e_n * self.dt, -g.beta_int_limit),
+                            g.beta_int_limit)
+        delta_n = g.steer_ff + g.beta_kp * e_n + self.beta_int - g.yaw_kr * (r_n - speed * kappa)
+        delta = -m * delta_n
+        delta = min(max(delta, -self.max_steer), self.max_steer)
+
+        # Wheel speed: feedforward plus PI on speed, integral clamped.
+        e_v = speed_ref - speed
+        self.speed_int = min(max(self.speed_int + g.speed_ki * e_v * self.dt,
+                                 -g.speed_int_limit), g.speed_int_limit)
+        omega = self.feedforward_omega(speed_ref) + g.speed_kp * e_v + self.speed_int
+        omega = min(max(omega, 0.0), self.omega_max)
+
+        self.status = SustainedStatus(e_slip, e_pos, e_dir, kappa, speed_ref, self.alat)
+        return delta, omega

@@ -1,0 +1,237 @@
+"""State estimation from motion-capture poses: measurement noise and a Kalman filter.
+
+The real car only knows its planar pose (x, y, psi) from motion capture; velocities are
+estimated. :class:`PoseNoise` models the capture noise and :class:`PoseKalmanFilter`
+recovers (x, y, psi, xdot, ydot, psidot) from noisy poses with a constant-velocity
+(white-acceleration) model per axis.
+
+Frames and units: everything is in the world frame; x, y in m, psi (yaw, heading of the
+body x axis measured from world x, counter-clockwise) in rad, velocities in m/s and rad/s.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from mjdrift.params import EstimationParams
+
+TWO_PI = 2.0 * math.pi
+
+# Floors for the measurement std when the configured noise is 0 (noise-free simulation):
+# R = 0 would make the innovation covariance singular whenever the predicted position
+# variance is tiny. Far below any real capture noise, so the filter just differences.
+POS_STD_FLOOR = 1e-6  # m
+YAW_STD_FLOOR = 1e-6  # rad
+
+# Initial velocity uncertainty used by reset() when none is given: large compared with the
+# car's speeds (a few m/s, a few rad/s) so the first measurements dominate.
+DEFAULT_VELOCITY_STD = (5.0, 5.0, 10.0)  # m/s, m/s, rad/s
+
+
+def wrap_angle(angle: float) -> float:
+    """Wrap an angle (rad) to (-pi, pi]."""
+    # pi - ((pi - a) mod 2pi) maps onto (-pi, pi], so +pi stays +pi and -pi becomes +pi.
+    wrapped = math.pi - (math.pi - angle) % TWO_PI
+    # An input just above pi can round to exactly -pi (e.g. pi + 4e-16): fold it back to pi.
+    return wrapped + TWO_PI if wrapped <= -math.pi else wrapped
+
+
+class PoseNoise:
+    """Motion-capture measurement noise for a world-frame pose (x, y, psi) in (m, m, rad).
+
+    Independent zero-mean Gaussian noise with std ``pos_noise_std`` on x and y and
+    ``yaw_noise_std`` on psi, drawn from the generator passed in, so a seeded generator gives
+    a reproducible sequence.
+    """
+
+    def __init__(self, params: EstimationParams, rng: np.random.Generator) -> None:
+        self._std = np.array(
+            [params.pos_noise_std, params.pos_noise_std, params.yaw_noise_std], dtype=float
+        )
+        self._rng = rng
+
+    @property
+    def std(self) -> np.ndarray:
+        """Noise std (m, m, rad) as a copy."""
+        return self._std.copy()
+
+    def measure(self, true_pose: Sequence[float] | np.ndarray) -> np.ndarray:
+        """Noisy pose (x, y, psi) from the true pose; psi is wrapped to (-pi, pi].
+
+        The yaw is wrapped because a capture system reports an orientation, not a turn count.
+        """
+        pose = np.asarray(true_pose, dtype=float)
+        if pose.shape != (3,):
+            raise ValueError(f"true_pose must be (x, y, psi), got shape {pose.shape}")
+        # Always draw three normals, even for a zero std, so the generator's stream does not
+        # depend on the configuration.
+        noisy = pose + self._std * self._rng.standard_normal(3)
+        noisy[2] = wrap_angle(float(noisy[2]))
+        return noisy
+
+
+class _Axis:
+    """One constant-velocity Kalman filter: state (position, rate), position measured.
+
+    Plain-float 2x2 algebra: at 100 Hz in Python, numpy call overhead on 2x2 matrices would
+    cost far more than the arithmetic.
+    """
+
+    __slots__ = ("p", "v", "p11", "p12", "p22", "dt", "q11", "q12", "q22", "r")
+
+    def __init__(self, dt: float, psd: float, meas_var: float) -> None:
+        self.dt = dt
+        # Standard discretisation of continuous white acceleration with PSD q over dt:
+        # Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]].
+        self.q11 = psd * dt**3 / 3.0
+        self.q12 = psd * dt**2 / 2.0
+        self.q22 = psd * dt
+        self.r = meas_var
+        self.p = self.v = 0.0
+        self.p11 = self.p12 = self.p22 = 0.0
+
+    def reset(self, pos: float, vel: float, vel_var: float) -> None:
+        self.p = pos
+        self.v = vel
+        # The first pose is a measurement, so its variance is the measurement variance.
+        self.p11 = self.r
+        self.p12 = 0.0
+        self.p22 = vel_var
+
+    def predict(self) -> float:
+        """Propagate one period; returns the predicted position."""
+        dt = self.dt
+        self.p += dt * self.v
+        p12 = self.p12 + dt * self.p22
+        self.p11 += dt * (self.p12 + p12) + self.q11  # = P11 + 2dt P12 + dt^2 P22 + Q11
+        self.p12 = p12 + self.q12
+        self.p22 += self.q22
+        return self.p
+
+    def correct(self, innovation: float) -> None:
+        """Correct with the innovation (measured minus predicted position)."""
+        p11, p12, p22, r = self.p11, self.p12, self.p22, self.r
+        s = p11 + r
+        k1 = p11 / s
+        k2 = p12 / s
+        self.p += k1 * innovation
+        self.v += k2 * innovation
+        # Joseph form, written out: keeps P symmetric positive definite even with the tiny
+        # floor R, where the short form (I - K H) P loses precision.
+        a = 1.0 - k1
+        self.p11 = a * a * p11 + k1 * k1 * r
+        self.p12 = a * (p12 - k2 * p11) + k1 * k2 * r
+        self.p22 = p22 - 2.0 * k2 * p12 + k2 * k2 * (p11 + r)
+
+
+class PoseKalmanFilter:
+    """Kalman filter estimating (x, y, psi, xdot, ydot, psidot) from motion-capture poses.
+
+    Three independent constant-velocity filters (x, y and psi), each driven by continuous
+    white acceleration of PSD ``accel_psd`` ((m/s^2)^2 s) for x, y and ``yaw_accel_psd``
+    ((rad/s^2)^2 s) for psi, discretised over the control period ``dt`` (s). Measurement
+    variances are ``pos_noise_std**2`` and ``yaw_noise_std**2`` (floored when 0).
+
+    Yaw is tracked unwrapped internally and every yaw innovation is wrapped to (-pi, pi], so
+    a measurement that jumps from +pi to -pi is seen as the small step it is. :attr:`state`
+    reports psi wrapped to (-pi, pi]; :attr:`yaw_unwrapped` gives the continuous value.
+
+    :meth:`update` does one predict + correct per call and must be called once per ``dt``.
+    If it is called before :meth:`reset`, the first measurement initialises the filter at
+    rest with the default (large) velocity uncertainty.
+    """
+
+    def __init__(self, params: EstimationParams, dt: float) -> None:
+        if not (math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"dt must be a positive finite period in s, got {dt!r}")
+        for name in ("accel_psd", "yaw_accel_psd"):
+            value = getattr(params, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"EstimationParams.{name} must be > 0 and finite, got {value}")
+        pos_std = max(params.pos_noise_std, POS_STD_FLOOR)
+        yaw_std = max(params.yaw_noise_std, YAW_STD_FLOOR)
+        self.params = params
+        self.dt = float(dt)
+        self._x = _Axis(self.dt, params.accel_psd, pos_std**2)
+        self._y = _Axis(self.dt, params.accel_psd, pos_std**2)
+        self._psi = _Axis(self.dt, params.yaw_accel_psd, yaw_std**2)
+        self._initialised = False
+
+    @property
+    def initialised(self) -> bool:
+        """True once :meth:`reset` or a first :meth:`update` has set the state."""
+        return self._initialised
+
+    def reset(
+        self,
+        pose: Sequence[float] | np.ndarray,
+        velocity: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0),
+        velocity_std: Sequence[float] | np.ndarray = DEFAULT_VELOCITY_STD,
+    ) -> np.ndarray:
+        """Initialise at ``pose`` (x, y, psi) with ``velocity`` (xdot, ydot, psidot).
+
+        Position variance starts at the measurement variance; velocity variance at
+        ``velocity_std**2`` (m/s, m/s, rad/s). Returns the state.
+        """
+        x, y, psi = self._checked(pose, "pose")
+        vx, vy, vpsi = self._checked(velocity, "velocity")
+        sx, sy, spsi = self._checked(velocity_std, "velocity_std")
+        self._x.reset(x, vx, sx * sx)
+        self._y.reset(y, vy, sy * sy)
+        self._psi.reset(psi, vpsi, spsi * spsi)
+        self._initialised = True
+        return self.state
+
+    def update(self, measured_pose: Sequence[float] | np.ndarray) -> np.ndarray:
+        """One predict + correct step with a measured pose (x, y, psi); returns the state.
+
+        Raises ValueError, leaving the estimate untouched, if the measurement is not finite.
+        """
+        zx, zy, zpsi = self._checked(measured_pose, "measured_pose")
+        if not self._initialised:
+            return self.reset((zx, zy, zpsi))
+        ax, ay, apsi = self._x, self._y, self._psi
+        ax.correct(zx - ax.predict())
+        ay.correct(zy - ay.predict())
+        apsi.correct(wrap_angle(zpsi - apsi.predict()))
+        return self.state
+
+    @property
+    def state(self) -> np.ndarray:
+        """Current estimate (x, y, psi_wrapped, xdot, ydot, psidot) in m, rad, m/s, rad/s."""
+        return np.array(
+            (
+                self._x.p,
+                self._y.p,
+                wrap_angle(self._psi.p),
+                self._x.v,
+                self._y.v,
+                self._psi.v,
+            )
+        )
+
+    @property
+    def yaw_unwrapped(self) -> float:
+        """Estimated yaw (rad), continuous across +-pi (turns accumulate)."""
+        return self._psi.p
+
+    @property
+    def std(self) -> np.ndarray:
+        """Posterior std of (x, y, psi, xdot, ydot, psidot) in m, rad, m/s, rad/s."""
+        axes = (self._x, self._y, self._psi)
+        return np.sqrt([a.p11 for a in axes] + [a.p22 for a in axes])
+
+    @staticmethod
+    def _checked(values: Sequence[float] | np.ndarray, name: str) -> tuple[float, float, float]:
+        try:
+            a, b, c = (float(v) for v in values)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} must be three finite numbers, got {values!r}") from None
+        # isfinite on each float: cheaper than building an array, and NaN must never enter
+        # the state because it would poison every later estimate.
+        if not (math.isfinite(a) and math.isfinite(b) and math.isfinite(c)):
+            raise ValueError(f"{name} is not finite: {(a, b, c)!r}")
+        return a, b, c

@@ -1,0 +1,248 @@
+"""Parameters: the one source of truth, read from TOML files in ``mjdrift/config``.
+
+``params.toml`` holds the hand-set platform values (physics step, tyre friction, actuator
+lags/delays/limits, estimation noise, controller gains); ``bicycle.toml`` holds the bicycle
+design model, written by ``scripts/identify.py``. Every file is validated on load: a missing
+file, a missing key, a wrong type or an out-of-range value raises :class:`ParameterError`
+naming the file, the key and what to do.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, TypeVar
+
+CONFIG_DIR = Path(__file__).resolve().parent / "config"
+PARAMS_FILE = CONFIG_DIR / "params.toml"
+BICYCLE_FILE = CONFIG_DIR / "bicycle.toml"
+SCHEMA_VERSION = 1
+
+
+class ParameterError(ValueError):
+    """A parameter file is missing, malformed or holds an invalid value."""
+
+
+@dataclass(frozen=True)
+class SimParams:
+    physics_dt: float  # s
+    control_dt: float  # s
+    gravity: float  # m/s^2
+
+    def validate(self, where: str) -> None:
+        _positive(self, where, "physics_dt", "control_dt", "gravity")
+        ratio = self.control_dt / self.physics_dt
+        if abs(ratio - round(ratio)) > 1e-6:
+            raise ParameterError(
+                f"{where}: control_dt ({self.control_dt}) must be a whole multiple of "
+                f"physics_dt ({self.physics_dt})"
+            )
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control period."""
+        return int(round(self.control_dt / self.physics_dt))
+
+
+@dataclass(frozen=True)
+class TyreParams:
+    friction: float  # Coulomb sliding friction coefficient of the wheel contacts
+
+    def validate(self, where: str) -> None:
+        _positive(self, where, "friction")
+
+
+@dataclass(frozen=True)
+class SteeringParams:
+    max_angle: float  # rad
+    time_constant: float  # s
+    delay: float  # s
+    kp: float  # N m / rad
+    kv: float  # N m s / rad
+
+    def validate(self, where: str) -> None:
+        _positive(self, where, "max_angle", "kp")
+        _non_negative(self, where, "time_constant", "delay", "kv")
+
+
+@dataclass(frozen=True)
+class DriveParams:
+    omega_max: float  # rad/s
+    time_constant: float  # s
+    delay: float  # s
+    kv: float  # N m s / rad
+    max_torque: float  # N m
+
+    def validate(self, where: str) -> None:
+        _positive(self, where, "omega_max", "kv", "max_torque")
+        _non_negative(self, where, "time_constant", "delay")
+
+
+@dataclass(frozen=True)
+class EstimationParams:
+    pos_noise_std: float  # m
+    yaw_noise_std: float  # rad
+    accel_psd: float  # (m/s^2)^2 s
+    yaw_accel_psd: float  # (rad/s^2)^2 s
+
+    def validate(self, where: str) -> None:
+        _non_negative(self, where, "pos_noise_std", "yaw_noise_std")
+        _positive(self, where, "accel_psd", "yaw_accel_psd")
+
+
+@dataclass(frozen=True)
+class CheckParams:
+    max_speed: float  # m/s
+    max_tilt: float  # rad
+
+    def validate(self, where: str) -> None:
+        _positive(self, where, "max_speed", "max_tilt")
+
+
+@dataclass(frozen=True)
+class SustainedParams:
+    """Gains of the sustained-drift controller (see params.toml [sustained] for units)."""
+
+    steer_ff: float
+    beta_kp: float
+    beta_ki: float
+    beta_int_limit: float
+    yaw_kr: float
+    pos_kp: float
+    dir_kd: float
+    curvature_min: float
+    curvature_max: float
+    alat_init: float
+    alat_tau: float
+    speed_kp: float
+    speed_ki: float
+    speed_int_limit: float
+    slip_ratio: float
+    slip_ratio_slope: float
+
+    def validate(self, where: str) -> None:
+        _positive(self, where, "curvature_min", "curvature_max", "alat_init", "alat_tau",
+                  "slip_ratio")
+        _non_negative(self, where, "beta_kp", "beta_ki", "beta_int_limit", "yaw_kr", "pos_kp",
+                      "dir_kd", "speed_kp", "speed_ki", "speed_int_limit")
+        if self.curvature_min >= self.curvature_max:
+            raise ParameterError(f"{where}: curvature_min must be below curvature_max")
+
+
+@dataclass(frozen=True)
+class Params:
+    """All platform parameters (``params.toml``)."""
+
+    sim: SimParams
+    tyre: TyreParams
+    steering: SteeringParams
+    drive: DriveParams
+    estimation: EstimationParams
+    checks: CheckParams
+    sustained: SustainedParams
+    source: str = "<memory>"
+
+    def replace(self, **sections: Any) -> Params:
+        """A copy with whole sections replaced, e.g. ``p.replace(tyre=TyreParams(0.3))``."""
+        return dataclasses.replace(self, **sections)
+
+
+_SECTIONS = {
+    "sim": SimParams,
+    "tyre": TyreParams,
+    "steering": SteeringParams,
+    "drive": DriveParams,
+    "estimation": EstimationParams,
+    "checks": CheckParams,
+    "sustained": SustainedParams,
+}
+
+T = TypeVar("T")
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Read a TOML file, turning every failure into a :class:`ParameterError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise ParameterError(f"parameter file not found: {path}")
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ParameterError(f"{path}: not valid TOML ({exc}); fix the syntax") from None
+
+
+def build_section(cls: type[T], table: Any, where: str) -> T:
+    """Build dataclass ``cls`` from a TOML table, checking keys and numeric types."""
+    if not isinstance(table, dict):
+        raise ParameterError(f"{where}: expected a table, got {type(table).__name__}")
+    names = [f.name for f in fields(cls) if f.name != "source"]
+    missing = [n for n in names if n not in table]
+    if missing:
+        raise ParameterError(f"{where}: missing key(s) {', '.join(missing)}")
+    unknown = sorted(set(table) - set(names))
+    if unknown:
+        raise ParameterError(
+            f"{where}: unknown key(s) {', '.join(unknown)} (known: {', '.join(names)})"
+        )
+    values = {}
+    for name in names:
+        value = table[name]
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ParameterError(f"{where}.{name}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ParameterError(f"{where}.{name}: must be finite, got {value!r}")
+        values[name] = float(value)
+    obj = cls(**values)
+    validate = getattr(obj, "validate", None)
+    if validate is not None:
+        validate(where)
+    return obj
+
+
+def check_schema(data: dict[str, Any], path: Path) -> None:
+    version = data.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise ParameterError(
+            f"{path}: schema_version is {version!r}, this mjdrift reads {SCHEMA_VERSION}"
+        )
+
+
+def load_params(path: str | Path | None = None) -> Params:
+    """Load and validate the platform parameters (default: the packaged ``params.toml``)."""
+    path = Path(path) if path is not None else PARAMS_FILE
+    data = read_toml(path)
+    check_schema(data, path)
+    unknown = sorted(set(data) - set(_SECTIONS) - {"schema_version"})
+    if unknown:
+        raise ParameterError(f"{path}: unknown section(s) {', '.join(unknown)}")
+    sections = {}
+    for name, cls in _SECTIONS.items():
+        if name not in data:
+            raise ParameterError(f"{path}: missing section [{name}]")
+        sections[name] = build_section(cls, data[name], f"{path}[{name}]")
+    params = Params(**sections, source=str(path))
+    if params.steering.delay > 0 or params.drive.delay > 0:
+        for name in ("steering", "drive"):
+            delay = getattr(params, name).delay
+            if delay and delay < params.sim.physics_dt:
+                raise ParameterError(
+                    f"{path}[{name}].delay: {delay} s is shorter than one physics step "
+                    f"({params.sim.physics_dt} s); use 0 or at least one step"
+                )
+    return params
+
+
+def _positive(obj: Any, where: str, *names: str) -> None:
+    for name in names:
+        if getattr(obj, name) <= 0:
+            raise ParameterError(f"{where}.{name}: must be > 0, got {getattr(obj, name)}")
+
+
+def _non_negative(obj: Any, where: str, *names: str) -> None:
+    for name in names:
+        if getattr(obj, name) < 0:
+            raise ParameterError(f"{where}.{name}: must be >= 0, got {getattr(obj, name)}")

@@ -1,0 +1,378 @@
+"""The MuJoCo platform: load the car scene, perturb it, step it at the control rate, read state.
+
+Frames and conventions (the paper's):
+- world frame: x, y on the floor, z up; yaw psi counter-clockwise from +x (rad);
+- the car's reference point is its centre of mass (constant offset in the chassis frame);
+- full state X = (x, y, psi, xdot, ydot, psidot): CoM position (m), yaw (rad, wrapped to
+  (-pi, pi]), CoM velocity in the world frame (m/s) and yaw rate (rad/s);
+- reduced state (r, beta, V): yaw rate, sideslip beta = atan2(ydot, xdot) - psi wrapped to
+  (-pi, pi] (beta < 0 in a counter-clockwise drift), speed V (m/s);
+- command (delta, omega): front wheel angle (rad, + turns left) and wheel rotational speed
+  (rad/s, locked differential: one speed for all four wheels).
+
+Perturbations (tyre friction scale, actuator transport delay) are applied through
+``mujoco.MjSpec`` before compiling, never by editing XML text.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from mjdrift.params import Params, load_params
+
+MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+SCENE_FILE = MODELS_DIR / "scene.xml"
+CAR_FILE = MODELS_DIR / "rc_car.xml"
+
+CHASSIS = "chassis"
+STEERING = "steering"
+DRIVE = "drive"
+TYRE_PREFIX = "tyre_"
+WHEEL_JOINTS = ("wheel_front_left", "wheel_front_right", "wheel_rear_left", "wheel_rear_right")
+STEER_JOINTS = ("steer_left", "steer_right")
+
+
+class SimulationError(RuntimeError):
+    """The simulation became invalid (NaN, MuJoCo warning, blow-up or roll-over)."""
+
+    def __init__(self, message: str, time: float, kind: str):
+        super().__init__(f"{message} at t = {time:.3f} s")
+        self.time = time
+        self.kind = kind
+
+
+def wrap(angle: float) -> float:
+    """Wrap an angle to (-pi, pi]."""
+    wrapped = math.remainder(angle, 2.0 * math.pi)
+    return math.pi if wrapped == -math.pi else wrapped
+
+
+def reduced_from_full(state: np.ndarray) -> np.ndarray:
+    """(x, y, psi, xdot, ydot, psidot) -> (r, beta, V)."""
+    _, _, psi, xdot, ydot, psidot = state
+    return np.array([psidot, wrap(math.atan2(ydot, xdot) - psi), math.hypot(xdot, ydot)])
+
+
+@dataclass(frozen=True)
+class Perturbation:
+    """What a user may change about the nominal platform.
+
+    friction_scale multiplies the tyre friction of ``params.toml``; delay, when given,
+    replaces both actuators' transport delay (s).
+    """
+
+    friction_scale: float = 1.0
+    delay: float | None = None
+
+    def __post_init__(self):
+        if not (math.isfinite(self.friction_scale) and self.friction_scale > 0):
+            raise ValueError(f"friction scale must be a positive number, got {self.friction_scale}")
+        if self.delay is not None and not (math.isfinite(self.delay) and 0 <= self.delay <= 0.5):
+            raise ValueError(f"actuator delay must be between 0 and 0.5 s, got {self.delay}")
+
+
+def build_model(
+    params: Params, perturbation: Perturbation = Perturbation(), scene: Path = SCENE_FILE
+) -> mujoco.MjModel:
+    """Compile the scene with the parameter file's actuator and tyre values applied."""
+    spec = mujoco.MjSpec.from_file(str(scene))
+    spec.option.timestep = params.sim.physics_dt
+    spec.option.gravity = [0.0, 0.0, -params.sim.gravity]
+    dt = params.sim.physics_dt
+
+    def configure(name: str, tau: float, delay: float, gain: float, damping: float,
+                  ctrlrange: tuple[float, float], forcerange: tuple[float, float]) -> None:
+        act = spec.actuator(name)
+        if act is None:
+            raise ValueError(f"{scene}: the model has no actuator named {name!r}")
+        act.dyntype = mujoco.mjtDyn.mjDYN_FILTEREXACT if tau > 0 else mujoco.mjtDyn.mjDYN_NONE
+        act.dynprm[0] = tau
+        act.gainprm[0] = gain
+        act.biasprm[:3] = [0.0, -gain if name == STEERING else 0.0, -damping]
+        act.ctrlrange = list(ctrlrange)
+        act.forcerange = list(forcerange)
+        act.delay = delay
+        # The ring buffer must span the delay; two spare samples for the read at t - delay.
+        act.nsample = int(math.ceil(delay / dt - 1e-9)) + 2 if delay > 0 else 0
+
+    st, dr = params.steering, params.drive
+    st_delay = st.delay if perturbation.delay is None else perturbation.delay
+    dr_delay = dr.delay if perturbation.delay is None else perturbation.delay
+    configure(STEERING, st.time_constant, st_delay, st.kp, st.kv,
+              (-st.max_angle, st.max_angle), (-3.0, 3.0))
+    configure(DRIVE, dr.time_constant, dr_delay, dr.kv, dr.kv,
+              (0.0, dr.omega_max), (-dr.max_torque, dr.max_torque))
+
+    friction = params.tyre.friction * perturbation.friction_scale
+    tyres = [g for g in spec.geoms if g.name.startswith(TYRE_PREFIX)]
+    if len(tyres) != 4:
+        raise ValueError(f"{scene}: expected 4 tyre geoms named {TYRE_PREFIX}*, found {len(tyres)}")
+    for geom in tyres:
+        geom.friction[0] = friction
+    return spec.compile()
+
+
+class CarPhysics:
+    """Named accessors on a compiled car model and its data (the dm_control ``Physics`` idea).
+
+    Reads are of the current ``mjData`` state; positions are of the CoM.
+    """
+
+    def __init__(self, model: mujoco.MjModel):
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self._chassis = model.body(CHASSIS).id
+        root = model.body_jntadr[self._chassis]
+        if model.jnt_type[root] != mujoco.mjtJoint.mjJNT_FREE:
+            raise ValueError("the chassis body must have a free joint")
+        self._qpos = model.jnt_qposadr[root]
+        self._qvel = model.jnt_dofadr[root]
+        self._wheel_dofs = np.array([model.jnt_dofadr[model.joint(j).id] for j in WHEEL_JOINTS])
+        self._wheel_qpos = np.array([model.jnt_qposadr[model.joint(j).id] for j in WHEEL_JOINTS])
+        self._steer_dofs = np.array([model.jnt_dofadr[model.joint(j).id] for j in STEER_JOINTS])
+        self._steer_qpos = np.array([model.jnt_qposadr[model.joint(j).id] for j in STEER_JOINTS])
+        self.steering_id = model.actuator(STEERING).id
+        self.drive_id = model.actuator(DRIVE).id
+        self.com_offset = np.zeros(3)  # chassis frame, set by settle()
+        self.rest_qpos = model.qpos0.copy()
+
+    # --- configuration -------------------------------------------------------------------
+    def settle(self, seconds: float = 1.0) -> None:
+        """Let the car come to rest on its suspension; remember that configuration."""
+        mujoco.mj_resetData(self.model, self.data)
+        steps = int(round(seconds / self.model.opt.timestep))
+        mujoco.mj_step(self.model, self.data, nstep=steps)
+        mujoco.mj_forward(self.model, self.data)
+        q = self.data.qpos.copy()
+        q[self._qpos : self._qpos + 2] = 0.0
+        q[self._qpos + 3 : self._qpos + 7] = [1.0, 0.0, 0.0, 0.0]
+        self.rest_qpos = q
+        com = self.data.subtree_com[self._chassis] - self.data.xpos[self._chassis]
+        rot = self.data.xmat[self._chassis].reshape(3, 3)
+        self.com_offset = rot.T @ com
+
+    # --- reads ---------------------------------------------------------------------------
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    def yaw(self) -> float:
+        w, x, y, z = self.data.qpos[self._qpos + 3 : self._qpos + 7]
+        return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+    def tilt(self) -> float:
+        """Angle between the chassis z axis and world z (rad): roll/pitch magnitude."""
+        w, x, y, z = self.data.qpos[self._qpos + 3 : self._qpos + 7]
+        zz = 1.0 - 2.0 * (x * x + y * y)
+        return math.acos(max(-1.0, min(1.0, zz)))
+
+    def full_state(self) -> np.ndarray:
+        """(x, y, psi, xdot, ydot, psidot) of the CoM, world frame."""
+        q, v = self.data.qpos, self.data.qvel
+        quat = q[self._qpos + 3 : self._qpos + 7]
+        rot = np.empty(9)
+        mujoco.mju_quat2Mat(rot, quat)
+        rot = rot.reshape(3, 3)
+        omega_world = rot @ v[self._qvel + 3 : self._qvel + 6]
+        offset_world = rot @ self.com_offset
+        pos = q[self._qpos : self._qpos + 3] + offset_world
+        vel = v[self._qvel : self._qvel + 3] + np.cross(omega_world, offset_world)
+        return np.array([pos[0], pos[1], self.yaw(), vel[0], vel[1], omega_world[2]])
+
+    def reduced_state(self) -> np.ndarray:
+        """(r, beta, V)."""
+        return reduced_from_full(self.full_state())
+
+    def wheel_speeds(self) -> np.ndarray:
+        """Rotational speed of the four wheels (rad/s): FL, FR, RL, RR."""
+        return self.data.qvel[self._wheel_dofs].copy()
+
+    def steer_angles(self) -> np.ndarray:
+        """Knuckle angles (rad): left, right."""
+        return self.data.qpos[self._steer_qpos].copy()
+
+    # --- writes --------------------------------------------------------------------------
+    def set_state(self, state: np.ndarray, wheel_speed: float, steer: float) -> None:
+        """Place the CoM at (x, y, psi) with velocity (xdot, ydot, psidot), wheels spinning."""
+        x, y, psi, xdot, ydot, psidot = (float(s) for s in state)
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        d.qpos[:] = self.rest_qpos
+        c, s = math.cos(psi), math.sin(psi)
+        ox, oy, _ = self.com_offset
+        offset = np.array([c * ox - s * oy, s * ox + c * oy])
+        d.qpos[self._qpos : self._qpos + 2] = [x - offset[0], y - offset[1]]
+        d.qpos[self._qpos + 3 : self._qpos + 7] = [math.cos(psi / 2), 0.0, 0.0, math.sin(psi / 2)]
+        d.qpos[self._steer_qpos] = steer
+        # Origin velocity = CoM velocity - omega x offset (yaw only).
+        d.qvel[self._qvel : self._qvel + 3] = [
+            xdot + psidot * offset[1],
+            ydot - psidot * offset[0],
+            0.0,
+        ]
+        d.qvel[self._qvel + 3 : self._qvel + 6] = [0.0, 0.0, psidot]
+        d.qvel[self._wheel_dofs] = wheel_speed
+        mujoco.mj_forward(m, d)
+
+
+@dataclass
+class StepResult:
+    """What one control step returns: the true state and what the controller may see."""
+
+    state: np.ndarray  # true full state
+    measured: np.ndarray  # full state the controller sees (estimate under noise)
+
+
+class Simulator:
+    """The car at the control rate: reset, step(delta, omega), read state; fails loudly.
+
+    ``noise`` adds motion-capture pose noise and makes ``measured_state`` a Kalman-filter
+    estimate (as on the paper's real car); otherwise the controller sees the true state.
+    Deterministic for a given seed.
+    """
+
+    def __init__(
+        self,
+        params: Params | None = None,
+        perturbation: Perturbation = Perturbation(),
+        *,
+        noise: bool = False,
+        seed: int = 0,
+        scene: Path = SCENE_FILE,
+    ):
+        self.params = params if params is not None else load_params()
+        self.perturbation = perturbation
+        self.model = build_model(self.params, perturbation, scene)
+        self.physics = CarPhysics(self.model)
+        self.physics.settle()
+        self.substeps = self.params.sim.substeps
+        self.control_dt = self.params.sim.control_dt
+        self.noise = noise
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        self._estimator = None
+        self._noise_model = None
+        if noise:
+            from mjdrift.estimation import PoseKalmanFilter, PoseNoise
+
+            self._noise_model = PoseNoise(self.params.estimation, self.rng)
+            self._estimator = PoseKalmanFilter(self.params.estimation, self.control_dt)
+        self._warnings = np.zeros(len(self.physics.data.warning), dtype=int)
+        self.command = np.zeros(2)
+        self.measured = np.zeros(6)
+        self.reset()
+
+    @property
+    def time(self) -> float:
+        return self.physics.time
+
+    def reset(
+        self,
+        pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        velocity: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        *,
+        wheel_speed: float | None = None,
+        command: tuple[float, float] | None = None,
+    ) -> np.ndarray:
+        """Start at CoM pose (x, y, psi) with world velocity (xdot, ydot, psidot).
+
+        ``wheel_speed`` defaults to rolling without slip; ``command`` (delta, omega) defaults
+        to (0, wheel_speed) and pre-fills the actuator filters and delay buffers with it, so a
+        run can start in steady motion without a start-up transient. Returns the full state.
+        """
+        state = np.array([*pose, *velocity], dtype=float)
+        if not np.all(np.isfinite(state)):
+            raise ValueError(f"reset state must be finite, got pose={pose} velocity={velocity}")
+        psi = state[2]
+        v_forward = state[3] * math.cos(psi) + state[4] * math.sin(psi)
+        rw = self.wheel_radius
+        if wheel_speed is None:
+            wheel_speed = max(0.0, v_forward / rw)
+        if command is None:
+            command = (0.0, wheel_speed)
+        delta, omega = self._check_command(*command)
+        self.physics.set_state(state, wheel_speed, delta)
+        data, model = self.physics.data, self.model
+        data.ctrl[self.physics.steering_id] = delta
+        data.ctrl[self.physics.drive_id] = omega
+        if model.na:
+            for act_id, value in ((self.physics.steering_id, delta), (self.physics.drive_id, omega)):
+                adr = model.actuator_actadr[act_id]
+                if adr >= 0:
+                    data.act[adr] = value
+        for act_id, value in ((self.physics.steering_id, delta), (self.physics.drive_id, omega)):
+            n = model.actuator_history[act_id, 0]
+            if n > 0:
+                mujoco.mj_initCtrlHistory(model, data, act_id, None, np.full(n, value))
+        mujoco.mj_forward(model, data)
+        self._warnings[:] = [w.number for w in data.warning]
+        self.command = np.array([delta, omega])
+        true = self.physics.full_state()
+        if self._estimator is not None:
+            self._estimator.reset(true[:3], true[3:])
+            self.measured = true.copy()
+        else:
+            self.measured = true
+        return true
+
+    @property
+    def wheel_radius(self) -> float:
+        return float(self.model.geom(TYRE_PREFIX + "front_left").size[0])
+
+    def _check_command(self, delta: float, omega: float) -> tuple[float, float]:
+        delta, omega = float(delta), float(omega)
+        if not (math.isfinite(delta) and math.isfinite(omega)):
+            raise ValueError(f"command must be finite, got delta={delta}, omega={omega}")
+        st, dr = self.params.steering, self.params.drive
+        # Saturate like the real servo/ESC; the actuator ctrlrange would clamp anyway.
+        return (min(max(delta, -st.max_angle), st.max_angle), min(max(omega, 0.0), dr.omega_max))
+
+    def step(self, delta: float, omega: float) -> StepResult:
+        """Hold (delta, omega) for one control period; return the new states."""
+        delta, omega = self._check_command(delta, omega)
+        data = self.physics.data
+        data.ctrl[self.physics.steering_id] = delta
+        data.ctrl[self.physics.drive_id] = omega
+        self.command[:] = (delta, omega)
+        mujoco.mj_step(self.model, data, nstep=self.substeps)
+        self._check_health()
+        true = self.physics.full_state()
+        if self._estimator is not None:
+            noisy_pose = self._noise_model.measure(true[:3])
+            self.measured = np.asarray(self._estimator.update(noisy_pose), dtype=float)
+        else:
+            self.measured = true
+        return StepResult(state=true, measured=self.measured)
+
+    def _check_health(self) -> None:
+        data = self.physics.data
+        t = float(data.time)
+        for i, w in enumerate(data.warning):
+            if w.number > self._warnings[i]:
+                name = mujoco.mjtWarning(i).name
+                raise SimulationError(f"MuJoCo warning {name} (info {w.lastinfo})", t, "warning")
+        if not (np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel))):
+            raise SimulationError("state became NaN/inf", t, "nan")
+        speed = float(np.linalg.norm(data.qvel[self.physics._qvel : self.physics._qvel + 3]))
+        if speed > self.params.checks.max_speed:
+            raise SimulationError(
+                f"chassis speed {speed:.1f} m/s exceeds checks.max_speed", t, "blowup"
+            )
+        tilt = self.physics.tilt()
+        if tilt > self.params.checks.max_tilt:
+            raise SimulationError(f"car rolled over (tilt {tilt:.2f} rad)", t, "rollover")
+
+    # --- convenience reads ---------------------------------------------------------------
+    def full_state(self) -> np.ndarray:
+        return self.physics.full_state()
+
+    def reduced_state(self) -> np.ndarray:
+        return self.physics.reduced_state()
+
+    def measured_reduced_state(self) -> np.ndarray:
+        return reduced_from_full(self.measured)

@@ -1,0 +1,242 @@
+"""Tests of mjdrift.estimation: motion-capture noise and the pose Kalman filter."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from scipy.linalg import solve_discrete_are
+
+from mjdrift.estimation import PoseKalmanFilter, PoseNoise, wrap_angle
+from mjdrift.params import EstimationParams, load_params
+
+DT = 0.01  # s, control period
+SETTLE = 2.0  # s, discarded before error statistics
+DURATION = 10.0  # s
+
+# Steady drift on a circle: radius 1 m, speed 1.9 m/s, so yaw rate V/R = 1.9 rad/s, with the
+# heading 1 rad ahead of the velocity direction (sideslip beta = -1 rad).
+RADIUS, SPEED, BETA = 1.0, 1.9, -1.0
+YAW_RATE = SPEED / RADIUS
+
+# PSDs that meet the speed/yaw-rate targets on the circle at the configured capture noise;
+# the configured params.toml values are about 40x larger (see the configured-params test).
+TUNED_ACCEL_PSD = 1.0  # (m/s^2)^2 s
+TUNED_YAW_ACCEL_PSD = 10.0  # (rad/s^2)^2 s
+
+
+@pytest.fixture(scope="module")
+def est() -> EstimationParams:
+    return load_params().estimation
+
+
+def circle_pose(t: float) -> tuple[np.ndarray, np.ndarray]:
+    """True pose (x, y, psi) and velocity (xdot, ydot, psidot) on the drift circle at t (s)."""
+    phi = YAW_RATE * t
+    pose = np.array([RADIUS * math.cos(phi), RADIUS * math.sin(phi), phi + math.pi / 2 - BETA])
+    vel = np.array([-SPEED * math.sin(phi), SPEED * math.cos(phi), YAW_RATE])
+    return pose, vel
+
+
+def circle_errors(params: EstimationParams, seed: int) -> dict[str, float]:
+    """RMS estimate errors after settling, and those of raw finite differencing."""
+    kf = PoseKalmanFilter(params, DT)
+    noise = PoseNoise(params, np.random.default_rng(seed))
+    speed_err, rate_err, vec_err, fd_speed_err, fd_rate_err = [], [], [], [], []
+    prev = None
+    for k in range(int(round(DURATION / DT)) + 1):
+        t = k * DT
+        pose, vel = circle_pose(t)
+        z = noise.measure(pose)
+        s = kf.update(z)
+        if t >= SETTLE:
+            speed_err.append(math.hypot(s[3], s[4]) - SPEED)
+            rate_err.append(s[5] - vel[2])
+            vec_err.append(math.hypot(s[3] - vel[0], s[4] - vel[1]))
+            d = (z - prev) / DT
+            fd_speed_err.append(math.hypot(d[0], d[1]) - SPEED)
+            fd_rate_err.append(wrap_angle(z[2] - prev[2]) / DT - vel[2])
+        prev = z
+
+    def rms(values: list[float]) -> float:
+        return float(np.sqrt(np.mean(np.square(values))))
+
+    return {
+        "speed": rms(speed_err),
+        "yaw_rate": rms(rate_err),
+        "velocity": rms(vec_err),
+        "fd_speed": rms(fd_speed_err),
+        "fd_yaw_rate": rms(fd_rate_err),
+    }
+
+
+def test_circle_with_configured_params_beats_differencing(est: EstimationParams) -> None:
+    # Configured PSDs (40, 400) make a fast filter (~80 1/s poles): measured speed RMS
+    # 0.32 m/s and yaw-rate RMS 0.92 rad/s (seed 1), against 0.69 and 1.44 for finite
+    # differences of the same measurements.
+    err = circle_errors(est, seed=1)
+    assert err["speed"] < 0.4
+    assert err["yaw_rate"] < 1.05
+    assert err["speed"] < 0.6 * err["fd_speed"]
+    assert err["yaw_rate"] < 0.75 * err["fd_yaw_rate"]
+
+
+def test_circle_with_tuned_psds_meets_targets(est: EstimationParams) -> None:
+    # Measured (seed 1): speed RMS 0.086 m/s, velocity-vector RMS 0.16 m/s, yaw-rate RMS
+    # 0.25 rad/s.
+    tuned = dataclasses.replace(est, accel_psd=TUNED_ACCEL_PSD, yaw_accel_psd=TUNED_YAW_ACCEL_PSD)
+    err = circle_errors(tuned, seed=1)
+    assert err["speed"] < 0.1
+    assert err["yaw_rate"] < 0.3
+    assert err["velocity"] < 0.2
+
+
+def test_yaw_wrapping_gives_no_jump(est: EstimationParams) -> None:
+    # Spin at constant yaw rate through many +-pi crossings: the wrapped measurement jumps by
+    # 2 pi every half turn, the estimate must not.
+    kf = PoseKalmanFilter(est, DT)
+    noise = PoseNoise(est, np.random.default_rng(3))
+    rate = 4.0  # rad/s: 20 rad in 5 s, crossing +-pi once per turn (4 times)
+    psi0 = math.pi - 0.05
+    kf.reset((0.0, 0.0, psi0), (0.0, 0.0, rate))
+    prev_unwrapped, prev_psi = kf.yaw_unwrapped, kf.state[2]
+    crossings = 0
+    for k in range(1, 501):
+        true_psi = psi0 + rate * k * DT
+        s = kf.update(noise.measure((0.0, 0.0, true_psi)))
+        assert -math.pi < s[2] <= math.pi
+        step = kf.yaw_unwrapped - prev_unwrapped
+        assert abs(step - rate * DT) < 0.05  # no 2 pi jump in the continuous estimate
+        assert abs(wrap_angle(s[2] - true_psi)) < 0.05
+        assert abs(s[5] - rate) < 4.0  # the rate is never kicked by a crossing
+        crossings += abs(s[2] - prev_psi) > math.pi  # the wrapped output did cross
+        prev_unwrapped, prev_psi = kf.yaw_unwrapped, s[2]
+    assert crossings >= 3
+    assert abs(kf.yaw_unwrapped - (psi0 + rate * 5.0)) < 0.05
+
+
+def test_yaw_estimate_is_invariant_to_a_heading_offset(est: EstimationParams) -> None:
+    # Same noise, heading around 0 versus around pi (where measurements straddle the cut):
+    # the yaw-rate estimates must coincide, the yaw estimates differ by exactly pi.
+    states = []
+    for offset in (0.0, math.pi):
+        kf = PoseKalmanFilter(est, DT)
+        noise = PoseNoise(est, np.random.default_rng(5))
+        run = [kf.update(noise.measure((0.0, 0.0, offset))) for _ in range(300)]
+        states.append(np.array(run))
+    near_zero, near_pi = states
+    np.testing.assert_allclose(near_pi[:, 5], near_zero[:, 5], atol=1e-9)
+    yaw_diff = np.array(
+        [wrap_angle(a - b) for a, b in zip(near_pi[:, 2], near_zero[:, 2], strict=True)]
+    )
+    np.testing.assert_allclose(np.abs(yaw_diff), math.pi, atol=1e-9)
+    assert np.any(near_pi[:, 2] > 3.0) and np.any(near_pi[:, 2] < -3.0)  # did straddle
+
+
+def test_deterministic_for_a_seed(est: EstimationParams) -> None:
+    def run(seed: int) -> np.ndarray:
+        kf = PoseKalmanFilter(est, DT)
+        noise = PoseNoise(est, np.random.default_rng(seed))
+        return np.array([kf.update(noise.measure(circle_pose(k * DT)[0])) for k in range(200)])
+
+    assert np.array_equal(run(7), run(7))
+    assert not np.array_equal(run(7), run(8))
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize("index", [0, 1, 2])
+def test_non_finite_measurement_raises_and_keeps_state(
+    est: EstimationParams, bad: float, index: int
+) -> None:
+    kf = PoseKalmanFilter(est, DT)
+    kf.reset((0.1, 0.2, 0.3), (1.0, 0.0, 0.5))
+    kf.update((0.11, 0.2, 0.305))
+    before = kf.state
+    pose = [0.12, 0.2, 0.31]
+    pose[index] = bad
+    with pytest.raises(ValueError, match="not finite"):
+        kf.update(pose)
+    assert np.array_equal(kf.state, before)
+    assert np.all(np.isfinite(kf.update((0.12, 0.2, 0.31))))
+
+
+def test_non_finite_or_malformed_inputs_raise(est: EstimationParams) -> None:
+    kf = PoseKalmanFilter(est, DT)
+    with pytest.raises(ValueError, match="not finite"):
+        kf.update((math.nan, 0.0, 0.0))  # also before any reset
+    assert not kf.initialised
+    with pytest.raises(ValueError, match="not finite"):
+        kf.reset((0.0, 0.0, 0.0), velocity=(0.0, math.nan, 0.0))
+    with pytest.raises(ValueError, match="three finite numbers"):
+        kf.update((0.0, 0.0))
+    with pytest.raises(ValueError, match="dt"):
+        PoseKalmanFilter(est, 0.0)
+
+
+@pytest.mark.parametrize("zero_std", [True, False])
+def test_noise_free_constant_velocity_converges_exactly(
+    est: EstimationParams, zero_std: bool
+) -> None:
+    # With a zero std the filter uses the floor R; with the configured R it is simply slower.
+    # Either way exact constant-velocity data fits the model, so the error decays to zero.
+    exact = dataclasses.replace(est, pos_noise_std=0.0, yaw_noise_std=0.0)
+    params = exact if zero_std else est
+    vel = np.array([0.7, -0.3, 2.5])  # m/s, m/s, rad/s; yaw crosses +pi at ~0.06 s
+    start = np.array([0.3, -0.2, 3.0])
+    capture = PoseNoise(exact, np.random.default_rng(0))  # zero noise, wraps the yaw
+    kf = PoseKalmanFilter(params, DT)
+    for k in range(300):
+        s = kf.update(capture.measure(start + vel * (k * DT)))
+    truth = start + vel * (299 * DT)
+    np.testing.assert_allclose(s[3:], vel, atol=1e-6)
+    np.testing.assert_allclose(s[:2], truth[:2], atol=1e-8)
+    assert abs(wrap_angle(s[2] - truth[2])) < 1e-8
+    assert abs(kf.yaw_unwrapped - truth[2]) < 1e-8
+
+
+def test_first_update_initialises_at_measurement(est: EstimationParams) -> None:
+    kf = PoseKalmanFilter(est, DT)
+    s = kf.update((1.0, 2.0, -3.0))
+    assert kf.initialised
+    np.testing.assert_array_equal(s, [1.0, 2.0, -3.0, 0.0, 0.0, 0.0])
+
+
+def test_covariance_converges_to_riccati_solution(est: EstimationParams) -> None:
+    # The explicit 2x2 algebra must reproduce the textbook filter: its posterior covariance
+    # converges to the one from the discrete algebraic Riccati equation.
+    kf = PoseKalmanFilter(est, DT)
+    kf.reset((0.0, 0.0, 0.0))
+    for _ in range(500):
+        kf.update((0.0, 0.0, 0.0))
+    f = np.array([[1.0, DT], [0.0, 1.0]])
+    h = np.array([[1.0, 0.0]])
+    expected = []
+    for psd, std in ((est.accel_psd, est.pos_noise_std), (est.yaw_accel_psd, est.yaw_noise_std)):
+        q = psd * np.array([[DT**3 / 3, DT**2 / 2], [DT**2 / 2, DT]])
+        prior = solve_discrete_are(f.T, h.T, q, np.array([[std**2]]))
+        gain = prior @ h.T / (prior[0, 0] + std**2)
+        post = (np.eye(2) - gain @ h) @ prior
+        expected.append(np.sqrt(np.diag(post)))
+    (sp, sv), (syaw, srate) = expected
+    np.testing.assert_allclose(kf.std, [sp, sp, syaw, sv, sv, srate], rtol=1e-6)
+
+
+def test_pose_noise_statistics(est: EstimationParams) -> None:
+    noise = PoseNoise(est, np.random.default_rng(11))
+    samples = np.array([noise.measure((0.5, -0.5, 0.2)) for _ in range(20000)])
+    err = samples - np.array([0.5, -0.5, 0.2])
+    np.testing.assert_allclose(err.std(axis=0), noise.std, rtol=0.05)
+    np.testing.assert_allclose(err.mean(axis=0), 0.0, atol=3 * noise.std.max() / math.sqrt(2e4))
+    wrapped = noise.measure((0.0, 0.0, 7.0))[2]
+    assert -math.pi < wrapped <= math.pi and abs(wrapped - (7.0 - 2 * math.pi)) < 0.1
+
+
+def test_wrap_angle_range() -> None:
+    assert wrap_angle(math.pi) == math.pi
+    assert wrap_angle(-math.pi) == math.pi
+    assert wrap_angle(0.0) == 0.0
+    assert abs(wrap_angle(3 * math.pi / 2) + math.pi / 2) < 1e-12
+    for a in (math.pi + 4e-16, math.pi + 1e-15, -math.pi - 1e-15, 1e6, -1e6):
+        assert -math.pi < wrap_angle(a) <= math.pi
