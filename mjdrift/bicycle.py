@@ -330,7 +330,11 @@ def _parts(value: Any, n: int, ops: SimpleNamespace, name: str) -> list[Any]:
 def magic_formula(slip: Any, p: BicycleParams) -> Any:
     """Friction coefficient mu(|s|) = D sin(C atan(B s - E (B s - atan(B s)))) (-)."""
     ops = _ops(slip)
-    bs = p.B * _scalar(slip, ops)
+    return _mu(ops, _scalar(slip, ops), p)
+
+
+def _mu(ops: SimpleNamespace, slip: Any, p: BicycleParams) -> Any:
+    bs = p.B * slip
     return p.D * ops.sin(p.C * ops.atan(bs - p.E * (bs - ops.atan(bs))))
 
 
@@ -358,9 +362,7 @@ def _wheel_force(ops: SimpleNamespace, vx: Any, vy: Any, omega: Any, fz: float,
     sx = (vx - u) / den
     sy = vy / den
     smag = ops.sqrt(sx * sx + sy * sy + _SLIP_TINY)
-    bs = p.B * smag
-    mu = p.D * ops.sin(p.C * ops.atan(bs - p.E * (bs - ops.atan(bs))))
-    k = -mu * fz / smag  # the force points against the slip vector
+    k = -_mu(ops, smag, p) * fz / smag  # the force points against the slip vector
     return k * sx, k * sy
 
 
@@ -407,9 +409,7 @@ def reduced_dynamics(state: Any, inputs: Any, p: BicycleParams) -> Any:
     ops = _ops(state, inputs)
     r, beta, v = _parts(state, 3, ops, "state")
     delta, omega = _parts(inputs, 2, ops, "inputs")
-    ffx, ffy, frx, fry = _axle_forces(
-        ops, v * ops.cos(beta), v * ops.sin(beta), r, delta, omega, p
-    )
+    ffx, ffy, frx, fry = _axle_forces(ops, v * ops.cos(beta), v * ops.sin(beta), r, delta, omega, p)
     cd, sd = ops.cos(delta), ops.sin(delta)
     cdb, sdb = ops.cos(delta - beta), ops.sin(delta - beta)
     cb, sb = ops.cos(beta), ops.sin(beta)
@@ -609,7 +609,9 @@ def _solve_canonical(
     jac_fn = _jacobian_function(p)
     mu_g = p.D * p.gravity  # point-mass rule of thumb: V^2 / R = mu g when all wheels slide
 
-    # state = base + dstate * q (q: the free state variable, or none when overdetermined).
+    # state = base + dstate * q (q: the free state variable, or none when overdetermined);
+    # q0 / v0: initial guesses of q and of the speed.
+    q0, q_bounds = 0.0, (-np.inf, np.inf)
     if "V" in spec and "R" in spec:
         base, dstate = np.array([-spec["V"] / spec["R"], b, spec["V"]]), None
     elif "V" in spec and "r" in spec:
@@ -641,7 +643,7 @@ def _solve_canonical(
             return ju
         return np.column_stack([ju, jx @ dstate])
 
-    v0 = base[2] if dstate is None or dstate[2] == 0 else q0
+    v0 = q0 if dstate is not None and dstate[2] != 0 else base[2]
     lo = [-p.max_steer, 0.0]
     hi = [p.max_steer, p.omega_max]
     if dstate is not None:

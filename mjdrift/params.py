@@ -133,6 +133,40 @@ class SustainedParams:
 
 
 @dataclass(frozen=True)
+class EntryParams:
+    """Guide manoeuvre from rest into sustained drift (params.toml [entry])."""
+
+    speed: float
+    accel: float
+    heading_kp: float
+    lateral_kp: float
+    kick_lead: float
+    kick_steer: float
+    kick_omega: float
+    handover_beta: float
+    timeout: float
+
+    def validate(self, where: str) -> None:
+        _positive(self, where, "speed", "accel", "kick_steer", "kick_omega", "handover_beta",
+                  "timeout")
+        _non_negative(self, where, "heading_kp", "lateral_kp", "kick_lead")
+
+
+@dataclass(frozen=True)
+class SettleParams:
+    """When a sustained drift counts as settled (params.toml [settle])."""
+
+    e_pos: float  # m
+    e_slip: float  # rad
+    e_dir: float  # rad
+    hold: float  # s
+
+    def validate(self, where: str) -> None:
+        _positive(self, where, "e_pos", "e_slip", "e_dir")
+        _non_negative(self, where, "hold")
+
+
+@dataclass(frozen=True)
 class Params:
     """All platform parameters (``params.toml``)."""
 
@@ -143,6 +177,8 @@ class Params:
     estimation: EstimationParams
     checks: CheckParams
     sustained: SustainedParams
+    entry: EntryParams
+    settle: SettleParams
     source: str = "<memory>"
 
     def replace(self, **sections: Any) -> Params:
@@ -158,6 +194,8 @@ _SECTIONS = {
     "estimation": EstimationParams,
     "checks": CheckParams,
     "sustained": SustainedParams,
+    "entry": EntryParams,
+    "settle": SettleParams,
 }
 
 T = TypeVar("T")
