@@ -35,6 +35,10 @@
         <!-- armature: motor rotor and gearbox inertia reflected to each wheel. -->
         <joint type="hinge" axis="0 1 0" damping="0.0005" armature="0.0004"/>
       </default>
+      <default class="drivetrain">
+        <!-- Stiff joint couplings: shafts and gears of a locked differential barely twist. -->
+        <equality solref="0.002 1" solimp="0.99 0.999 0.001"/>
+      </default>
       <default class="tyre_visual">
         <geom type="cylinder" size="0.05 0.02" zaxis="0 1 0" group="2" contype="0"
               conaffinity="0" density="0" rgba="0.1 0.1 0.1 1"/>
@@ -118,11 +122,11 @@
 
   <equality>
     <!-- Locked differential: every wheel hinge follows the front-left one. -->
-    <joint name="lock_front" joint1="wheel_front_right" joint2="wheel_front_left" polycoef="0 1 0 0 0"/>
-    <joint name="lock_rear_left" joint1="wheel_rear_left" joint2="wheel_front_left" polycoef="0 1 0 0 0"/>
-    <joint name="lock_rear_right" joint1="wheel_rear_right" joint2="wheel_front_left" polycoef="0 1 0 0 0"/>
+    <joint name="lock_front" class="drivetrain" joint1="wheel_front_right" joint2="wheel_front_left" polycoef="0 1 0 0 0"/>
+    <joint name="lock_rear_left" class="drivetrain" joint1="wheel_rear_left" joint2="wheel_front_left" polycoef="0 1 0 0 0"/>
+    <joint name="lock_rear_right" class="drivetrain" joint1="wheel_rear_right" joint2="wheel_front_left" polycoef="0 1 0 0 0"/>
     <!-- Parallel steering linkage: both knuckles turn together. -->
-    <joint name="steering_link" joint1="steer_right" joint2="steer_left" polycoef="0 1 0 0 0"/>
+    <joint name="steering_link" class="drivetrain" joint1="steer_right" joint2="steer_left" polycoef="0 1 0 0 0"/>
   </equality>
 
   <contact>

@@ -8,7 +8,8 @@ Structure (after Yang et al. 2022, with our own gains and an adaptive speed refe
   kd_dir e_dir`` (written for counter-clockwise, where e_dir > 0 points inward), realised through
   the speed: with all four tyres sliding, ``V^2 kappa`` equals the lateral acceleration the
   friction allows, which is estimated on line, so ``V_ref = sqrt(a_lat / kappa)``;
-- speed loop on wheel speed: ``omega = V_ref * slip_ratio(beta_ref) / r_wheel + PI(V_ref - V)``.
+- speed loop on wheel speed: ``omega = V_ref * slip_ratio(beta_ref) / r_wheel + PI(V_ref - V)
+  + k (|beta_ref| - |beta|)``: missing sideslip calls for faster-spinning wheels.
 
 The controller is written for a counter-clockwise drift (beta < 0, r > 0); a clockwise circle
 is handled by mirroring the measurements (beta, r, e_dir -> their negatives) and the steering
@@ -111,7 +112,9 @@ class SustainedDriftController:
         e_v = speed_ref - speed
         self.speed_int = min(max(self.speed_int + g.speed_ki * e_v * self.dt,
                                  -g.speed_int_limit), g.speed_int_limit)
-        omega = self.feedforward_omega(speed_ref) + g.speed_kp * e_v + self.speed_int
+        # Missing sideslip calls for faster wheels (as in the paper's tracking law).
+        omega = (self.feedforward_omega(speed_ref) + g.speed_kp * e_v + self.speed_int
+                 + g.beta_omega_k * e_n)
         omega = min(max(omega, 0.0), self.omega_max)
 
         self.status = SustainedStatus(e_slip, e_pos, e_dir, kappa, speed_ref, self.alat)
