@@ -138,7 +138,8 @@ class CarPhysics:
         self._steer_qpos = np.array([model.jnt_qposadr[model.joint(j).id] for j in STEER_JOINTS])
         self.steering_id = model.actuator(STEERING).id
         self.drive_id = model.actuator(DRIVE).id
-        self.com_offset = np.zeros(3)  # chassis frame, set by settle()
+        self.com_offset = (0.0, 0.0, 0.0)  # m, chassis frame, set by settle()
+        self._state_buffer = np.zeros(6)
         self.rest_qpos = model.qpos0.copy()
 
     # --- configuration -------------------------------------------------------------------
@@ -154,7 +155,7 @@ class CarPhysics:
         self.rest_qpos = q
         com = self.data.subtree_com[self._chassis] - self.data.xpos[self._chassis]
         rot = self.data.xmat[self._chassis].reshape(3, 3)
-        self.com_offset = rot.T @ com
+        self.com_offset = tuple(float(c) for c in rot.T @ com)
 
     # --- reads ---------------------------------------------------------------------------
     @property
@@ -174,15 +175,35 @@ class CarPhysics:
     def full_state(self) -> np.ndarray:
         """(x, y, psi, xdot, ydot, psidot) of the CoM, world frame."""
         q, v = self.data.qpos, self.data.qvel
-        quat = q[self._qpos + 3 : self._qpos + 7]
-        rot = np.empty(9)
-        mujoco.mju_quat2Mat(rot, quat)
-        rot = rot.reshape(3, 3)
-        omega_world = rot @ v[self._qvel + 3 : self._qvel + 6]
-        offset_world = rot @ self.com_offset
-        pos = q[self._qpos : self._qpos + 3] + offset_world
-        vel = v[self._qvel : self._qvel + 3] + np.cross(omega_world, offset_world)
-        return np.array([pos[0], pos[1], self.yaw(), vel[0], vel[1], omega_world[2]])
+        i, j = self._qpos, self._qvel
+        w, a, b, c = q[i + 3], q[i + 4], q[i + 5], q[i + 6]
+        # Rotation matrix rows of the chassis quaternion (only what the planar state needs).
+        r00 = 1 - 2 * (b * b + c * c)
+        r01 = 2 * (a * b - w * c)
+        r02 = 2 * (a * c + w * b)
+        r10 = 2 * (a * b + w * c)
+        r11 = 1 - 2 * (a * a + c * c)
+        r12 = 2 * (b * c - w * a)
+        r20 = 2 * (a * c - w * b)
+        r21 = 2 * (b * c + w * a)
+        r22 = 1 - 2 * (a * a + b * b)
+        ox, oy, oz = self.com_offset
+        wx, wy, wz = v[j + 3], v[j + 4], v[j + 5]  # body-frame angular velocity
+        # World-frame angular velocity and CoM offset.
+        gx = r00 * wx + r01 * wy + r02 * wz
+        gy = r10 * wx + r11 * wy + r12 * wz
+        gz = r20 * wx + r21 * wy + r22 * wz
+        px = r00 * ox + r01 * oy + r02 * oz
+        py = r10 * ox + r11 * oy + r12 * oz
+        pz = r20 * ox + r21 * oy + r22 * oz
+        out = self._state_buffer
+        out[0] = q[i] + px
+        out[1] = q[i + 1] + py
+        out[2] = math.atan2(r10, r00)
+        out[3] = v[j] + gy * pz - gz * py
+        out[4] = v[j + 1] + gz * px - gx * pz
+        out[5] = gz
+        return out.copy()
 
     def reduced_state(self) -> np.ndarray:
         """(r, beta, V)."""
@@ -262,7 +283,7 @@ class Simulator:
 
             self._noise_model = PoseNoise(self.params.estimation, self.rng)
             self._estimator = PoseKalmanFilter(self.params.estimation, self.control_dt)
-        self._warnings = np.zeros(len(self.physics.data.warning), dtype=int)
+        self._warnings = self.physics.data.warning.number.copy()
         self.command = np.zeros(2)
         self.measured = np.zeros(6)
         self.reset()
@@ -310,7 +331,7 @@ class Simulator:
             if n > 0:
                 mujoco.mj_initCtrlHistory(model, data, act_id, None, np.full(n, value))
         mujoco.mj_forward(model, data)
-        self._warnings[:] = [w.number for w in data.warning]
+        self._warnings = data.warning.number.copy()
         self.command = np.array([delta, omega])
         true = self.physics.full_state()
         if self._estimator is not None:
@@ -351,21 +372,28 @@ class Simulator:
 
     def _check_health(self) -> None:
         data = self.physics.data
-        t = float(data.time)
-        for i, w in enumerate(data.warning):
-            if w.number > self._warnings[i]:
-                name = mujoco.mjtWarning(i).name
-                raise SimulationError(f"MuJoCo warning {name} (info {w.lastinfo})", t, "warning")
-        if not (np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel))):
-            raise SimulationError("state became NaN/inf", t, "nan")
-        speed = float(np.linalg.norm(data.qvel[self.physics._qvel : self.physics._qvel + 3]))
+        counts = data.warning.number
+        if np.any(counts > self._warnings):
+            t = float(data.time)
+            i = int(np.argmax(counts > self._warnings))
+            name = mujoco.mjtWarning(i).name
+            info = data.warning[i].lastinfo
+            raise SimulationError(f"MuJoCo warning {name} (info {info})", t, "warning")
+        qvel = data.qvel
+        if not (math.isfinite(float(np.sum(data.qpos))) and math.isfinite(float(np.sum(qvel)))):
+            raise SimulationError("state became NaN/inf", float(data.time), "nan")
+        i = self.physics._qvel
+        speed = math.sqrt(qvel[i] ** 2 + qvel[i + 1] ** 2 + qvel[i + 2] ** 2)
         if speed > self.params.checks.max_speed:
             raise SimulationError(
-                f"chassis speed {speed:.1f} m/s exceeds checks.max_speed", t, "blowup"
+                f"chassis speed {speed:.1f} m/s exceeds checks.max_speed", float(data.time),
+                "blowup",
             )
         tilt = self.physics.tilt()
         if tilt > self.params.checks.max_tilt:
-            raise SimulationError(f"car rolled over (tilt {tilt:.2f} rad)", t, "rollover")
+            raise SimulationError(
+                f"car rolled over (tilt {tilt:.2f} rad)", float(data.time), "rollover"
+            )
 
     # --- convenience reads ---------------------------------------------------------------
     def full_state(self) -> np.ndarray:

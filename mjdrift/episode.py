@@ -1,0 +1,378 @@
+"""The closed loop: a driver steers the simulated car through a task; the run is logged and
+summarised.
+
+A *driver* maps the state it sees to a command, ``driver(measured_state, t) -> (delta,
+omega)`` (world-frame full state (x, y, psi, xdot, ydot, psidot) in SI units; t in s; steering
+angle in rad, wheel speed in rad/s), and exposes what it is doing: ``mode`` ("entry",
+"sustained" or "inertia"), ``target_index`` (index into ``task.circles`` of the circle it
+currently targets) and ``events`` (its switches). :class:`SingleCircleDriver` covers one-circle
+tasks (entry manoeuvre, then sustained drift); consecutive drift over several circles needs the
+primitive planner, which will be another driver behind :func:`make_driver`.
+
+The log holds the *true* state (what the metrics judge), even when the driver sees a noisy
+estimate. Errors are against the circle targeted at each sample.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import importlib.metadata
+import json
+import math
+import platform
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import mujoco
+import numpy as np
+from tqdm import tqdm
+
+from mjdrift.control.entry import EntryError, EntryManoeuvre
+from mjdrift.control.sustained import SustainedDriftController
+from mjdrift.geometry import drift_errors, drift_errors_many, wrap_angle
+from mjdrift.metrics import MetricsConfig, finite_or_none, load_metrics_config, summarize
+from mjdrift.params import Params, load_params
+from mjdrift.sim import Perturbation, SimulationError, Simulator
+from mjdrift.tasks import Task
+
+PLANNER_MISSING = "consecutive inertia drift needs the primitive planner, not implemented yet"
+
+# Columns of log.csv, in order, with units (the README line of the file).
+LOG_COLUMNS = {
+    "t": "s", "x": "m", "y": "m", "psi": "rad", "r": "rad/s", "beta": "rad", "V": "m/s",
+    "delta": "rad", "omega": "rad/s", "mode": "entry|sustained|inertia",
+    "target": "index into task circles", "e_slip": "rad", "e_pos": "m", "e_dir": "rad",
+    "lap": "lap in progress, 0 = not counted yet",
+}
+
+
+class PlannerUnavailableError(NotImplementedError):
+    """The task needs a driver that does not exist yet (multi-circle: the planner)."""
+
+
+@dataclass(frozen=True)
+class ModeEvent:
+    """A switch of the driver: at time ``t`` (s) it entered ``mode`` on circle ``target``."""
+
+    t: float
+    mode: str
+    target: int
+    reason: str
+
+
+class Driver(Protocol):
+    """What :func:`run_episode` drives the car with (see the module docstring)."""
+
+    mode: str
+    target_index: int
+    events: list[ModeEvent]
+
+    def __call__(self, state: np.ndarray, t: float) -> tuple[float, float]: ...
+
+
+class SingleCircleDriver:
+    """Entry manoeuvre, then sustained drift on the task's only circle.
+
+    ``mode`` is "entry" until the entry has *settled*: the sustained-drift controller has taken
+    over and the errors it sees stay inside the ``[settle]`` thresholds for ``hold`` s on end.
+    """
+
+    def __init__(self, task: Task, params: Params, wheel_radius: float):
+        if len(task.circles) != 1:
+            raise PlannerUnavailableError(PLANNER_MISSING)
+        self.circle = task.circles[0]
+        self.beta_ref = task.beta_ref_of(0)
+        self.settle = params.settle
+        self.sustained = SustainedDriftController(params, self.circle, task.beta_ref,
+                                                  wheel_radius)
+        self.entry = EntryManoeuvre(params, self.circle, task.start, self.sustained,
+                                    wheel_radius)
+        self.mode = "entry"
+        self.target_index = 0
+        self.events = [ModeEvent(0.0, "entry", 0, "start: run-up from rest")]
+        self._phase = self.entry.phase
+        self._inside_since: float | None = None
+
+    def __call__(self, state: np.ndarray, t: float) -> tuple[float, float]:
+        if self.mode == "sustained":
+            return self.sustained(state)
+        command = self.entry(state, t)
+        if self.entry.phase != self._phase:
+            self._phase = self.entry.phase
+            self.events.append(ModeEvent(t, "entry", 0, f"entry phase {self._phase}"))
+        if self._phase == "drift":
+            self._check_settled(state, t)
+        return command
+
+    def _check_settled(self, state: np.ndarray, t: float) -> None:
+        x, y, psi, xdot, ydot, _ = state
+        beta = wrap_angle(math.atan2(ydot, xdot) - psi)
+        e_slip, e_pos, e_dir = drift_errors(x, y, psi, beta, self.circle, self.beta_ref)
+        s = self.settle
+        if abs(e_slip) <= s.e_slip and abs(e_pos) <= s.e_pos and abs(e_dir) <= s.e_dir:
+            if self._inside_since is None:
+                self._inside_since = t
+            if t - self._inside_since >= s.hold - 1e-9:
+                self.mode = "sustained"
+                self.events.append(ModeEvent(t, "sustained", 0,
+                                             f"entry settled (inside [settle] for {s.hold:g} s)"))
+        else:
+            self._inside_since = None
+
+
+def make_driver(task: Task, params: Params, wheel_radius: float,
+                library: Path | None = None) -> Driver:
+    """The driver for ``task``; raises :class:`PlannerUnavailableError` for several circles.
+
+    ``library`` (the primitive library folder) is for the planner; one circle ignores it.
+    """
+    if len(task.circles) == 1:
+        return SingleCircleDriver(task, params, wheel_radius)
+    raise PlannerUnavailableError(PLANNER_MISSING)
+
+
+class LapCounter:
+    """Counts laps once started (when the entry has settled).
+
+    One circle: the car's bearing around the centre, accumulated in the circle's direction;
+    one lap per 2 pi. Several circles: one lap per pass through the list, i.e. each time the
+    target comes back from the last circle to the first.
+    """
+
+    def __init__(self, task: Task):
+        self.task = task
+        self.started = False
+        self.completed = 0
+        self.angle = 0.0  # rad travelled around the circle since the start (single circle)
+        self._bearing = 0.0
+        self._target = 0
+
+    def update(self, x: float, y: float, target: int) -> bool:
+        """Feed one sample (true position in m, current target); True when a lap was just
+        completed."""
+        if len(self.task.circles) > 1:
+            done = self.started and self._target == len(self.task.circles) - 1 and target == 0
+            self._target = target
+            self.started = True
+            self.completed += done
+            return done
+        c = self.task.circles[0]
+        bearing = math.atan2(y - c.center[1], x - c.center[0])
+        if not self.started:
+            self.started, self._bearing = True, bearing
+            return False
+        self.angle += c.yaw_rate_sign * wrap_angle(bearing - self._bearing)
+        self._bearing = bearing
+        if self.angle >= 2.0 * math.pi * (self.completed + 1):
+            self.completed += 1
+            return True
+        return False
+
+
+@dataclass
+class EpisodeResult:
+    """One closed-loop run: log columns (see :data:`LOG_COLUMNS`), driver events, summary,
+    and the MuJoCo qpos at the video rate (``frames`` rows at ``frame_times`` s) for
+    rendering without a second simulation."""
+
+    task: Task
+    log: dict[str, np.ndarray]
+    events: list[ModeEvent]
+    summary: dict[str, Any]
+    model: mujoco.MjModel
+    frame_times: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    frames: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+
+    def write_summary(self, path: str | Path) -> None:
+        """summary.json (null for missing or non-finite numbers)."""
+        text = json.dumps(finite_or_none(self.summary), indent=2, allow_nan=False)
+        Path(path).write_text(text + "\n")
+
+    def write_log(self, path: str | Path) -> None:
+        """log.csv: a '#' line with the units of every column, a header, one row per step."""
+        units = "; ".join(f"{k} [{u}]" for k, u in LOG_COLUMNS.items())
+        with Path(path).open("w", newline="") as fh:
+            fh.write(f"# world frame, CoM, true state; {units}\n")
+            writer = csv.writer(fh)
+            writer.writerow(LOG_COLUMNS)
+            cols = [self.log[k] for k in LOG_COLUMNS]
+            for row in zip(*cols, strict=True):
+                writer.writerow([v if isinstance(v, str | np.str_ | int | np.integer)
+                                 else f"{float(v):.6g}" for v in row])
+
+
+def _sha256(path: str) -> str | None:
+    p = Path(path)
+    return hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else None
+
+
+def _version(package: str) -> str | None:
+    try:
+        return importlib.metadata.version(package)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def run_config(task: Task, laps: int, params: Params, settings: MetricsConfig,
+               perturbation: Perturbation, noise: bool, seed: int, max_time: float,
+               library: Path | None, command_line: Sequence[str] | None) -> dict[str, Any]:
+    """Everything needed to reproduce a run (JSON-ready)."""
+    delay = perturbation.delay
+    return {
+        "task": task.to_dict(),
+        "laps": laps,
+        "friction_scale": perturbation.friction_scale,
+        "delay_override_s": delay,
+        "actuator_delay_s": {"steering": params.steering.delay if delay is None else delay,
+                             "drive": params.drive.delay if delay is None else delay},
+        "noise": noise,
+        "seed": seed,
+        "max_time_s": max_time,
+        "library": str(library) if library is not None else None,
+        "params_file": params.source,
+        "params_sha256": _sha256(params.source),
+        # The values actually used: a Params changed in memory keeps its file's name.
+        "params": dataclasses.asdict(params),
+        "metrics_file": settings.source,
+        "metrics_sha256": _sha256(settings.source),
+        "mjdrift_version": _version("mjdrift"),
+        "mujoco_version": mujoco.__version__,
+        "python": platform.python_version(),
+        "command_line": list(command_line) if command_line is not None else None,
+    }
+
+
+def run_episode(
+    task: Task,
+    laps: int,
+    *,
+    params: Params | None = None,
+    perturbation: Perturbation = Perturbation(),
+    noise: bool = False,
+    seed: int = 0,
+    progress: bool = True,
+    max_time: float | None = None,
+    settings: MetricsConfig | None = None,
+    record_frames: bool = False,
+    library: Path | None = None,
+    command_line: Sequence[str] | None = None,
+    driver: Driver | None = None,
+) -> EpisodeResult:
+    """Drive ``task`` for ``laps`` laps from its start pose at rest.
+
+    Stops after ``laps`` laps, on a :class:`SimulationError` or :class:`EntryError` (recorded
+    as the summary's ``failure``), or at ``max_time`` s (default from ``metrics.toml``
+    [episode]). ``record_frames`` logs qpos at the video rate. ``driver`` overrides
+    :func:`make_driver` (which raises :class:`PlannerUnavailableError` for several circles).
+    """
+    if isinstance(laps, bool) or not isinstance(laps, int) or laps < 1:
+        raise ValueError(f"laps must be a whole number >= 1, got {laps!r}")
+    params = params if params is not None else load_params()
+    settings = settings if settings is not None else load_metrics_config()
+    if max_time is None:
+        max_time = settings.episode.max_time(laps, len(task.circles))
+    if not (math.isfinite(max_time) and max_time > 0):
+        raise ValueError(f"max_time must be a positive number of seconds, got {max_time!r}")
+    sim = Simulator(params, perturbation, noise=noise, seed=seed)
+    if driver is None:
+        driver = make_driver(task, params, sim.wheel_radius, library)
+    config = run_config(task, laps, params, settings, perturbation, noise, seed, max_time,
+                        library, command_line)
+
+    dt = params.sim.control_dt
+    n_max = int(math.ceil(max_time / dt)) + 2
+    states = np.full((n_max, 6), np.nan)
+    commands = np.full((n_max, 2), np.nan)
+    times = np.zeros(n_max)
+    targets = np.zeros(n_max, dtype=int)
+    lap_col = np.zeros(n_max, dtype=int)
+    modes: list[str] = []
+    frame_dt = 1.0 / settings.video.fps
+    frame_times: list[float] = []
+    frames: list[np.ndarray] = []
+    counter = LapCounter(task)
+    failure: str | None = None
+
+    true = sim.reset(task.start)
+    wall0 = time.perf_counter()
+    bar = tqdm(total=round(max_time, 1), unit="s", desc=task.name, leave=False,
+               disable=None if progress else True,
+               bar_format="{desc}: {n:.1f}/{total:.0f} s sim [{elapsed}<{remaining}]{postfix}")
+    shown = 0.0
+    k = 0
+    try:
+        while True:
+            t = sim.time
+            if record_frames and t >= len(frames) * frame_dt - 1e-9:
+                frame_times.append(t)
+                frames.append(sim.physics.data.qpos.copy())
+            try:
+                delta, omega = driver(sim.measured, t)
+            except EntryError as exc:
+                failure = f"entry failed: {exc}"
+                break
+            times[k], states[k], commands[k] = t, true, (delta, omega)
+            modes.append(driver.mode)
+            targets[k] = driver.target_index
+            done = False
+            if driver.mode != "entry" or counter.started:
+                done = counter.update(true[0], true[1], driver.target_index)
+            # The sample that closes a lap belongs to that lap, not to the next one.
+            lap_col[k] = counter.completed + (not done) if counter.started else 0
+            k += 1
+            if counter.completed >= laps:
+                break
+            if t >= max_time - 1e-9:
+                where = (f"after {counter.completed} of {laps} laps" if counter.started
+                         else "before the entry settled")
+                failure = f"time limit {max_time:g} s reached {where}"
+                break
+            try:
+                true = sim.step(delta, omega).state
+            except SimulationError as exc:
+                failure = f"simulation failed ({exc.kind}): {exc}"
+                break
+            if t - shown >= 0.5:
+                bar.update(round(t - shown, 2))
+                shown = t
+                bar.set_postfix_str(f"{driver.mode}, lap {max(lap_col[k - 1], 1)}/{laps}")
+    finally:
+        bar.close()
+    wall = time.perf_counter() - wall0
+
+    log = _build_log(task, times[:k], states[:k], commands[:k], modes, targets[:k],
+                     lap_col[:k])
+    summary = summarize(log, task=task.name, laps_requested=laps,
+                        laps_completed=counter.completed, failure=failure, wall_time=wall,
+                        config=config, settings=settings)
+    summary["events"] = [dataclasses.asdict(e) for e in driver.events]
+    qpos = np.array(frames) if frames else np.zeros((0, sim.model.nq))
+    return EpisodeResult(task, log, list(driver.events), summary, sim.model,
+                         np.array(frame_times), qpos)
+
+
+def _build_log(task: Task, t: np.ndarray, states: np.ndarray, commands: np.ndarray,
+               modes: list[str], targets: np.ndarray, laps: np.ndarray) -> dict[str, np.ndarray]:
+    """Log columns from the raw per-step arrays (true full states, commands, driver output)."""
+    x, y, psi, xdot, ydot, psidot = states.T
+    beta = np.asarray(wrap_angle(np.arctan2(ydot, xdot) - psi)) if t.size else np.zeros(0)
+    centres = np.array([c.center for c in task.circles]).reshape(-1, 2)[targets]
+    beta_ref = np.array([task.beta_ref_of(i) for i in range(len(task.circles))])[targets]
+    if t.size:
+        e_slip, e_pos, e_dir = drift_errors_many(x, y, psi, beta, centres[:, 0], centres[:, 1],
+                                                 task.radius, beta_ref)
+    else:
+        e_slip = e_pos = e_dir = np.zeros(0)
+    return {
+        "t": t, "x": x, "y": y, "psi": psi, "r": psidot, "beta": beta,
+        "V": np.hypot(xdot, ydot), "delta": commands[:, 0], "omega": commands[:, 1],
+        "mode": np.array(modes, dtype=str), "target": targets,
+        "e_slip": np.atleast_1d(e_slip), "e_pos": np.atleast_1d(e_pos),
+        "e_dir": np.atleast_1d(e_dir), "lap": laps,
+    }

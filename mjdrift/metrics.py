@@ -1,0 +1,298 @@
+"""Episode metrics: the settled window, error maxima (overall and per lap), boundedness.
+
+Input is an episode log: a mapping of equal-length 1-d arrays (one row per control step)
+with at least
+
+- ``t`` (s), ``mode`` (str: "entry", "sustained" or "inertia"),
+- ``e_slip`` (rad), ``e_pos`` (m), ``e_dir`` (rad): errors against the circle targeted at
+  that sample (:func:`mjdrift.geometry.drift_errors_many`),
+- ``lap`` (int): the lap in progress, 1-based; 0 while laps are not counted yet (entry).
+
+The *settled window* is every ``sustained`` sample after the entry has settled, minus the
+first ``[window] handover_exclusion`` seconds after each hand-over from an inertia drift;
+inertia drifts themselves are never in it. Run settings (bounds, window, episode time limit,
+video) come from ``config/metrics.toml``, validated like ``params.toml``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mjdrift.params import CONFIG_DIR, ParameterError, build_section, check_schema, read_toml
+
+METRICS_FILE = CONFIG_DIR / "metrics.toml"
+ERRORS = ("e_pos", "e_slip", "e_dir")  # reporting order; units m, rad, rad
+MODES = ("entry", "sustained", "inertia")
+
+
+# --- run settings (metrics.toml) ------------------------------------------------------------
+
+@dataclass(frozen=True)
+class BoundsConfig:
+    """Divergence bounds on settled |errors|: e_pos (m), e_slip (rad), e_dir (rad)."""
+
+    e_pos: float
+    e_slip: float
+    e_dir: float
+
+    def validate(self, where: str) -> None:
+        _check(self, where, lambda v: v > 0, "must be > 0", *ERRORS)
+
+
+@dataclass(frozen=True)
+class WindowConfig:
+    """Settled window: seconds excluded after each hand-over from inertia drift."""
+
+    handover_exclusion: float
+
+    def validate(self, where: str) -> None:
+        _check(self, where, lambda v: v >= 0, "must be >= 0", "handover_exclusion")
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    """Default time limit (s): ``max_time_base + max_time_per_segment * laps * circles``."""
+
+    max_time_base: float
+    max_time_per_segment: float
+
+    def validate(self, where: str) -> None:
+        _check(self, where, lambda v: v > 0, "must be > 0", "max_time_base",
+               "max_time_per_segment")
+
+    def max_time(self, laps: int, circles: int) -> float:
+        """Time limit (s) of an episode of ``laps`` laps over ``circles`` circles."""
+        return self.max_time_base + self.max_time_per_segment * laps * circles
+
+
+@dataclass(frozen=True)
+class VideoConfig:
+    """Video: frame rate (1/s), size (px) and trail length (s)."""
+
+    fps: float
+    width: float
+    height: float
+    trail: float
+
+    def validate(self, where: str) -> None:
+        _check(self, where, lambda v: v > 0, "must be > 0", "fps", "width", "height")
+        _check(self, where, lambda v: v >= 0, "must be >= 0", "trail")
+        _check(self, where, lambda v: v == int(v) and v <= 4096,
+               "must be a whole number of pixels <= 4096", "width", "height")
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    """All run settings (``metrics.toml``)."""
+
+    bounds: BoundsConfig
+    window: WindowConfig
+    episode: EpisodeConfig
+    video: VideoConfig
+    source: str = "<memory>"
+
+
+_SECTIONS = {"bounds": BoundsConfig, "window": WindowConfig, "episode": EpisodeConfig,
+             "video": VideoConfig}
+
+
+def load_metrics_config(path: str | Path | None = None) -> MetricsConfig:
+    """Load and validate the run settings (default: the packaged ``metrics.toml``)."""
+    path = Path(path) if path is not None else METRICS_FILE
+    data = read_toml(path)
+    check_schema(data, path)
+    unknown = sorted(set(data) - set(_SECTIONS) - {"schema_version"})
+    if unknown:
+        raise ParameterError(f"{path}: unknown section(s) {', '.join(unknown)}")
+    sections = {}
+    for name, cls in _SECTIONS.items():
+        if name not in data:
+            raise ParameterError(f"{path}: missing section [{name}]")
+        sections[name] = build_section(cls, data[name], f"{path}[{name}]")
+    return MetricsConfig(**sections, source=str(path))
+
+
+def _check(obj: Any, where: str, ok, what: str, *names: str) -> None:
+    for name in names:
+        if not ok(getattr(obj, name)):
+            raise ParameterError(f"{where}.{name}: {what}, got {getattr(obj, name)}")
+
+
+# --- the settled window ---------------------------------------------------------------------
+
+def entry_time(t: np.ndarray, mode: np.ndarray) -> float | None:
+    """Time (s) of the first sample past the entry (the entry settled), None if never."""
+    after = np.flatnonzero(mode != "entry")
+    return float(t[after[0]]) if after.size else None
+
+
+def handover_times(t: np.ndarray, mode: np.ndarray) -> list[float]:
+    """Times (s) of the first sustained sample after each inertia drift."""
+    idx = np.flatnonzero((mode[1:] == "sustained") & (mode[:-1] == "inertia")) + 1
+    return [float(t[i]) for i in idx]
+
+
+def _intervals(t: np.ndarray, mask: np.ndarray) -> list[tuple[float, float]]:
+    """Maximal runs of ``mask`` as (first time, last time) pairs (s)."""
+    if not mask.any():
+        return []
+    edges = np.diff(mask.astype(np.int8), prepend=0, append=0)
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+    return [(float(t[a]), float(t[b])) for a, b in zip(starts, ends, strict=True)]
+
+
+def settled_window(t: np.ndarray, mode: np.ndarray,
+                   handover_exclusion: float) -> tuple[np.ndarray, dict[str, Any]]:
+    """Boolean mask of the settled samples and a JSON description of the window.
+
+    ``t`` (s) and ``mode`` are log columns. The description gives the start (the entry's
+    settling time), the end and the excluded intervals (s), each with its reason.
+    """
+    t = np.asarray(t, dtype=float)
+    mode = np.asarray(mode)
+    unknown = sorted(set(np.unique(mode)) - set(MODES))
+    if unknown:
+        raise ValueError(f"unknown mode(s) in the log: {unknown} (known: {MODES})")
+    start = entry_time(t, mode)
+    mask = mode == "sustained"
+    excluded: list[dict[str, Any]] = []
+    for a, b in _intervals(t, mode == "entry"):
+        excluded.append({"start_s": a, "end_s": b, "reason": "entry"})
+    for a, b in _intervals(t, mode == "inertia"):
+        excluded.append({"start_s": a, "end_s": b, "reason": "inertia drift"})
+    for h in handover_times(t, mode):
+        # At most handover_exclusion: an inertia drift starting earlier ends it anyway.
+        near = (t >= h) & (t < h + handover_exclusion) & mask
+        if near.any():
+            mask &= ~near
+            excluded.append({"start_s": h, "end_s": float(t[near][-1]),
+                             "reason": f"within {handover_exclusion:g} s after a hand-over "
+                                       f"from inertia drift"})
+    excluded.sort(key=lambda e: e["start_s"])
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    description = {
+        "start_s": start,
+        "end_s": float(t[-1]) if t.size else None,
+        "duration_s": float(mask.sum() * dt),
+        "samples": int(mask.sum()),
+        "excluded": excluded,
+        "rule": (f"sustained-drift samples after the entry settled, excluding inertia drifts "
+                 f"and {handover_exclusion:g} s after each hand-over from inertia drift"),
+    }
+    return mask, description
+
+
+# --- maxima, laps, growth, summary ----------------------------------------------------------
+
+def _max_abs(values: np.ndarray) -> float | None:
+    return float(np.max(np.abs(values))) if values.size else None
+
+
+def error_maxima(log: Mapping[str, np.ndarray], mask: np.ndarray) -> dict[str, float | None]:
+    """max |e| over the masked samples for each error (m or rad); None when empty."""
+    return {f"max_abs_{name}": _max_abs(np.asarray(log[name])[mask]) for name in ERRORS}
+
+
+def per_lap(log: Mapping[str, np.ndarray], mask: np.ndarray, laps_completed: int,
+            bounds: BoundsConfig) -> list[dict[str, Any]]:
+    """Settled maxima of every lap in the log, complete or not (a lap cut short by a failure
+    or the time limit has ``complete`` false)."""
+    lap = np.asarray(log["lap"]).astype(int)
+    records = []
+    for k in range(1, int(lap.max(initial=0)) + 1):
+        sel = mask & (lap == k)
+        rec: dict[str, Any] = {"lap": k, **error_maxima(log, sel),
+                               "complete": k <= laps_completed,
+                               "settled_samples": int(sel.sum())}
+        rec["bounded"] = _within(rec, bounds)
+        records.append(rec)
+    return records
+
+
+def _within(maxima: Mapping[str, Any], bounds: BoundsConfig) -> bool:
+    """True when every present maximum is inside its bound."""
+    return all(maxima[f"max_abs_{n}"] is None or maxima[f"max_abs_{n}"] <= getattr(bounds, n)
+               for n in ERRORS)
+
+
+def growth(laps: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """Last complete lap's maxima over the first complete settled lap's, per error.
+
+    A ratio near (or below) 1 means no lap-to-lap growth. None with fewer than two complete
+    laps; a ratio is None when the first lap's maximum is 0.
+    """
+    done = [rec for rec in laps if rec["complete"] and rec["settled_samples"] > 0]
+    if len(done) < 2:
+        return None
+    first, last = done[0], done[-1]
+    out: dict[str, Any] = {"first_lap": first["lap"], "last_lap": last["lap"]}
+    for name in ERRORS:
+        a, b = first[f"max_abs_{name}"], last[f"max_abs_{name}"]
+        out[name] = {"first": a, "last": b, "ratio": (b / a) if a else None}
+    return out
+
+
+def transitions(mode: np.ndarray) -> tuple[int, int]:
+    """(attempted, succeeded) inertia drifts from the mode column: every switch into
+    "inertia" is an attempt; one that hands over to "sustained" succeeded."""
+    mode = np.asarray(mode)
+    starts = int(np.sum((mode[1:] == "inertia") & (mode[:-1] != "inertia")))
+    if mode.size and mode[0] == "inertia":
+        starts += 1
+    ends = int(np.sum((mode[1:] == "sustained") & (mode[:-1] == "inertia")))
+    return starts, ends
+
+
+def summarize(log: Mapping[str, np.ndarray], *, task: str, laps_requested: int,
+              laps_completed: int, failure: str | None, wall_time: float,
+              config: Mapping[str, Any], settings: MetricsConfig) -> dict[str, Any]:
+    """The episode summary (JSON-ready) from its log; see the module docstring for the log.
+
+    ``failure`` is None or why the episode stopped early; ``wall_time`` (s) the run's
+    duration; ``config`` everything needed to reproduce it.
+    """
+    t = np.asarray(log["t"], dtype=float)
+    mode = np.asarray(log["mode"])
+    mask, window = settled_window(t, mode, settings.window.handover_exclusion)
+    settled: dict[str, Any] = error_maxima(log, mask)
+    e_pos = np.asarray(log["e_pos"], dtype=float)[mask]
+    settled["rms_e_pos"] = float(np.sqrt(np.mean(e_pos ** 2))) if e_pos.size else None
+    settled["window"] = window
+    laps = per_lap(log, mask, laps_completed, settings.bounds)
+    attempted, succeeded = transitions(mode)
+    bounded = (failure is None and mask.any() and _within(settled, settings.bounds)
+               and all(rec["bounded"] for rec in laps))
+    return {
+        "task": task,
+        "laps_requested": int(laps_requested),
+        "laps_completed": int(laps_completed),
+        "transitions_attempted": attempted,
+        "transitions_succeeded": succeeded,
+        "sim_time_s": float(t[-1]) if t.size else 0.0,
+        "wall_time_s": float(wall_time),
+        "entry_time_s": entry_time(t, mode),
+        "settled": settled,
+        "per_lap": laps,
+        "growth": growth(laps),
+        "bounds": {name: getattr(settings.bounds, name) for name in ERRORS},
+        "bounded": bool(bounded),
+        "failure": failure,
+        "config": dict(config),
+    }
+
+
+def finite_or_none(value: Any) -> Any:
+    """JSON helper: NaN/inf floats become None, recursively through dicts and lists."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [finite_or_none(v) for v in value]
+    return value
