@@ -29,21 +29,35 @@ def _best_rate(fn, count: int, repeats: int) -> float:
     return count / best
 
 
+# Every measurement starts from the same counter-clockwise drift on a 1 m circle, because the
+# cost of a physics step depends on the contact state (sliding tyres cost more solver work).
+DRIFT_POSE = (1.0, 0.0, math.pi / 2 + 1.0)  # m, m, rad: beta = -1 rad, velocity along +y
+DRIFT_VELOCITY = (0.0, 1.9, 1.9)  # m/s, m/s, rad/s
+DRIFT_COMMAND = (0.15, 83.0)  # rad, rad/s: about the steady inputs of that drift
+
+
+def _start_drift(sim: Simulator) -> None:
+    sim.reset(DRIFT_POSE, DRIFT_VELOCITY, wheel_speed=DRIFT_COMMAND[1], command=DRIFT_COMMAND)
+
+
 def mj_step_rate(sim: Simulator, steps: int = 20000, repeats: int = 3) -> float:
-    """Raw ``mj_step`` per second of the scene, car rolling with constant controls."""
-    sim.reset((0.0, 0.0, 0.0), (1.9, 0.0, 0.0))
+    """Raw ``mj_step`` per second of the scene in a drift with constant controls."""
     model, data = sim.model, sim.physics.data
-    data.ctrl[:] = [0.2, 80.0]
-    return _best_rate(lambda: mujoco.mj_step(model, data, nstep=steps), steps, repeats)
+
+    def run():
+        _start_drift(sim)
+        mujoco.mj_step(model, data, nstep=steps)
+
+    return _best_rate(run, steps, repeats)
 
 
 def control_step_rate(sim: Simulator, steps: int = 2000, repeats: int = 3) -> float:
-    """``Simulator.step`` (one control period, with health checks) per second."""
-    sim.reset((0.0, 0.0, 0.0), (1.9, 0.0, 0.0))
+    """``Simulator.step`` (one control period, with health checks) per second, same drift."""
 
     def run():
+        _start_drift(sim)
         for _ in range(steps):
-            sim.step(0.2, 80.0)
+            sim.step(*DRIFT_COMMAND)
 
     return _best_rate(run, steps, repeats)
 
@@ -55,8 +69,7 @@ def sustained_drift_rate(sim: Simulator, params: Params, steps: int = 2000,
     ctl = SustainedDriftController(params, circle, 1.0, sim.wheel_radius)
     best, ctl_time = math.inf, 0.0
     for _ in range(repeats):
-        chi = math.pi / 2
-        sim.reset((1.0, 0.0, chi + 1.0), (0.0, 1.9, 1.9), wheel_speed=83.0, command=(0.15, 83.0))
+        _start_drift(sim)
         ctl.reset()
         spent = 0.0
         start = time.perf_counter()
