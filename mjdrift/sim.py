@@ -319,14 +319,12 @@ class Simulator:
         delta, omega = self._check_command(*command)
         self.physics.set_state(state, wheel_speed, delta)
         data, model = self.physics.data, self.model
-        data.ctrl[self.physics.steering_id] = delta
-        data.ctrl[self.physics.drive_id] = omega
-        if model.na:
-            for act_id, value in ((self.physics.steering_id, delta), (self.physics.drive_id, omega)):
-                adr = model.actuator_actadr[act_id]
-                if adr >= 0:
-                    data.act[adr] = value
-        for act_id, value in ((self.physics.steering_id, delta), (self.physics.drive_id, omega)):
+        pairs = ((self.physics.steering_id, delta), (self.physics.drive_id, omega))
+        for act_id, value in pairs:
+            data.ctrl[act_id] = value
+            adr = model.actuator_actadr[act_id]
+            if adr >= 0:  # the lag filter starts settled on the command
+                data.act[adr] = value
             n = model.actuator_history[act_id, 0]
             if n > 0:
                 mujoco.mj_initCtrlHistory(model, data, act_id, None, np.full(n, value))

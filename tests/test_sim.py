@@ -240,3 +240,14 @@ def test_bad_perturbations_are_refused():
 def test_scene_includes_the_car():
     root = ET.parse(SCENE_FILE).getroot()
     assert root.find("include").get("file") == "rc_car.xml"
+
+
+def test_reset_prefills_filters_and_delay_buffers(params):
+    """Starting in steady motion: the delayed, filtered command is the reset command at once."""
+    sim = Simulator(params, Perturbation(delay=0.04))
+    sim.reset((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), wheel_speed=90.0, command=(0.2, 90.0))
+    model, data = sim.model, sim.physics.data
+    acts = [model.actuator_actadr[model.actuator(n).id] for n in ("steering", "drive")]
+    for _ in range(10):
+        mujoco.mj_step(model, data)
+        assert data.act[acts] == pytest.approx([0.2, 90.0], rel=1e-9)
