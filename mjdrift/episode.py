@@ -22,7 +22,6 @@ import importlib.metadata
 import json
 import math
 import platform
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -41,6 +40,7 @@ from mjdrift.params import Params, load_params
 from mjdrift.sim import Perturbation, SimulationError, Simulator
 from mjdrift.tasks import Task
 
+NOMINAL = Perturbation()  # frozen: safe to share as a default
 PLANNER_MISSING = "consecutive inertia drift needs the primitive planner, not implemented yet"
 
 # Columns of log.csv, in order, with units (the README line of the file).
@@ -80,15 +80,22 @@ class SingleCircleDriver:
     """Entry manoeuvre, then sustained drift on the task's only circle.
 
     ``mode`` is "entry" until the entry has *settled*: the sustained-drift controller has taken
-    over and the errors it sees stay inside the ``[settle]`` thresholds for ``hold`` s on end.
+    over and the errors it sees, low-pass filtered with time constant ``settle_filter`` (s; 0
+    = raw), stay inside the ``[settle]`` thresholds for ``hold`` s on end. The switch labels
+    the run (it starts lap counting and the settled window); the command is the same.
     """
 
-    def __init__(self, task: Task, params: Params, wheel_radius: float):
+    def __init__(self, task: Task, params: Params, wheel_radius: float,
+                 settle_filter: float = 0.0):
         if len(task.circles) != 1:
-            raise PlannerUnavailableError(PLANNER_MISSING)
+            raise ValueError(f"{task.name}: SingleCircleDriver drives one circle, the task "
+                             f"has {len(task.circles)}")
         self.circle = task.circles[0]
         self.beta_ref = task.beta_ref_of(0)
         self.settle = params.settle
+        self.settle_filter = settle_filter
+        self.dt = params.sim.control_dt
+        self._filtered: np.ndarray | None = None
         self.sustained = SustainedDriftController(params, self.circle, task.beta_ref,
                                                   wheel_radius)
         self.entry = EntryManoeuvre(params, self.circle, task.start, self.sustained,
@@ -113,9 +120,20 @@ class SingleCircleDriver:
     def _check_settled(self, state: np.ndarray, t: float) -> None:
         x, y, psi, xdot, ydot, _ = state
         beta = wrap_angle(math.atan2(ydot, xdot) - psi)
-        e_slip, e_pos, e_dir = drift_errors(x, y, psi, beta, self.circle, self.beta_ref)
+        errors = np.array(drift_errors(x, y, psi, beta, self.circle, self.beta_ref))
+        if self._filtered is None or self.settle_filter <= 0:
+            self._filtered = errors
+        else:
+            # A velocity estimate from noisy poses puts ~0.2 rad spikes on e_slip and e_dir
+            # (p99) although the true errors are far smaller: judge their short-time mean.
+            alpha = min(1.0, self.dt / self.settle_filter)
+            step = errors - self._filtered
+            step[2] = wrap_angle(step[2])  # e_dir lives on the circle: no mean of +pi and -pi
+            self._filtered = self._filtered + alpha * step
+            self._filtered[2] = wrap_angle(self._filtered[2])
+        e_slip, e_pos, e_dir = np.abs(self._filtered)
         s = self.settle
-        if abs(e_slip) <= s.e_slip and abs(e_pos) <= s.e_pos and abs(e_dir) <= s.e_dir:
+        if e_slip <= s.e_slip and e_pos <= s.e_pos and e_dir <= s.e_dir:
             if self._inside_since is None:
                 self._inside_since = t
             if t - self._inside_since >= s.hold - 1e-9:
@@ -126,15 +144,21 @@ class SingleCircleDriver:
             self._inside_since = None
 
 
+def check_supported(task: Task) -> None:
+    """Raise :class:`PlannerUnavailableError` if no driver can run ``task`` yet."""
+    if len(task.circles) != 1:
+        raise PlannerUnavailableError(PLANNER_MISSING)
+
+
 def make_driver(task: Task, params: Params, wheel_radius: float,
-                library: Path | None = None) -> Driver:
+                library: Path | None = None, settle_filter: float = 0.0) -> Driver:
     """The driver for ``task``; raises :class:`PlannerUnavailableError` for several circles.
 
     ``library`` (the primitive library folder) is for the planner; one circle ignores it.
+    ``settle_filter`` (s) is the time constant of the errors judged by the settle test.
     """
-    if len(task.circles) == 1:
-        return SingleCircleDriver(task, params, wheel_radius)
-    raise PlannerUnavailableError(PLANNER_MISSING)
+    check_supported(task)
+    return SingleCircleDriver(task, params, wheel_radius, settle_filter)
 
 
 class LapCounter:
@@ -253,7 +277,7 @@ def run_episode(
     laps: int,
     *,
     params: Params | None = None,
-    perturbation: Perturbation = Perturbation(),
+    perturbation: Perturbation = NOMINAL,
     noise: bool = False,
     seed: int = 0,
     progress: bool = True,
@@ -281,7 +305,8 @@ def run_episode(
         raise ValueError(f"max_time must be a positive number of seconds, got {max_time!r}")
     sim = Simulator(params, perturbation, noise=noise, seed=seed)
     if driver is None:
-        driver = make_driver(task, params, sim.wheel_radius, library)
+        driver = make_driver(task, params, sim.wheel_radius, library,
+                             settings.window.settle_filter)
     config = run_config(task, laps, params, settings, perturbation, noise, seed, max_time,
                         library, command_line)
 
@@ -341,7 +366,8 @@ def run_episode(
             if t - shown >= 0.5:
                 bar.update(round(t - shown, 2))
                 shown = t
-                bar.set_postfix_str(f"{driver.mode}, lap {max(lap_col[k - 1], 1)}/{laps}")
+                lap = int(lap_col[k - 1])
+                bar.set_postfix_str(f"{driver.mode}, lap {lap}/{laps}" if lap else driver.mode)
     finally:
         bar.close()
     wall = time.perf_counter() - wall0

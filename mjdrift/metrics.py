@@ -47,12 +47,15 @@ class BoundsConfig:
 
 @dataclass(frozen=True)
 class WindowConfig:
-    """Settled window: seconds excluded after each hand-over from inertia drift."""
+    """Settled window: seconds excluded after each hand-over from inertia drift; time
+    constant (s) of the error filter used to detect that the entry settled."""
 
     handover_exclusion: float
+    settle_filter: float
 
     def validate(self, where: str) -> None:
-        _check(self, where, lambda v: v >= 0, "must be >= 0", "handover_exclusion")
+        _check(self, where, lambda v: v >= 0, "must be >= 0", "handover_exclusion",
+               "settle_filter")
 
 
 @dataclass(frozen=True)
@@ -73,16 +76,19 @@ class EpisodeConfig:
 
 @dataclass(frozen=True)
 class VideoConfig:
-    """Video: frame rate (1/s), size (px) and trail length (s)."""
+    """Video: frame rate (1/s), size (px), trail length (s), anti-aliasing samples."""
 
     fps: float
     width: float
     height: float
     trail: float
+    samples: float
 
     def validate(self, where: str) -> None:
         _check(self, where, lambda v: v > 0, "must be > 0", "fps", "width", "height")
         _check(self, where, lambda v: v >= 0, "must be >= 0", "trail")
+        _check(self, where, lambda v: v == int(v) and 0 <= v <= 16,
+               "must be a whole number from 0 to 16", "samples")
         _check(self, where, lambda v: v == int(v) and v <= 4096,
                "must be a whole number of pixels <= 4096", "width", "height")
 

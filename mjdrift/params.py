@@ -121,6 +121,7 @@ class SustainedParams:
     speed_ki: float
     speed_int_limit: float
     beta_omega_k: float
+    lock_omega_k: float
     slip_ratio: float
     slip_ratio_slope: float
 
@@ -128,7 +129,7 @@ class SustainedParams:
         _positive(self, where, "curvature_min", "curvature_max", "alat_init", "alat_tau",
                   "slip_ratio")
         _non_negative(self, where, "beta_kp", "beta_ki", "beta_int_limit", "yaw_kr", "pos_kp",
-                      "dir_kd", "speed_kp", "speed_ki", "speed_int_limit", "beta_omega_k")
+                      "dir_kd", "speed_kp", "speed_ki", "speed_int_limit", "beta_omega_k", "lock_omega_k")
         if self.curvature_min >= self.curvature_max:
             raise ParameterError(f"{where}: curvature_min must be below curvature_max")
 

@@ -1,9 +1,11 @@
 """Offscreen video of a finished episode, replayed from the qpos logged during the run.
 
 No second simulation: each frame sets the logged MuJoCo ``qpos`` and runs the kinematics
-only. The target circles and the car's recent trail (world frame, m) are drawn into the scene
-as thin capsules. Frames come from a scene camera (``track`` follows the chassis, ``top``
-looks straight down) and are written as H.264 with the ffmpeg binary of imageio-ffmpeg.
+only. The target circles and the car's recent trail (world frame, m) are drawn into the
+scene: the circles as static ring meshes of a render-only copy of the scene, the trail as
+thin capsules added to ``renderer.scene`` each frame. Frames come from a scene camera
+(``track`` follows the chassis, ``top`` looks straight down) and are written as H.264 with
+the ffmpeg binary of imageio-ffmpeg.
 
 MuJoCo picks its OpenGL backend from ``MUJOCO_GL`` when ``mujoco`` is *first imported*, so
 this module imports mujoco only inside its functions, and :func:`select_gl_backend` must run
@@ -29,10 +31,14 @@ if TYPE_CHECKING:
 
 GL_BACKENDS = ("egl", "osmesa")  # headless backends, in order of preference
 CAMERAS = ("track", "top")
-LINE_Z = 0.003  # m, height of the drawn lines above the floor (avoids z-fighting)
-# Lighter than the paper's figure colours: the floor is dark grey.
-CIRCLE_RGBA = (0.75, 0.75, 0.75, 1.0)
-TRAIL_RGBA = {"entry": (0.9, 0.9, 0.9, 1.0), "sustained": (0.12, 0.47, 0.71, 1.0),
+LINE_Z = 0.004  # m, height of the trail above the floor (above the rings: no z-fighting)
+RING_WIDTH = 0.02  # m, drawn width of a target circle
+RING_HEIGHT = 0.002  # m
+TRAIL_WIDTH = 0.012  # m, capsule radius of the trail segments
+TRAIL_RATE = 10.0  # 1/s, trail points per second: each segment is one draw call
+# The paper's figure colours, the circles a little darker: the floor is mid grey.
+CIRCLE_RGBA = (0.6, 0.6, 0.6, 1.0)
+TRAIL_RGBA = {"entry": (0.05, 0.05, 0.05, 1.0), "sustained": (0.12, 0.47, 0.71, 1.0),
               "inertia": (0.84, 0.15, 0.16, 1.0)}
 
 _PROBE = ("import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); "
@@ -82,24 +88,61 @@ def _add_segment(scene: mujoco.MjvScene, a: np.ndarray, b: np.ndarray, width: fl
     return True
 
 
-def circle_polylines(task: Task, segments: int = 96) -> list[np.ndarray]:
-    """Each distinct target circle as a closed (segments + 1, 3) polyline at LINE_Z (m)."""
-    theta = np.linspace(0.0, 2.0 * np.pi, segments + 1)
-    lines = []
-    for circle in {c.center: c for c in task.circles}.values():
-        lines.append(np.column_stack([circle.center[0] + task.radius * np.cos(theta),
-                                      circle.center[1] + task.radius * np.sin(theta),
-                                      np.full(theta.size, LINE_Z)]))
-    return lines
+def ring_mesh(radius: float, width: float, height: float,
+              segments: int = 128) -> tuple[np.ndarray, np.ndarray]:
+    """A closed annular prism centred on the origin (vertices (n, 3) in m, faces (m, 3)).
+
+    Closed so that MuJoCo can compute its volume; faces wound counter-clockwise seen from
+    outside.
+    """
+    th = np.linspace(0.0, 2.0 * np.pi, segments, endpoint=False)
+    blocks = [np.column_stack([r * np.cos(th), r * np.sin(th), np.full(segments, z)])
+              for r in (radius - width / 2, radius + width / 2) for z in (0.0, height)]
+    verts = np.concatenate(blocks)
+    ib, it, ob, ot = (k * segments for k in range(4))  # inner/outer x bottom/top rings
+    faces = []
+    for i in range(segments):
+        j = (i + 1) % segments
+        for a, b, c, d in ((it + i, ot + i, ot + j, it + j), (ib + i, ib + j, ob + j, ob + i),
+                           (ob + i, ob + j, ot + j, ot + i), (ib + i, it + i, it + j, ib + j)):
+            faces += [(a, b, c), (a, c, d)]
+    return verts, np.array(faces)
 
 
-def render_video(model: mujoco.MjModel, frames: np.ndarray, frame_times: np.ndarray,
-                 task: Task, log: Mapping[str, np.ndarray], path: str | Path,
-                 settings: VideoConfig, camera: str = "track", progress: bool = False) -> int:
+def render_model(task: Task, scene: str | Path | None = None,
+                 samples: int = 0) -> mujoco.MjModel:
+    """The scene with the task's target circles as static, non-colliding ring meshes, and
+    ``samples`` multisample anti-aliasing samples for the offscreen buffer.
+
+    One mesh per circle is one draw call; the same circles as capsule segments in
+    ``renderer.scene`` cost ~0.5 ms each on software Mesa (a 48-segment circle halves the
+    frame rate). Only world geoms are added, so the qpos layout is the simulated model's.
+    """
+    import mujoco
+
+    from mjdrift.sim import SCENE_FILE
+
+    spec = mujoco.MjSpec.from_file(str(scene if scene is not None else SCENE_FILE))
+    spec.visual.quality.offsamples = int(samples)
+    for i, circle in enumerate({c.center: c for c in task.circles}.values()):
+        verts, faces = ring_mesh(task.radius, RING_WIDTH, RING_HEIGHT)
+        spec.add_mesh(name=f"target_ring_{i}", uservert=verts.ravel().tolist(),
+                      userface=faces.ravel().tolist())
+        spec.worldbody.add_geom(name=f"target_ring_{i}", type=mujoco.mjtGeom.mjGEOM_MESH,
+                                meshname=f"target_ring_{i}", pos=[*circle.center, 0.0005],
+                                contype=0, conaffinity=0, rgba=list(CIRCLE_RGBA))
+    return spec.compile()
+
+
+def render_video(frames: np.ndarray, frame_times: np.ndarray, task: Task,
+                 log: Mapping[str, np.ndarray], path: str | Path, settings: VideoConfig,
+                 camera: str = "track", progress: bool = False,
+                 scene: str | Path | None = None) -> int:
     """Write ``path`` (mp4) from logged qpos rows ``frames`` taken at ``frame_times`` (s).
 
-    ``log`` gives the trail (columns t, x, y, mode). Returns the number of frames written;
-    raises :class:`RenderError` with the reason when rendering is impossible.
+    ``log`` gives the trail (columns t, x, y, mode); ``scene`` is the scene file the run
+    simulated (default: the packaged one). Returns the number of frames written; raises
+    :class:`RenderError` with the reason when rendering is impossible.
     """
     import imageio_ffmpeg
     import mediapy
@@ -111,6 +154,10 @@ def render_video(model: mujoco.MjModel, frames: np.ndarray, frame_times: np.ndar
     if len(frames) == 0:
         raise RenderError("no frames were recorded (run the episode with record_frames=True)")
     width, height = int(settings.width), int(settings.height)
+    model = render_model(task, scene, int(settings.samples))
+    if model.nq != np.shape(frames)[1]:
+        raise RenderError(f"the logged qpos has {np.shape(frames)[1]} entries, the scene's "
+                          f"model {model.nq}: render with the scene the run simulated")
     try:
         renderer = mujoco.Renderer(model, height, width)
     except Exception as exc:  # the GL stack raises many types; all mean "cannot render"
@@ -124,31 +171,27 @@ def render_video(model: mujoco.MjModel, frames: np.ndarray, frame_times: np.ndar
     mediapy.set_ffmpeg(imageio_ffmpeg.get_ffmpeg_exe())
 
     data = mujoco.MjData(model)
-    circles = circle_polylines(task)
     t = np.asarray(log["t"], dtype=float)
     xy = np.column_stack([log["x"], log["y"], np.full(t.size, LINE_Z)])
     mode = np.asarray(log["mode"])
-    # Trail points every ~1/30 s: finer adds geoms without visible gain.
-    stride = max(1, int(round(1.0 / (settings.fps * np.median(np.diff(t)))))) if t.size > 1 \
-        else 1
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    stride = max(1, int(round(1.0 / (TRAIL_RATE * dt))))
     count = 0
     try:
         with mediapy.VideoWriter(path, shape=(height, width), fps=settings.fps) as writer:
             for qpos, tf in tqdm(list(zip(frames, frame_times, strict=True)), unit="frame",
                                  desc="video", leave=False, disable=None if progress else True):
                 data.qpos[:] = qpos
-                mujoco.mj_forward(model, data)
+                mujoco.mj_kinematics(model, data)
+                mujoco.mj_camlight(model, data)  # the track camera aims at the chassis
                 renderer.update_scene(data, camera=camera)
                 scene = renderer.scene
-                for line in circles:
-                    for a, b in zip(line[:-1], line[1:], strict=True):
-                        _add_segment(scene, a, b, 0.008, CIRCLE_RGBA)
                 lo, hi = np.searchsorted(t, [tf - settings.trail, tf + 1e-9])
                 idx = np.arange(lo, hi, stride)
                 if hi - 1 > lo and (idx.size == 0 or idx[-1] != hi - 1):
                     idx = np.r_[idx, hi - 1]
                 for i, j in zip(idx[:-1], idx[1:], strict=True):
-                    _add_segment(scene, xy[i], xy[j], 0.012, TRAIL_RGBA[str(mode[j])])
+                    _add_segment(scene, xy[i], xy[j], TRAIL_WIDTH, TRAIL_RGBA[str(mode[j])])
                 writer.add_image(renderer.render())
                 count += 1
     finally:

@@ -105,8 +105,9 @@ class SustainedDriftController:
         self.beta_int = min(max(self.beta_int + g.beta_ki * e_n * self.dt, -g.beta_int_limit),
                             g.beta_int_limit)
         delta_n = g.steer_ff + g.beta_kp * e_n + self.beta_int - g.yaw_kr * (r_n - speed * kappa)
-        delta = -m * delta_n
-        delta = min(max(delta, -self.max_steer), self.max_steer)
+        # Steering demand beyond the lock cannot add sideslip; the wheels must (below).
+        overdrive = max(0.0, delta_n - self.max_steer)
+        delta = -m * min(max(delta_n, -self.max_steer), self.max_steer)
 
         # Wheel speed: feedforward plus PI on speed, integral clamped.
         e_v = speed_ref - speed
@@ -114,7 +115,7 @@ class SustainedDriftController:
                                  -g.speed_int_limit), g.speed_int_limit)
         # Missing sideslip calls for faster wheels (as in the paper's tracking law).
         omega = (self.feedforward_omega(speed_ref) + g.speed_kp * e_v + self.speed_int
-                 + g.beta_omega_k * e_n)
+                 + g.beta_omega_k * e_n + g.lock_omega_k * overdrive)
         omega = min(max(omega, 0.0), self.omega_max)
 
         self.status = SustainedStatus(e_slip, e_pos, e_dir, kappa, speed_ref, self.alat)

@@ -1,0 +1,463 @@
+"""The primitive library on disk: save, manifest, load and validate.
+
+Layout of a library directory (default ``primitives/`` at the repository root)::
+
+    manifest.json                      schema version, provenance, list of files + sha256
+    README.md                          this format, in words (written on every save)
+    ideal/<direction>_r<r0>_b<beta0>_v<V0>.json   bicycle-model primitives (trajopt)
+    real/<direction>_r<r0>_b<beta0>_v<V0>.json    primitives recorded on the MuJoCo car
+
+e.g. ``ideal/ccw_to_cw_r1.9_b-1.0_v1.9.json`` (the nominal grid point, 1 decimal at least).
+Each primitive file is one JSON object (UTF-8)::
+
+    schema_version  int, LIBRARY_SCHEMA_VERSION
+    kind            "ideal" | "real"
+    direction       "ccw_to_cw" | "cw_to_ccw"
+    grid_point      [r0 rad/s, beta0 rad, V0 m/s], nominal initial reduced state
+    dt              s, sample period of tau (the control period)
+    columns         ["r", "beta", "V", "omega", "delta"]
+    tau             T rows of those columns (rad/s, rad, m/s, rad/s, rad)
+    dx_b, dy_b      m, end-minus-start CoM position in the initial body frame (x fwd, y left)
+    dpsi            rad, yaw change
+    info            free-form diagnostics (solver status, cost, knots, calibration results)
+
+Floats are written with Python's shortest round-trip repr, so a load gives back the exact
+doubles.  ``manifest.json`` holds ``schema_version``, ``created_utc``, ``provenance`` (sha256 of
+the car and scene models and of params/bicycle/trajopt.toml, tyre friction, tool versions, any
+caller fields) and ``files``: [{path, sha256, kind, direction, grid_point}].  Only files listed
+there are loaded; every write goes to a temporary sibling first and is moved into place with
+``os.replace``, so an interrupted run leaves either the old or the new file, never half of one.
+
+:func:`load_library` checks all of it and raises :class:`LibraryError` naming the file and the
+fix; a library built for other models (models/*.xml changed) is refused: re-run
+``python scripts/calibrate.py``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import importlib.metadata
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mjdrift import params as _params
+from mjdrift.primitives.primitive import COLUMNS, DIRECTIONS, KINDS, Primitive
+from mjdrift.sim import CAR_FILE, SCENE_FILE
+
+__all__ = [
+    "LIBRARY_SCHEMA_VERSION",
+    "DEFAULT_DIR",
+    "LibraryError",
+    "Library",
+    "primitive_filename",
+    "save_primitive",
+    "default_provenance",
+    "write_manifest",
+    "load_library",
+    "check_library",
+]
+
+LIBRARY_SCHEMA_VERSION = 1
+DEFAULT_DIR = Path(__file__).resolve().parents[2] / "primitives"
+MANIFEST = "manifest.json"
+MODEL_FILES = (CAR_FILE, SCENE_FILE)
+_CONFIG_FILES = ("params.toml", "bicycle.toml", "trajopt.toml")
+_FIX = "re-run `python scripts/calibrate.py`"
+
+
+class LibraryError(ValueError):
+    """The primitive library is missing, corrupt, or was built for another car."""
+
+
+# --------------------------------------------------------------------------------------------
+# Writing
+# --------------------------------------------------------------------------------------------
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; library files are shared data
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)  # never leave a stray temporary behind
+        raise
+
+
+def _sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _sha256_file(path: Path) -> str:
+    return _sha256_bytes(Path(path).read_bytes())
+
+
+def _num(v: float) -> str:
+    """Grid value for a file name: at least one decimal, no trailing zeros (1.9, -1.0, 2.25)."""
+    text = f"{v:.6f}".rstrip("0")
+    return text + "0" if text.endswith(".") else text
+
+
+def primitive_filename(primitive: Primitive) -> str:
+    """Path of a primitive's file relative to the library directory."""
+    r, b, v = primitive.grid_point
+    return f"{primitive.kind}/{primitive.direction}_r{_num(r)}_b{_num(b)}_v{_num(v)}.json"
+
+
+def _primitive_json(primitive: Primitive) -> bytes:
+    doc = {
+        "schema_version": LIBRARY_SCHEMA_VERSION,
+        "kind": primitive.kind,
+        "direction": primitive.direction,
+        "grid_point": [float(v) for v in primitive.grid_point],
+        "dt": float(primitive.dt),
+        "columns": list(COLUMNS),
+        "tau": primitive.tau.tolist(),
+        "dx_b": float(primitive.dx_b),
+        "dy_b": float(primitive.dy_b),
+        "dpsi": float(primitive.dpsi),
+        "info": primitive.info,
+    }
+    try:
+        # allow_nan=False: NaN/inf are not JSON and would not load back elsewhere.
+        text = json.dumps(doc, allow_nan=False, separators=(",", ":"))
+    except (TypeError, ValueError) as exc:
+        raise LibraryError(f"primitive {primitive_filename(primitive)}: info is not JSON-ready "
+                           f"({exc})") from None  # fmt: skip
+    return (text + "\n").encode("utf-8")
+
+
+def save_primitive(directory: str | Path, primitive: Primitive) -> Path:
+    """Write one primitive (atomically) under ``directory``; returns its path.  Also writes
+    the directory's ``README.md`` describing the format."""
+    directory = Path(directory)
+    path = directory / primitive_filename(primitive)
+    _atomic_write(path, _primitive_json(primitive))
+    _write_readme(directory)
+    return path
+
+
+def _write_readme(directory: Path) -> None:
+    path = directory / "README.md"
+    text = _README.encode("utf-8")
+    if not path.is_file() or path.read_bytes() != text:
+        _atomic_write(path, text)
+
+
+def _version(package: str) -> str | None:
+    try:
+        return importlib.metadata.version(package)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def default_provenance(params: _params.Params | None = None) -> dict[str, Any]:
+    """Hashes of the models and config files, tyre friction and tool versions (JSON-ready)."""
+    params = params if params is not None else _params.load_params()
+    config = {}
+    for name in _CONFIG_FILES:
+        path = _params.CONFIG_DIR / name
+        config[name] = _sha256_file(path) if path.is_file() else None
+    return {
+        "model_sha256": _model_hashes(),
+        "config_sha256": config,
+        "friction": params.tyre.friction,
+        "versions": {name: _version(name) for name in ("mjdrift", "mujoco", "casadi", "numpy")},
+    }
+
+
+def _model_hashes() -> dict[str, str]:
+    return {path.name: _sha256_file(path) for path in MODEL_FILES}
+
+
+def write_manifest(
+    directory: str | Path,
+    provenance: dict[str, Any] | None = None,
+    *,
+    kinds: tuple[str, ...] = KINDS,
+) -> Path:
+    """Write ``manifest.json`` listing every primitive file of ``kinds`` now in ``directory``.
+
+    ``provenance`` extends (and may override) :func:`default_provenance`.  Listing only some
+    kinds drops the others from the library (e.g. a rebuilt ideal set invalidates old real
+    primitives).  Returns the manifest path."""
+    directory = Path(directory)
+    prov = default_provenance()
+    prov.update(provenance or {})
+    files = []
+    for kind in kinds:
+        if kind not in KINDS:
+            raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+        for path in sorted((directory / kind).glob("*.json")):
+            data = path.read_bytes()
+            doc = _parse(path, data)
+            files.append({
+                "path": f"{kind}/{path.name}",
+                "sha256": _sha256_bytes(data),
+                "kind": doc.get("kind"),
+                "direction": doc.get("direction"),
+                "grid_point": doc.get("grid_point"),
+            })  # fmt: skip
+    manifest = {
+        "schema_version": LIBRARY_SCHEMA_VERSION,
+        "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "provenance": prov,
+        "files": files,
+    }
+    path = directory / MANIFEST
+    _atomic_write(path, (json.dumps(manifest, indent=1, allow_nan=False) + "\n").encode())
+    _write_readme(directory)
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# Reading
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Library:
+    """Primitives of one kind, both directions, with the manifest's provenance."""
+
+    directory: Path
+    kind: str
+    provenance: dict[str, Any]
+    created_utc: str
+    _by_direction: dict[str, list[Primitive]] = field(repr=False)
+    # Config files changed since the library was built (not an error: e.g. a retuned
+    # controller gain in params.toml does not invalidate primitives, but worth reporting).
+    stale: list[str] = field(default_factory=list)
+
+    def primitives(self, direction: str) -> list[Primitive]:
+        """The primitives starting in ``direction`` (a new list), sorted by grid point with
+        r0, beta0 mirrored for cw_to_ccw, so index i of both directions are mirror images."""
+        if direction not in DIRECTIONS:
+            raise ValueError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
+        return list(self._by_direction[direction])
+
+    def initial_states(self, direction: str) -> np.ndarray:
+        """(n, 3) first samples (r, beta, V) of :meth:`primitives` (``direction``)."""
+        return np.array([p.initial_state for p in self._by_direction[direction]]).reshape(-1, 3)
+
+    def __len__(self) -> int:
+        return sum(len(v) for v in self._by_direction.values())
+
+
+def _parse(path: Path, data: bytes) -> dict[str, Any]:
+    try:
+        doc = json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise LibraryError(f"{path}: corrupt or truncated JSON ({exc}); {_FIX}") from None
+    if not isinstance(doc, dict):
+        raise LibraryError(f"{path}: expected a JSON object; {_FIX}")
+    return doc
+
+
+def _read_manifest(directory: Path) -> dict[str, Any]:
+    if not directory.is_dir():
+        raise LibraryError(f"primitive library {directory} not found; build it: {_FIX}")
+    path = directory / MANIFEST
+    if not path.is_file():
+        raise LibraryError(
+            f"{path} is missing: the library in {directory} is incomplete (an interrupted "
+            f"build?); {_FIX}"
+        )
+    manifest = _parse(path, path.read_bytes())
+    version = manifest.get("schema_version")
+    if version != LIBRARY_SCHEMA_VERSION:
+        raise LibraryError(
+            f"{path}: schema_version {version!r}, this mjdrift reads {LIBRARY_SCHEMA_VERSION}; "
+            f"rebuild the library: {_FIX}"
+        )
+    for key, kind in (("provenance", dict), ("files", list)):
+        if not isinstance(manifest.get(key), kind):
+            raise LibraryError(f"{path}: '{key}' missing or not a {kind.__name__}; {_FIX}")
+    recorded = manifest["provenance"].get("model_sha256")
+    current = _model_hashes()
+    if recorded != current:
+        changed = sorted(
+            name for name in current if not isinstance(recorded, dict)
+            or recorded.get(name) != current[name]
+        )  # fmt: skip
+        raise LibraryError(
+            f"{path}: the library was calibrated for a different car: "
+            f"{', '.join(changed)} in {CAR_FILE.parent} changed since it was built; {_FIX}"
+        )
+    return manifest
+
+
+def _primitive_from_doc(path: Path, doc: dict[str, Any]) -> Primitive:
+    if doc.get("schema_version") != LIBRARY_SCHEMA_VERSION:
+        raise LibraryError(
+            f"{path}: schema_version {doc.get('schema_version')!r}, expected "
+            f"{LIBRARY_SCHEMA_VERSION}; {_FIX}"
+        )
+    missing = [k for k in ("kind", "direction", "grid_point", "dt", "tau", "dx_b", "dy_b",
+                           "dpsi") if k not in doc]  # fmt: skip
+    if missing:
+        raise LibraryError(f"{path}: missing field(s) {', '.join(missing)}; {_FIX}")
+    if doc.get("columns", list(COLUMNS)) != list(COLUMNS):
+        raise LibraryError(f"{path}: columns {doc.get('columns')}, expected {list(COLUMNS)}")
+    try:
+        tau = np.array(doc["tau"], dtype=float)
+        grid = np.array(doc["grid_point"], dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise LibraryError(
+            f"{path}: tau/grid_point are not numeric arrays ({exc}); {_FIX}"
+        ) from None
+    if tau.ndim != 2 or tau.shape[1] != len(COLUMNS) or tau.shape[0] < 2:
+        raise LibraryError(
+            f"{path}: tau has shape {tau.shape}, expected (T >= 2, {len(COLUMNS)}); {_FIX}"
+        )
+    if grid.shape != (3,):
+        raise LibraryError(f"{path}: grid_point has shape {grid.shape}, expected (3,); {_FIX}")
+    scalars = [doc[k] for k in ("dt", "dx_b", "dy_b", "dpsi")]
+    if any(isinstance(v, bool) or not isinstance(v, int | float) for v in scalars):
+        raise LibraryError(f"{path}: dt, dx_b, dy_b, dpsi must be numbers; {_FIX}")
+    info = doc.get("info", {})
+    if not isinstance(info, dict):
+        raise LibraryError(f"{path}: info must be an object; {_FIX}")
+    try:
+        return Primitive(
+            direction=doc["direction"],
+            kind=doc["kind"],
+            dt=float(doc["dt"]),
+            tau=tau,
+            dx_b=float(doc["dx_b"]),
+            dy_b=float(doc["dy_b"]),
+            dpsi=float(doc["dpsi"]),
+            grid_point=tuple(grid),
+            info=info,
+        )
+    except ValueError as exc:
+        raise LibraryError(f"{path}: invalid primitive ({exc}); {_FIX}") from None
+
+
+def _load_entries(directory: Path, manifest: dict[str, Any], kind: str) -> list[Primitive]:
+    prims = []
+    for entry in manifest["files"]:
+        if not isinstance(entry, dict) or not {"path", "sha256"} <= set(entry):
+            raise LibraryError(f"{directory / MANIFEST}: malformed file entry {entry!r}; {_FIX}")
+        rel = str(entry["path"])
+        if not rel.startswith(f"{kind}/"):
+            continue
+        path = directory / rel
+        if not path.is_file():
+            raise LibraryError(f"{path}: listed in the manifest but missing; {_FIX}")
+        data = path.read_bytes()
+        if _sha256_bytes(data) != entry["sha256"]:
+            raise LibraryError(
+                f"{path}: sha256 does not match the manifest (file edited or truncated "
+                f"after the build); {_FIX}"
+            )
+        prim = _primitive_from_doc(path, _parse(path, data))
+        if prim.kind != kind:
+            raise LibraryError(f"{path}: kind {prim.kind!r} stored under {kind}/; {_FIX}")
+        prims.append(prim)
+    return prims
+
+
+def _stale_configs(provenance: dict[str, Any]) -> list[str]:
+    recorded = provenance.get("config_sha256")
+    if not isinstance(recorded, dict):
+        return []
+    stale = []
+    for name in _CONFIG_FILES:
+        path = _params.CONFIG_DIR / name
+        now = _sha256_file(path) if path.is_file() else None
+        if name in recorded and recorded[name] != now:
+            stale.append(name)
+    return stale
+
+
+def load_library(directory: str | Path | None = None, kind: str = "real") -> Library:
+    """Load and validate the ``kind`` primitives of the library in ``directory`` (default
+    :data:`DEFAULT_DIR`).  Raises :class:`LibraryError` for a missing directory or manifest,
+    a schema mismatch, a models/ hash mismatch, a missing, edited, truncated or malformed file,
+    or no primitive of ``kind`` in either direction."""
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    directory = Path(directory) if directory is not None else DEFAULT_DIR
+    manifest = _read_manifest(directory)
+    prims = _load_entries(directory, manifest, kind)
+    by_direction: dict[str, list[Primitive]] = {d: [] for d in DIRECTIONS}
+    for prim in prims:
+        by_direction[prim.direction].append(prim)
+    empty = [d for d, v in by_direction.items() if not v]
+    if empty:
+        raise LibraryError(
+            f"{directory / MANIFEST}: no {kind} primitives for {', '.join(empty)}; {_FIX}"
+        )
+    # Same order in both directions (by the ccw_to_cw grid point): entry i of one direction is
+    # the mirror image of entry i of the other, whenever both exist.
+    for direction, values in by_direction.items():
+        sign = (1.0, 1.0, 1.0) if direction == DIRECTIONS[0] else (-1.0, -1.0, 1.0)
+        values.sort(key=lambda p, s=sign: tuple(a * b for a, b in zip(p.grid_point, s,
+                                                                      strict=True)))
+    provenance = manifest["provenance"]
+    return Library(
+        directory=directory,
+        kind=kind,
+        provenance=provenance,
+        created_utc=str(manifest.get("created_utc", "")),
+        _by_direction=by_direction,
+        stale=_stale_configs(provenance),
+    )
+
+
+def check_library(directory: str | Path | None = None) -> str:
+    """Validate every kind listed in the manifest; a one-line summary, or LibraryError."""
+    directory = Path(directory) if directory is not None else DEFAULT_DIR
+    manifest = _read_manifest(directory)
+    kinds = sorted({str(e.get("path", "")).split("/")[0] for e in manifest["files"]
+                    if isinstance(e, dict)} & set(KINDS))  # fmt: skip
+    if not kinds:
+        raise LibraryError(f"{directory / MANIFEST}: lists no primitive files; {_FIX}")
+    parts = []
+    stale: list[str] = []
+    for kind in kinds:
+        lib = load_library(directory, kind)
+        counts = "/".join(str(len(lib.primitives(d))) for d in DIRECTIONS)
+        durations = [p.duration for d in DIRECTIONS for p in lib.primitives(d)]
+        parts.append(f"{len(lib)} {kind} ({counts} {'/'.join(DIRECTIONS)}, "
+                     f"T {min(durations):.2f}-{max(durations):.2f} s)")  # fmt: skip
+        stale = lib.stale
+    summary = f"{directory}: " + ", ".join(parts) + f"; built {manifest.get('created_utc')}"
+    summary += "; models match"
+    if stale:
+        summary += f"; changed since the build: {', '.join(stale)}"
+    return summary
+
+
+_README = """\
+# mjdrift primitive library
+
+Written by `mjdrift.primitives.library` (do not edit by hand: every file is checked against
+`manifest.json` on load).
+
+- `manifest.json`: `schema_version`, `created_utc`, `provenance` (sha256 of `models/rc_car.xml`
+  and `models/scene.xml`, of `params.toml`, `bicycle.toml`, `trajopt.toml`, tyre friction, tool
+  versions, builder fields) and `files`: a list of `{path, sha256, kind, direction,
+  grid_point}`. Only listed files are part of the library.
+- `ideal/*.json`: primitives optimised on the bicycle model; `real/*.json`: the same manoeuvres
+  recorded on the MuJoCo car. Name: `<direction>_r<r0>_b<beta0>_v<V0>.json`.
+- Each primitive file is a JSON object: `schema_version`, `kind` ("ideal"/"real"),
+  `direction` ("ccw_to_cw"/"cw_to_ccw"), `grid_point` [r0 rad/s, beta0 rad, V0 m/s], `dt` (s),
+  `columns` ["r", "beta", "V", "omega", "delta"], `tau` (T rows of those columns in rad/s, rad,
+  m/s, rad/s, rad, one per `dt`), `dx_b`, `dy_b` (m, end-minus-start position in the initial
+  body frame, x forward, y left), `dpsi` (rad, yaw change), `info` (diagnostics).
+
+A library built for other models is refused; rebuild with `python scripts/calibrate.py`.
+"""

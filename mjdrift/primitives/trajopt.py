@@ -1,0 +1,707 @@
+"""Ideal inertia-drift primitives by trajectory optimisation (paper section IV-A, eq. opt).
+
+For an initial reduced state x0 = (r0, beta0, V0) and a target x_des (default the clockwise
+drift (-1.9, 1.0, 1.9)) the optimal control problem is
+
+    min_{T, x(.), u(.)}  int_0^T  r_omega (omega / omega_max)^2 + r_delta (delta / delta_max)^2  dt
+    s.t.  x' = rbV(x, u)  (mjdrift.bicycle.reduced_dynamics, evaluated symbolically),
+          x(0) = x0,  |(x(T) - x_des) / scale| <= eps,
+          0 <= omega <= omega_max,  |delta| <= delta_max,  V >= V_floor,  T_min <= T <= T_max.
+
+Transcription: direct multiple shooting over N intervals of length h = T / N (T is a decision
+variable), inputs constant on each interval, RK4 integration (``substeps`` steps per interval).
+The inputs are optimised as u_n = (delta / delta_max, omega / omega_max) so that every variable
+is O(1).  One CasADi ``nlpsol`` (IPOPT) is built per (bicycle, config) with x0 and x_des as
+parameters, and reused for every solve; warm starts pass primal and dual variables.
+
+Grid solves (:func:`solve_grid`) run by continuation outward from the grid centre: each point
+is warm-started from its nearest already-solved neighbour, which matters because the problem
+has several local optima and the planner wants displacements that vary smoothly over the grid
+(cold starts also converge, but T* scatters by up to +-0.3 s between neighbours).  The cold
+start (:meth:`InertiaDriftOcp.cold_guess`) interpolates the states linearly from x0 to x_des,
+with inputs blended between the least-squares drift equilibria of the two ends.
+
+On the packaged model the optimum brakes briefly, straightens the car (beta and r through
+zero) rolling with light throttle, turns in and kicks the rear out with a brief wheel lock,
+and arrives.  The speed floor is active for a moment at every grid point (the cost rewards
+slow, low-throttle manoeuvres), so V_floor is a design choice that shapes the primitives.
+
+Resampling (:func:`to_primitive`): the primitive stores samples every ``control_dt`` seconds
+at t_j = j dt, j = 0 .. round(T / dt).  The inputs are piecewise constant per control period:
+sample j holds the mean of the optimiser's piecewise-constant input over [t_j, t_j + dt) (the
+last interval's value beyond T), so a controller applying them zero-order-hold at 100 Hz
+reproduces the optimised input up to a timing error well below one period.  The states are those
+of the optimiser's own discretisation: from the knot x_k at the start of the interval, one RK4
+step of length t_j - t_k with that interval's input, so every sample lies on the transcribed
+trajectory (equal to the knots where they coincide).  (dx_b, dy_b, dpsi) integrate eq. xypsi
+along the samples (:func:`~mjdrift.primitives.primitive.integrate_poses`, trapezoidal rule).
+
+Frames: the reduced state is frame-free; displacements are in the initial body frame (m, rad).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from mjdrift import bicycle as _bicycle
+from mjdrift import params as _params
+from mjdrift.bicycle import BicycleParams
+from mjdrift.params import ParameterError
+from mjdrift.primitives.primitive import Primitive, displacement_from_poses, integrate_poses
+
+__all__ = [
+    "TRAJOPT_FILE",
+    "OcpParams",
+    "TrajoptConfig",
+    "load_trajopt_config",
+    "OcpSolution",
+    "InertiaDriftOcp",
+    "IdealResult",
+    "grid_points",
+    "solve_grid",
+    "to_primitive",
+    "ideal_primitives",
+    "simulate_inputs",
+    "build_ideal_library",
+]
+
+TRAJOPT_FILE = _params.CONFIG_DIR / "trajopt.toml"
+DIRECTION = "ccw_to_cw"  # the direction solved; the other one is mirrored
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class OcpParams:
+    """Transcription, bounds and weights of eq. opt (``trajopt.toml [ocp]``; SI units)."""
+
+    N: float  # shooting intervals (stored as float by build_section; see ``intervals``)
+    substeps: float  # RK4 steps per interval
+    T_min: float  # s
+    T_max: float  # s
+    T_guess: float  # s, final time of the cold-start guess
+    V_floor: float  # m/s
+    r_omega: float  # weight of (omega / omega_max)^2
+    r_delta: float  # weight of (delta / delta_max)^2
+    eps: float  # terminal tolerance on the scaled error
+
+    def validate(self, where: str) -> None:
+        for name in ("N", "substeps"):
+            value = getattr(self, name)
+            if value < 1 or value != int(value):
+                raise ParameterError(f"{where}.{name}: must be a whole number >= 1, got {value}")
+        for name in ("T_min", "T_max", "T_guess", "V_floor", "eps"):
+            if getattr(self, name) <= 0:
+                raise ParameterError(f"{where}.{name}: must be > 0, got {getattr(self, name)}")
+        for name in ("r_omega", "r_delta"):
+            if getattr(self, name) < 0:
+                raise ParameterError(f"{where}.{name}: must be >= 0, got {getattr(self, name)}")
+        if self.r_omega + self.r_delta <= 0:
+            raise ParameterError(f"{where}: r_omega + r_delta must be > 0")
+        if not self.T_min < self.T_guess < self.T_max:
+            raise ParameterError(f"{where}: need T_min < T_guess < T_max")
+
+    @property
+    def intervals(self) -> int:
+        return int(self.N)
+
+    @property
+    def rk4_steps(self) -> int:
+        return int(self.substeps)
+
+
+@dataclass(frozen=True)
+class _Triple:
+    r: float
+    beta: float
+    V: float
+
+
+@dataclass(frozen=True)
+class TrajoptConfig:
+    """Everything the optimiser needs besides the bicycle model."""
+
+    ocp: OcpParams
+    target: tuple[float, float, float]  # (r [rad/s], beta [rad], V [m/s]) of ccw_to_cw
+    scale: tuple[float, float, float]  # terminal error scales, same units
+    grid: tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]  # r0, beta0, V0
+    ipopt: dict[str, Any]
+    ipopt_warm: dict[str, Any]
+    control_dt: float  # s, sample period of the primitives (params.toml [sim])
+    delta_max: float  # rad, params.toml [steering] max_angle
+    omega_max: float  # rad/s, params.toml [drive] omega_max
+    source: str = "<memory>"
+
+
+def load_trajopt_config(
+    path: str | Path | None = None, params: _params.Params | None = None
+) -> TrajoptConfig:
+    """Load ``trajopt.toml`` (default: the packaged one) and the platform values it needs from
+    ``params`` (default: the packaged ``params.toml``).  Raises :class:`ParameterError`."""
+    path = Path(path) if path is not None else TRAJOPT_FILE
+    params = params if params is not None else _params.load_params()
+    data = _params.read_toml(path)
+    _params.check_schema(data, path)
+    known = {"schema_version", "ocp", "target", "scale", "grid", "ipopt", "ipopt_warm"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ParameterError(f"{path}: unknown section(s) {', '.join(unknown)}")
+    for name in known - {"schema_version"}:
+        if name not in data:
+            raise ParameterError(f"{path}: missing section [{name}]")
+    ocp = _params.build_section(OcpParams, data["ocp"], f"{path}[ocp]")
+    target = _params.build_section(_Triple, data["target"], f"{path}[target]")
+    scale = _params.build_section(_Triple, data["scale"], f"{path}[scale]")
+    if min(scale.r, scale.beta, scale.V) <= 0:
+        raise ParameterError(f"{path}[scale]: every scale must be > 0")
+    if not (target.r < 0 < target.beta and target.V > ocp.V_floor):
+        raise ParameterError(
+            f"{path}[target]: a ccw_to_cw target is a clockwise drift (r < 0 < beta) with "
+            f"V above V_floor, got {target}"
+        )
+    grid = _read_grid(data["grid"], f"{path}[grid]")
+    for name in ("ipopt", "ipopt_warm"):
+        if not isinstance(data[name], dict):
+            raise ParameterError(f"{path}[{name}]: expected a table")
+    return TrajoptConfig(
+        ocp=ocp,
+        target=(target.r, target.beta, target.V),
+        scale=(scale.r, scale.beta, scale.V),
+        grid=grid,
+        ipopt=dict(data["ipopt"]),
+        ipopt_warm=dict(data["ipopt_warm"]),
+        control_dt=params.sim.control_dt,
+        delta_max=params.steering.max_angle,
+        omega_max=params.drive.omega_max,
+        source=str(path),
+    )
+
+
+def _read_grid(table: Any, where: str) -> tuple[tuple[float, ...], ...]:
+    if not isinstance(table, dict) or set(table) != {"r0", "beta0", "V0"}:
+        raise ParameterError(f"{where}: expected exactly the keys r0, beta0, V0")
+    axes = []
+    for name in ("r0", "beta0", "V0"):
+        values = table[name]
+        if (
+            not isinstance(values, list)
+            or not values
+            or any(isinstance(v, bool) or not isinstance(v, int | float) for v in values)
+            or not all(math.isfinite(v) for v in values)
+        ):
+            raise ParameterError(f"{where}.{name}: expected a non-empty list of numbers")
+        axes.append(tuple(float(v) for v in values))
+    r0, beta0, v0 = axes
+    if min(r0) <= 0 or max(beta0) >= 0 or min(v0) <= 0:
+        raise ParameterError(
+            f"{where}: ccw_to_cw primitives start counter-clockwise: need r0 > 0, beta0 < 0, "
+            "V0 > 0"
+        )
+    return r0, beta0, v0
+
+
+def grid_points(config: TrajoptConfig) -> list[tuple[float, float, float]]:
+    """All (r0, beta0, V0) of the grid, r0 varying slowest."""
+    r0, beta0, v0 = config.grid
+    return [(r, b, v) for r in r0 for b in beta0 for v in v0]
+
+
+# --------------------------------------------------------------------------------------------
+# The optimal control problem
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class OcpSolution:
+    """One IPOPT solve: knots X (N+1, 3) of (r, beta, V), inputs U (N, 2) of
+    (delta [rad], omega [rad/s]) constant on each interval, final time T (s)."""
+
+    X: np.ndarray
+    U: np.ndarray
+    T: float
+    cost: float
+    success: bool
+    status: str  # IPOPT's return status
+    iterations: int
+    solve_time_s: float
+    terminal_error: float  # scaled |(x(T) - x_des) / scale|
+    x0: np.ndarray
+    x_des: np.ndarray
+    warm: bool
+    # Raw solver vectors for warm starts of a neighbour.
+    z: np.ndarray = field(repr=False)
+    lam_x: np.ndarray = field(repr=False)
+    lam_g: np.ndarray = field(repr=False)
+
+    @property
+    def times(self) -> np.ndarray:
+        """Knot times (N+1,) in s."""
+        return np.linspace(0.0, self.T, self.X.shape[0])
+
+
+class InertiaDriftOcp:
+    """Eq. opt transcribed once for a bicycle model and config; :meth:`solve` per x0."""
+
+    def __init__(self, bike: BicycleParams, config: TrajoptConfig):
+        self.bike = bike
+        self.config = config
+        o = config.ocp
+        self.N = o.intervals
+        # The primitives must run on the car: take the tighter of the model's and the
+        # platform's limits.
+        self.delta_max = min(bike.max_steer, config.delta_max)
+        self.omega_max = min(bike.omega_max, config.omega_max)
+        self._scale = np.asarray(config.scale, dtype=float)
+        self._rk4 = _rk4_function(bike, o.rk4_steps)
+
+        N = self.N
+        T = ca.SX.sym("T")
+        X = ca.SX.sym("X", 3, N + 1)
+        Un = ca.SX.sym("Un", 2, N)  # (delta / delta_max, omega / omega_max)
+        p = ca.SX.sym("p", 6)  # x0, x_des
+        h = T / N
+        U = ca.vertcat(self.delta_max * Un[0, :], self.omega_max * Un[1, :])
+        step = self._rk4.map(N)
+        defects = X[:, 1:] - step(X[:, :-1], U, ca.repmat(h, 1, N))
+        err = (X[:, N] - p[3:]) / self._scale
+        g = ca.vertcat(X[:, 0] - p[:3], ca.vec(defects), ca.sumsqr(err))
+        cost = h * ca.sum2(o.r_delta * Un[0, :] ** 2 + o.r_omega * Un[1, :] ** 2)
+        z = ca.vertcat(T, ca.vec(X), ca.vec(Un))
+        nlp = {"x": z, "p": p, "f": cost, "g": g}
+
+        self._ng = g.shape[0]
+        self._lbg = np.zeros(self._ng)
+        self._ubg = np.zeros(self._ng)
+        self._lbg[-1] = -np.inf
+        self._ubg[-1] = o.eps**2  # squared norm: smooth, same feasible set
+        lbX = np.tile([[-np.inf], [-math.pi / 2], [o.V_floor]], (1, N + 1))
+        ubX = np.tile([[np.inf], [math.pi / 2], [np.inf]], (1, N + 1))
+        lbU = np.tile([[-1.0], [0.0]], (1, N))
+        ubU = np.tile([[1.0], [1.0]], (1, N))
+        self._lbx = np.concatenate([[o.T_min], lbX.ravel("F"), lbU.ravel("F")])
+        self._ubx = np.concatenate([[o.T_max], ubX.ravel("F"), ubU.ravel("F")])
+
+        base = {"ipopt": dict(config.ipopt), "print_time": False}
+        base["ipopt"].setdefault("sb", "yes")
+        warm = {"ipopt": {**config.ipopt, **config.ipopt_warm}, "print_time": False}
+        warm["ipopt"].setdefault("sb", "yes")
+        self._nlp = nlp
+        self._warm_opts = warm
+        self._cold = ca.nlpsol("inertia_drift_cold", "ipopt", nlp, base)
+        self._warm_solver: ca.Function | None = None
+
+    @property
+    def _warm(self) -> ca.Function:
+        # Built on first use: construction costs seconds (SX Hessian), and one-off solves
+        # (tests, a single point) never need it.
+        if self._warm_solver is None:
+            self._warm_solver = ca.nlpsol("inertia_drift_warm", "ipopt", self._nlp,
+                                          self._warm_opts)  # fmt: skip
+        return self._warm_solver
+
+    # -- packing -----------------------------------------------------------------------------
+
+    def _pack(self, X: np.ndarray, U: np.ndarray, T: float) -> np.ndarray:
+        un = np.column_stack([U[:, 0] / self.delta_max, U[:, 1] / self.omega_max])
+        return np.concatenate([[T], np.asarray(X, float).ravel(), un.ravel()])
+
+    def _unpack(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        N = self.N
+        T = float(z[0])
+        X = z[1 : 1 + 3 * (N + 1)].reshape(N + 1, 3)
+        un = z[1 + 3 * (N + 1) :].reshape(N, 2)
+        U = np.column_stack([un[:, 0] * self.delta_max, un[:, 1] * self.omega_max])
+        return X.copy(), U, T
+
+    # -- guesses -----------------------------------------------------------------------------
+
+    def cold_guess(self, x0: Any, x_des: Any) -> np.ndarray:
+        """States linear from x0 to x_des; inputs blended linearly between the least-squares
+        drift equilibria of the two ends; T = T_guess.  Returns the packed vector."""
+        x0 = np.asarray(x0, float)
+        x_des = np.asarray(x_des, float)
+        s = np.linspace(0.0, 1.0, self.N + 1)[:, None]
+        X = (1 - s) * x0 + s * x_des
+        u0, u1 = self._equilibrium_inputs(x0), self._equilibrium_inputs(x_des)
+        sm = 0.5 * (s[:-1] + s[1:])
+        U = (1 - sm) * u0 + sm * u1
+        return self._pack(X, U, self.config.ocp.T_guess)
+
+    def _equilibrium_inputs(self, x: np.ndarray) -> np.ndarray:
+        eq = _bicycle.drift_equilibrium(self.bike, float(x[1]), V=float(x[2]), r=float(x[0]))
+        return np.array([
+            np.clip(eq.delta, -self.delta_max, self.delta_max),
+            np.clip(eq.omega, 0.0, self.omega_max),
+        ])  # fmt: skip
+
+    def shifted_guess(self, neighbour: OcpSolution, x0: Any) -> np.ndarray:
+        """A neighbour's solution with its states moved towards the new x0, the offset fading
+        linearly to zero at the end (so the start is consistent and the arrival unchanged)."""
+        x0 = np.asarray(x0, float)
+        s = np.linspace(1.0, 0.0, self.N + 1)[:, None]
+        X = neighbour.X + s * (x0 - neighbour.X[0])
+        X[:, 2] = np.maximum(X[:, 2], self.config.ocp.V_floor)
+        return self._pack(X, neighbour.U, neighbour.T)
+
+    # -- solve -------------------------------------------------------------------------------
+
+    def solve(
+        self,
+        x0: Any,
+        x_des: Any | None = None,
+        *,
+        neighbour: OcpSolution | None = None,
+    ) -> OcpSolution:
+        """Solve eq. opt from x0 (r0, beta0, V0) to x_des (default the config target).
+
+        With ``neighbour`` the solve is warm-started (primal and dual) from that solution."""
+        x0 = np.asarray(x0, dtype=float).reshape(3)
+        x_des = np.asarray(self.config.target if x_des is None else x_des, float).reshape(3)
+        args = {
+            "p": np.concatenate([x0, x_des]),
+            "lbx": self._lbx,
+            "ubx": self._ubx,
+            "lbg": self._lbg,
+            "ubg": self._ubg,
+        }
+        if neighbour is not None:
+            args["x0"] = self.shifted_guess(neighbour, x0)
+            args["lam_x0"] = neighbour.lam_x
+            args["lam_g0"] = neighbour.lam_g
+            solver = self._warm
+        else:
+            args["x0"] = self.cold_guess(x0, x_des)
+            solver = self._cold
+        start = time.perf_counter()
+        out = solver(**args)
+        elapsed = time.perf_counter() - start
+        stats = solver.stats()
+        z = np.asarray(out["x"], float).ravel()
+        X, U, T = self._unpack(z)
+        terminal = float(np.linalg.norm((X[-1] - x_des) / self._scale))
+        return OcpSolution(
+            X=X,
+            U=U,
+            T=T,
+            cost=float(out["f"]),
+            success=bool(stats.get("success", False)),
+            status=str(stats.get("return_status", "unknown")),
+            iterations=int(stats.get("iter_count", -1)),
+            solve_time_s=elapsed,
+            terminal_error=terminal,
+            x0=x0,
+            x_des=x_des,
+            warm=neighbour is not None,
+            z=z,
+            lam_x=np.asarray(out["lam_x"], float).ravel(),
+            lam_g=np.asarray(out["lam_g"], float).ravel(),
+        )
+
+    def step(self, x: Any, u: Any, h: float) -> np.ndarray:
+        """The transcription's integrator: state after ``h`` s from x with inputs
+        u = (delta, omega) held (numerically, through the same RK4 function)."""
+        return np.asarray(self._rk4(np.asarray(x, float), np.asarray(u, float), h)).ravel()
+
+
+def _rk4_function(bike: BicycleParams, steps: int) -> ca.Function:
+    """``F(x, u, h)``: ``steps`` RK4 steps of eq. rbV over h seconds with u held."""
+    x = ca.SX.sym("x", 3)
+    u = ca.SX.sym("u", 2)
+    h = ca.SX.sym("h")
+    f = _bicycle.casadi_function(bike)
+    dt = h / steps
+    xk = x
+    for _ in range(steps):
+        k1 = f(xk, u)
+        k2 = f(xk + 0.5 * dt * k1, u)
+        k3 = f(xk + 0.5 * dt * k2, u)
+        k4 = f(xk + dt * k3, u)
+        xk = xk + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function("rk4", [x, u, h], [xk], ["x", "u", "h"], ["xf"])
+
+
+# --------------------------------------------------------------------------------------------
+# Resampling and primitives
+# --------------------------------------------------------------------------------------------
+
+
+def to_primitive(
+    ocp: InertiaDriftOcp, sol: OcpSolution, grid_point: Any, info: dict | None = None
+) -> Primitive:
+    """The ccw_to_cw ideal :class:`Primitive` sampled every ``control_dt`` (see module doc)."""
+    dt = ocp.config.control_dt
+    N = sol.U.shape[0]
+    h = sol.T / N
+    n = max(int(round(sol.T / dt)), 1)
+    t = np.arange(n + 1) * dt
+    k = np.minimum((t / h).astype(int), N - 1)  # interval containing t (the last beyond T)
+    # Guard floating error at the knots: t slightly below k h must not pick interval k - 1.
+    k = np.where((t - k * h) >= h * (1 - 1e-12), np.minimum(k + 1, N - 1), k)
+    states = np.empty((n + 1, 3))
+    for j in range(n + 1):
+        tau = t[j] - k[j] * h
+        states[j] = sol.X[k[j]] if tau == 0.0 else ocp.step(sol.X[k[j]], sol.U[k[j]], tau)
+    inputs = _period_means(sol.U, h, t, dt)
+    tau_arr = np.column_stack([states, inputs[:, 1], inputs[:, 0]])  # r, beta, V, omega, delta
+    dx_b, dy_b, dpsi = displacement_from_poses(integrate_poses(tau_arr, dt))
+    meta = {
+        "T_opt": sol.T,
+        "cost": sol.cost,
+        "status": sol.status,
+        "iterations": sol.iterations,
+        "solve_time_s": sol.solve_time_s,
+        "warm_start": sol.warm,
+        "terminal_error_scaled": sol.terminal_error,
+        "target": [float(v) for v in sol.x_des],
+        "N": N,
+        # The optimiser's own knots, enough to reproduce the solution exactly.
+        "knots_X": sol.X.tolist(),
+        "knots_U": sol.U.tolist(),
+        "input_hold": "zoh_period_mean",
+    }
+    meta.update(info or {})
+    return Primitive(
+        direction=DIRECTION if sol.x0[1] < 0 else "cw_to_ccw",
+        kind="ideal",
+        dt=dt,
+        tau=tau_arr,
+        dx_b=dx_b,
+        dy_b=dy_b,
+        dpsi=dpsi,
+        grid_point=tuple(float(v) for v in grid_point),
+        info=meta,
+    )
+
+
+def _period_means(U: np.ndarray, h: float, t: np.ndarray, dt: float) -> np.ndarray:
+    """Mean of the piecewise-constant U (intervals of h s, the last extended beyond T) over
+    each control period [t_j, t_j + dt): the zero-order-hold command that best reproduces the
+    optimiser's input (switching times of the two grids do not coincide)."""
+    N = U.shape[0]
+    edges = np.arange(N + 1) * h
+    edges[-1] = np.inf  # the last input holds beyond T
+    edges[0] = -np.inf
+    out = np.zeros((t.size, U.shape[1]))
+    for j, tj in enumerate(t):
+        lo, hi = tj, tj + dt
+        first = min(int(tj / h), N - 1)
+        for k in range(max(first - 1, 0), N):
+            if edges[k] >= hi:
+                break
+            overlap = min(hi, edges[k + 1]) - max(lo, edges[k])
+            if overlap > 0:
+                out[j] += overlap * U[k]
+        out[j] /= dt
+    return out
+
+
+def simulate_inputs(
+    bike: BicycleParams, x0: Any, U: np.ndarray, T: float, steps_per_interval: int = 20
+) -> np.ndarray:
+    """Re-integrate piecewise-constant inputs U (N, 2) of (delta, omega) over T seconds with the
+    *numpy* model (fine RK4); returns the states (N+1, 3) at the interval boundaries."""
+    U = np.asarray(U, float)
+    N = U.shape[0]
+    dt = T / N / steps_per_interval
+    x = np.asarray(x0, float).copy()
+    out = [x.copy()]
+    for k in range(N):
+        u = U[k]
+        for _ in range(steps_per_interval):
+            k1 = _bicycle.reduced_dynamics(x, u, bike)
+            k2 = _bicycle.reduced_dynamics(x + 0.5 * dt * k1, u, bike)
+            k3 = _bicycle.reduced_dynamics(x + 0.5 * dt * k2, u, bike)
+            k4 = _bicycle.reduced_dynamics(x + dt * k3, u, bike)
+            x = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        out.append(x.copy())
+    return np.array(out)
+
+
+# --------------------------------------------------------------------------------------------
+# The grid
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class IdealResult:
+    """Outcome of one grid point (ccw_to_cw).  ``reason`` is IPOPT's return status (with the
+    terminal error) when ``success`` is False, else "ok"."""
+
+    grid_point: tuple[float, float, float]
+    success: bool
+    reason: str
+    primitive: Primitive | None
+    cost: float
+    T: float
+    solve_time_s: float  # s, IPOPT wall time of the accepted (or last) solve
+    iterations: int
+    warm: bool = False
+    attempts: list[str] = field(default_factory=list)  # every solve tried, in order
+    solution: OcpSolution | None = field(default=None, repr=False)
+
+
+def _accept(sol: OcpSolution, eps: float) -> tuple[bool, str]:
+    # IPOPT's success flag alone is not enough: "Solved To Acceptable Level" can leave the
+    # terminal constraint slightly violated.  Allow 1 % slack on eps for the constraint tol.
+    if not sol.success:
+        return False, f"IPOPT: {sol.status}"
+    if sol.terminal_error > 1.01 * eps:
+        return False, f"terminal error {sol.terminal_error:.3g} > eps {eps:g} ({sol.status})"
+    return True, "ok"
+
+
+def _continuation_order(shape: tuple[int, int, int]) -> list[tuple[int, int, int]]:
+    """Grid indices sorted by (Chebyshev, then Euclidean) distance from the centre."""
+    centre = np.array([(n - 1) / 2 for n in shape])
+    idx = [(i, j, k) for i in range(shape[0]) for j in range(shape[1]) for k in range(shape[2])]
+    return sorted(
+        idx,
+        key=lambda q: (
+            float(np.max(np.abs(np.array(q) - centre))),
+            float(np.sum((np.array(q) - centre) ** 2)),
+            q,
+        ),
+    )
+
+
+def solve_grid(
+    bike: BicycleParams | None = None,
+    config: TrajoptConfig | None = None,
+    *,
+    ocp: InertiaDriftOcp | None = None,
+    progress: bool = False,
+) -> list[IdealResult]:
+    """Solve eq. opt for every grid point (ccw_to_cw), by continuation from the centre.
+
+    Each point is warm-started from its nearest solved neighbour (fewest index steps; ties to
+    the one solved first); if that fails, or no neighbour is solved, a cold start is tried.
+    Every failure is kept with IPOPT's status as its reason.  Results are in
+    :func:`grid_points` order.  ``bike``/``config`` default to the packaged files (read now).
+    """
+    bike = bike if bike is not None else _bicycle.load_bicycle()
+    config = config if config is not None else load_trajopt_config()
+    ocp = ocp if ocp is not None else InertiaDriftOcp(bike, config)
+    eps = config.ocp.eps
+    axes = config.grid
+    shape = (len(axes[0]), len(axes[1]), len(axes[2]))
+    solved: dict[tuple[int, int, int], OcpSolution] = {}
+    results: dict[tuple[int, int, int], IdealResult] = {}
+    order = _continuation_order(shape)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(order), desc="inertia-drift OCP", unit="pt")
+    for q in order:
+        point = (axes[0][q[0]], axes[1][q[1]], axes[2][q[2]])
+        attempts: list[str] = []
+        candidates: list[OcpSolution | None] = []
+        if solved:
+            nearest = min(solved, key=lambda s: sum(abs(a - b) for a, b in zip(s, q, strict=True)))
+            candidates.append(solved[nearest])
+        candidates.append(None)  # cold start as the fallback
+        best: tuple[OcpSolution, str] | None = None
+        sol = None
+        for neighbour in candidates:
+            sol = ocp.solve(point, neighbour=neighbour)
+            ok, why = _accept(sol, eps)
+            label = "warm" if neighbour is not None else "cold"
+            attempts.append(f"{label}: {why} ({sol.iterations} it, {sol.solve_time_s:.3f} s)")
+            if ok:
+                best = (sol, why)
+                break
+        if best is not None:
+            sol = best[0]
+            solved[q] = sol
+            prim = to_primitive(ocp, sol, point, info={"attempts": attempts})
+            results[q] = IdealResult(point, True, "ok", prim, sol.cost, sol.T, sol.solve_time_s,
+                                     sol.iterations, sol.warm, attempts, sol)  # fmt: skip
+        else:
+            assert sol is not None
+            reason = "; ".join(attempts)
+            results[q] = IdealResult(point, False, reason, None, sol.cost, sol.T,
+                                     sol.solve_time_s, sol.iterations, sol.warm, attempts,
+                                     sol)  # fmt: skip
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    flat = [(i, j, k) for i in range(shape[0]) for j in range(shape[1]) for k in range(shape[2])]
+    return [results[q] for q in flat]
+
+
+def ideal_primitives(results: list[IdealResult]) -> list[Primitive]:
+    """The 2 x n ideal primitives of the converged grid points: each ccw_to_cw one and its
+    mirror image (cw_to_ccw; the model is left-right symmetric)."""
+    prims = [res.primitive for res in results if res.success and res.primitive is not None]
+    return prims + [_mirrored(p) for p in prims]
+
+
+def _mirrored(prim: Primitive) -> Primitive:
+    # Primitive.mirrored() copies info verbatim; mirror the optimiser's knots and target too,
+    # so the cw_to_ccw file's diagnostics describe its own trajectory.
+    m = prim.mirrored()
+    info = dict(m.info)
+    if "knots_X" in info:
+        info["knots_X"] = (np.asarray(info["knots_X"]) * [-1.0, -1.0, 1.0]).tolist()
+    if "knots_U" in info:
+        info["knots_U"] = (np.asarray(info["knots_U"]) * [-1.0, 1.0]).tolist()
+    if "target" in info:
+        info["target"] = [-info["target"][0], -info["target"][1], info["target"][2]]
+    return dataclasses.replace(m, info=info)
+
+
+# --------------------------------------------------------------------------------------------
+# The ideal library
+# --------------------------------------------------------------------------------------------
+
+
+def build_ideal_library(
+    out_dir: str | Path | None = None,
+    *,
+    bike: BicycleParams | None = None,
+    config: TrajoptConfig | None = None,
+    progress: bool = False,
+) -> tuple[list[IdealResult], Path]:
+    """Solve the grid and write the ideal primitives (both directions) plus a manifest into
+    ``out_dir`` (default :data:`mjdrift.primitives.library.DEFAULT_DIR`).
+
+    Sequential on purpose: continuation needs each point's neighbour solved first, and the
+    whole grid takes seconds.  Ideal files of grid points not produced now are removed, and the
+    manifest lists only ideal primitives (real ones recorded from an older ideal set are no
+    longer valid).  Failures are kept in the manifest's provenance (``trajopt_failures``).
+    Returns the grid results and the manifest path."""
+    from mjdrift.primitives import library as _library
+
+    out_dir = Path(out_dir) if out_dir is not None else _library.DEFAULT_DIR
+    bike = bike if bike is not None else _bicycle.load_bicycle()
+    config = config if config is not None else load_trajopt_config()
+    results = solve_grid(bike, config, progress=progress)
+    written = {_library.save_primitive(out_dir, prim).name for prim in ideal_primitives(results)}
+    for old in (out_dir / "ideal").glob("*.json"):
+        if old.name not in written:
+            old.unlink()
+    ok = [r for r in results if r.success]
+    provenance = {
+        "builder": "mjdrift.primitives.trajopt.build_ideal_library",
+        "trajopt_converged": f"{len(ok)}/{len(results)}",
+        "trajopt_failures": [
+            {"grid_point": list(r.grid_point), "reason": r.reason} for r in results if not r.success
+        ],
+        "target": list(config.target),
+        "eps": config.ocp.eps,
+        "bicycle": dataclasses.asdict(bike),  # the design model actually used
+    }
+    manifest = _library.write_manifest(out_dir, provenance, kinds=("ideal",))
+    return results, manifest

@@ -1,0 +1,185 @@
+"""Run a drift task in MuJoCo and write its summary, log, figures and (optionally) video.
+
+Usage::
+
+    python scripts/run_task.py TASK [--laps N] [--friction-scale F] [--delay-ms D] [--noise]
+                               [--seed S] [--library DIR] [--out DIR] [--video]
+                               [--camera track|top] [--max-time S] [--quiet]
+
+TASK is a built-in task name (circle, figure8, three_circle, olympic_rings) or a task file
+(TOML). Outputs go to ``--out`` (default: a new folder ``runs/<timestamp>-<task>``):
+summary.json, log.csv, path.png, errors.png and, with ``--video``, video.mp4.
+
+Exit status: 0 when the run stayed bounded, 1 when it diverged or failed (the outputs are
+still written), 2 for bad input (task file, parameters, option values) with a one-line
+message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import math
+import sys
+from pathlib import Path
+
+EXIT_BOUNDED, EXIT_DIVERGED, EXIT_BAD_INPUT = 0, 1, 2
+
+
+class UsageError(Exception):
+    """Bad input: reported as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line instead of usage + message
+        raise UsageError(message)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="run_task.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("task", metavar="TASK", help="built-in task name or task file (TOML)")
+    p.add_argument("--laps", type=int, default=3, help="laps to drive (default 3)")
+    p.add_argument("--friction-scale", type=float, default=1.0, metavar="F",
+                   help="multiply the tyre friction by F (default 1)")
+    p.add_argument("--delay-ms", type=float, default=None, metavar="D",
+                   help="transport delay of both actuators in ms (default: params.toml)")
+    p.add_argument("--noise", action="store_true",
+                   help="noisy motion-capture pose + Kalman filter for the controller")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the noise (default 0)")
+    p.add_argument("--library", type=Path, default=None, metavar="DIR",
+                   help="primitive library folder (used by the inertia-drift planner)")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="output folder (default: runs/<timestamp>-<task>)")
+    p.add_argument("--video", action="store_true", help="also render video.mp4")
+    p.add_argument("--camera", choices=("track", "top"), default="track",
+                   help="scene camera of the video (default track)")
+    p.add_argument("--max-time", type=float, default=None, metavar="S",
+                   help="simulated time limit in s (default from config/metrics.toml)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def check_options(args: argparse.Namespace) -> None:
+    """Reject option values the run cannot use (UsageError naming the option)."""
+    if args.laps < 1:
+        raise UsageError(f"--laps must be >= 1, got {args.laps}")
+    if not (math.isfinite(args.friction_scale) and args.friction_scale > 0):
+        raise UsageError(f"--friction-scale must be a positive number, got {args.friction_scale}")
+    if args.delay_ms is not None and not (math.isfinite(args.delay_ms)
+                                          and 0 <= args.delay_ms <= 500):
+        raise UsageError(f"--delay-ms must be between 0 and 500 ms, got {args.delay_ms}")
+    if args.seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {args.seed}")
+    if args.max_time is not None and not (math.isfinite(args.max_time) and args.max_time > 0):
+        raise UsageError(f"--max-time must be a positive number of seconds, got {args.max_time}")
+    if args.library is not None and not args.library.is_dir():
+        raise UsageError(f"--library: no such directory: {args.library}")
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        raise UsageError(f"--out: {args.out} exists and is not a directory")
+
+
+def default_out(task_name: str) -> Path:
+    """A new folder runs/<YYYYmmdd-HHMMSS>-<task> (suffixed if it exists)."""
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    base = Path("runs") / f"{stamp}-{task_name}"
+    out, n = base, 1
+    while out.exists():
+        out, n = base.with_name(f"{base.name}-{n}"), n + 1
+    return out
+
+
+def _fmt(value: float | None, unit: str, digits: int = 3) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f} {unit}"
+
+
+def report(summary: dict, out: Path) -> str:
+    """The short result printed at the end."""
+    s = summary["settled"]
+    lines = [
+        f"{summary['task']}: {summary['laps_completed']}/{summary['laps_requested']} laps, "
+        f"entry settled at {_fmt(summary['entry_time_s'], 's', 1)}, "
+        f"sim {summary['sim_time_s']:.1f} s in {summary['wall_time_s']:.1f} s wall",
+        f"settled max |e_pos| {_fmt(s['max_abs_e_pos'], 'm')}, |e_slip| "
+        f"{_fmt(s['max_abs_e_slip'], 'rad')}, |e_dir| {_fmt(s['max_abs_e_dir'], 'rad')} "
+        f"(rms e_pos {_fmt(s['rms_e_pos'], 'm')})",
+    ]
+    g = summary["growth"]
+    if g is not None:
+        ratios = ", ".join(f"{n} {g[n]['ratio']:.2f}" if g[n]["ratio"] is not None
+                           else f"{n} n/a" for n in ("e_pos", "e_slip", "e_dir"))
+        lines.append(f"last/first lap max: {ratios}")
+    verdict = "bounded" if summary["bounded"] else "NOT bounded"
+    if summary["failure"]:
+        verdict += f" ({summary['failure']})"
+    lines.append(f"{verdict}; outputs in {out}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        args = build_parser().parse_args(argv)
+        check_options(args)
+    except UsageError as exc:
+        print(f"run_task.py: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+    # The GL backend must be chosen before anything imports mujoco (all mjdrift imports below).
+    video_backend = None
+    if args.video:
+        from mjdrift.render import select_gl_backend
+
+        video_backend = select_gl_backend()
+
+    from mjdrift.episode import PlannerUnavailableError, check_supported, run_episode
+    from mjdrift.metrics import load_metrics_config
+    from mjdrift.params import ParameterError, load_params
+    from mjdrift.plots import plot_errors, plot_path
+    from mjdrift.sim import Perturbation
+    from mjdrift.tasks import TaskError, load_task
+
+    try:
+        task = load_task(args.task)
+        check_supported(task)
+        params = load_params()
+        settings = load_metrics_config()
+        delay = None if args.delay_ms is None else args.delay_ms / 1000.0
+        perturbation = Perturbation(friction_scale=args.friction_scale, delay=delay)
+    except (TaskError, ParameterError, PlannerUnavailableError, ValueError) as exc:
+        print(f"run_task.py: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    out = args.out if args.out is not None else default_out(task.name)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"run_task.py: error: cannot create --out {out}: {exc.strerror}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+    progress = not args.quiet and sys.stderr.isatty()
+    result = run_episode(task, args.laps, params=params, perturbation=perturbation,
+                         noise=args.noise, seed=args.seed, progress=progress,
+                         max_time=args.max_time, settings=settings, record_frames=args.video,
+                         library=args.library, command_line=["run_task.py", *argv])
+    result.write_summary(out / "summary.json")
+    result.write_log(out / "log.csv")
+    plot_path(task, result.log, out / "path.png")
+    plot_errors(result.log, out / "errors.png", settings.window.handover_exclusion)
+    if args.video:
+        from mjdrift.render import GL_BACKENDS, RenderError, render_video
+
+        try:
+            if video_backend is None:
+                raise RenderError("offscreen rendering unavailable: no OpenGL backend works "
+                                  f"here (tried MUJOCO_GL={', '.join(GL_BACKENDS)})")
+            n = render_video(result.frames, result.frame_times, task, result.log,
+                             out / "video.mp4", settings.video, camera=args.camera,
+                             progress=progress)
+            print(f"video: {n} frames -> {out / 'video.mp4'}")
+        except RenderError as exc:
+            print(f"video skipped: {exc}", file=sys.stderr)
+    print(report(result.summary, out))
+    return EXIT_BOUNDED if result.summary["bounded"] else EXIT_DIVERGED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,185 @@
+"""Episode metrics on synthetic logs: settled window, hand-over exclusion, per-lap maxima,
+growth, boundedness, and the validation of metrics.toml."""
+
+import json
+
+import numpy as np
+import pytest
+
+from mjdrift.metrics import (
+    BoundsConfig,
+    MetricsConfig,
+    load_metrics_config,
+    settled_window,
+    summarize,
+    transitions,
+)
+from mjdrift.params import ParameterError
+
+DT = 0.01  # s
+
+
+def make_log(segments, lap_times=()):
+    """A log from (mode, duration s) segments; laps start counting at the first non-entry
+    sample and lap k+1 starts at lap_times[k] (s). Errors are zero: tests poke them."""
+    modes = np.concatenate([np.full(int(round(d / DT)), m) for m, d in segments])
+    t = np.arange(modes.size) * DT
+    start = t[np.flatnonzero(modes != "entry")[0]] if np.any(modes != "entry") else np.inf
+    lap = np.where(t >= start, 1, 0)
+    for lt in lap_times:
+        lap = lap + (t > lt + 1e-9)
+    zeros = np.zeros(t.size)
+    return {"t": t, "mode": modes, "lap": lap.astype(int), "e_pos": zeros.copy(),
+            "e_slip": zeros.copy(), "e_dir": zeros.copy()}
+
+
+def poke(log, name, t, value):
+    log[name][int(round(t / DT))] = value
+
+
+@pytest.fixture(scope="module")
+def settings():
+    return load_metrics_config()
+
+
+def summary_of(log, settings, laps_completed, failure=None, laps_requested=None):
+    return summarize(log, task="synthetic", laps_requested=laps_requested or laps_completed,
+                     laps_completed=laps_completed, failure=failure, wall_time=0.1,
+                     config={"seed": 0}, settings=settings)
+
+
+def test_window_starts_when_the_entry_settles(settings):
+    log = make_log([("entry", 5.0), ("sustained", 10.0)], lap_times=(10.0,))
+    poke(log, "e_pos", 4.0, 3.0)  # entry transient: ignored
+    poke(log, "e_pos", 8.0, 0.04)
+    s = summary_of(log, settings, laps_completed=1)
+    assert s["entry_time_s"] == pytest.approx(5.0)
+    assert s["settled"]["window"]["start_s"] == pytest.approx(5.0)
+    assert s["settled"]["max_abs_e_pos"] == pytest.approx(0.04)
+    assert s["settled"]["window"]["excluded"][0]["reason"] == "entry"
+    assert s["settled"]["window"]["duration_s"] == pytest.approx(10.0, abs=0.02)
+    assert s["bounded"] is True
+    assert (s["transitions_attempted"], s["transitions_succeeded"]) == (0, 0)
+
+
+def test_handover_exclusion_is_at_most_the_configured_time(settings):
+    excl = settings.window.handover_exclusion
+    log = make_log([("entry", 2.0), ("sustained", 3.0), ("inertia", 1.0), ("sustained", 6.0)])
+    handover = 6.0
+    poke(log, "e_slip", 5.5, 0.9)  # inside the inertia drift: never settled
+    poke(log, "e_slip", handover + 0.5 * excl, 0.5)  # just after the hand-over: excluded
+    poke(log, "e_slip", handover + excl + 0.2, 0.03)  # past the exclusion: counted
+    mask, window = settled_window(log["t"], log["mode"], excl)
+    s = summary_of(log, settings, laps_completed=0)
+    assert s["settled"]["max_abs_e_slip"] == pytest.approx(0.03)
+    reasons = [e["reason"] for e in window["excluded"]]
+    assert reasons[0] == "entry" and "inertia drift" in reasons
+    after = [e for e in window["excluded"] if "hand-over" in e["reason"]]
+    assert len(after) == 1
+    assert after[0]["start_s"] == pytest.approx(handover)
+    assert after[0]["end_s"] - after[0]["start_s"] <= excl + 1e-9
+    assert not mask[(log["t"] >= handover) & (log["t"] < handover + excl - 1e-9)].any()
+    assert mask[log["t"] >= handover + excl + 1e-9].all()
+    assert transitions(log["mode"]) == (1, 1)
+
+
+def test_exclusion_ends_early_when_the_next_inertia_drift_starts(settings):
+    log = make_log([("entry", 1.0), ("inertia", 1.0), ("sustained", 0.5), ("inertia", 1.0),
+                    ("sustained", 3.0)])
+    mask, window = settled_window(log["t"], log["mode"], 1.5)
+    assert not mask[log["t"] < 5.0].any()
+    assert transitions(log["mode"]) == (2, 2)
+    assert window["samples"] == int(mask.sum())
+
+
+def test_per_lap_maxima_and_growth(settings):
+    log = make_log([("entry", 3.0), ("sustained", 9.0)], lap_times=(6.0, 9.0))
+    # Lap 1: 3..6 s, lap 2: 6..9 s, lap 3: 9..12 s.
+    for t, (p, s_, d) in ((4.0, (0.02, 0.01, 0.05)), (7.0, (0.03, 0.02, 0.04)),
+                          (10.0, (0.01, 0.04, 0.02))):
+        poke(log, "e_pos", t, -p)
+        poke(log, "e_slip", t, s_)
+        poke(log, "e_dir", t, -d)
+    s = summary_of(log, settings, laps_completed=3)
+    laps = s["per_lap"]
+    assert [r["lap"] for r in laps] == [1, 2, 3]
+    assert [r["max_abs_e_pos"] for r in laps] == pytest.approx([0.02, 0.03, 0.01])
+    assert [r["max_abs_e_slip"] for r in laps] == pytest.approx([0.01, 0.02, 0.04])
+    assert [r["max_abs_e_dir"] for r in laps] == pytest.approx([0.05, 0.04, 0.02])
+    assert all(r["complete"] for r in laps)
+    g = s["growth"]
+    assert (g["first_lap"], g["last_lap"]) == (1, 3)
+    assert g["e_pos"]["ratio"] == pytest.approx(0.5)
+    assert g["e_slip"]["ratio"] == pytest.approx(4.0)
+    assert g["e_dir"]["ratio"] == pytest.approx(0.4)
+    assert s["settled"]["max_abs_e_pos"] == pytest.approx(0.03)
+    assert s["settled"]["rms_e_pos"] == pytest.approx(
+        np.sqrt((0.02**2 + 0.03**2 + 0.01**2) / (9.0 / DT)), rel=1e-3)
+
+
+def test_partial_lap_is_reported_as_incomplete_and_growth_needs_two_laps(settings):
+    log = make_log([("entry", 2.0), ("sustained", 5.0)], lap_times=(5.0,))
+    s = summary_of(log, settings, laps_completed=1, laps_requested=3,
+                   failure="simulation failed (rollover)")
+    assert [r["complete"] for r in s["per_lap"]] == [True, False]
+    assert s["growth"] is None
+    assert s["bounded"] is False
+    assert s["failure"].startswith("simulation failed")
+
+
+@pytest.mark.parametrize("name, bound", [("e_pos", 0.6), ("e_slip", 0.6), ("e_dir", 1.0)])
+def test_bounded_flag(name, bound):
+    settings = MetricsConfig(BoundsConfig(e_pos=0.6, e_slip=0.6, e_dir=1.0),
+                             load_metrics_config().window, load_metrics_config().episode,
+                             load_metrics_config().video)
+    log = make_log([("entry", 2.0), ("sustained", 4.0)], lap_times=(4.0,))
+    poke(log, name, 1.0, 5.0 * bound)  # during the entry: does not count
+    poke(log, name, 3.0, 0.99 * bound)
+    assert summary_of(log, settings, laps_completed=2)["bounded"] is True
+    poke(log, name, 5.0, -1.01 * bound)  # lap 2 exceeds the bound
+    s = summary_of(log, settings, laps_completed=2)
+    assert s["bounded"] is False
+    assert [r["bounded"] for r in s["per_lap"]] == [True, False]
+
+
+def test_never_settled_is_not_bounded(settings):
+    log = make_log([("entry", 4.0)])
+    s = summary_of(log, settings, laps_completed=0, laps_requested=2,
+                   failure="time limit 4 s reached before the entry settled")
+    assert s["entry_time_s"] is None
+    assert s["settled"]["max_abs_e_pos"] is None
+    assert s["per_lap"] == []
+    assert s["bounded"] is False
+    json.dumps(s, allow_nan=False)  # JSON-ready as it is
+
+
+def test_unknown_mode_is_rejected():
+    log = make_log([("entry", 1.0), ("sustained", 1.0)])
+    log["mode"][5] = "drifting"
+    with pytest.raises(ValueError, match="unknown mode"):
+        settled_window(log["t"], log["mode"], 1.5)
+
+
+def test_packaged_settings():
+    s = load_metrics_config()
+    assert s.window.handover_exclusion == pytest.approx(1.5)
+    assert s.episode.max_time(laps=20, circles=1) > 12.0 + 20 * 2 * np.pi / 1.9
+    assert (s.video.width, s.video.height, s.video.fps) == (640, 480, 30)
+
+
+@pytest.mark.parametrize("edit, match", [
+    (("e_pos = 0.6", "e_pos = -0.6"), r"\[bounds\]\.e_pos: must be > 0"),
+    (("handover_exclusion = 1.5", "handover_exclusion = \"1.5\""), "expected a number"),
+    (("width = 640", "width = 640.5"), "whole number"),
+    (("schema_version = 1", "schema_version = 7"), "schema_version"),
+    (("[video]", "[vidoe]"), "unknown section"),
+    (("trail = 3.0", "trail = 3.0\nspeed = 2"), "unknown key"),
+])
+def test_bad_settings_file(tmp_path, edit, match):
+    text = load_metrics_config().source
+    body = open(text).read()
+    assert edit[0] in body
+    bad = tmp_path / "metrics.toml"
+    bad.write_text(body.replace(edit[0], edit[1], 1))
+    with pytest.raises(ParameterError, match=match):
+        load_metrics_config(bad)
