@@ -14,7 +14,7 @@
         <geom group="2" contype="0" conaffinity="0" density="0"/>
       </default>
       <default class="body_collision">
-        <geom group="3" contype="1" conaffinity="0" condim="3"/>
+        <geom group="2" contype="1" conaffinity="0" condim="3"/>
       </default>
       <default class="tyre">
         <!-- Sphere tyres: one clean point contact per wheel, no edge chatter. priority makes
@@ -65,7 +65,7 @@
             mass="0.9" rgba="0.15 0.3 0.6 1"/>
       <geom name="motor" class="visual" type="cylinder" size="0.018 0.03" pos="0.04 0 0.03"
             zaxis="1 0 0" mass="0.4" rgba="0.5 0.5 0.5 1"/>
-      <geom name="shell" class="body_collision" type="box" size="0.2 0.095 0.03" pos="0 0 0.05"
+      <geom name="shell" class="body_collision" type="box" size="0.17 0.08 0.025" pos="0 0 0.06"
             mass="0.3" material="body_paint"/>
       <site name="imu" pos="0 0 0.02"/>
 
