@@ -33,8 +33,9 @@ import numpy as np
 from tqdm import tqdm
 
 from mjdrift.control.entry import EntryError, EntryManoeuvre
+from mjdrift.control.settle import SettleMonitor
 from mjdrift.control.sustained import SustainedDriftController
-from mjdrift.geometry import drift_errors, drift_errors_many, wrap_angle
+from mjdrift.geometry import drift_errors_many, wrap_angle
 from mjdrift.metrics import MetricsConfig, finite_or_none, load_metrics_config, summarize
 from mjdrift.params import Params, load_params
 from mjdrift.sim import Perturbation, SimulationError, Simulator
@@ -79,10 +80,10 @@ class Driver(Protocol):
 class SingleCircleDriver:
     """Entry manoeuvre, then sustained drift on the task's only circle.
 
-    ``mode`` is "entry" until the entry has *settled*: the sustained-drift controller has taken
-    over and the errors it sees, low-pass filtered with time constant ``settle_filter`` (s; 0
-    = raw), stay inside the ``[settle]`` thresholds for ``hold`` s on end. The switch labels
-    the run (it starts lap counting and the settled window); the command is the same.
+    ``mode`` is "entry" until the entry has *settled* (:class:`SettleMonitor`: the errors the
+    driver sees, low-pass filtered with time constant ``settle_filter`` s, inside the
+    ``[settle]`` thresholds for ``hold`` s on end). The switch labels the run (it starts lap
+    counting and the settled window); the command is the same.
     """
 
     def __init__(self, task: Task, params: Params, wheel_radius: float,
@@ -91,11 +92,9 @@ class SingleCircleDriver:
             raise ValueError(f"{task.name}: SingleCircleDriver drives one circle, the task "
                              f"has {len(task.circles)}")
         self.circle = task.circles[0]
-        self.beta_ref = task.beta_ref_of(0)
         self.settle = params.settle
-        self.settle_filter = settle_filter
-        self.dt = params.sim.control_dt
-        self._filtered: np.ndarray | None = None
+        self.monitor = SettleMonitor(self.circle, task.beta_ref_of(0), params.settle,
+                                     params.sim.control_dt, settle_filter)
         self.sustained = SustainedDriftController(params, self.circle, task.beta_ref,
                                                   wheel_radius)
         self.entry = EntryManoeuvre(params, self.circle, task.start, self.sustained,
@@ -104,7 +103,6 @@ class SingleCircleDriver:
         self.target_index = 0
         self.events = [ModeEvent(0.0, "entry", 0, "start: run-up from rest")]
         self._phase = self.entry.phase
-        self._inside_since: float | None = None
 
     def __call__(self, state: np.ndarray, t: float) -> tuple[float, float]:
         if self.mode == "sustained":
@@ -113,35 +111,11 @@ class SingleCircleDriver:
         if self.entry.phase != self._phase:
             self._phase = self.entry.phase
             self.events.append(ModeEvent(t, "entry", 0, f"entry phase {self._phase}"))
-        if self._phase == "drift":
-            self._check_settled(state, t)
+        if self._phase == "drift" and self.monitor.update(state, t):
+            self.mode = "sustained"
+            self.events.append(ModeEvent(
+                t, "sustained", 0, f"entry settled (inside [settle] for {self.settle.hold:g} s)"))
         return command
-
-    def _check_settled(self, state: np.ndarray, t: float) -> None:
-        x, y, psi, xdot, ydot, _ = state
-        beta = wrap_angle(math.atan2(ydot, xdot) - psi)
-        errors = np.array(drift_errors(x, y, psi, beta, self.circle, self.beta_ref))
-        if self._filtered is None or self.settle_filter <= 0:
-            self._filtered = errors
-        else:
-            # A velocity estimate from noisy poses puts ~0.2 rad spikes on e_slip and e_dir
-            # (p99) although the true errors are far smaller: judge their short-time mean.
-            alpha = min(1.0, self.dt / self.settle_filter)
-            step = errors - self._filtered
-            step[2] = wrap_angle(step[2])  # e_dir lives on the circle: no mean of +pi and -pi
-            self._filtered = self._filtered + alpha * step
-            self._filtered[2] = wrap_angle(self._filtered[2])
-        e_slip, e_pos, e_dir = np.abs(self._filtered)
-        s = self.settle
-        if e_slip <= s.e_slip and e_pos <= s.e_pos and e_dir <= s.e_dir:
-            if self._inside_since is None:
-                self._inside_since = t
-            if t - self._inside_since >= s.hold - 1e-9:
-                self.mode = "sustained"
-                self.events.append(ModeEvent(t, "sustained", 0,
-                                             f"entry settled (inside [settle] for {s.hold:g} s)"))
-        else:
-            self._inside_since = None
 
 
 def check_supported(task: Task) -> None:

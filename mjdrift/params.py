@@ -169,6 +169,29 @@ class SettleParams:
 
 
 @dataclass(frozen=True)
+class PlannerParams:
+    """Thresholds of the primitive-based planner (params.toml [planner])."""
+
+    dwell: float  # revolutions
+    init_e_pos: float  # m
+    init_e_slip: float  # rad
+    init_e_dir: float  # rad
+    end_error: float  # scaled
+    scale_e_pos: float  # m
+    scale_e_slip: float  # rad
+    scale_e_dir: float  # rad
+    handover_e_slip: float  # rad
+    handover_min_fraction: float
+
+    def validate(self, where: str) -> None:
+        _positive(self, where, "init_e_pos", "init_e_slip", "init_e_dir", "end_error",
+                  "scale_e_pos", "scale_e_slip", "scale_e_dir", "handover_e_slip")
+        _non_negative(self, where, "dwell", "handover_min_fraction")
+        if self.handover_min_fraction > 1:
+            raise ParameterError(f"{where}.handover_min_fraction: must be in [0, 1]")
+
+
+@dataclass(frozen=True)
 class Params:
     """All platform parameters (``params.toml``)."""
 
@@ -181,6 +204,7 @@ class Params:
     sustained: SustainedParams
     entry: EntryParams
     settle: SettleParams
+    planner: PlannerParams
     source: str = "<memory>"
 
     def replace(self, **sections: Any) -> Params:
@@ -198,6 +222,7 @@ _SECTIONS = {
     "sustained": SustainedParams,
     "entry": EntryParams,
     "settle": SettleParams,
+    "planner": PlannerParams,
 }
 
 T = TypeVar("T")

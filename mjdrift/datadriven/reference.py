@@ -1,0 +1,98 @@
+"""Near-feasible inertia-drift references for the state the car is actually in.
+
+:class:`PrimitiveSet` holds, per direction, the library's primitives and a weight solver over
+their initial reduced states. ``predict`` is cheap (weights plus linear averages of T, the
+body-frame displacement and the terminal state: what the planner evaluates every control
+step); ``reference`` builds the averaged primitive the tracker follows (Definition 2), by one
+of the methods below.
+
+Methods: ``"online"`` (weighted soft-DTW barycenter for the exact state), ``"linear"`` (the
+same weights, linear time warp), ``"nearest"`` (the single primitive whose initial state is
+nearest in the scaled metric).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mjdrift.datadriven import DataDrivenConfig, load_datadriven_config
+from mjdrift.datadriven.barycenter import ChannelScaler, linear_average, softdtw_average
+from mjdrift.datadriven.weights import WeightSolver
+from mjdrift.primitives.primitive import DIRECTIONS, Primitive
+
+METHODS = ("online", "linear", "nearest")
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """What an averaged primitive would do from ``state``, from linear averages only."""
+
+    weights: np.ndarray
+    projected: bool  # the state was outside the hull of initial states (and projected)
+    distance: float  # scaled distance of the state to that hull
+    T: int  # samples
+    displacement: tuple[float, float, float]  # dx_b (m), dy_b (m), dpsi (rad)
+    terminal: np.ndarray  # (r, beta, V) at the end
+
+
+class PrimitiveSet:
+    """The primitives of both directions, ready for weights, predictions and references."""
+
+    def __init__(self, primitives: dict[str, list[Primitive]], method: str = "online",
+                 config: DataDrivenConfig | None = None):
+        if method not in METHODS:
+            raise ValueError(f"reference method must be one of {METHODS}, got {method!r}")
+        self.method = method
+        self.config = config if config is not None else load_datadriven_config()
+        self.primitives = {}
+        self._solvers = {}
+        self._initial = {}
+        self._linear = {}
+        for direction in DIRECTIONS:
+            prims = list(primitives.get(direction, []))
+            if not prims:
+                raise ValueError(f"no primitives for direction {direction!r}")
+            self.primitives[direction] = prims
+            P = np.array([p.initial_state for p in prims])
+            self._initial[direction] = P
+            self._solvers[direction] = WeightSolver(P, self.config.metric)
+            # Columns: T, dx_b, dy_b, dpsi, terminal r, beta, V (averaged linearly).
+            self._linear[direction] = np.array(
+                [[p.T, p.dx_b, p.dy_b, p.dpsi, *p.terminal_state] for p in prims])
+        everything = [p for prims in self.primitives.values() for p in prims]
+        self.scaler = ChannelScaler.fit(everything)
+        self._scales = np.array(self.config.metric.as_tuple())
+
+    @classmethod
+    def from_library(cls, library, method: str = "online",
+                     config: DataDrivenConfig | None = None) -> PrimitiveSet:
+        return cls({d: library.primitives(d) for d in DIRECTIONS}, method, config)
+
+    def predict(self, direction: str, state) -> Prediction:
+        """Weights for reduced ``state`` (r, beta, V) and the averaged primitive's outcome."""
+        result = self._solvers[direction].solve(np.asarray(state, dtype=float))
+        avg = result.weights @ self._linear[direction]
+        return Prediction(result.weights, result.projected, result.distance,
+                          int(round(avg[0])), (float(avg[1]), float(avg[2]), float(avg[3])),
+                          avg[4:7].copy())
+
+    def nearest(self, direction: str, state) -> Primitive:
+        """The primitive whose initial state is nearest to ``state`` (scaled metric)."""
+        d = np.linalg.norm((self._initial[direction] - np.asarray(state, dtype=float))
+                           / self._scales, axis=1)
+        return self.primitives[direction][int(np.argmin(d))]
+
+    def reference(self, direction: str, state, prediction: Prediction | None = None) -> Primitive:
+        """The averaged primitive to track from reduced ``state``, by :attr:`method`."""
+        if self.method == "nearest":
+            return self.nearest(direction, state)
+        if prediction is None:
+            prediction = self.predict(direction, state)
+        prims = self.primitives[direction]
+        grid_point = tuple(float(v) for v in state)
+        if self.method == "linear":
+            return linear_average(prims, prediction.weights, grid_point=grid_point)
+        return softdtw_average(prims, prediction.weights, self.scaler,
+                               self.config.barycenter, grid_point=grid_point)

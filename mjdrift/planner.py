@@ -1,0 +1,204 @@
+"""The primitive-based planner: the finite-state machine of the paper's Fig. 4.
+
+Modes (the driver interface of :mod:`mjdrift.episode`):
+
+- ``entry``: the guide manoeuvre from rest onto circle 0, until the drift there has settled;
+- ``sustained`` on circle k: the sustained-drift controller. Once the car has done ``dwell``
+  revolutions of it and its errors are below eps_init, every control step evaluates the
+  averaged primitive for the current reduced state (weights and linear averages only), places
+  its end pose (dx_b, dy_b, dpsi) from the current pose and computes the predicted terminal
+  error e_hat against circle k+1 (eq. error, with the primitive's terminal (r, beta, V)),
+  scaled to one number. The switch happens at the best moment: the first local minimum of
+  e_hat below eps_end (one control step after it, when e_hat starts rising again);
+- ``inertia`` towards circle k+1: the averaged primitive (by the reference method of the
+  :class:`PrimitiveSet`) tracked with the feedforward/feedback law; it ends when |e_slip|
+  against circle k+1 is below eps_slip (after a minimum fraction of the primitive) or when the
+  primitive is exhausted, and the sustained-drift controller takes over on circle k+1.
+
+Every switch is logged (``events``) with its predicted errors and, at the hand-over, the
+actual ones. A hand-over *succeeded* when the drift on the new circle then settles (errors
+below eps_init for the ``[settle]`` hold time) before the next switch.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mjdrift.control.entry import EntryManoeuvre
+from mjdrift.control.settle import SettleMonitor
+from mjdrift.control.sustained import SustainedDriftController
+from mjdrift.control.tracking import PrimitiveTracker, TrackingGains
+from mjdrift.datadriven.reference import PrimitiveSet
+from mjdrift.geometry import body_to_world, drift_errors, wrap_angle
+from mjdrift.params import Params, SettleParams
+from mjdrift.tasks import Task
+
+
+@dataclass(frozen=True)
+class PlannerEvent:
+    """A switch: at time ``t`` (s) the planner entered ``mode`` on circle ``target``."""
+
+    t: float
+    mode: str
+    target: int
+    reason: str
+    data: dict = field(default_factory=dict)
+
+
+class PlannerDriver:
+    """Consecutive drift over the circles of ``task``; ``__call__(state, t) -> (delta, omega)``.
+
+    ``state`` is the full state the controller sees (x, y, psi, xdot, ydot, psidot), world
+    frame, SI units.
+    """
+
+    def __init__(self, task: Task, params: Params, wheel_radius: float,
+                 primitives: PrimitiveSet, gains: TrackingGains, settle_filter: float = 0.0):
+        self.task = task
+        self.params = params
+        self.p = params.planner
+        self.primitives = primitives
+        self.gains = gains
+        self.dt = params.sim.control_dt
+        self.settle_filter = settle_filter
+        self.sustained = SustainedDriftController(params, task.circles[0], task.beta_ref,
+                                                  wheel_radius)
+        self.entry = EntryManoeuvre(params, task.circles[0], task.start, self.sustained,
+                                    wheel_radius)
+        self.mode = "entry"
+        self.target_index = 0
+        self.events: list[PlannerEvent] = [PlannerEvent(0.0, "entry", 0, "start: run-up")]
+        self.monitor = self._monitor(0, params.settle)
+        self.transitions: list[dict] = []
+        self._revolutions = 0.0
+        self._bearing: float | None = None
+        self._armed = False
+        self._e_prev = math.inf
+        self._tracker: PrimitiveTracker | None = None
+        self._k = 0
+        self._pending: dict | None = None  # the last hand-over, until its drift settles
+        self.step_cost: list[float] = []
+
+    # --- helpers ---------------------------------------------------------------------------
+    def _monitor(self, index: int, thresholds: SettleParams) -> SettleMonitor:
+        return SettleMonitor(self.task.circles[index], self.task.beta_ref_of(index), thresholds,
+                             self.dt, self.settle_filter)
+
+    def _init_thresholds(self) -> SettleParams:
+        p = self.p
+        return SettleParams(p.init_e_pos, p.init_e_slip, p.init_e_dir, self.params.settle.hold)
+
+    def direction(self) -> str:
+        """Direction of the next inertia drift, from the current circle's sense."""
+        return "ccw_to_cw" if self.task.circles[self.target_index].direction == "ccw" \
+            else "cw_to_ccw"
+
+    def predicted_error(self, state: np.ndarray) -> tuple[float, np.ndarray, object]:
+        """Scaled predicted terminal error against the next circle, its components and the
+        prediction it came from."""
+        x, y, psi, xdot, ydot, psidot = state
+        speed = math.hypot(xdot, ydot)
+        beta = wrap_angle(math.atan2(ydot, xdot) - psi)
+        pred = self.primitives.predict(self.direction(), (psidot, beta, speed))
+        dx, dy, dpsi = pred.displacement
+        xe, ye, psie = body_to_world((x, y, psi), dx, dy, dpsi)
+        nxt = self.task.next_index(self.target_index)
+        errors = np.array(drift_errors(xe, ye, psie, pred.terminal[1], self.task.circles[nxt],
+                                       self.task.beta_ref_of(nxt)))
+        p = self.p
+        scaled = errors / np.array([p.scale_e_slip, p.scale_e_pos, p.scale_e_dir])
+        return float(np.linalg.norm(scaled)), errors, pred
+
+    def _advance_revolutions(self, state: np.ndarray) -> None:
+        circle = self.task.circles[self.target_index]
+        bearing = math.atan2(state[1] - circle.center[1], state[0] - circle.center[0])
+        if self._bearing is not None:
+            step = circle.yaw_rate_sign * wrap_angle(bearing - self._bearing)
+            self._revolutions += step / (2.0 * math.pi)
+        self._bearing = bearing
+
+    # --- the state machine -------------------------------------------------------------------
+    def __call__(self, state: np.ndarray, t: float) -> tuple[float, float]:
+        if self.mode == "entry":
+            command = self.entry(state, t)
+            if self.entry.phase == "drift" and self.monitor.update(state, t):
+                self._enter_sustained(t, "entry settled")
+            return command
+        if self.mode == "sustained":
+            return self._sustained(state, t)
+        return self._inertia(state, t)
+
+    def _enter_sustained(self, t: float, reason: str, data: dict | None = None) -> None:
+        self.mode = "sustained"
+        self._revolutions, self._bearing = 0.0, None
+        self._armed, self._e_prev = False, math.inf
+        self.events.append(PlannerEvent(t, "sustained", self.target_index, reason, data or {}))
+
+    def _sustained(self, state: np.ndarray, t: float) -> tuple[float, float]:
+        command = self.sustained(state)
+        self._advance_revolutions(state)
+        if self._pending is not None and self._pending_monitor.update(state, t):
+            self._pending["settled"] = True
+            self._pending["settled_after_s"] = t - self._pending["t_handover"]
+            self._pending = None
+        st = self.sustained.status
+        calm = (abs(st.e_pos) <= self.p.init_e_pos and abs(st.e_slip) <= self.p.init_e_slip
+                and abs(st.e_dir) <= self.p.init_e_dir)
+        if self._revolutions < self.p.dwell or not calm:
+            self._armed, self._e_prev = False, math.inf
+            return command
+        e_hat, errors, pred = self.predicted_error(state)
+        if self._armed and self._e_prev <= self.p.end_error and e_hat > self._e_prev:
+            self._switch(state, t, self._e_prev, errors, pred)
+            return self._inertia(state, t)
+        self._armed, self._e_prev = True, e_hat
+        return command
+
+    def _switch(self, state, t, e_hat, errors, pred) -> None:
+        x, y, psi, xdot, ydot, psidot = state
+        reduced = (psidot, wrap_angle(math.atan2(ydot, xdot) - psi), math.hypot(xdot, ydot))
+        direction = self.direction()
+        reference = self.primitives.reference(direction, reduced, pred)
+        self._tracker = PrimitiveTracker(self.params, self.gains, reference)
+        self._k = 0
+        origin = self.target_index
+        self.target_index = self.task.next_index(origin)
+        record = {
+            "t_switch": t, "from": origin, "to": self.target_index, "direction": direction,
+            "state": [float(v) for v in reduced], "predicted_error": e_hat,
+            "predicted": {"e_slip": float(errors[0]), "e_pos": float(errors[1]),
+                          "e_dir": float(errors[2])},
+            "projected": bool(pred.projected), "hull_distance": float(pred.distance),
+            "T": reference.T, "settled": False,
+        }
+        self.transitions.append(record)
+        self.mode = "inertia"
+        self.events.append(PlannerEvent(t, "inertia", self.target_index,
+                                        f"switch {direction}, predicted error {e_hat:.2f}",
+                                        dict(record["predicted"])))
+
+    def _inertia(self, state: np.ndarray, t: float) -> tuple[float, float]:
+        tracker = self._tracker
+        command = tracker(state, self._k)
+        self._k += 1
+        x, y, psi, xdot, ydot, _ = state
+        beta = wrap_angle(math.atan2(ydot, xdot) - psi)
+        circle = self.task.circles[self.target_index]
+        e_slip, e_pos, e_dir = drift_errors(x, y, psi, beta, circle,
+                                            self.task.beta_ref_of(self.target_index))
+        long_enough = self._k >= self.p.handover_min_fraction * tracker.steps
+        if (long_enough and abs(e_slip) <= self.p.handover_e_slip) or tracker.done:
+            record = self.transitions[-1]
+            by_slip = long_enough and abs(e_slip) <= self.p.handover_e_slip
+            record.update({"t_handover": t,
+                           "actual": {"e_slip": e_slip, "e_pos": e_pos, "e_dir": e_dir},
+                           "ended_by": "sideslip reached" if by_slip else "primitive end"})
+            self.sustained.set_target(circle, self.task.beta_ref)
+            self.sustained.reset()
+            self._pending = record
+            self._pending_monitor = self._monitor(self.target_index, self._init_thresholds())
+            self._enter_sustained(t, "hand-over from inertia drift", dict(record["actual"]))
+        return command
