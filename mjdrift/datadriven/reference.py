@@ -6,7 +6,8 @@ body-frame displacement and the terminal state: what the planner evaluates every
 step); ``reference`` builds the averaged primitive the tracker follows (Definition 2), by one
 of the methods below.
 
-Methods: ``"online"`` (weighted soft-DTW barycenter for the exact state), ``"linear"`` (the
+Methods: ``"online"`` (weighted soft-DTW barycenter for the exact state; 0.1-0.5 s with
+tslearn, so it pauses the simulation at the switch and is not a real-time path), ``"linear"`` (the
 same weights, linear time warp), ``"nearest"`` (the single primitive whose initial state is
 nearest in the scaled metric).
 """
@@ -57,12 +58,12 @@ class PrimitiveSet:
             self.primitives[direction] = prims
             P = np.array([p.initial_state for p in prims])
             self._initial[direction] = P
-            self._solvers[direction] = WeightSolver(P, self.config.metric)
+            self._solvers[direction] = WeightSolver.from_config(P, self.config)
             # Columns: T, dx_b, dy_b, dpsi, terminal r, beta, V (averaged linearly).
             self._linear[direction] = np.array(
                 [[p.T, p.dx_b, p.dy_b, p.dpsi, *p.terminal_state] for p in prims])
-        everything = [p for prims in self.primitives.values() for p in prims]
-        self.scaler = ChannelScaler.fit(everything)
+        # Per direction: mirrored r, beta and delta would blur one shared standardisation.
+        self.scalers = {d: ChannelScaler.fit(self.primitives[d]) for d in DIRECTIONS}
         self._scales = np.array(self.config.metric.as_tuple())
 
     @classmethod
@@ -94,5 +95,5 @@ class PrimitiveSet:
         grid_point = tuple(float(v) for v in state)
         if self.method == "linear":
             return linear_average(prims, prediction.weights, grid_point=grid_point)
-        return softdtw_average(prims, prediction.weights, self.scaler,
+        return softdtw_average(prims, prediction.weights, self.scalers[direction],
                                self.config.barycenter, grid_point=grid_point)

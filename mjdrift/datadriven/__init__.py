@@ -1,0 +1,136 @@
+"""Data-driven control (paper section IV-B): min-norm convex weights and weighted averages.
+
+- :mod:`.weights`: lambda = argmin ||lambda||^2 s.t. sum lambda_i p_i = p, sum lambda = 1,
+  lambda >= 0 (eqs. interp_obj-interp_norm), with projection onto the hull when p is outside.
+- :mod:`.barycenter`: the weighted average of primitives (Definition 2): soft-DTW barycenter of
+  the trajectories (eq. barycenter), T, dx_b, dy_b, dpsi averaged linearly.
+
+Settings live in ``mjdrift/config/datadriven.toml`` (:func:`load_datadriven_config`).
+
+The submodules are imported lazily (PEP 562) so that the online path, which needs only the
+weights (numpy + scipy), does not pay the tslearn/numba import of the barycenter module.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from mjdrift.params import CONFIG_DIR, ParameterError, build_section, check_schema, read_toml
+
+DATADRIVEN_FILE = CONFIG_DIR / "datadriven.toml"
+
+
+@dataclass(frozen=True)
+class MetricScales:
+    """Scales of the (r, beta, V) metric: rad/s, rad, m/s. Each coordinate is divided by its
+    scale before any distance (hull projection, tolerances) is measured."""
+
+    r: float
+    beta: float
+    V: float
+
+    def validate(self, where: str) -> None:
+        for name in ("r", "beta", "V"):
+            if getattr(self, name) <= 0:
+                raise ParameterError(f"{where}.{name}: must be > 0, got {getattr(self, name)}")
+
+    def as_tuple(self) -> tuple[float, float, float]:
+        return (self.r, self.beta, self.V)
+
+
+@dataclass(frozen=True)
+class WeightParams:
+    """Weight solver settings (``[weights]``)."""
+
+    hull_tol: float  # scaled units: distance to the hull below which p counts as inside
+
+    def validate(self, where: str) -> None:
+        if not 0 < self.hull_tol < 1e-3:
+            raise ParameterError(f"{where}.hull_tol: must be in (0, 1e-3), got {self.hull_tol}")
+
+
+@dataclass(frozen=True)
+class BarycenterParams:
+    """Soft-DTW barycenter settings (``[barycenter]``); gamma is in standardised units."""
+
+    gamma: float  # soft-min temperature, squared standardised units
+    tol: float  # L-BFGS-B ftol and gtol
+    max_iter: float  # L-BFGS-B iteration cap (a whole number)
+    min_weight: float  # weights below this are dropped (and the rest renormalised)
+
+    def validate(self, where: str) -> None:
+        if self.gamma <= 0:
+            raise ParameterError(f"{where}.gamma: must be > 0, got {self.gamma}")
+        if not 0 < self.tol < 1e-2:
+            raise ParameterError(f"{where}.tol: must be in (0, 1e-2), got {self.tol}")
+        if self.max_iter < 1 or self.max_iter != math.floor(self.max_iter):
+            raise ParameterError(f"{where}.max_iter: must be a whole number >= 1, "
+                                 f"got {self.max_iter}")
+        if not 0 <= self.min_weight < 0.5:
+            raise ParameterError(f"{where}.min_weight: must be in [0, 0.5), "
+                                 f"got {self.min_weight}")
+
+    @property
+    def iterations(self) -> int:
+        """max_iter as an int."""
+        return int(self.max_iter)
+
+
+@dataclass(frozen=True)
+class DataDrivenConfig:
+    """Everything in ``datadriven.toml``."""
+
+    metric: MetricScales
+    weights: WeightParams
+    barycenter: BarycenterParams
+    source: str = "<memory>"
+
+
+_SECTIONS = {"metric": MetricScales, "weights": WeightParams, "barycenter": BarycenterParams}
+
+
+def load_datadriven_config(path: str | Path | None = None) -> DataDrivenConfig:
+    """Load and validate ``datadriven.toml`` (default: the packaged file)."""
+    path = Path(path) if path is not None else DATADRIVEN_FILE
+    data = read_toml(path)
+    check_schema(data, path)
+    unknown = sorted(set(data) - set(_SECTIONS) - {"schema_version"})
+    if unknown:
+        raise ParameterError(f"{path}: unknown section(s) {', '.join(unknown)}")
+    sections = {}
+    for name, cls in _SECTIONS.items():
+        if name not in data:
+            raise ParameterError(f"{path}: missing section [{name}]")
+        sections[name] = build_section(cls, data[name], f"{path}[{name}]")
+    return DataDrivenConfig(**sections, source=str(path))
+
+
+_LAZY = {
+    "WeightSolver": "weights",
+    "WeightsResult": "weights",
+    "min_norm_weights": "weights",
+    "ChannelScaler": "barycenter",
+    "softdtw_average": "barycenter",
+    "linear_average": "barycenter",
+    "resample": "barycenter",
+}
+
+__all__ = [
+    "DATADRIVEN_FILE", "BarycenterParams", "DataDrivenConfig", "MetricScales", "WeightParams",
+    "load_datadriven_config", *_LAZY,
+]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        module = importlib.import_module(f"{__name__}.{_LAZY[name]}")
+        return getattr(module, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))

@@ -1,0 +1,207 @@
+"""Minimum-norm convex weights (paper eqs. interp_obj-interp_norm).
+
+Given the initial reduced states p_i = (r_i, beta_i, V_i) of n candidate primitives (rows of P)
+and a query p, find
+
+    lambda = argmin ||lambda||^2  s.t.  P^T lambda = p,  sum(lambda) = 1,  lambda >= 0.
+
+Coordinates are first centred and divided by the metric scales (rad/s, rad, m/s). The equality
+constraints do not depend on that scaling, but the distance to the hull, and thus the projection
+of an outside query, does.
+
+Method (all steps certify their result; a failure raises, nothing is returned silently):
+
+1. Least-distance programme. With A = [P^T; 1^T] and b = [p; 1], the equalities are
+   eliminated once per P: lambda = lambda0 + N z, lambda0 = A^+ b (the minimum-norm solution),
+   N an orthonormal basis of null(A), so ||lambda||^2 = ||lambda0||^2 + ||z||^2 and the problem
+   is the LDP min ||z|| s.t. N z >= -lambda0. It is solved through the Lawson-Hanson duality
+   with NNLS: u = argmin ||E u - f||, u >= 0, E = [N^T; -lambda0^T], f = (0, ..., 0, 1);
+   r = E u - f, then z = -r[:-1] / r[-1] and -r[-1] = 1 / (1 + ||z||^2) (bounded away from 0),
+   while r = 0 means the LDP is infeasible, i.e. p is outside the hull. The bound is relaxed by
+   ``_SLACK`` so a query exactly on a face (common: the grid's faces) is not lost to round-off;
+   negatives of that size are clipped and the weights renormalised. For a flat P (rank(A) < 4)
+   b must also lie in the range of A, which is checked.
+2. Projection (only when 1 is infeasible). The nearest hull point q = P^T mu, mu in the simplex,
+   minimises ||D^T mu|| with D = P - p; substituting u = t mu (t >= 0) turns it into the NNLS
+   min ||D^T u||^2 + (1^T u - 1)^2, u >= 0, whose solution gives mu = u / sum(u) exactly (no
+   big-M weighting). q is unique even when mu is not; step 1 then returns the minimum-norm
+   weights of q, and the result says ``projected=True`` with the scaled distance ||q - p||.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import nnls
+
+from mjdrift.datadriven import DataDrivenConfig, MetricScales, load_datadriven_config
+
+_SLACK = 1e-12  # lambda >= -_SLACK in the LDP: keeps boundary queries feasible under round-off
+_RANK_RTOL = 1e-10  # singular values below this (relative) count as zero: coplanar/duplicates
+_ZERO = 1e-10  # weights below this are set to 0 (then renormalised)
+_AFFINE_TOL = 1e-9  # scaled: max distance of a query to the affine hull of a flat P
+_RESIDUAL_TOL = 1e-8  # scaled: max |P^T lambda - target| accepted after cleanup
+_SUM_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class WeightsResult:
+    """Weights over the n candidates and how they were obtained.
+
+    ``distance`` is the scaled distance from the query to the hull: 0 when inside, and a
+    query closer than ``hull_tol`` still counts as inside (``projected=False``).
+    ``query_used`` is the (r, beta, V) the weights reproduce: the query itself when inside,
+    its projection onto the hull when ``projected``.
+    """
+
+    weights: np.ndarray  # (n,), >= 0, sums to 1
+    projected: bool
+    distance: float  # scaled units (see MetricScales)
+    query_used: np.ndarray  # (3,) rad/s, rad, m/s
+
+
+class WeightSolver:
+    """Minimum-norm convex weights over fixed candidate initial states ``P`` (n x 3: r rad/s,
+    beta rad, V m/s). Everything that depends only on P is computed here, once."""
+
+    def __init__(self, P, scales: MetricScales | tuple[float, float, float],
+                 hull_tol: float = 1e-9):
+        P = np.asarray(P, dtype=float)
+        if P.ndim != 2 or P.shape[1] != 3 or P.shape[0] < 1:
+            raise ValueError(f"P must have shape (n >= 1, 3) of (r, beta, V), got {P.shape}")
+        if not np.all(np.isfinite(P)):
+            raise ValueError("P contains NaN or inf")
+        scale = np.asarray(scales.as_tuple() if isinstance(scales, MetricScales) else scales,
+                           dtype=float)
+        if scale.shape != (3,) or not np.all(np.isfinite(scale)) or np.any(scale <= 0):
+            raise ValueError(f"scales must be 3 positive finite numbers, got {scales!r}")
+        if not (math.isfinite(hull_tol) and hull_tol > 0):
+            raise ValueError(f"hull_tol must be positive, got {hull_tol!r}")
+        self.points = P.copy()
+        self.scale = scale
+        self.hull_tol = float(hull_tol)
+        n = P.shape[0]
+        self.n = n
+        # Centring keeps A well conditioned when the states sit far from the origin.
+        self._center = P.mean(axis=0)
+        self._Ps = (P - self._center) / scale  # (n, 3) scaled
+        A = np.vstack([self._Ps.T, np.ones(n)])  # (4, n)
+        self._A = A
+        U, s, Vt = np.linalg.svd(A, full_matrices=True)
+        rank = int(np.sum(s > _RANK_RTOL * s[0]))
+        self.rank = rank  # affine dimension of the hull + 1
+        self._pinv = (Vt[:rank].T / s[:rank]) @ U[:, :rank].T  # (n, 4)
+        self._null = np.ascontiguousarray(Vt[rank:].T)  # (n, n - rank), orthonormal columns
+        k = n - rank
+        self._ldp_E = np.empty((k + 1, n))
+        self._ldp_E[:k] = self._null.T
+        self._ldp_f = np.zeros(k + 1)
+        self._ldp_f[k] = 1.0
+        self._proj_E = np.empty((4, n))
+        self._proj_E[3] = 1.0
+        self._proj_f = np.array([0.0, 0.0, 0.0, 1.0])
+        # [scaled p; 1] = affine @ p + offset
+        self._affine = np.vstack([np.diag(1.0 / scale), np.zeros((1, 3))])
+        self._offset = np.append(-self._center / scale, 1.0)
+
+    @classmethod
+    def from_config(cls, P, config: DataDrivenConfig | None = None) -> WeightSolver:
+        """Solver with the metric scales and hull tolerance of ``datadriven.toml``."""
+        config = config if config is not None else load_datadriven_config()
+        return cls(P, config.metric, config.weights.hull_tol)
+
+    # -- public ------------------------------------------------------------------------------
+
+    def scaled(self, p) -> np.ndarray:
+        """(r, beta, V) -> the solver's centred, scaled coordinates (dimensionless)."""
+        return (np.asarray(p, dtype=float) - self._center) / self.scale
+
+    def solve(self, p) -> WeightsResult:
+        """Minimum-norm convex weights of query ``p`` = (r rad/s, beta rad, V m/s); projects
+        ``p`` onto the hull first when it is outside (``projected=True``)."""
+        p = np.asarray(p, dtype=float)
+        if p.shape != (3,):
+            raise ValueError(f"query must be (r, beta, V) of shape (3,), got shape {p.shape}")
+        if not math.isfinite(p.sum()):  # NaN or inf anywhere makes the sum non-finite
+            raise ValueError(f"query (r, beta, V) must be finite, got {p.tolist()}")
+        b = self._affine @ p + self._offset  # [scaled p; 1]
+        if self.n == 1:
+            target = self._A[:, 0]
+            return self._result(np.ones(1), target, float(np.linalg.norm(target - b)), p)
+        lam = self._min_norm(b)
+        if lam is not None:
+            return self._result(lam, b, 0.0, p)
+        q, distance = self._project(b)
+        lam = self._min_norm(q)
+        if lam is None:  # q is in the hull by construction: this is a numerical failure
+            raise RuntimeError(
+                f"min-norm weights failed for the projection of {p.tolist()} "
+                f"(scaled distance {distance:.3g}); P may be badly conditioned"
+            )
+        return self._result(lam, q, distance, p)
+
+    # -- steps -------------------------------------------------------------------------------
+    # Written with few, whole-array numpy calls: at n = 27 the per-call overhead of numpy, not
+    # the arithmetic, is what a solve costs.
+
+    def _min_norm(self, b: np.ndarray) -> np.ndarray | None:
+        """Minimum-norm lambda >= 0 with A lambda = b, or None if there is none (LDP)."""
+        lam0 = self._pinv @ b
+        # Coplanar/collinear P: the pseudo-inverse silently drops the part of b outside the
+        # affine hull, so check that b is in it.
+        if self.rank < 4 and np.abs(self._A @ lam0 - b).max() > _AFFINE_TOL:
+            return None
+        k = self._null.shape[1]
+        if k == 0:  # affinely independent points: the solution is unique
+            lam = lam0
+        else:
+            E = self._ldp_E
+            E[k] = -_SLACK - lam0
+            u, _ = nnls(E, self._ldp_f)
+            r = E @ u - self._ldp_f
+            # -r[-1] = 1 / (1 + ||z||^2) when feasible, and ||z|| <= ~1 for convex weights,
+            # so a tiny value can only mean an infeasible LDP (NNLS residual zero).
+            if -r[k] < 1e-6:
+                return None
+            lam = lam0 + self._null @ (r[:k] / -r[k])
+        if lam.min() < -1e3 * _SLACK:  # far beyond the slack: infeasible (k = 0) or broken
+            return None
+        # Entries at round-off level are zeros of the exact solution: clean them so a vertex
+        # query gives exactly (1, 0, ...). Shifts P^T lambda by < n * _ZERO * max|P| (scaled).
+        lam[lam < _ZERO] = 0.0
+        return lam / lam.sum()
+
+    def _project(self, b: np.ndarray) -> tuple[np.ndarray, float]:
+        """Nearest hull point ([q; 1], scaled) to scaled query ``b`` = [p; 1], and ||q - p||."""
+        E = self._proj_E
+        E[:3] = self._A[:3] - b[:3, None]
+        u, _ = nnls(E, self._proj_f)
+        total = u.sum()
+        if not total > 0:  # u = 0 has residual 1, never the minimum: numerical failure
+            raise RuntimeError("hull projection failed (NNLS returned zero weights)")
+        q = self._A @ (u / total)
+        return q, float(np.linalg.norm(q[:3] - b[:3]))
+
+    def _result(self, lam: np.ndarray, target: np.ndarray, distance: float,
+                p: np.ndarray) -> WeightsResult:
+        """Check ``lam`` against its scaled target [q; 1] and package it. Explicit checks, not
+        ``assert``, which ``python -O`` would strip."""
+        residual = self._A @ lam - target  # rows: point (3), sum - 1
+        if not (lam.min() >= 0.0 and abs(residual[3]) <= _SUM_TOL
+                and np.abs(residual[:3]).max() <= _RESIDUAL_TOL):
+            raise RuntimeError(
+                f"invalid weights for query {p.tolist()}: min {lam.min():.3g}, sum - 1 "
+                f"{residual[3]:.3g}, point residual {np.abs(residual[:3]).max():.3g} (scaled)"
+            )
+        projected = distance > self.hull_tol
+        used = self._center + target[:3] * self.scale if projected else p.copy()
+        return WeightsResult(weights=lam, projected=projected, distance=distance,
+                             query_used=used)
+
+
+def min_norm_weights(P, p, scales: MetricScales | tuple[float, float, float],
+                     hull_tol: float = 1e-9) -> WeightsResult:
+    """One-off :meth:`WeightSolver.solve` (build a :class:`WeightSolver` to solve many)."""
+    return WeightSolver(P, scales, hull_tol).solve(p)
