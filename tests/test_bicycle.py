@@ -14,9 +14,41 @@ from mjdrift import bicycle as bk
 from mjdrift.params import BICYCLE_FILE, ParameterError
 
 
+# A fixed parameter set for tests of the file format and the tyre curve's shape, so they do
+# not depend on what scripts/identify.py last wrote into the shipped file.
+_REFERENCE = """schema_version = 1
+
+[bicycle]
+mass = 3.0
+yaw_inertia = 0.045
+lf = 0.15
+lr = 0.15
+wheel_radius = 0.05
+B = 6.0
+C = 1.6
+D = 0.37
+E = 1.0
+gravity = 9.81
+slip_eps = 0.05
+max_steer = 0.45
+omega_max = 200.0
+
+[provenance]
+source = "tests/test_bicycle.py reference set"
+"""
+
+
 @pytest.fixture(scope="module")
 def p() -> bk.BicycleParams:
+    """The shipped (identified) design model."""
     return bk.load_bicycle()
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> bk.BicycleParams:
+    path = tmp_path_factory.mktemp("bicycle") / "reference.toml"
+    path.write_text(_REFERENCE)
+    return bk.load_bicycle(path)
 
 
 def _random_points(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -116,7 +148,8 @@ def test_linearize_matches_finite_differences(p):
 # ---------------------------------------------------------------------------- tyre
 
 
-def test_tyre_force_at_lock_is_finite_braking(p):
+def test_tyre_force_at_lock_is_finite_braking(reference):
+    p = reference
     fz_f, fz_r = bk.normal_loads(p)
     assert fz_f + fz_r == pytest.approx(p.mass * p.gravity)
     for vx, vy in [(2.0, 0.0), (1.5, 0.8), (0.3, -1.0), (1e-3, 0.0)]:
@@ -297,13 +330,13 @@ def test_reduced_from_full_round_trip():
 def test_shipped_file_loads(p):
     params, provenance = bk.load_bicycle_file()
     assert params == p
-    assert p.D == 0.37 and p.mass == 3.0 and p.omega_max == 200.0
-    assert "not yet identified" in provenance["source"]
+    assert 0.2 < p.D < 0.6 and 2.0 < p.mass < 5.0 and p.omega_max == 200.0
+    assert "identify" in provenance["source"]
     with BICYCLE_FILE.open("rb") as fh:
         assert tomllib.load(fh)["schema_version"] == 1
 
 
-_GOOD = BICYCLE_FILE.read_text()
+_GOOD = _REFERENCE
 
 
 @pytest.mark.parametrize(
@@ -336,8 +369,8 @@ def test_missing_file_raises(tmp_path):
     assert str(path) in str(exc.value)
 
 
-def test_save_load_round_trip(tmp_path, p):
-    params = dataclasses.replace(p, B=1 / 3, C=2.0000000000000004, yaw_inertia=1e-5)
+def test_save_load_round_trip(tmp_path, reference):
+    params = dataclasses.replace(reference, B=1 / 3, C=2.0000000000000004, yaw_inertia=1e-5)
     provenance = {
         "source": 'identify.py "run 3"\\ with\ttab\nand newline, \u00e9, \x01',
         "rmse": 0.0123456789012345,
