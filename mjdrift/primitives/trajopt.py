@@ -95,13 +95,22 @@ class OcpParams:
     r_omega: float  # weight of (omega / omega_max)^2
     r_delta: float  # weight of (delta / delta_max)^2
     eps: float  # terminal tolerance on the scaled error
+    arrival_intervals: float  # last intervals over which the car must be in steady drift
+    eps_dot: float  # 1/s, bound on |xdot / scale| over those intervals
+    omega_min: float  # rad/s, lower bound of the wheel speed during the manoeuvre
+    V_max: float  # m/s, speed ceiling
+    r_rate: float  # weight of the squared input change per interval (normalised inputs)
 
     def validate(self, where: str) -> None:
         for name in ("N", "substeps"):
             value = getattr(self, name)
             if value < 1 or value != int(value):
                 raise ParameterError(f"{where}.{name}: must be a whole number >= 1, got {value}")
-        for name in ("T_min", "T_max", "T_guess", "V_floor", "eps"):
+        if not 0 <= self.arrival_intervals < self.N or self.arrival_intervals != int(
+                self.arrival_intervals):
+            raise ParameterError(f"{where}.arrival_intervals: must be a whole number in "
+                                 f"[0, N), got {self.arrival_intervals}")
+        for name in ("T_min", "T_max", "T_guess", "V_floor", "eps", "eps_dot"):
             if getattr(self, name) <= 0:
                 raise ParameterError(f"{where}.{name}: must be > 0, got {getattr(self, name)}")
         for name in ("r_omega", "r_delta"):
@@ -275,19 +284,33 @@ class InertiaDriftOcp:
         step = self._rk4.map(N)
         defects = X[:, 1:] - step(X[:, :-1], U, ca.repmat(h, 1, N))
         err = (X[:, N] - p[3:]) / self._scale
-        g = ca.vertcat(X[:, 0] - p[:3], ca.vec(defects), ca.sumsqr(err))
+        # Arrive *in* the drift, not through it: over the last intervals the state must be
+        # (nearly) steady under the inputs applied, so the sustained-drift controller can take
+        # over with the inputs the primitive ends on (without this the optimum coasts through
+        # the target with the wheels almost locked).
+        M = int(o.arrival_intervals)
+        f = _bicycle.casadi_function(bike).map(M) if M else None
+        steady = (ca.vec(f(X[:, N - M:N], U[:, N - M:]) / ca.repmat(self._scale, 1, M))
+                  if M else ca.SX(0, 1))
+        g = ca.vertcat(X[:, 0] - p[:3], ca.vec(defects), steady, ca.sumsqr(err))
         cost = h * ca.sum2(o.r_delta * Un[0, :] ** 2 + o.r_omega * Un[1, :] ** 2)
+        # Input changes: the car's actuators lag and delay, so bang-bang references that the
+        # bicycle model likes are not what a real car can follow.
+        cost += o.r_rate * ca.sumsqr(ca.diff(Un, 1, 1))
         z = ca.vertcat(T, ca.vec(X), ca.vec(Un))
         nlp = {"x": z, "p": p, "f": cost, "g": g}
 
         self._ng = g.shape[0]
         self._lbg = np.zeros(self._ng)
         self._ubg = np.zeros(self._ng)
+        n_steady = 3 * int(o.arrival_intervals)
+        self._lbg[-1 - n_steady:-1] = -o.eps_dot
+        self._ubg[-1 - n_steady:-1] = o.eps_dot
         self._lbg[-1] = -np.inf
         self._ubg[-1] = o.eps**2  # squared norm: smooth, same feasible set
         lbX = np.tile([[-np.inf], [-math.pi / 2], [o.V_floor]], (1, N + 1))
-        ubX = np.tile([[np.inf], [math.pi / 2], [np.inf]], (1, N + 1))
-        lbU = np.tile([[-1.0], [0.0]], (1, N))
+        ubX = np.tile([[np.inf], [math.pi / 2], [o.V_max]], (1, N + 1))
+        lbU = np.tile([[-1.0], [o.omega_min / self.omega_max]], (1, N))
         ubU = np.tile([[1.0], [1.0]], (1, N))
         self._lbx = np.concatenate([[o.T_min], lbX.ravel("F"), lbU.ravel("F")])
         self._ubx = np.concatenate([[o.T_max], ubX.ravel("F"), ubU.ravel("F")])
@@ -368,10 +391,14 @@ class InertiaDriftOcp:
         With ``neighbour`` the solve is warm-started (primal and dual) from that solution."""
         x0 = np.asarray(x0, dtype=float).reshape(3)
         x_des = np.asarray(self.config.target if x_des is None else x_des, float).reshape(3)
+        # The speed ceiling never excludes the start itself (grid speeds may exceed it).
+        ubx = self._ubx.copy()
+        v_idx = slice(3, 1 + 3 * (self.N + 1), 3)  # V of every knot in z = (T, X, U)
+        ubx[v_idx] = np.maximum(ubx[v_idx], x0[2] + 1e-6)
         args = {
             "p": np.concatenate([x0, x_des]),
             "lbx": self._lbx,
-            "ubx": self._ubx,
+            "ubx": ubx,
             "lbg": self._lbg,
             "ubg": self._ubg,
         }

@@ -1,0 +1,145 @@
+"""Feedforward/feedback tracking of an inertia-drift primitive (paper section IV-B).
+
+At control step k (period ``primitive.dt``, the control period) with reference sample
+``(r_bar, beta_bar, V_bar, omega_bar, delta_bar)``::
+
+    omega = omega_bar - k_V (V - V_bar) - k_beta (|beta| - |beta_bar|)
+    delta = delta_bar - k_r (r - r_bar)
+
+Units: r in rad/s, beta in rad, V in m/s, omega in rad/s (wheel speed), delta in rad (front
+wheel angle, + left). The law is mirror-invariant (|beta|, and r with delta change sign
+together), so one set of gains serves both directions.
+
+Signs that make sense for this car (all gains >= 0), measured in MuJoCo by
+``tests/test_tracking.py``: a recorded 1.5 s manoeuvre re-tracked from six perturbed starts,
+mean scaled error over the last 0.5 s (open loop, all gains 0: 0.61; shipped gains: 0.36):
+
+- ``k_beta > 0``: too much |beta| -> less wheel speed (spinning rear wheels lose lateral grip,
+  so wheel speed sets the sideslip; the sustained-drift controller uses the same sign).
+  Alone: +100 -> 0.58, -100 -> 4.06 (diverges).
+- ``k_r > 0``: too much yaw rate -> steer less into the turn (the front lateral force sets the
+  yaw moment; its direction follows delta even while the front tyres slide).
+  Alone: +0.3 -> 0.46, -0.3 -> 1.38.
+- ``k_V > 0``: too fast -> less wheel speed. Weak and not usable alone (+40 -> 1.20, -40 ->
+  1.29, both worse than open loop: in a drift wheel speed mainly moves the sideslip and the
+  speed follows from friction), but with the other two terms +40 -> 0.36 against -40 -> 1.33.
+
+Time alignment: the actuators have a transport delay (10 ms) and a first-order lag (30 ms
+steering, 50 ms drive), so the feedforward may be read ``feedforward_advance`` seconds ahead
+of the feedback reference (rounded to samples, held at the last sample at the end). Measured on
+the calibration references (bicycle-model optima): 0.04 s and 0.08 s *raised* the terminal
+error (2.7 -> 3.2 -> 3.4), so the shipped value is 0.
+
+Saturation: the command is clipped to the actuator limits of ``params.toml``
+(|delta| <= steering.max_angle, 0 <= omega <= drive.omega_max), the same clip the simulator
+applies, so the recorded command is the one the car received; ``status`` tells when it bit.
+The law has no integrator, so clipping needs no anti-windup.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mjdrift.params import CONFIG_DIR, ParameterError, Params, build_section, read_toml
+from mjdrift.primitives.primitive import Primitive
+
+CALIBRATION_FILE = CONFIG_DIR / "calibration.toml"
+
+
+@dataclass(frozen=True)
+class TrackingGains:
+    """Gains of the tracking law (``calibration.toml`` [tracking])."""
+
+    k_V: float  # (rad/s) of wheel speed per m/s of speed excess
+    k_beta: float  # (rad/s) of wheel speed per rad of |beta| excess
+    k_r: float  # rad of steering per rad/s of yaw-rate excess
+    feedforward_advance: float  # s, the feedforward is read this far ahead (actuator lag)
+
+    def validate(self, where: str) -> None:
+        if self.feedforward_advance < 0 or self.feedforward_advance > 0.5:
+            raise ParameterError(f"{where}.feedforward_advance: must be in [0, 0.5] s, got "
+                                 f"{self.feedforward_advance}")
+
+
+def load_tracking_gains(path: str | Path | None = None) -> TrackingGains:
+    """The [tracking] table of ``calibration.toml`` (or of ``path``), validated."""
+    path = Path(path) if path is not None else CALIBRATION_FILE
+    data = read_toml(path)
+    if "tracking" not in data:
+        raise ParameterError(f"{path}: missing section [tracking]")
+    return build_section(TrackingGains, data["tracking"], f"{path}[tracking]")
+
+
+@dataclass
+class TrackingStatus:
+    """Diagnostics of the last command: errors (measured - reference) and saturation."""
+
+    k: int = 0
+    e_r: float = 0.0  # rad/s
+    e_beta: float = 0.0  # rad, |beta| - |beta_bar|
+    e_V: float = 0.0  # m/s
+    delta_saturated: bool = False
+    omega_saturated: bool = False
+
+
+class PrimitiveTracker:
+    """Tracks ``primitive`` sample by sample; ``__call__(state, k) -> (delta, omega)``.
+
+    ``state`` is the full state (x, y, psi, xdot, ydot, psidot) the controller sees (world
+    frame, SI units); ``k`` is the sample index since the switch onto the primitive (0 at the
+    switch; the command returned for k is held from sample k to k + 1). ``done`` becomes True
+    once the command for the last interval (k = T - 2) has been issued: the reference is
+    exhausted when the car reaches sample T - 1. Calls beyond that hold the last sample.
+    """
+
+    def __init__(self, params: Params, gains: TrackingGains, primitive: Primitive):
+        if abs(primitive.dt - params.sim.control_dt) > 1e-9:
+            raise ValueError(f"primitive dt {primitive.dt} s differs from the control period "
+                             f"{params.sim.control_dt} s: resample it first")
+        self.gains = gains
+        self.primitive = primitive
+        self.max_steer = params.steering.max_angle
+        self.omega_max = params.drive.omega_max
+        self.advance = int(round(gains.feedforward_advance / primitive.dt))
+        tau = primitive.tau
+        self._r, self._beta, self._v = tau[:, 0], np.abs(tau[:, 1]), tau[:, 2]
+        self._omega, self._delta = tau[:, 3], tau[:, 4]
+        self.status = TrackingStatus()
+        self._last_k = -1
+
+    @property
+    def steps(self) -> int:
+        """Number of control steps the reference spans (T - 1)."""
+        return self.primitive.T - 1
+
+    @property
+    def done(self) -> bool:
+        return self._last_k >= self.primitive.T - 2
+
+    def reference(self, k: int) -> np.ndarray:
+        """Reference sample (r, beta, V, omega, delta) at index k (held beyond the end)."""
+        return self.primitive.tau[min(max(int(k), 0), self.primitive.T - 1)].copy()
+
+    def __call__(self, state: Any, k: int) -> tuple[float, float]:
+        g = self.gains
+        last = self.primitive.T - 1
+        j = min(max(int(k), 0), last)
+        j_ff = min(j + self.advance, last)
+        _, _, psi, xdot, ydot, psidot = (float(s) for s in state)
+        speed = math.hypot(xdot, ydot)
+        beta = math.remainder(math.atan2(ydot, xdot) - psi, 2.0 * math.pi)
+        e_r = psidot - self._r[j]
+        e_beta = abs(beta) - self._beta[j]
+        e_v = speed - self._v[j]
+        omega = self._omega[j_ff] - g.k_V * e_v - g.k_beta * e_beta
+        delta = self._delta[j_ff] - g.k_r * e_r
+        omega_c = min(max(omega, 0.0), self.omega_max)
+        delta_c = min(max(delta, -self.max_steer), self.max_steer)
+        self.status = TrackingStatus(j, e_r, e_beta, e_v, delta_c != delta, omega_c != omega)
+        self._last_k = max(self._last_k, int(k))
+        return delta_c, omega_c

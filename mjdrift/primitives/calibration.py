@@ -1,0 +1,503 @@
+"""Calibration of ideal inertia-drift primitives on the MuJoCo car (paper sections IV-A and V).
+
+For one ideal primitive (bicycle-model optimum from grid point (r0, beta0, V0)):
+
+1. **Guide** (our choice: the sustained-drift controller, not the paper's LQR). The car is
+   reset onto a drift of radius R on a circle centred at the world origin, in the grid point's
+   direction and at its |beta0|, and held there by
+   :class:`~mjdrift.control.sustained.SustainedDriftController`. A sustained drift lives on
+   r V ~ a_lat (about mu g), so R is the radius whose drift (r, V) = (sqrt(a/R), sqrt(a R)) is
+   nearest the grid point in the scaled metric, clipped to the radii the controller holds.
+   Grid points far from r0 V0 = a_lat are transients: the switch then happens at the nearest
+   state the drift reaches, and that distance is reported, not used to discard the primitive.
+   Once the drift has settled (errors within the guide bounds for ``settle_hold``), the state
+   is watched for ``window`` seconds; the switch is the step nearest the grid point. The run
+   is deterministic, so it is replayed from the same reset up to that step (the alternative,
+   restoring an mjData snapshot, would also have to restore the controller and filters).
+2. **Track** the ideal primitive with :class:`~mjdrift.control.tracking.PrimitiveTracker` for
+   its length (T - 1 control steps), recording the state the controller sees every step.
+3. **Real primitive**: tau from what the car did: (r, beta, V) measured at each sample and
+   (omega, delta) the command actually applied from that sample (after the actuator clip; the
+   last row holds the command the tracker computes at the final state, which the
+   primitive itself never applies). Its first row is the state at the switch; (dx_b, dy_b,
+   dpsi) come from the recorded CoM poses (initial body frame, unwrapped yaw).
+4. **Accept** if the terminal reduced state is within ``acceptance.tolerance`` (scaled
+   metric) of the target (-1.9, 1.0, 1.9), mirrored for cw_to_ccw; otherwise reject with the
+   reason (terminal error, SimulationError, guide timeout).
+
+Units: SI throughout (rad/s, rad, m/s, m, s); poses in the world frame, displacements in the
+initial body frame.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mjdrift.control.sustained import SustainedDriftController
+from mjdrift.control.tracking import (
+    CALIBRATION_FILE,
+    PrimitiveTracker,
+    TrackingGains,
+    TrackingStatus,
+)
+from mjdrift.geometry import Circle
+from mjdrift.params import (
+    SCHEMA_VERSION,
+    ParameterError,
+    Params,
+    build_section,
+    load_params,
+    read_toml,
+)
+from mjdrift.primitives.primitive import Primitive, displacement_from_poses
+from mjdrift.sim import SimulationError, Simulator
+
+__all__ = [
+    "GuideConfig",
+    "MetricConfig",
+    "AcceptanceConfig",
+    "CalibrationConfig",
+    "CalibrationResult",
+    "load_calibration_config",
+    "scaled_distance",
+    "guide_radius",
+    "target_state",
+    "GuideOutcome",
+    "GuideTimeout",
+    "run_guide",
+    "calibrate_primitive",
+    "calibrate_many",
+]
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class GuideConfig:
+    """The guide into the initial state (``calibration.toml`` [guide]; SI units)."""
+
+    alat: float  # m/s^2, r V of a sustained drift
+    radius_min: float  # m
+    radius_max: float  # m
+    low_beta: float  # rad
+    low_beta_radius_min: float  # m
+    settle_e_slip: float  # rad
+    settle_e_pos: float  # m
+    settle_e_dir: float  # rad
+    settle_hold: float  # s
+    window: float  # s
+    timeout: float  # s (simulated time)
+
+    def validate(self, where: str) -> None:
+        for name in ("alat", "radius_min", "radius_max", "low_beta_radius_min", "settle_e_slip",
+                     "settle_e_pos", "settle_e_dir", "window", "timeout"):
+            if getattr(self, name) <= 0:
+                raise ParameterError(f"{where}.{name}: must be > 0, got {getattr(self, name)}")
+        if self.radius_min > self.radius_max:
+            raise ParameterError(f"{where}: radius_min must not exceed radius_max")
+        if self.settle_hold < 0 or self.low_beta < 0:
+            raise ParameterError(f"{where}: settle_hold and low_beta must be >= 0")
+        if self.settle_hold + self.window >= self.timeout:
+            raise ParameterError(f"{where}: timeout must exceed settle_hold + window")
+
+
+@dataclass(frozen=True)
+class MetricConfig:
+    """Scales of the reduced-state metric (``calibration.toml`` [metric])."""
+
+    scale_r: float  # rad/s
+    scale_beta: float  # rad
+    scale_V: float  # m/s
+
+    def validate(self, where: str) -> None:
+        for name in ("scale_r", "scale_beta", "scale_V"):
+            if getattr(self, name) <= 0:
+                raise ParameterError(f"{where}.{name}: must be > 0, got {getattr(self, name)}")
+
+    @property
+    def scale(self) -> np.ndarray:
+        return np.array([self.scale_r, self.scale_beta, self.scale_V])
+
+
+@dataclass(frozen=True)
+class AcceptanceConfig:
+    """Acceptance test on the terminal reduced state (``calibration.toml`` [acceptance])."""
+
+    tolerance: float  # scaled metric
+    target_r: float  # rad/s, ccw_to_cw target
+    target_beta: float  # rad
+    target_V: float  # m/s
+
+    def validate(self, where: str) -> None:
+        if self.tolerance <= 0:
+            raise ParameterError(f"{where}.tolerance: must be > 0, got {self.tolerance}")
+        if self.target_r >= 0 or self.target_beta <= 0 or self.target_V <= 0:
+            raise ParameterError(f"{where}: the ccw_to_cw target needs r < 0, beta > 0, V > 0")
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """Everything calibration needs besides the platform parameters."""
+
+    tracking: TrackingGains
+    guide: GuideConfig
+    metric: MetricConfig
+    acceptance: AcceptanceConfig
+    source: str = "<memory>"
+
+
+_CAL_SECTIONS = {
+    "tracking": TrackingGains,
+    "guide": GuideConfig,
+    "metric": MetricConfig,
+    "acceptance": AcceptanceConfig,
+}
+
+
+def load_calibration_config(path: str | Path | None = None) -> CalibrationConfig:
+    """Load and validate ``calibration.toml`` (default: the packaged one)."""
+    path = Path(path) if path is not None else CALIBRATION_FILE
+    data = read_toml(path)
+    if data.get("schema_version") != SCHEMA_VERSION:
+        raise ParameterError(f"{path}: schema_version is {data.get('schema_version')!r}, "
+                             f"this mjdrift reads {SCHEMA_VERSION}")
+    unknown = sorted(set(data) - set(_CAL_SECTIONS) - {"schema_version"})
+    if unknown:
+        raise ParameterError(f"{path}: unknown section(s) {', '.join(unknown)}")
+    sections = {}
+    for name, cls in _CAL_SECTIONS.items():
+        if name not in data:
+            raise ParameterError(f"{path}: missing section [{name}]")
+        sections[name] = build_section(cls, data[name], f"{path}[{name}]")
+    return CalibrationConfig(**sections, source=str(path))
+
+
+# --------------------------------------------------------------------------------------------
+# Helpers
+# --------------------------------------------------------------------------------------------
+
+
+def scaled_distance(x: Any, x_ref: Any, metric: MetricConfig) -> float:
+    """|(x - x_ref) / scale| for reduced states (r, beta, V) (dimensionless)."""
+    d = (np.asarray(x, float)[:3] - np.asarray(x_ref, float)[:3]) / metric.scale
+    return float(np.linalg.norm(d))
+
+
+def target_state(direction: str, acceptance: AcceptanceConfig) -> np.ndarray:
+    """Terminal target (r, beta, V) of a primitive: the config's, mirrored for cw_to_ccw."""
+    target = np.array([acceptance.target_r, acceptance.target_beta, acceptance.target_V])
+    return target if direction == "ccw_to_cw" else target * np.array([-1.0, -1.0, 1.0])
+
+
+def guide_radius(grid_point: Any, guide: GuideConfig, metric: MetricConfig) -> float:
+    """Radius (m) of the sustained drift whose (r, V) is nearest the grid point.
+
+    On a sustained drift r V = a_lat, r = sqrt(a / R), V = sqrt(a R); the radius is searched
+    on a fine grid (cheap, and the distance is not convex in R) within the radii the
+    controller holds at this |beta|.
+    """
+    r0, beta0, v0 = (float(v) for v in grid_point)
+    r_min = guide.radius_min
+    if abs(beta0) < guide.low_beta:
+        r_min = max(r_min, guide.low_beta_radius_min)
+    r_min = min(r_min, guide.radius_max)
+    radii = np.linspace(r_min, guide.radius_max, 401)
+    a = guide.alat
+    d = (((np.sqrt(a / radii) - abs(r0)) / metric.scale_r) ** 2
+         + ((np.sqrt(a * radii) - v0) / metric.scale_V) ** 2)
+    return float(radii[int(np.argmin(d))])
+
+
+@dataclass
+class CalibrationResult:
+    """Outcome of calibrating one ideal primitive.
+
+    ``reached_state`` is the reduced state (r, beta, V) at the switch (None if the guide
+    failed); ``distance_from_grid`` its scaled distance from the nominal grid point;
+    ``terminal_error`` the scaled distance of the real terminal state from the target (None if
+    tracking did not finish). ``real`` is the real primitive (kept even when rejected for the
+    terminal error, so it can be inspected; None when the run failed).
+    """
+
+    grid_point: tuple[float, float, float]
+    direction: str
+    accepted: bool
+    reason: str
+    real: Primitive | None
+    reached_state: np.ndarray | None
+    distance_from_grid: float | None
+    terminal_error: float | None
+    wall_time_s: float
+    info: dict = field(default_factory=dict)
+
+
+class GuideTimeout(RuntimeError):
+    """The guide did not settle into the drift in time."""
+
+
+def _drift_reset(sim: Simulator, controller: SustainedDriftController, circle: Circle,
+                 beta_mag: float, speed: float) -> None:
+    """Reset the car onto ``circle`` at (R, 0) in a steady drift of |beta| ``beta_mag``."""
+    radius = circle.radius
+    beta = circle.beta_ref(beta_mag)
+    heading = math.pi / 2 if circle.direction == "ccw" else -math.pi / 2  # tangent at (R, 0)
+    r = circle.yaw_rate_sign * speed / radius
+    omega = controller.feedforward_omega(speed)
+    steer = -circle.beta_sign * controller.gains.steer_ff
+    sim.reset((circle.center[0] + radius, circle.center[1], heading - beta),
+              (speed * math.cos(heading), speed * math.sin(heading), r),
+              wheel_speed=omega, command=(steer, omega))
+
+
+def _run_guide(params: Params, seed: int, circle: Circle, beta_mag: float,
+               grid_point: np.ndarray, config: CalibrationConfig,
+               stop_at: int | None = None) -> tuple[Simulator, int, float]:
+    """Run the guide from its reset. Without ``stop_at``: return (sim, best step, distance)
+    of the window search. With ``stop_at``: stop after that many control steps."""
+    g, metric = config.guide, config.metric
+    sim = Simulator(params, seed=seed)
+    ctl = SustainedDriftController(params, circle, beta_mag, sim.wheel_radius)
+    _drift_reset(sim, ctl, circle, beta_mag, math.sqrt(g.alat * circle.radius))
+    dt = sim.control_dt
+    hold_steps = int(round(g.settle_hold / dt))
+    window_steps = max(1, int(round(g.window / dt)))
+    max_steps = int(round(g.timeout / dt))
+    inside, window_start = 0, None
+    best_k, best_d = 0, math.inf
+    for k in range(max_steps + 1):
+        if stop_at is not None and k == stop_at:
+            return sim, k, scaled_distance(sim.measured_reduced_state(), grid_point, metric)
+        delta, omega = ctl(sim.measured)
+        st = ctl.status
+        if stop_at is None:
+            if window_start is None:
+                ok = (abs(st.e_slip) < g.settle_e_slip and abs(st.e_pos) < g.settle_e_pos
+                      and abs(st.e_dir) < g.settle_e_dir)
+                inside = inside + 1 if ok else 0
+                if inside > hold_steps:
+                    window_start = k
+            if window_start is not None:
+                d = scaled_distance(sim.measured_reduced_state(), grid_point, metric)
+                if d < best_d:
+                    best_k, best_d = k, d
+                if k - window_start >= window_steps:
+                    return sim, best_k, best_d
+        sim.step(delta, omega)
+    raise GuideTimeout(f"guide timeout: no settled drift on R = {circle.radius:.2f} m at "
+                       f"|beta| {beta_mag:.2f} rad within {g.timeout:g} s")
+
+
+@dataclass
+class GuideOutcome:
+    """The car at the switch: ``sim`` is ready to be stepped from ``switch_step``.
+
+    ``reached_state`` (r, beta, V) is the state the controller sees at the switch,
+    ``distance`` its scaled distance from the grid point, ``radius`` (m) the guide circle.
+    """
+
+    sim: Simulator
+    switch_step: int
+    reached_state: np.ndarray
+    distance: float
+    radius: float
+    circle: Circle
+
+
+def run_guide(grid_point: Any, direction: str, params: Params | None = None,
+              config: CalibrationConfig | None = None, seed: int = 0) -> GuideOutcome:
+    """Guide the car into (nearly) ``grid_point`` for a primitive of ``direction``.
+
+    Raises :class:`GuideTimeout` if the drift does not settle and
+    :class:`~mjdrift.sim.SimulationError` if the simulation fails. Deterministic for a seed.
+    """
+    params = params if params is not None else load_params()
+    config = config if config is not None else load_calibration_config()
+    grid = np.asarray(grid_point, float)
+    # The grid point's sign says which way the car circles before the flip.
+    circle_dir = "ccw" if direction == "ccw_to_cw" else "cw"
+    radius = guide_radius(grid, config.guide, config.metric)
+    circle = Circle((0.0, 0.0), radius, circle_dir)
+    beta_mag = abs(float(grid[1]))
+    _, switch_k, _ = _run_guide(params, seed, circle, beta_mag, grid, config)
+    sim, _, dist = _run_guide(params, seed, circle, beta_mag, grid, config, stop_at=switch_k)
+    return GuideOutcome(sim, switch_k, sim.measured_reduced_state(), dist, radius, circle)
+
+
+def calibrate_primitive(ideal: Primitive, params: Params | None = None,
+                        config: CalibrationConfig | None = None,
+                        seed: int = 0) -> CalibrationResult:
+    """Guide, track and check one ideal primitive on the MuJoCo car (see module doc).
+
+    Deterministic for a given ``seed`` (no pose noise: calibration sees the true state).
+    """
+    t_start = time.perf_counter()
+    params = params if params is not None else load_params()
+    config = config if config is not None else load_calibration_config()
+    metric, acc = config.metric, config.acceptance
+    grid = np.asarray(ideal.grid_point, float)
+    direction = ideal.direction
+    info: dict[str, Any] = {"seed": seed, "guide": "sustained-drift controller"}
+
+    def result(accepted: bool, reason: str, real: Primitive | None = None,
+               reached: np.ndarray | None = None, dist: float | None = None,
+               term: float | None = None) -> CalibrationResult:
+        return CalibrationResult(tuple(float(v) for v in grid), direction, accepted, reason,
+                                 real, reached, dist, term, time.perf_counter() - t_start, info)
+
+    try:
+        guide = run_guide(grid, direction, params, config, seed)
+    except GuideTimeout as exc:
+        return result(False, str(exc))
+    except SimulationError as exc:
+        return result(False, f"SimulationError during the guide ({exc.kind}): {exc}")
+    sim = guide.sim
+    info.update(guide_radius=guide.radius, guide_beta=abs(float(grid[1])),
+                switch_time_s=guide.switch_step * sim.control_dt)
+
+    tracker = PrimitiveTracker(params, config.tracking, ideal)
+    states = [sim.measured.copy()]
+    commands: list[tuple[float, float]] = []
+    statuses: list[TrackingStatus] = []
+    try:
+        for k in range(tracker.steps):
+            delta, omega = tracker(states[-1], k)
+            statuses.append(tracker.status)
+            commands.append((delta, omega))
+            states.append(sim.step(delta, omega).measured.copy())
+    except SimulationError as exc:
+        reached = _reduced(states[0])
+        return result(False, f"SimulationError while tracking at step {len(commands)} "
+                             f"({exc.kind}): {exc}", None, reached,
+                      scaled_distance(reached, grid, metric))
+    # The last row's command: what the tracker asks for at the final state (never applied
+    # inside the primitive; it keeps tau's columns aligned sample by sample).
+    commands.append(tracker(states[-1], tracker.steps))
+    full = np.array(states)
+    reduced = np.array([_reduced(s) for s in full])
+    cmd = np.array(commands)
+    tau = np.column_stack([reduced, cmd[:, 1], cmd[:, 0]])  # r, beta, V, omega, delta
+    poses = full[:, :3].copy()
+    poses[:, 2] = np.unwrap(poses[:, 2])
+    dx_b, dy_b, dpsi = displacement_from_poses(poses)
+    reached = reduced[0].copy()
+    dist0 = scaled_distance(reached, grid, metric)
+    target = target_state(direction, acc)
+    term = scaled_distance(reduced[-1], target, metric)
+    err = np.array([(s.e_r, s.e_beta, s.e_V) for s in statuses])
+    info.update(
+        reached_state=reached.tolist(),
+        distance_from_grid=dist0,
+        terminal_state=reduced[-1].tolist(),
+        terminal_error=term,
+        target=target.tolist(),
+        tolerance=acc.tolerance,
+        tracking_rms=np.sqrt(np.mean(err ** 2, axis=0)).tolist(),  # (r, |beta|, V) errors
+        saturation_fraction=[float(np.mean([s.delta_saturated for s in statuses])),
+                             float(np.mean([s.omega_saturated for s in statuses]))],
+        ideal_displacement=list(ideal.displacement),
+        gains=[config.tracking.k_V, config.tracking.k_beta, config.tracking.k_r,
+               config.tracking.feedforward_advance],
+    )
+    accepted = term <= acc.tolerance
+    reason = (f"accepted: terminal error {term:.3f} <= {acc.tolerance:g}" if accepted else
+              f"terminal error {term:.3f} > tolerance {acc.tolerance:g} "
+              f"(terminal state {np.round(reduced[-1], 3).tolist()}, "
+              f"target {target.tolist()})")
+    info["reason"] = reason
+    real = Primitive(direction=direction, kind="real", dt=ideal.dt, tau=tau, dx_b=dx_b,
+                     dy_b=dy_b, dpsi=dpsi, grid_point=tuple(float(v) for v in grid),
+                     info={"calibration": _json_ready(info)})
+    return result(accepted, reason, real, reached, dist0, term)
+
+
+def _reduced(full: np.ndarray) -> np.ndarray:
+    _, _, psi, xdot, ydot, psidot = full
+    beta = math.remainder(math.atan2(ydot, xdot) - psi, 2.0 * math.pi)
+    return np.array([psidot, beta, math.hypot(xdot, ydot)])
+
+
+def _json_ready(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_ready(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.floating | np.integer):
+        return obj.item()
+    return obj
+
+
+# --------------------------------------------------------------------------------------------
+# Many primitives in parallel
+# --------------------------------------------------------------------------------------------
+
+
+def _calibrate_job(job: tuple[int, Primitive, Params | None, CalibrationConfig | None, int]
+                   ) -> tuple[int, CalibrationResult]:
+    index, ideal, params, config, seed = job
+    try:
+        return index, calibrate_primitive(ideal, params, config, seed)
+    except Exception as exc:  # noqa: BLE001 - a worker must report, not die, on any failure
+        return index, CalibrationResult(tuple(ideal.grid_point), ideal.direction, False,
+                                        f"calibration crashed: {type(exc).__name__}: {exc}",
+                                        None, None, None, None, 0.0)
+
+
+def calibrate_many(ideals: Iterable[Primitive], workers: int = 2,
+                   on_result: Callable[[CalibrationResult], None] | None = None, *,
+                   params: Params | None = None, config: CalibrationConfig | None = None,
+                   seed: int = 0, progress: bool = True) -> list[CalibrationResult]:
+    """Calibrate ``ideals`` in ``workers`` processes; results in input order.
+
+    ``on_result`` is called in the calling process as each primitive finishes (in completion
+    order), so the caller can save it atomically and resume later by skipping those already
+    saved. Every primitive uses the same ``seed`` (each run is independent and deterministic).
+    Workers are *spawned* (fresh interpreters: no forked MuJoCo/CasADi state), so a calling
+    script needs the usual ``if __name__ == "__main__":`` guard. A primitive whose calibration
+    raises is returned as rejected ("calibration crashed: ..."), never lost.
+    """
+    ideals = list(ideals)
+    params = params if params is not None else load_params()
+    config = config if config is not None else load_calibration_config()
+    jobs = [(i, p, params, config, seed) for i, p in enumerate(ideals)]
+    results: list[CalibrationResult | None] = [None] * len(jobs)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), desc="calibration", unit="prim")
+
+    def collect(item: tuple[int, CalibrationResult]) -> None:
+        index, res = item
+        results[index] = res
+        if on_result is not None:
+            on_result(res)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(accepted=sum(1 for r in results if r is not None and r.accepted))
+
+    try:
+        if workers <= 1 or len(jobs) <= 1:
+            for job in jobs:
+                collect(_calibrate_job(job))
+        else:
+            # spawn: MuJoCo and CasADi state must not be forked into the workers.
+            with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+                for item in pool.imap_unordered(_calibrate_job, jobs):
+                    collect(item)
+    finally:
+        if bar is not None:
+            bar.close()
+    return [r for r in results if r is not None]

@@ -1,0 +1,214 @@
+"""The offline pipeline behind ``scripts/calibrate.py``: ideal primitives -> MuJoCo calibration
+-> library (-> lookup table), resumable.
+
+Progress is kept in ``<out>/calibration_state.json`` (one entry per ideal primitive, keyed by
+its file name, with the sha256 of the ideal file it was calibrated from); each accepted real
+primitive is written atomically as soon as it arrives. An interrupted run therefore loses at
+most the primitives in flight, and ``resume`` redoes only what is missing or was calibrated
+from a different ideal primitive.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mjdrift.primitives import library as lib
+from mjdrift.primitives.calibration import CalibrationConfig, CalibrationResult, calibrate_many
+from mjdrift.primitives.primitive import DIRECTIONS, integrate_poses
+from mjdrift.primitives.trajopt import (
+    TrajoptConfig,
+    build_ideal_library,
+    grid_points,
+    load_trajopt_config,
+)
+
+STATE_FILE = "calibration_state.json"
+REPORT_FILE = "calibration_report.json"
+FIGURE_FILE = "calibration.png"
+
+
+def _atomic_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        json.dump(obj, fh, indent=1, allow_nan=False)
+        fh.write("\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.chmod(tmp, 0o644)
+    os.replace(tmp, path)
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _load_state(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        return {}
+    try:
+        state = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}  # a damaged progress file only costs a recalibration
+    return state if isinstance(state, dict) else {}
+
+
+def _ideal_set(out: Path, resume: bool, log: Callable[[str], None],
+               config: TrajoptConfig) -> lib.Library:
+    """The ideal library in ``out``: reused when resuming and still valid, else rebuilt."""
+    expected = 2 * len(grid_points(config))
+    if resume:
+        try:
+            ideal = lib.load_library(out, kind="ideal")
+            if not ideal.stale and len(ideal) == expected:
+                log(f"ideal primitives: reusing {len(ideal)} in {out}/ideal")
+                return ideal
+        except lib.LibraryError:
+            pass
+    log("ideal primitives: solving the trajectory optimisation grid (CasADi/IPOPT)")
+    results, _ = build_ideal_library(out, config=config, progress=False)
+    failures = [r for r in results if not r.success]
+    for r in failures:
+        log(f"  trajopt failed at {r.grid_point}: {r.reason}")
+    # A new ideal set invalidates every real primitive recorded from the old one.
+    for old in (out / "real").glob("*.json"):
+        old.unlink()
+    return lib.load_library(out, kind="ideal")
+
+
+def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, resume: bool = True,
+                      progress: bool = True, log: Callable[[str], None] = print,
+                      trajopt_config: TrajoptConfig | None = None,
+                      calibration_config: CalibrationConfig | None = None) -> dict:
+    """Run the pipeline into ``out``; returns the report (also written to
+    ``out/calibration_report.json``). The configs default to the packaged files."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    trajopt_config = trajopt_config if trajopt_config is not None else load_trajopt_config()
+    ideal_lib = _ideal_set(out, resume, log, trajopt_config)
+    ideals = [p for d in DIRECTIONS for p in ideal_lib.primitives(d)]
+    state_path = out / STATE_FILE
+    state = _load_state(state_path) if resume else {}
+    keys = {}
+    for p in ideals:
+        rel = lib.primitive_filename(p)  # "ideal/<name>.json"
+        keys[id(p)] = (Path(rel).name, _sha(out / rel))
+    todo = [p for p in ideals
+            if state.get(keys[id(p)][0], {}).get("ideal_sha256") != keys[id(p)][1]
+            or (state[keys[id(p)][0]].get("accepted") and not (out / "real" / keys[id(p)][0])
+                .is_file())]
+    log(f"calibration: {len(ideals) - len(todo)} of {len(ideals)} already done, "
+        f"{len(todo)} to run on {workers} worker(s)")
+    by_key = {(p.direction, p.grid_point): keys[id(p)] for p in ideals}
+
+    def on_result(res: CalibrationResult) -> None:
+        name, sha = by_key[(res.direction, tuple(res.grid_point))]
+        if res.accepted and res.real is not None:
+            lib.save_primitive(out, res.real)
+        else:
+            stale = out / "real" / name
+            if stale.is_file():
+                stale.unlink()
+        state[name] = {
+            "ideal_sha256": sha, "direction": res.direction,
+            "grid_point": list(res.grid_point), "accepted": bool(res.accepted),
+            "reason": res.reason, "terminal_error": res.terminal_error,
+            "distance_from_grid": res.distance_from_grid,
+            "reached_state": None if res.reached_state is None
+            else [float(v) for v in res.reached_state],
+            "wall_time_s": res.wall_time_s,
+        }
+        _atomic_json(state_path, state)
+
+    if todo:
+        calibrate_many(todo, workers=workers, on_result=on_result, progress=progress,
+                       config=calibration_config)
+    entries = [state[keys[id(p)][0]] for p in ideals]
+    accepted = [e for e in entries if e["accepted"]]
+    rejected = [{"direction": e["direction"], "grid_point": e["grid_point"],
+                 "reason": e["reason"]} for e in entries if not e["accepted"]]
+    provenance = {
+        "builder": "scripts/calibrate.py (mjdrift.primitives.pipeline)",
+        "calibration": {"accepted": len(accepted), "total": len(entries)},
+    }
+    if accepted:
+        lib.write_manifest(out, {**ideal_lib.provenance, **provenance})
+    wall = time.perf_counter() - start
+    report = {
+        "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "total": len(entries),
+        "accepted": len(accepted),
+        "rejected": rejected,
+        "wall_time_s": wall,
+        "resumed": len(ideals) - len(todo),
+        "primitives": entries,
+        "distance_from_grid": _stats([e["distance_from_grid"] for e in entries]),
+        "terminal_error": _stats([e["terminal_error"] for e in entries]),
+    }
+    _atomic_json(out / REPORT_FILE, report)
+    try:
+        plot_library(out, ideal_lib, out / FIGURE_FILE)
+    except lib.LibraryError:
+        pass
+    return report
+
+
+def _stats(values: list[float | None]) -> dict[str, float | None]:
+    v = np.array([x for x in values if x is not None], dtype=float)
+    if not v.size:
+        return {"min": None, "median": None, "max": None}
+    return {"min": float(v.min()), "median": float(np.median(v)), "max": float(v.max())}
+
+
+def plot_library(out: Path, ideal_lib: lib.Library, path: Path) -> None:
+    """Ideal vs real primitives: (r, beta, V) over time and the placed S-curves in the plane."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    try:
+        real = lib.load_library(out, kind="real")
+        real_prims = {(p.direction, p.grid_point): p for d in DIRECTIONS
+                      for p in real.primitives(d)}
+    except lib.LibraryError:
+        real_prims = {}
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8))
+    labels = ("r (rad/s)", "beta (rad)", "V (m/s)")
+    for ideal in ideal_lib.primitives("ccw_to_cw"):
+        real_p = real_prims.get((ideal.direction, ideal.grid_point))
+        t = np.arange(ideal.T) * ideal.dt
+        for j, ax in enumerate((axes[0, 0], axes[0, 1], axes[1, 0])):
+            ax.plot(t, ideal.tau[:, j], color="0.6", lw=0.7)
+            if real_p is not None:
+                ax.plot(np.arange(real_p.T) * real_p.dt, real_p.tau[:, j], color="C3", lw=0.7)
+        poses = integrate_poses(ideal.tau, ideal.dt)
+        axes[1, 1].plot(poses[:, 0], poses[:, 1], color="0.6", lw=0.7)
+        if real_p is not None:
+            rp = integrate_poses(real_p.tau, real_p.dt)
+            axes[1, 1].plot(rp[:, 0], rp[:, 1], color="C3", lw=0.7)
+    for j, ax in enumerate((axes[0, 0], axes[0, 1], axes[1, 0])):
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel(labels[j])
+        ax.grid(alpha=0.3)
+    ax = axes[1, 1]
+    ax.set_aspect("equal")
+    ax.set_xlabel("x_b (m), initial body frame")
+    ax.set_ylabel("y_b (m)")
+    ax.grid(alpha=0.3)
+    fig.suptitle(f"ccw_to_cw primitives: ideal (bicycle model, grey) vs real (MuJoCo, red); "
+                 f"{len(real_prims)} real of {len(ideal_lib)} ideal")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,59 @@
+"""Rebuild the inertia-drift primitive library for the car: trajectory optimisation on the
+bicycle model, calibration on the MuJoCo car, library on disk.
+
+    python scripts/calibrate.py [--out DIR] [--workers N] [--no-resume]
+    python scripts/calibrate.py --check [DIR]
+
+Resumable: finished primitives are kept (see mjdrift/primitives/pipeline.py), so an
+interrupted run (Ctrl-C, kill) continues where it stopped. ``--check`` validates a library
+without changing it: exit 0 with a one-line summary, or exit 2 naming the problem.
+"""
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from mjdrift.primitives.library import DEFAULT_DIR, LibraryError, check_library
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=DEFAULT_DIR,
+                        help=f"library directory (default {DEFAULT_DIR})")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                        help="parallel calibration processes (default: number of cores)")
+    parser.add_argument("--no-resume", action="store_true",
+                        help="recompute everything instead of finishing what is missing")
+    parser.add_argument("--check", nargs="?", const=DEFAULT_DIR, type=Path, metavar="DIR",
+                        help="validate the library in DIR (default %(const)s) and exit")
+    args = parser.parse_args(argv)
+    if args.check is not None:
+        try:
+            print(check_library(args.check))
+        except LibraryError as exc:
+            print(f"calibrate.py --check: {exc}", file=sys.stderr)
+            return 2
+        return 0
+    if args.workers < 1:
+        print(f"calibrate.py: --workers must be >= 1, got {args.workers}", file=sys.stderr)
+        return 2
+    from mjdrift.primitives.pipeline import calibrate_library
+
+    try:
+        report = calibrate_library(args.out, workers=args.workers, resume=not args.no_resume)
+    except KeyboardInterrupt:
+        print("\ninterrupted: finished primitives are saved; run again to resume",
+              file=sys.stderr)
+        return 130
+    print(f"{report['accepted']}/{report['total']} primitives accepted in "
+          f"{report['wall_time_s']:.0f} s; report {args.out / 'calibration_report.json'}")
+    for rej in report["rejected"][:10]:
+        print(f"  rejected {rej['direction']} {rej['grid_point']}: {rej['reason']}")
+    if len(report["rejected"]) > 10:
+        print(f"  ... and {len(report['rejected']) - 10} more (see the report)")
+    return 0 if report["accepted"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,203 @@
+"""Calibration of primitives on the MuJoCo car (mjdrift.primitives.calibration), end to end on
+a synthetic "ideal" primitive: an open-loop manoeuvre recorded on the car itself from the very
+state the guide reaches, so tracking it from there must reproduce it."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from mjdrift.params import ParameterError, load_params
+from mjdrift.primitives import calibration as cal
+from mjdrift.primitives.calibration import (
+    CalibrationResult,
+    calibrate_many,
+    calibrate_primitive,
+    guide_radius,
+    load_calibration_config,
+    run_guide,
+    scaled_distance,
+    target_state,
+)
+from mjdrift.primitives.primitive import Primitive, displacement_from_poses, integrate_poses
+from mjdrift.sim import SimulationError, reduced_from_full
+
+GRID_POINT = (1.9, -1.0, 1.9)  # a sustained-drift-compatible grid point (R = 1 m)
+
+
+@pytest.fixture(scope="module")
+def params():
+    return load_params()
+
+
+@pytest.fixture(scope="module")
+def config():
+    # No feedforward advance: the synthetic reference holds the commands actually applied.
+    base = load_calibration_config()
+    return dataclasses.replace(base, tracking=dataclasses.replace(base.tracking,
+                                                                  feedforward_advance=0.0))
+
+
+def _flick_commands() -> list[tuple[float, float]]:
+    """(delta, omega) of a hand-made flick: near-rolling wheels with right lock (the yaw rate
+    reverses), a burst of wheel speed, then countersteer with spinning wheels (1.5 s)."""
+    return [(-0.45, 40.0)] * 60 + [(-0.2, 100.0)] * 30 + [(0.2, 95.0)] * 60
+
+
+@pytest.fixture(scope="module")
+def synthetic(params, config):
+    """The recorded manoeuvre as an ideal ccw_to_cw primitive at GRID_POINT."""
+    guide = run_guide(GRID_POINT, "ccw_to_cw", params, config)
+    sim = guide.sim
+    rows, poses = [], [sim.measured[:3].copy()]
+    for delta, omega in _flick_commands():
+        state = sim.measured
+        sim.step(delta, omega)
+        rows.append([*reduced_from_full(state), sim.command[1], sim.command[0]])
+        poses.append(sim.measured[:3].copy())
+    rows.append([*reduced_from_full(sim.measured), sim.command[1], sim.command[0]])
+    tau = np.array(rows)
+    poses = np.array(poses)
+    poses[:, 2] = np.unwrap(poses[:, 2])
+    dx, dy, dpsi = displacement_from_poses(poses)
+    return Primitive("ccw_to_cw", "ideal", params.sim.control_dt, tau, dx, dy, dpsi, GRID_POINT,
+                     {"source": "recorded open-loop flick"})
+
+
+def _accepting(config, prim, tolerance=0.3):
+    """Config whose target is the synthetic primitive's own terminal state."""
+    r, beta, v = prim.terminal_state
+    acc = dataclasses.replace(config.acceptance, target_r=r, target_beta=beta, target_V=v,
+                              tolerance=tolerance)
+    return dataclasses.replace(config, acceptance=acc)
+
+
+# --- configuration and helpers ------------------------------------------------------------
+
+def test_config_loads_and_is_validated(tmp_path):
+    cfg = load_calibration_config()
+    assert cfg.acceptance.tolerance > 0 and cfg.guide.timeout > cfg.guide.window
+    text = cal.CALIBRATION_FILE.read_text().replace("scale_beta = 0.3", "scale_beta = -0.3")
+    bad = tmp_path / "calibration.toml"
+    bad.write_text(text)
+    with pytest.raises(ParameterError, match="scale_beta"):
+        load_calibration_config(bad)
+
+
+def test_target_is_mirrored_for_cw_to_ccw(config):
+    a = target_state("ccw_to_cw", config.acceptance)
+    b = target_state("cw_to_ccw", config.acceptance)
+    np.testing.assert_allclose(a, [-1.9, 1.0, 1.9])
+    np.testing.assert_allclose(b, [1.9, -1.0, 1.9])
+
+
+def test_guide_radius_follows_the_drift_manifold(config):
+    g, m = config.guide, config.metric
+    assert guide_radius((1.9, -1.0, 1.9), g, m) == pytest.approx(1.0, abs=0.03)
+    assert guide_radius((1.5, -1.0, 2.3), g, m) == pytest.approx(g.radius_max)
+    assert guide_radius((2.3, -1.0, 1.5), g, m) < 0.75
+    # A small |beta| is not held on a tight circle: the radius floor rises.
+    assert guide_radius((2.3, -0.7, 1.5), g, m) == pytest.approx(g.low_beta_radius_min)
+
+
+def test_guide_reaches_a_sustained_compatible_grid_point(params, config):
+    guide = run_guide(GRID_POINT, "ccw_to_cw", params, config)
+    assert guide.distance < 0.2
+    assert guide.distance == pytest.approx(
+        scaled_distance(guide.reached_state, GRID_POINT, config.metric))
+    mirrored = run_guide((-1.9, 1.0, 1.9), "cw_to_ccw", params, config)
+    assert mirrored.circle.direction == "cw" and mirrored.distance < 0.2
+
+
+# --- end to end -----------------------------------------------------------------------------
+
+def test_end_to_end_reproduces_a_feasible_reference(params, config, synthetic):
+    res = calibrate_primitive(synthetic, params, _accepting(config, synthetic))
+    assert isinstance(res, CalibrationResult) and res.accepted, res.reason
+    real = res.real
+    assert real.kind == "real" and real.direction == "ccw_to_cw" and real.T == synthetic.T
+    assert real.grid_point == GRID_POINT
+    # Initial state = the state at the switch (the same guide run as the one recorded from).
+    np.testing.assert_array_equal(real.initial_state, res.reached_state)
+    np.testing.assert_allclose(real.initial_state, synthetic.initial_state, atol=1e-12)
+    assert res.distance_from_grid == pytest.approx(
+        scaled_distance(res.reached_state, GRID_POINT, config.metric))
+    # Tracking a feasible reference from its own start: the car does it again.
+    np.testing.assert_allclose(real.tau, synthetic.tau, atol=1e-6)
+    assert res.terminal_error < 1e-6
+    assert res.wall_time_s > 0 and real.info["calibration"]["guide_radius"] > 0
+
+
+def test_real_displacement_matches_the_recorded_poses(params, config, synthetic):
+    res = calibrate_primitive(synthetic, params, config)
+    real = res.real
+    # Replay the recorded commands from the same switch state; collect the CoM poses.
+    guide = run_guide(GRID_POINT, "ccw_to_cw", params, config)
+    sim = guide.sim
+    poses = [sim.measured[:3].copy()]
+    for omega, delta in real.tau[:-1, 3:5]:
+        sim.step(delta, omega)
+        poses.append(sim.measured[:3].copy())
+    poses = np.array(poses)
+    np.testing.assert_allclose([reduced_from_full(s) for s in [sim.measured]],
+                               [real.terminal_state], atol=1e-9)
+    poses[:, 2] = np.unwrap(poses[:, 2])
+    np.testing.assert_allclose(real.displacement, displacement_from_poses(poses), atol=1e-9)
+    # And it agrees with integrating the reduced state (eq. xypsi) to a few centimetres.
+    integrated = displacement_from_poses(integrate_poses(real.tau, real.dt))
+    np.testing.assert_allclose(real.displacement, integrated, atol=0.05)
+
+
+def test_impossible_tolerance_is_rejected_with_a_reason(params, config, synthetic):
+    strict = dataclasses.replace(config, acceptance=dataclasses.replace(config.acceptance,
+                                                                       tolerance=1e-6))
+    res = calibrate_primitive(synthetic, params, strict)
+    assert not res.accepted
+    assert res.reason.startswith("terminal error") and "tolerance 1e-06" in res.reason
+    assert res.real is not None and res.terminal_error > 1e-6
+    expected = scaled_distance(res.real.terminal_state, target_state("ccw_to_cw",
+                                                                     config.acceptance),
+                               config.metric)
+    assert res.terminal_error == pytest.approx(expected)
+
+
+def test_guide_timeout_is_a_rejection(params, config, synthetic):
+    never = dataclasses.replace(config, guide=dataclasses.replace(config.guide,
+                                                                 settle_e_slip=1e-9))
+    res = calibrate_primitive(synthetic, params, never)
+    assert not res.accepted and res.reason.startswith("guide timeout")
+    assert res.real is None and res.reached_state is None
+
+
+def test_simulation_error_while_tracking_is_a_rejection(params, config, synthetic, monkeypatch):
+    class Failing(cal.PrimitiveTracker):
+        def __call__(self, state, k):
+            if k == 5:
+                raise SimulationError("test blow-up", 0.05, "blowup")
+            return super().__call__(state, k)
+
+    monkeypatch.setattr(cal, "PrimitiveTracker", Failing)
+    res = calibrate_primitive(synthetic, params, config)
+    assert not res.accepted and "SimulationError while tracking at step 5" in res.reason
+    assert res.real is None and res.reached_state is not None
+
+
+def test_deterministic_for_a_seed(params, config, synthetic):
+    a = calibrate_primitive(synthetic, params, config, seed=3)
+    b = calibrate_primitive(synthetic, params, config, seed=3)
+    np.testing.assert_array_equal(a.real.tau, b.real.tau)
+    assert a.real.displacement == b.real.displacement
+    assert (a.accepted, a.reason, a.terminal_error) == (b.accepted, b.reason, b.terminal_error)
+
+
+def test_calibrate_many_in_two_processes(params, config, synthetic):
+    seen: list[CalibrationResult] = []
+    ideals = [synthetic, synthetic.mirrored()]
+    results = calibrate_many(ideals, workers=2, on_result=seen.append, params=params,
+                             config=config, progress=False)
+    assert len(seen) == 2 and [r.direction for r in results] == ["ccw_to_cw", "cw_to_ccw"]
+    assert all(r.real is not None and r.real.direction == r.direction for r in results)
+    single = calibrate_primitive(synthetic, params, config)
+    np.testing.assert_array_equal(results[0].real.tau, single.real.tau)
