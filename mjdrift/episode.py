@@ -6,8 +6,9 @@ omega)`` (world-frame full state (x, y, psi, xdot, ydot, psidot) in SI units; t 
 angle in rad, wheel speed in rad/s), and exposes what it is doing: ``mode`` ("entry",
 "sustained" or "inertia"), ``target_index`` (index into ``task.circles`` of the circle it
 currently targets) and ``events`` (its switches). :class:`SingleCircleDriver` covers one-circle
-tasks (entry manoeuvre, then sustained drift); consecutive drift over several circles needs the
-primitive planner, which will be another driver behind :func:`make_driver`.
+tasks (entry manoeuvre, then sustained drift); consecutive drift over several circles is driven
+by the primitive planner (:class:`mjdrift.planner.PlannerDriver`), which needs a calibrated
+primitive library; :func:`make_driver` picks the right one.
 
 The log holds the *true* state (what the metrics judge), even when the driver sees a noisy
 estimate. Errors are against the circle targeted at each sample.
@@ -42,7 +43,6 @@ from mjdrift.sim import Perturbation, SimulationError, Simulator
 from mjdrift.tasks import Task
 
 NOMINAL = Perturbation()  # frozen: safe to share as a default
-PLANNER_MISSING = "consecutive inertia drift needs the primitive planner, not implemented yet"
 
 # Columns of log.csv, in order, with units (the README line of the file).
 LOG_COLUMNS = {
@@ -51,10 +51,6 @@ LOG_COLUMNS = {
     "target": "index into task circles", "e_slip": "rad", "e_pos": "m", "e_dir": "rad",
     "lap": "lap in progress, 0 = not counted yet",
 }
-
-
-class PlannerUnavailableError(NotImplementedError):
-    """The task needs a driver that does not exist yet (multi-circle: the planner)."""
 
 
 @dataclass(frozen=True)
@@ -118,21 +114,36 @@ class SingleCircleDriver:
         return command
 
 
-def check_supported(task: Task) -> None:
-    """Raise :class:`PlannerUnavailableError` if no driver can run ``task`` yet."""
-    if len(task.circles) != 1:
-        raise PlannerUnavailableError(PLANNER_MISSING)
+def load_primitive_set(library: Path | None = None, reference: str = "online"):
+    """The calibrated (real) primitives of ``library`` (default: the shipped ``primitives/``)
+    for the planner; raises :class:`~mjdrift.primitives.library.LibraryError` naming the fix."""
+    from mjdrift.datadriven.reference import PrimitiveSet
+    from mjdrift.primitives.library import DEFAULT_DIR, load_library
+
+    library = Path(library) if library is not None else DEFAULT_DIR
+    table = None
+    if reference == "table":
+        from mjdrift.datadriven.table import load_table
+
+        table = load_table(library / "table", library)
+    return PrimitiveSet.from_library(load_library(library, kind="real"), reference, table=table)
 
 
 def make_driver(task: Task, params: Params, wheel_radius: float,
-                library: Path | None = None, settle_filter: float = 0.0) -> Driver:
-    """The driver for ``task``; raises :class:`PlannerUnavailableError` for several circles.
+                library: Path | None = None, settle_filter: float = 0.0,
+                reference: str = "online") -> Driver:
+    """The driver for ``task``: entry + sustained drift for one circle, the primitive planner
+    (with the real primitives of ``library``, averaged by ``reference``) for several.
 
-    ``library`` (the primitive library folder) is for the planner; one circle ignores it.
-    ``settle_filter`` (s) is the time constant of the errors judged by the settle test.
+    ``settle_filter`` (s) is the time constant of the errors judged by the settle tests.
     """
-    check_supported(task)
-    return SingleCircleDriver(task, params, wheel_radius, settle_filter)
+    if len(task.circles) == 1:
+        return SingleCircleDriver(task, params, wheel_radius, settle_filter)
+    from mjdrift.control.tracking import load_tracking_gains
+    from mjdrift.planner import PlannerDriver
+
+    return PlannerDriver(task, params, wheel_radius, load_primitive_set(library, reference),
+                         load_tracking_gains(), settle_filter)
 
 
 class LapCounter:
@@ -186,6 +197,7 @@ class EpisodeResult:
     model: mujoco.MjModel
     frame_times: np.ndarray = field(default_factory=lambda: np.zeros(0))
     frames: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    references: list = field(default_factory=list)  # the planner's tracked primitives
 
     def write_summary(self, path: str | Path) -> None:
         """summary.json (null for missing or non-finite numbers)."""
@@ -261,13 +273,14 @@ def run_episode(
     library: Path | None = None,
     command_line: Sequence[str] | None = None,
     driver: Driver | None = None,
+    reference: str = "online",
 ) -> EpisodeResult:
     """Drive ``task`` for ``laps`` laps from its start pose at rest.
 
     Stops after ``laps`` laps, on a :class:`SimulationError` or :class:`EntryError` (recorded
     as the summary's ``failure``), or at ``max_time`` s (default from ``metrics.toml``
     [episode]). ``record_frames`` logs qpos at the video rate. ``driver`` overrides
-    :func:`make_driver` (which raises :class:`PlannerUnavailableError` for several circles).
+    :func:`make_driver` (the planner for several circles, with ``library`` and ``reference``).
     """
     if isinstance(laps, bool) or not isinstance(laps, int) or laps < 1:
         raise ValueError(f"laps must be a whole number >= 1, got {laps!r}")
@@ -280,7 +293,7 @@ def run_episode(
     sim = Simulator(params, perturbation, noise=noise, seed=seed)
     if driver is None:
         driver = make_driver(task, params, sim.wheel_radius, library,
-                             settings.window.settle_filter)
+                             settings.window.settle_filter, reference)
     config = run_config(task, laps, params, settings, perturbation, noise, seed, max_time,
                         library, command_line)
 
@@ -325,7 +338,9 @@ def run_episode(
             # The sample that closes a lap belongs to that lap, not to the next one.
             lap_col[k] = counter.completed + (not done) if counter.started else 0
             k += 1
-            if counter.completed >= laps:
+            # The last lap ends as the final inertia drift starts: run on until its hand-over
+            # has been judged, so every transition of the run has an outcome.
+            if counter.completed >= laps and not getattr(driver, "busy", False):
                 break
             if t >= max_time - 1e-9:
                 where = (f"after {counter.completed} of {laps} laps" if counter.started
@@ -352,9 +367,36 @@ def run_episode(
                         laps_completed=counter.completed, failure=failure, wall_time=wall,
                         config=config, settings=settings)
     summary["events"] = [dataclasses.asdict(e) for e in driver.events]
+    summary["confined"] = confinement(task, log)
+    transitions = getattr(driver, "transitions", None)
+    if transitions is not None:
+        # Succeeded = the drift on the next circle settled afterwards (planner's judgement),
+        # not merely handed over.
+        summary["transitions"] = transitions
+        summary["transitions_succeeded"] = sum(1 for tr in transitions if tr.get("settled"))
+        summary["config"]["reference"] = reference
     qpos = np.array(frames) if frames else np.zeros((0, sim.model.nq))
     return EpisodeResult(task, log, list(driver.events), summary, sim.model,
-                         np.array(frame_times), qpos)
+                         np.array(frame_times), qpos, list(getattr(driver, "references", [])))
+
+
+def confinement(task: Task, log: dict[str, np.ndarray], box_margin: float = 0.5) -> dict:
+    """Does the path stay in the task's space? The paper's "confined space": inside the
+    circles' bounding box grown by ``box_margin`` (m), and, outside the entry, how far (m) the
+    car ever is from the nearest target circle."""
+    x, y = np.asarray(log["x"], float), np.asarray(log["y"], float)
+    xmin, ymin, xmax, ymax = task.bounding_box(box_margin)
+    in_box = (x >= xmin) & (x <= xmax) & (y >= ymin) & (y <= ymax)
+    after = np.asarray(log["mode"]) != "entry"
+    centres = np.array([c.center for c in task.circles])
+    if after.any():
+        d = np.hypot(x[after, None] - centres[None, :, 0], y[after, None] - centres[None, :, 1])
+        far = float(np.max(np.min(np.abs(d - task.radius), axis=1)))
+    else:
+        far = None
+    return {"box_margin_m": box_margin, "within_box": bool(np.all(in_box)),
+            "within_box_after_entry": bool(np.all(in_box[after])),
+            "max_distance_to_circles_m": far}
 
 
 def _build_log(task: Task, t: np.ndarray, states: np.ndarray, commands: np.ndarray,

@@ -129,7 +129,8 @@ class SustainedParams:
         _positive(self, where, "curvature_min", "curvature_max", "alat_init", "alat_tau",
                   "slip_ratio")
         _non_negative(self, where, "beta_kp", "beta_ki", "beta_int_limit", "yaw_kr", "pos_kp",
-                      "dir_kd", "speed_kp", "speed_ki", "speed_int_limit", "beta_omega_k", "lock_omega_k")
+                      "dir_kd", "speed_kp", "speed_ki", "speed_int_limit", "beta_omega_k",
+                      "lock_omega_k")
         if self.curvature_min >= self.curvature_max:
             raise ParameterError(f"{where}: curvature_min must be below curvature_max")
 
@@ -177,16 +178,19 @@ class PlannerParams:
     init_e_slip: float  # rad
     init_e_dir: float  # rad
     end_error: float  # scaled
+    state_filter: float  # s
     scale_e_pos: float  # m
     scale_e_slip: float  # rad
     scale_e_dir: float  # rad
     handover_e_slip: float  # rad
+    settle_timeout: float  # s
     handover_min_fraction: float
 
     def validate(self, where: str) -> None:
         _positive(self, where, "init_e_pos", "init_e_slip", "init_e_dir", "end_error",
-                  "scale_e_pos", "scale_e_slip", "scale_e_dir", "handover_e_slip")
-        _non_negative(self, where, "dwell", "handover_min_fraction")
+                  "scale_e_pos", "scale_e_slip", "scale_e_dir", "handover_e_slip",
+                  "settle_timeout")
+        _non_negative(self, where, "dwell", "handover_min_fraction", "state_filter")
         if self.handover_min_fraction > 1:
             raise ParameterError(f"{where}.handover_min_fraction: must be in [0, 1]")
 

@@ -73,6 +73,7 @@ class PlannerDriver:
         self.events: list[PlannerEvent] = [PlannerEvent(0.0, "entry", 0, "start: run-up")]
         self.monitor = self._monitor(0, params.settle)
         self.transitions: list[dict] = []
+        self.references: list = []  # the averaged primitive tracked in each transition
         self._revolutions = 0.0
         self._bearing: float | None = None
         self._armed = False
@@ -80,7 +81,12 @@ class PlannerDriver:
         self._tracker: PrimitiveTracker | None = None
         self._k = 0
         self._pending: dict | None = None  # the last hand-over, until its drift settles
-        self.step_cost: list[float] = []
+        self._reduced_mean: np.ndarray | None = None
+
+    @property
+    def busy(self) -> bool:
+        """An inertia drift is under way or its hand-over has not been judged yet."""
+        return self.mode == "inertia" or self._pending is not None
 
     # --- helpers ---------------------------------------------------------------------------
     def _monitor(self, index: int, thresholds: SettleParams) -> SettleMonitor:
@@ -100,9 +106,17 @@ class PlannerDriver:
         """Scaled predicted terminal error against the next circle, its components and the
         prediction it came from."""
         x, y, psi, xdot, ydot, psidot = state
-        speed = math.hypot(xdot, ydot)
-        beta = wrap_angle(math.atan2(ydot, xdot) - psi)
-        pred = self.primitives.predict(self.direction(), (psidot, beta, speed))
+        reduced = np.array([psidot, wrap_angle(math.atan2(ydot, xdot) - psi),
+                            math.hypot(xdot, ydot)])
+        # The yaw rate of a sliding car jitters by a few hundredths; the primitives'
+        # displacements differ by metres across the grid, so the weights would amplify that
+        # jitter into a jumping prediction. Judge a short-time mean of the reduced state.
+        if self._reduced_mean is None:
+            self._reduced_mean = reduced
+        else:
+            alpha = min(1.0, self.dt / self.p.state_filter) if self.p.state_filter > 0 else 1.0
+            self._reduced_mean = self._reduced_mean + alpha * (reduced - self._reduced_mean)
+        pred = self.primitives.predict(self.direction(), self._reduced_mean)
         dx, dy, dpsi = pred.displacement
         xe, ye, psie = body_to_world((x, y, psi), dx, dy, dpsi)
         nxt = self.task.next_index(self.target_index)
@@ -135,15 +149,21 @@ class PlannerDriver:
         self.mode = "sustained"
         self._revolutions, self._bearing = 0.0, None
         self._armed, self._e_prev = False, math.inf
+        self._reduced_mean = None
         self.events.append(PlannerEvent(t, "sustained", self.target_index, reason, data or {}))
 
     def _sustained(self, state: np.ndarray, t: float) -> tuple[float, float]:
         command = self.sustained(state)
         self._advance_revolutions(state)
-        if self._pending is not None and self._pending_monitor.update(state, t):
-            self._pending["settled"] = True
-            self._pending["settled_after_s"] = t - self._pending["t_handover"]
-            self._pending = None
+        if self._pending is not None:
+            waited = t - self._pending["t_handover"]
+            if self._pending_monitor.update(state, t):
+                self._pending["settled"] = True
+                self._pending["settled_after_s"] = waited
+                self._pending = None
+            elif waited > self.p.settle_timeout:
+                self._pending["failure"] = f"did not settle within {self.p.settle_timeout:g} s"
+                self._pending = None
         st = self.sustained.status
         calm = (abs(st.e_pos) <= self.p.init_e_pos and abs(st.e_slip) <= self.p.init_e_slip
                 and abs(st.e_dir) <= self.p.init_e_dir)
@@ -163,6 +183,7 @@ class PlannerDriver:
         direction = self.direction()
         reference = self.primitives.reference(direction, reduced, pred)
         self._tracker = PrimitiveTracker(self.params, self.gains, reference)
+        self.references.append(reference)
         self._k = 0
         origin = self.target_index
         self.target_index = self.task.next_index(origin)

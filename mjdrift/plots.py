@@ -106,3 +106,34 @@ def plot_errors(log: Mapping[str, np.ndarray], path: str | Path, handover_exclus
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_inertia(log: Mapping[str, np.ndarray], transitions: list[dict], references: list,
+                 path: str | Path, index: int = 0) -> None:
+    """Reference (averaged primitive) vs actual reduced state (r, beta, V) and inputs during
+    inertia drift ``index`` (the paper's Fig. 7d)."""
+    if not transitions or index >= len(transitions) or index >= len(references):
+        return
+    tr, ref = transitions[index], references[index]
+    t = np.asarray(log["t"], dtype=float)
+    t0 = tr["t_switch"]
+    t1 = tr.get("t_handover", t0 + ref.duration)
+    sel = (t >= t0 - 0.3) & (t <= t1 + 0.5)
+    tau_t = t0 + np.arange(ref.T) * ref.dt
+    fig, axes = plt.subplots(5, 1, figsize=(8, 10), sharex=True)
+    rows = (("r", "r [rad/s]", 0), ("beta", "beta [rad]", 1), ("V", "V [m/s]", 2),
+            ("omega", "omega [rad/s]", 3), ("delta", "delta [rad]", 4))
+    for ax, (key, label, j) in zip(axes, rows, strict=True):
+        ax.plot(tau_t, ref.tau[:, j], color="0.5", ls="--", label="reference (averaged primitive)")
+        ax.plot(t[sel], np.asarray(log[key], dtype=float)[sel], color="C3",
+                label="actual (MuJoCo)" if j < 3 else "command")
+        ax.axvspan(t0, t1, color="C3", alpha=0.06)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="best", fontsize=8)
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle(f"inertia drift {index + 1}: circle {tr['from']} -> {tr['to']} "
+                 f"({tr['direction']}), predicted error {tr['predicted_error']:.2f}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,7 +1,7 @@
 """Rebuild the inertia-drift primitive library for the car: trajectory optimisation on the
 bicycle model, calibration on the MuJoCo car, library on disk.
 
-    python scripts/calibrate.py [--out DIR] [--workers N] [--no-resume]
+    python scripts/calibrate.py [--out DIR] [--workers N] [--no-resume] [--no-table]
     python scripts/calibrate.py --check [DIR]
 
 Resumable: finished primitives are kept (see mjdrift/primitives/pipeline.py), so an
@@ -25,6 +25,8 @@ def main(argv=None) -> int:
                         help="parallel calibration processes (default: number of cores)")
     parser.add_argument("--no-resume", action="store_true",
                         help="recompute everything instead of finishing what is missing")
+    parser.add_argument("--no-table", action="store_true",
+                        help="skip the lookup table (the planner then needs --reference online)")
     parser.add_argument("--check", nargs="?", const=DEFAULT_DIR, type=Path, metavar="DIR",
                         help="validate the library in DIR (default %(const)s) and exit")
     args = parser.parse_args(argv)
@@ -41,7 +43,8 @@ def main(argv=None) -> int:
     from mjdrift.primitives.pipeline import calibrate_library
 
     try:
-        report = calibrate_library(args.out, workers=args.workers, resume=not args.no_resume)
+        report = calibrate_library(args.out, workers=args.workers, resume=not args.no_resume,
+                                   table=not args.no_table)
     except KeyboardInterrupt:
         print("\ninterrupted: finished primitives are saved; run again to resume",
               file=sys.stderr)

@@ -46,6 +46,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", action="store_true",
                    help="noisy motion-capture pose + Kalman filter for the controller")
     p.add_argument("--seed", type=int, default=0, help="random seed of the noise (default 0)")
+    p.add_argument("--reference", choices=("online", "table", "linear", "nearest"),
+                   default="online",
+                   help="how the planner averages primitives: the soft-DTW barycenter for the "
+                        "exact state (default, online: about 1-4 s per switch, not real time), "
+                        "the pre-computed lookup table (microseconds), a linear time warp, or "
+                        "the nearest single primitive")
     p.add_argument("--library", type=Path, default=None, metavar="DIR",
                    help="primitive library folder (used by the inertia-drift planner)")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
@@ -131,21 +137,22 @@ def main(argv: list[str] | None = None) -> int:
 
         video_backend = select_gl_backend()
 
-    from mjdrift.episode import PlannerUnavailableError, check_supported, run_episode
+    from mjdrift.episode import load_primitive_set, run_episode
     from mjdrift.metrics import load_metrics_config
     from mjdrift.params import ParameterError, load_params
-    from mjdrift.plots import plot_errors, plot_path
+    from mjdrift.plots import plot_errors, plot_inertia, plot_path
     from mjdrift.sim import Perturbation
     from mjdrift.tasks import TaskError, load_task
 
     try:
         task = load_task(args.task)
-        check_supported(task)
+        if len(task.circles) > 1:  # fail now, not after the entry, if the library is unusable
+            load_primitive_set(args.library, args.reference)
         params = load_params()
         settings = load_metrics_config()
         delay = None if args.delay_ms is None else args.delay_ms / 1000.0
         perturbation = Perturbation(friction_scale=args.friction_scale, delay=delay)
-    except (TaskError, ParameterError, PlannerUnavailableError, ValueError) as exc:
+    except (TaskError, ParameterError, ValueError) as exc:  # LibraryError is a ValueError
         print(f"run_task.py: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     out = args.out if args.out is not None else default_out(task.name)
@@ -159,11 +166,15 @@ def main(argv: list[str] | None = None) -> int:
     result = run_episode(task, args.laps, params=params, perturbation=perturbation,
                          noise=args.noise, seed=args.seed, progress=progress,
                          max_time=args.max_time, settings=settings, record_frames=args.video,
-                         library=args.library, command_line=["run_task.py", *argv])
+                         library=args.library, command_line=["run_task.py", *argv],
+                         reference=args.reference)
     result.write_summary(out / "summary.json")
     result.write_log(out / "log.csv")
     plot_path(task, result.log, out / "path.png")
     plot_errors(result.log, out / "errors.png", settings.window.handover_exclusion)
+    if result.references:
+        plot_inertia(result.log, result.summary["transitions"], result.references,
+                     out / "inertia.png")
     if args.video:
         from mjdrift.render import GL_BACKENDS, RenderError, render_video
 

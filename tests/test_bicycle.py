@@ -13,7 +13,6 @@ import pytest
 from mjdrift import bicycle as bk
 from mjdrift.params import BICYCLE_FILE, ParameterError
 
-
 # A fixed parameter set for tests of the file format and the tyre curve's shape, so they do
 # not depend on what scripts/identify.py last wrote into the shipped file.
 _REFERENCE = """schema_version = 1

@@ -39,7 +39,8 @@ def configs():
 def built(tmp_path_factory, configs):
     out = tmp_path_factory.mktemp("library")
     report = calibrate_library(out, workers=1, progress=False, log=lambda s: None,
-                               trajopt_config=configs[0], calibration_config=configs[1])
+                               trajopt_config=configs[0], calibration_config=configs[1],
+                              table=False)
     return out, report
 
 
@@ -60,7 +61,8 @@ def test_one_point_grid_end_to_end(built):
 def test_resume_does_only_what_is_missing(built, configs):
     out, first = built
     again = calibrate_library(out, workers=1, progress=False, log=lambda s: None,
-                              trajopt_config=configs[0], calibration_config=configs[1])
+                              trajopt_config=configs[0], calibration_config=configs[1],
+                              table=False)
     assert again["resumed"] == 2 and again["accepted"] == first["accepted"]
     # An interruption that lost one primitive: only that one is redone, with the same result.
     state = json.loads((out / STATE_FILE).read_text())
@@ -69,7 +71,8 @@ def test_resume_does_only_what_is_missing(built, configs):
     del state[lost]
     (out / STATE_FILE).write_text(json.dumps(state))
     resumed = calibrate_library(out, workers=1, progress=False, log=lambda s: None,
-                                trajopt_config=configs[0], calibration_config=configs[1])
+                                trajopt_config=configs[0], calibration_config=configs[1],
+                              table=False)
     assert resumed["resumed"] == 1 and resumed["accepted"] == 2
 
 

@@ -73,10 +73,10 @@ def test_missing_library_directory(tmp_path):
     assert_bad_input(run_cli("circle", "--library", tmp_path / "nolib"), "--library", "nolib")
 
 
-@pytest.mark.parametrize("task", ["figure8", "three_circle"])
-def test_multi_circle_needs_the_planner(task):
-    assert_bad_input(run_cli(task),
-                     "consecutive inertia drift needs the primitive planner, not implemented yet")
+def test_multi_circle_needs_a_valid_library(tmp_path):
+    (tmp_path / "lib").mkdir()
+    assert_bad_input(run_cli("figure8", "--library", tmp_path / "lib"), "manifest.json",
+                     "calibrate.py")
 
 
 def test_circle_two_laps(tmp_path):

@@ -53,14 +53,17 @@ def test_solution_is_dynamically_feasible_within_bounds(setup, solutions, name):
     assert _scaled(config, X[-1] - sol.x_des) <= 2 * o.eps
     assert sol.terminal_error <= 1.01 * o.eps
     assert np.allclose(sol.X[0], sol.x0, atol=1e-8)
-    assert o.T_min <= sol.T <= o.T_max
+    # IPOPT may sit on a bound to within its bound tolerance (T often rests on T_max).
+    assert o.T_min - 1e-6 <= sol.T <= o.T_max + 1e-6
     assert np.all(np.abs(sol.U[:, 0]) <= ocp.delta_max + 1e-8)
     assert np.all(sol.U[:, 1] >= -1e-6) and np.all(sol.U[:, 1] <= ocp.omega_max + 1e-6)
     assert np.all(sol.X[:, 2] >= o.V_floor - 1e-6)
-    # The reported cost is the running cost of eq. opt on the normalised inputs.
+    # The reported cost is the running cost of eq. opt on the normalised inputs plus the
+    # input-change penalty.
     h = sol.T / sol.U.shape[0]
-    cost = h * np.sum(o.r_delta * (sol.U[:, 0] / ocp.delta_max) ** 2
-                      + o.r_omega * (sol.U[:, 1] / ocp.omega_max) ** 2)  # fmt: skip
+    un = sol.U / np.array([ocp.delta_max, ocp.omega_max])
+    cost = h * np.sum(o.r_delta * un[:, 0] ** 2 + o.r_omega * un[:, 1] ** 2)
+    cost += o.r_rate * np.sum(np.diff(un, axis=0) ** 2)
     assert sol.cost == pytest.approx(cost, rel=1e-9)
 
 
@@ -135,7 +138,7 @@ def test_failures_are_reported_with_ipopt_status(setup):
     tiny = dataclasses.replace(
         config,
         grid=((1.9,), (-1.0,), (1.9,)),
-        ocp=dataclasses.replace(config.ocp, N=10),
+        ocp=dataclasses.replace(config.ocp, N=10, arrival_intervals=5),
         ipopt={**config.ipopt, "max_iter": 3},
     )
     (result,) = to.solve_grid(bike, tiny)
@@ -147,7 +150,8 @@ def test_failures_are_reported_with_ipopt_status(setup):
 def test_build_ideal_library_writes_both_directions(setup, tmp_path):
     bike, config, _ocp = setup
     one = dataclasses.replace(config, grid=((1.9,), (-1.0,), (1.9,)),
-                              ocp=dataclasses.replace(config.ocp, N=30))  # fmt: skip
+                              ocp=dataclasses.replace(config.ocp, N=30,
+                                                      arrival_intervals=15))  # fmt: skip
     results, manifest = to.build_ideal_library(tmp_path, bike=bike, config=one)
     assert [r.success for r in results] == [True]
     assert manifest.is_file()

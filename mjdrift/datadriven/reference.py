@@ -6,7 +6,9 @@ body-frame displacement and the terminal state: what the planner evaluates every
 step); ``reference`` builds the averaged primitive the tracker follows (Definition 2), by one
 of the methods below.
 
-Methods: ``"online"`` (weighted soft-DTW barycenter for the exact state; 0.1-0.5 s with
+Methods: ``"table"`` (the pre-computed soft-DTW average of the nearest grid point of the
+lookup table: microseconds, the real-time path), ``"online"`` (weighted soft-DTW barycenter
+for the exact state; 0.1-0.5 s with
 tslearn, so it pauses the simulation at the switch and is not a real-time path), ``"linear"`` (the
 same weights, linear time warp), ``"nearest"`` (the single primitive whose initial state is
 nearest in the scaled metric).
@@ -23,7 +25,7 @@ from mjdrift.datadriven.barycenter import ChannelScaler, linear_average, softdtw
 from mjdrift.datadriven.weights import WeightSolver
 from mjdrift.primitives.primitive import DIRECTIONS, Primitive
 
-METHODS = ("online", "linear", "nearest")
+METHODS = ("table", "online", "linear", "nearest")
 
 
 @dataclass(frozen=True)
@@ -42,10 +44,13 @@ class PrimitiveSet:
     """The primitives of both directions, ready for weights, predictions and references."""
 
     def __init__(self, primitives: dict[str, list[Primitive]], method: str = "online",
-                 config: DataDrivenConfig | None = None):
+                 config: DataDrivenConfig | None = None, table=None):
         if method not in METHODS:
             raise ValueError(f"reference method must be one of {METHODS}, got {method!r}")
+        if method == "table" and table is None:
+            raise ValueError("reference method 'table' needs a lookup table")
         self.method = method
+        self.table = table
         self.config = config if config is not None else load_datadriven_config()
         self.primitives = {}
         self._solvers = {}
@@ -68,11 +73,19 @@ class PrimitiveSet:
 
     @classmethod
     def from_library(cls, library, method: str = "online",
-                     config: DataDrivenConfig | None = None) -> PrimitiveSet:
-        return cls({d: library.primitives(d) for d in DIRECTIONS}, method, config)
+                     config: DataDrivenConfig | None = None, table=None) -> PrimitiveSet:
+        return cls({d: library.primitives(d) for d in DIRECTIONS}, method, config, table)
 
     def predict(self, direction: str, state) -> Prediction:
-        """Weights for reduced ``state`` (r, beta, V) and the averaged primitive's outcome."""
+        """Weights for reduced ``state`` (r, beta, V) and the averaged primitive's outcome.
+
+        With the table, the prediction is the one of the table entry that would be tracked
+        (its own T, displacement and terminal state), so plan and reference agree."""
+        if self.method == "table":
+            prim, info = self.table.query(direction, state)
+            return Prediction(self.table.weights(direction, info["index"]), info["projected"],
+                              info["hull_distance"], prim.T, prim.displacement,
+                              prim.terminal_state)
         result = self._solvers[direction].solve(np.asarray(state, dtype=float))
         avg = result.weights @ self._linear[direction]
         return Prediction(result.weights, result.projected, result.distance,
@@ -89,6 +102,8 @@ class PrimitiveSet:
         """The averaged primitive to track from reduced ``state``, by :attr:`method`."""
         if self.method == "nearest":
             return self.nearest(direction, state)
+        if self.method == "table":
+            return self.table.query(direction, state)[0]
         if prediction is None:
             prediction = self.predict(direction, state)
         prims = self.primitives[direction]

@@ -89,9 +89,11 @@ def _ideal_set(out: Path, resume: bool, log: Callable[[str], None],
 def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, resume: bool = True,
                       progress: bool = True, log: Callable[[str], None] = print,
                       trajopt_config: TrajoptConfig | None = None,
-                      calibration_config: CalibrationConfig | None = None) -> dict:
+                      calibration_config: CalibrationConfig | None = None,
+                      table: bool = True) -> dict:
     """Run the pipeline into ``out``; returns the report (also written to
-    ``out/calibration_report.json``). The configs default to the packaged files."""
+    ``out/calibration_report.json``). The configs default to the packaged files; ``table``
+    builds the lookup table next to the library (``out/table``)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -142,8 +144,16 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
         "builder": "scripts/calibrate.py (mjdrift.primitives.pipeline)",
         "calibration": {"accepted": len(accepted), "total": len(entries)},
     }
+    table_dir = None
     if accepted:
         lib.write_manifest(out, {**ideal_lib.provenance, **provenance})
+        if table:
+            from mjdrift.datadriven.table import build_table
+
+            log("lookup table: soft-DTW averages over the grid of initial states "
+                "(resumable)")
+            table_dir = build_table(out, kind="real", workers=workers, resume=resume,
+                                    progress=progress)
     wall = time.perf_counter() - start
     report = {
         "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
@@ -152,6 +162,7 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
         "rejected": rejected,
         "wall_time_s": wall,
         "resumed": len(ideals) - len(todo),
+        "table": str(table_dir) if table_dir is not None else None,
         "primitives": entries,
         "distance_from_grid": _stats([e["distance_from_grid"] for e in entries]),
         "terminal_error": _stats([e["terminal_error"] for e in entries]),

@@ -4,9 +4,20 @@ For an initial reduced state x0 = (r0, beta0, V0) and a target x_des (default th
 drift (-1.9, 1.0, 1.9)) the optimal control problem is
 
     min_{T, x(.), u(.)}  int_0^T  r_omega (omega / omega_max)^2 + r_delta (delta / delta_max)^2  dt
+                         + r_rate sum_k |u_n,k+1 - u_n,k|^2
     s.t.  x' = rbV(x, u)  (mjdrift.bicycle.reduced_dynamics, evaluated symbolically),
           x(0) = x0,  |(x(T) - x_des) / scale| <= eps,
-          0 <= omega <= omega_max,  |delta| <= delta_max,  V >= V_floor,  T_min <= T <= T_max.
+          |rbV(x_k, u_k) / scale| <= eps_dot over the last ``arrival_intervals`` intervals,
+          omega_min <= omega <= omega_max,  |delta| <= delta_max,
+          V_floor <= V <= max(V_max, V0),  T_min <= T <= T_max.
+
+The last three lines go beyond eq. opt, for the MuJoCo car: without them the optimum coasts
+*through* the target with the wheels nearly locked (final omega about 4 rad/s where the
+target drift needs about 80) and flips with bang-bang inputs at up to 3.3 m/s, which the car
+(actuator lag and delay, Coulomb-like tyres) cannot follow: calibration then accepted 0 of 54.
+Arriving in steady drift (the last half of the manoeuvre), a speed ceiling and a penalty on
+input changes give primitives the car can track (51 of 54 accepted). With them T rests on
+T_max at most grid points: that bound is a design choice too.
 
 Transcription: direct multiple shooting over N intervals of length h = T / N (T is a decision
 variable), inputs constant on each interval, RK4 integration (``substeps`` steps per interval).
@@ -21,10 +32,10 @@ has several local optima and the planner wants displacements that vary smoothly 
 start (:meth:`InertiaDriftOcp.cold_guess`) interpolates the states linearly from x0 to x_des,
 with inputs blended between the least-squares drift equilibria of the two ends.
 
-On the packaged model the optimum brakes briefly, straightens the car (beta and r through
-zero) rolling with light throttle, turns in and kicks the rear out with a brief wheel lock,
-and arrives.  The speed floor is active for a moment at every grid point (the cost rewards
-slow, low-throttle manoeuvres), so V_floor is a design choice that shapes the primitives.
+On the packaged model the optimum brakes, straightens the car (beta and r through zero),
+turns in, and settles into the clockwise drift for the second half.  The speed floor is
+active for a moment at most grid points (the cost rewards slow, low-throttle manoeuvres), so
+V_floor is a design choice that shapes the primitives.
 
 Resampling (:func:`to_primitive`): the primitive stores samples every ``control_dt`` seconds
 at t_j = j dt, j = 0 .. round(T / dt).  The inputs are piecewise constant per control period:

@@ -1,0 +1,75 @@
+"""Consecutive inertia drift in MuJoCo with the shipped, calibrated library: the planner's
+closed loop on the built-in multi-circle tasks stays bounded, every transition succeeds, and
+the error does not grow from lap to lap."""
+
+import math
+
+import numpy as np
+import pytest
+
+from mjdrift.episode import run_episode
+from mjdrift.tasks import load_task
+
+# issue targets for consecutive drift (settled window: 1.5 s after each hand-over excluded)
+MAX_E_POS = 0.15  # m
+MAX_E_SLIP = 0.25  # rad
+MAX_E_DIR = 0.35  # rad
+GROWTH = 1.2  # last lap <= first lap * GROWTH + slack
+SLACK = {"e_pos": 0.02, "e_slip": 0.02, "e_dir": 0.03}
+
+
+def _run(task, laps):
+    return run_episode(task, laps, progress=False).summary
+
+
+def _check(summary, laps, confined_space=False):
+    assert summary["failure"] is None, summary["failure"]
+    assert summary["bounded"]
+    assert summary["laps_completed"] == laps
+    transitions = summary["transitions"]
+    assert transitions, "no inertia drift happened"
+    failed = [tr for tr in transitions if not tr["settled"]]
+    assert not failed, failed
+    assert summary["transitions_succeeded"] == len(transitions)
+    settled = summary["settled"]
+    assert settled["max_abs_e_pos"] <= MAX_E_POS
+    assert settled["max_abs_e_slip"] <= MAX_E_SLIP
+    assert settled["max_abs_e_dir"] <= MAX_E_DIR
+    laps_done = [lap for lap in summary["per_lap"] if lap["complete"]]
+    first, last = laps_done[0], laps_done[-1]
+    for name, slack in SLACK.items():
+        key = f"max_abs_{name}"
+        assert last[key] <= GROWTH * first[key] + slack, (name, first[key], last[key])
+    if confined_space:
+        # The issue's confined-space target: not met yet (the car lands up to ~0.7 m off the
+        # next circle after an inertia drift), so only the long target runs assert it.
+        confined = summary["confined"]
+        assert confined["within_box_after_entry"]
+        assert confined["max_distance_to_circles_m"] <= 0.6
+
+
+def test_figure8_several_laps():
+    _check(_run(load_task("figure8"), 3), 3)
+
+
+def test_three_circle_one_lap():
+    _check(_run(load_task("three_circle"), 1), 1)
+
+
+def test_olympic_rings_one_lap():
+    _check(_run(load_task("olympic_rings"), 1), 1)
+
+
+def test_figure8_is_invariant_to_where_it_sits():
+    """Rotated, translated and mirrored (started clockwise): the same bounds hold."""
+    task = load_task("figure8").transform(math.radians(37.0), (4.0, -2.5)).mirrored()
+    summary = _run(task, 2)
+    _check(summary, 2)
+    assert np.isfinite(summary["settled"]["max_abs_e_pos"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, laps", [("figure8", 20), ("three_circle", 10),
+                                        ("olympic_rings", 5)])
+def test_issue_targets_long_runs(name, laps):
+    _check(_run(load_task(name), laps), laps, confined_space=True)
