@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from mjdrift.params import CONFIG_DIR, ParameterError, build_section, check_schema, read_toml
+from mjdrift.params import CONFIG_DIR, ParameterError, load_sections
 
 METRICS_FILE = CONFIG_DIR / "metrics.toml"
 ERRORS = ("e_pos", "e_slip", "e_dir")  # reporting order; units m, rad, rad
@@ -111,17 +111,7 @@ _SECTIONS = {"bounds": BoundsConfig, "window": WindowConfig, "episode": EpisodeC
 def load_metrics_config(path: str | Path | None = None) -> MetricsConfig:
     """Load and validate the run settings (default: the packaged ``metrics.toml``)."""
     path = Path(path) if path is not None else METRICS_FILE
-    data = read_toml(path)
-    check_schema(data, path)
-    unknown = sorted(set(data) - set(_SECTIONS) - {"schema_version"})
-    if unknown:
-        raise ParameterError(f"{path}: unknown section(s) {', '.join(unknown)}")
-    sections = {}
-    for name, cls in _SECTIONS.items():
-        if name not in data:
-            raise ParameterError(f"{path}: missing section [{name}]")
-        sections[name] = build_section(cls, data[name], f"{path}[{name}]")
-    return MetricsConfig(**sections, source=str(path))
+    return MetricsConfig(**load_sections(path, _SECTIONS), source=str(path))
 
 
 def _check(obj: Any, where: str, ok, what: str, *names: str) -> None:

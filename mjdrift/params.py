@@ -280,20 +280,26 @@ def check_schema(data: dict[str, Any], path: Path) -> None:
         )
 
 
+def load_sections(path: Path, sections: dict[str, type]) -> dict[str, Any]:
+    """Read a versioned TOML file whose top level is exactly ``sections`` (name -> dataclass)
+    plus ``schema_version``; every section built and validated by :func:`build_section`."""
+    data = read_toml(path)
+    check_schema(data, path)
+    unknown = sorted(set(data) - set(sections) - {"schema_version"})
+    if unknown:
+        raise ParameterError(f"{path}: unknown section(s) {', '.join(unknown)}")
+    built = {}
+    for name, cls in sections.items():
+        if name not in data:
+            raise ParameterError(f"{path}: missing section [{name}]")
+        built[name] = build_section(cls, data[name], f"{path}[{name}]")
+    return built
+
+
 def load_params(path: str | Path | None = None) -> Params:
     """Load and validate the platform parameters (default: the packaged ``params.toml``)."""
     path = Path(path) if path is not None else PARAMS_FILE
-    data = read_toml(path)
-    check_schema(data, path)
-    unknown = sorted(set(data) - set(_SECTIONS) - {"schema_version"})
-    if unknown:
-        raise ParameterError(f"{path}: unknown section(s) {', '.join(unknown)}")
-    sections = {}
-    for name, cls in _SECTIONS.items():
-        if name not in data:
-            raise ParameterError(f"{path}: missing section [{name}]")
-        sections[name] = build_section(cls, data[name], f"{path}[{name}]")
-    params = Params(**sections, source=str(path))
+    params = Params(**load_sections(path, _SECTIONS), source=str(path))
     if params.steering.delay > 0 or params.drive.delay > 0:
         for name in ("steering", "drive"):
             delay = getattr(params, name).delay

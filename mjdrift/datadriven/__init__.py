@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mjdrift.params import CONFIG_DIR, ParameterError, build_section, check_schema, read_toml
+from mjdrift.params import CONFIG_DIR, ParameterError, load_sections
 
 DATADRIVEN_FILE = CONFIG_DIR / "datadriven.toml"
 
@@ -96,17 +96,7 @@ _SECTIONS = {"metric": MetricScales, "weights": WeightParams, "barycenter": Bary
 def load_datadriven_config(path: str | Path | None = None) -> DataDrivenConfig:
     """Load and validate ``datadriven.toml`` (default: the packaged file)."""
     path = Path(path) if path is not None else DATADRIVEN_FILE
-    data = read_toml(path)
-    check_schema(data, path)
-    unknown = sorted(set(data) - set(_SECTIONS) - {"schema_version"})
-    if unknown:
-        raise ParameterError(f"{path}: unknown section(s) {', '.join(unknown)}")
-    sections = {}
-    for name, cls in _SECTIONS.items():
-        if name not in data:
-            raise ParameterError(f"{path}: missing section [{name}]")
-        sections[name] = build_section(cls, data[name], f"{path}[{name}]")
-    return DataDrivenConfig(**sections, source=str(path))
+    return DataDrivenConfig(**load_sections(path, _SECTIONS), source=str(path))
 
 
 _LAZY = {

@@ -37,7 +37,6 @@ import os
 import platform
 import shutil
 import sys
-import tempfile
 import time
 import zipfile
 from dataclasses import asdict, dataclass
@@ -47,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from mjdrift.datadriven import DataDrivenConfig, load_datadriven_config
+from mjdrift.files import atomic_write as _atomic_write
 from mjdrift.params import CONFIG_DIR, ParameterError, build_section, check_schema, read_toml
 from mjdrift.primitives.library import LibraryError, load_library
 from mjdrift.primitives.primitive import COLUMNS, DIRECTIONS, Primitive
@@ -219,22 +219,6 @@ def _compute_entry(task: tuple[str, int]) -> tuple[str, int, dict[str, Any]]:
 # --------------------------------------------------------------------------------------------
 # Files
 # --------------------------------------------------------------------------------------------
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Temporary sibling + os.replace: readers see the old file or the new one, never half."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; tables are shared data like the library
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _pack(entries: list[dict[str, Any]]) -> dict[str, np.ndarray]:

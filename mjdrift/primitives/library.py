@@ -39,8 +39,6 @@ import datetime as _dt
 import hashlib
 import importlib.metadata
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -48,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from mjdrift import params as _params
+from mjdrift.files import atomic_write as _atomic_write
 from mjdrift.primitives.primitive import COLUMNS, DIRECTIONS, KINDS, Primitive
 from mjdrift.sim import CAR_FILE, SCENE_FILE
 
@@ -79,21 +78,6 @@ class LibraryError(ValueError):
 # --------------------------------------------------------------------------------------------
 # Writing
 # --------------------------------------------------------------------------------------------
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; library files are shared data
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)  # never leave a stray temporary behind
-        raise
 
 
 def _sha256_bytes(data: bytes) -> str:

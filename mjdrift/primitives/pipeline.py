@@ -13,8 +13,6 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
-import os
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -22,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from mjdrift.files import atomic_write
 from mjdrift.primitives import library as lib
 from mjdrift.primitives.calibration import CalibrationConfig, CalibrationResult, calibrate_many
 from mjdrift.primitives.primitive import DIRECTIONS, integrate_poses
@@ -38,15 +37,7 @@ FIGURE_FILE = "calibration.png"
 
 
 def _atomic_json(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(obj, fh, indent=1, allow_nan=False)
-        fh.write("\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    atomic_write(path, (json.dumps(obj, indent=1, allow_nan=False) + "\n").encode())
 
 
 def _sha(path: Path) -> str:
