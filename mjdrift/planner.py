@@ -167,7 +167,8 @@ class PlannerDriver:
         st = self.sustained.status
         calm = (abs(st.e_pos) <= self.p.init_e_pos and abs(st.e_slip) <= self.p.init_e_slip
                 and abs(st.e_dir) <= self.p.init_e_dir)
-        if self._revolutions < self.p.dwell or not calm:
+        # Leave only a drift that has settled: the last hand-over is judged first.
+        if self._revolutions < self.p.dwell or not calm or self._pending is not None:
             self._armed, self._e_prev = False, math.inf
             return command
         e_hat, errors, pred = self.predicted_error(state)
