@@ -82,6 +82,7 @@ class PlannerDriver:
         self._k = 0
         self._pending: dict | None = None  # the last hand-over, until its drift settles
         self._reduced_mean: np.ndarray | None = None
+        self._prev_prediction: tuple = ()
 
     @property
     def busy(self) -> bool:
@@ -169,13 +170,15 @@ class PlannerDriver:
                 and abs(st.e_dir) <= self.p.init_e_dir)
         # Leave only a drift that has settled: the last hand-over is judged first.
         if self._revolutions < self.p.dwell or not calm or self._pending is not None:
-            self._armed, self._e_prev = False, math.inf
+            self._armed, self._e_prev, self._reduced_mean = False, math.inf, None
             return command
         e_hat, errors, pred = self.predicted_error(state)
         if self._armed and self._e_prev <= self.p.end_error and e_hat > self._e_prev:
-            self._switch(state, t, self._e_prev, errors, pred)
+            # The previous step was the minimum; switch now with what was predicted there.
+            self._switch(state, t, self._e_prev, *self._prev_prediction)
             return self._inertia(state, t)
         self._armed, self._e_prev = True, e_hat
+        self._prev_prediction = (errors, pred)
         return command
 
     def _switch(self, state, t, e_hat, errors, pred) -> None:
