@@ -36,8 +36,9 @@ from tqdm import tqdm
 from mjdrift.control.entry import EntryError, EntryManoeuvre
 from mjdrift.control.settle import SettleMonitor
 from mjdrift.control.sustained import SustainedDriftController
+from mjdrift.files import json_ready
 from mjdrift.geometry import drift_errors_many, wrap_angle
-from mjdrift.metrics import MetricsConfig, finite_or_none, load_metrics_config, summarize
+from mjdrift.metrics import MetricsConfig, load_metrics_config, summarize
 from mjdrift.params import Params, load_params
 from mjdrift.sim import Perturbation, SimulationError, Simulator
 from mjdrift.tasks import Task
@@ -201,7 +202,7 @@ class EpisodeResult:
 
     def write_summary(self, path: str | Path) -> None:
         """summary.json (null for missing or non-finite numbers)."""
-        text = json.dumps(finite_or_none(self.summary), indent=2, allow_nan=False)
+        text = json.dumps(json_ready(self.summary), indent=2, allow_nan=False)
         Path(path).write_text(text + "\n")
 
     def write_log(self, path: str | Path) -> None:

@@ -23,3 +23,23 @@ def atomic_write(path: str | Path, data: bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)  # never leave a stray temporary behind
         raise
+
+
+def json_ready(obj):
+    """A JSON-safe copy of ``obj``: numpy arrays and scalars become Python values, dict keys
+    strings, and non-finite floats None (JSON has no NaN), recursively."""
+    import math
+
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {str(k): json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_ready(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_ready(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj

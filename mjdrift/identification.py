@@ -44,6 +44,7 @@ from scipy.signal import savgol_filter
 
 from mjdrift import bicycle as bk
 from mjdrift.control.sustained import SustainedDriftController
+from mjdrift.files import json_ready
 from mjdrift.geometry import Circle
 from mjdrift.params import PARAMS_FILE, load_params
 from mjdrift.sim import CAR_FILE, CHASSIS, SCENE_FILE, SimulationError, Simulator
@@ -1253,7 +1254,7 @@ def identify(
     if plot:
         plot_identification(report, data, p, out_dir / "identification.png")
     report["runtime_s"]["total"] = time.perf_counter() - t0
-    (out_dir / "identification.json").write_text(json.dumps(_jsonable(report), indent=2) + "\n")
+    (out_dir / "identification.json").write_text(json.dumps(json_ready(report), indent=2) + "\n")
     log(f"wrote {out_dir / 'identification.json'}" + (" and identification.png" if plot else ""))
     return report
 
@@ -1345,20 +1346,6 @@ def _provenance(plan: Plan, vc: VehicleConstants, points: Sequence[SteadyPoint],
             if v is not None:
                 prov[f"r2_{split}_{k}"] = v
     return prov
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 # --------------------------------------------------------------------------------------------

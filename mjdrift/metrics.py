@@ -16,7 +16,6 @@ video) come from ``config/metrics.toml``, validated like ``params.toml``.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -283,12 +282,3 @@ def summarize(log: Mapping[str, np.ndarray], *, task: str, laps_requested: int,
     }
 
 
-def finite_or_none(value: Any) -> Any:
-    """JSON helper: NaN/inf floats become None, recursively through dicts and lists."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: finite_or_none(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [finite_or_none(v) for v in value]
-    return value

@@ -48,6 +48,7 @@ from mjdrift.control.tracking import (
     TrackingGains,
     TrackingStatus,
 )
+from mjdrift.files import json_ready
 from mjdrift.geometry import Circle
 from mjdrift.params import (
     SCHEMA_VERSION,
@@ -58,7 +59,7 @@ from mjdrift.params import (
     read_toml,
 )
 from mjdrift.primitives.primitive import Primitive, displacement_from_poses
-from mjdrift.sim import SimulationError, Simulator
+from mjdrift.sim import SimulationError, Simulator, reduced_from_full
 
 __all__ = [
     "GuideConfig",
@@ -376,7 +377,7 @@ def calibrate_primitive(ideal: Primitive, params: Params | None = None,
             commands.append((delta, omega))
             states.append(sim.step(delta, omega).measured.copy())
     except SimulationError as exc:
-        reached = _reduced(states[0])
+        reached = reduced_from_full(states[0])
         return result(False, f"SimulationError while tracking at step {len(commands)} "
                              f"({exc.kind}): {exc}", None, reached,
                       scaled_distance(reached, grid, metric))
@@ -384,7 +385,7 @@ def calibrate_primitive(ideal: Primitive, params: Params | None = None,
     # inside the primitive; it keeps tau's columns aligned sample by sample).
     commands.append(tracker(states[-1], tracker.steps))
     full = np.array(states)
-    reduced = np.array([_reduced(s) for s in full])
+    reduced = np.array([reduced_from_full(s) for s in full])
     cmd = np.array(commands)
     tau = np.column_stack([reduced, cmd[:, 1], cmd[:, 0]])  # r, beta, V, omega, delta
     poses = full[:, :3].copy()
@@ -417,26 +418,8 @@ def calibrate_primitive(ideal: Primitive, params: Params | None = None,
     info["reason"] = reason
     real = Primitive(direction=direction, kind="real", dt=ideal.dt, tau=tau, dx_b=dx_b,
                      dy_b=dy_b, dpsi=dpsi, grid_point=tuple(float(v) for v in grid),
-                     info={"calibration": _json_ready(info)})
+                     info={"calibration": json_ready(info)})
     return result(accepted, reason, real, reached, dist0, term)
-
-
-def _reduced(full: np.ndarray) -> np.ndarray:
-    _, _, psi, xdot, ydot, psidot = full
-    beta = math.remainder(math.atan2(ydot, xdot) - psi, 2.0 * math.pi)
-    return np.array([psidot, beta, math.hypot(xdot, ydot)])
-
-
-def _json_ready(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _json_ready(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_ready(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.floating | np.integer):
-        return obj.item()
-    return obj
 
 
 # --------------------------------------------------------------------------------------------
