@@ -30,13 +30,11 @@ RUNS = {
     "f08_nominal_lib": ["figure8", "--laps", "5", "--friction-scale", "0.8"],
     "f12_own_lib": ["figure8", "--laps", "5", "--friction-scale", "1.2",
                     "--library", "primitives/friction_1.2"],
-    # The fallback adds revolutions at this grip: 5 laps take ~131 s, over the default limit.
-    "f12_own_lib_t200": ["figure8", "--laps", "5", "--friction-scale", "1.2",
-                         "--library", "primitives/friction_1.2", "--max-time", "200"],
     "f12_nominal_lib": ["figure8", "--laps", "5", "--friction-scale", "1.2"],
     "delay40": ["figure8", "--laps", "5", "--delay-ms", "40"],
     "noise_s0": ["figure8", "--laps", "5", "--noise", "--seed", "0"],
     "noise_s1": ["figure8", "--laps", "5", "--noise", "--seed", "1"],
+    "noise_s2": ["figure8", "--laps", "5", "--noise", "--seed", "2"],
 }
 
 
