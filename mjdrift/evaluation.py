@@ -124,7 +124,9 @@ def evaluate(real: Library, ideal: Library, trials: int = 40, seed: int = 0, tab
     draws = _draw_trials(trials, seed, boxes)
     results: list[TrialResult] = []
     report: dict = {"trials": trials, "seed": seed, "methods": {},
-                    "state_box": {d: boxes[d].tolist() for d in DIRECTIONS}}
+                    "state_box": {d: boxes[d].tolist() for d in DIRECTIONS},
+                    # How the real primitives were calibrated (accepted count, iteration).
+                    "library_calibration": real.provenance.get("calibration")}
     start_time = time.perf_counter()
     for method in METHODS:
         if method == "lut_barycenter" and table is None:

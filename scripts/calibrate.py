@@ -5,7 +5,10 @@ bicycle model, calibration on the MuJoCo car, library on disk.
                                 [--friction-scale F]
     python scripts/calibrate.py --check [DIR]
 
-Resumable: finished primitives are kept (see mjdrift/primitives/pipeline.py), so an
+Each primitive is calibrated iteratively (mjdrift/config/calibration.toml [iteration]): the
+optimiser's target is moved against the car's terminal miss and the rollout nearest the target
+is kept (see mjdrift/primitives/calibration.py). Resumable: finished primitives are kept (see
+mjdrift/primitives/pipeline.py; a change of the calibration settings redoes them), so an
 interrupted run (Ctrl-C, kill) continues where it stopped. ``--check`` validates a library
 without changing it: exit 0 with a one-line summary, or exit 2 naming the problem.
 """
@@ -64,6 +67,11 @@ def main(argv=None) -> int:
         return 130
     print(f"{report['accepted']}/{report['total']} primitives accepted in "
           f"{report['wall_time_s']:.0f} s; report {args.out / 'calibration_report.json'}")
+    it, term = report["iteration"], report["terminal_error"]["median"]
+    first = it["first_terminal_error"]["median"]
+    if term is not None and first is not None:
+        print(f"  median terminal error {term:.3f} (first rollout {first:.3f}; "
+              f"{it['iterations']} re-solve(s) at gain {it['gain']:g})")
     for rej in report["rejected"][:10]:
         print(f"  rejected {rej['direction']} {rej['grid_point']}: {rej['reason']}")
     if len(report["rejected"]) > 10:

@@ -30,9 +30,12 @@ GRID_POINT = (1.9, -1.0, 1.9)  # a sustained-drift-compatible grid point (R = 1 
 @pytest.fixture(scope="module")
 def config():
     # No feedforward advance: the synthetic reference holds the commands actually applied.
+    # One rollout: these tests are about steps 1-3 and 5 (the iteration has its own tests in
+    # test_calibration_iteration.py; the synthetic primitive has no optimiser to re-solve).
     base = load_calibration_config()
-    return dataclasses.replace(base, tracking=dataclasses.replace(base.tracking,
-                                                                  feedforward_advance=0.0))
+    return dataclasses.replace(
+        base, tracking=dataclasses.replace(base.tracking, feedforward_advance=0.0),
+        iteration=dataclasses.replace(base.iteration, iterations=0.0))
 
 
 def _flick_commands() -> list[tuple[float, float]]:

@@ -36,3 +36,11 @@ def test_every_method_starts_from_the_same_state(run):
     for starts in by_trial.values():
         for s in starts[1:]:
             assert s == pytest.approx(starts[0], abs=1e-12)
+
+
+def test_report_says_how_the_library_was_calibrated(run):
+    report, _ = run
+    calibration = report["library_calibration"]
+    real = load_library(kind="real")
+    assert calibration == real.provenance["calibration"]
+    assert calibration["accepted"] == len(real)

@@ -21,7 +21,18 @@ For one ideal primitive (bicycle-model optimum from grid point (r0, beta0, V0)):
    last row holds the command the tracker computes at the final state, which the
    primitive itself never applies). Its first row is the state at the switch; (dx_b, dy_b,
    dpsi) come from the recorded CoM poses (initial body frame, unwrapped yaw).
-4. **Accept** if the terminal reduced state is within ``acceptance.tolerance`` (scaled
+4. **Iterate** (``[iteration]``, our addition): the rollout misses the target by the
+   tracking and model error (median about 0.38 scaled with one rollout), and a real primitive
+   that misses it passes the miss on to every later use. So the trajectory optimisation is
+   solved again from the grid point with its terminal target moved against the miss,
+   target_{k+1} = target_k - gain (terminal_k - target) per (r, beta, V) (target_0 the true
+   target), started from the previous reference's knots; that reference is tracked from the
+   same switch state (the guide is deterministic), up to ``iterations`` times. The rollout with
+   the smallest terminal error becomes the real primitive; every iteration is recorded in its
+   info (``calibration.iteration``), the re-solved reference it tracked only as provenance
+   (``calibration.reference``: target and knots; the library's ``ideal/`` keeps the original
+   optimum). A re-solve that fails (infeasible shifted target) ends the iteration.
+5. **Accept** if the terminal reduced state is within ``acceptance.tolerance`` (scaled
    metric) of the target (-1.9, 1.0, 1.9), mirrored for cw_to_ccw; otherwise reject with the
    reason (terminal error, SimulationError, guide timeout).
 
@@ -31,13 +42,15 @@ initial body frame.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 import multiprocessing as mp
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -61,11 +74,17 @@ from mjdrift.params import (
 from mjdrift.primitives.primitive import Primitive, displacement_from_poses
 from mjdrift.sim import SimulationError, Simulator, reduced_from_full
 
+if TYPE_CHECKING:  # trajopt (CasADi) is imported only when a re-solve needs it
+    from mjdrift.bicycle import BicycleParams
+    from mjdrift.primitives.trajopt import InertiaDriftOcp, OcpSolution, TrajoptConfig
+
 __all__ = [
     "GuideConfig",
     "MetricConfig",
     "AcceptanceConfig",
+    "IterationConfig",
     "CalibrationConfig",
+    "Design",
     "CalibrationResult",
     "load_calibration_config",
     "scaled_distance",
@@ -148,6 +167,28 @@ class AcceptanceConfig:
 
 
 @dataclass(frozen=True)
+class IterationConfig:
+    """Iterative calibration (``calibration.toml`` [iteration], module doc step 4)."""
+
+    iterations: float  # re-solves after the first rollout (a whole number; 0: one rollout)
+    gain: float  # fraction of the terminal miss moved off the optimiser's target per re-solve
+
+    MAX_ITERATIONS = 5  # each costs a trajectory optimisation (seconds) per primitive
+
+    def validate(self, where: str) -> None:
+        n = self.iterations
+        if n != int(n) or not 0 <= n <= self.MAX_ITERATIONS:
+            raise ParameterError(f"{where}.iterations: must be a whole number in "
+                                 f"[0, {self.MAX_ITERATIONS}], got {n}")
+        if not 0 < self.gain <= 2:
+            raise ParameterError(f"{where}.gain: must be in (0, 2], got {self.gain}")
+
+    @property
+    def count(self) -> int:
+        return int(self.iterations)
+
+
+@dataclass(frozen=True)
 class CalibrationConfig:
     """Everything calibration needs besides the platform parameters."""
 
@@ -155,6 +196,7 @@ class CalibrationConfig:
     guide: GuideConfig
     metric: MetricConfig
     acceptance: AcceptanceConfig
+    iteration: IterationConfig
     source: str = "<memory>"
 
 
@@ -163,7 +205,32 @@ _CAL_SECTIONS = {
     "guide": GuideConfig,
     "metric": MetricConfig,
     "acceptance": AcceptanceConfig,
+    "iteration": IterationConfig,
 }
+
+
+@dataclass(frozen=True)
+class Design:
+    """The design model and optimiser settings of the ideal primitives, for the re-solves of
+    the iteration (the pipeline passes the ones it built the ideal library with)."""
+
+    bike: BicycleParams
+    trajopt: TrajoptConfig
+
+    @classmethod
+    def packaged(cls, params: Params | None = None) -> Design:
+        """The packaged ``bicycle.toml`` and ``trajopt.toml`` (platform limits from params)."""
+        from mjdrift.bicycle import load_bicycle
+        from mjdrift.primitives.trajopt import load_trajopt_config
+
+        return cls(load_bicycle(), load_trajopt_config(params=params))
+
+    def key(self) -> str:
+        """A canonical JSON text of both (for caches and the pipeline's state file)."""
+        return json.dumps(json_ready({"bicycle": dataclasses.asdict(self.bike),
+                                      "trajopt": {k: v for k, v in dataclasses.asdict(
+                                          self.trajopt).items() if k != "source"}}),
+                          sort_keys=True)
 
 
 def load_calibration_config(path: str | Path | None = None) -> CalibrationConfig:
@@ -335,38 +402,43 @@ def run_guide(grid_point: Any, direction: str, params: Params | None = None,
     return GuideOutcome(sim, switch_k, sim.measured_reduced_state(), dist, radius, circle)
 
 
-def calibrate_primitive(ideal: Primitive, params: Params | None = None,
-                        config: CalibrationConfig | None = None,
-                        seed: int = 0) -> CalibrationResult:
-    """Guide, track and check one ideal primitive on the MuJoCo car (see module doc).
+class _TrackingFailed(RuntimeError):
+    """A SimulationError while tracking; ``reached`` is the (r, beta, V) at the switch."""
 
-    Deterministic for a given ``seed`` (no pose noise: calibration sees the true state).
-    """
-    t_start = time.perf_counter()
-    params = params if params is not None else load_params()
-    config = config if config is not None else load_calibration_config()
-    metric, acc = config.metric, config.acceptance
-    grid = np.asarray(ideal.grid_point, float)
-    direction = ideal.direction
-    info: dict[str, Any] = {"seed": seed, "guide": "sustained-drift controller"}
+    def __init__(self, message: str, reached: np.ndarray):
+        super().__init__(message)
+        self.reached = reached
 
-    def result(accepted: bool, reason: str, real: Primitive | None = None,
-               reached: np.ndarray | None = None, dist: float | None = None,
-               term: float | None = None) -> CalibrationResult:
-        return CalibrationResult(tuple(float(v) for v in grid), direction, accepted, reason,
-                                 real, reached, dist, term, time.perf_counter() - t_start, info)
 
-    try:
-        guide = run_guide(grid, direction, params, config, seed)
-    except GuideTimeout as exc:
-        return result(False, str(exc))
-    except SimulationError as exc:
-        return result(False, f"SimulationError during the guide ({exc.kind}): {exc}")
+@dataclass
+class _Rollout:
+    """One guide + tracking run: the recorded tau, displacement and diagnostics."""
+
+    reference: Primitive
+    guide: GuideOutcome
+    tau: np.ndarray  # (T, 5) r, beta, V, omega, delta
+    displacement: tuple[float, float, float]
+    statuses: list[TrackingStatus]
+    terminal_error: float
+
+    @property
+    def reached(self) -> np.ndarray:
+        return self.tau[0, :3].copy()
+
+    @property
+    def terminal(self) -> np.ndarray:
+        return self.tau[-1, :3].copy()
+
+
+def _rollout(reference: Primitive, grid: np.ndarray, direction: str, params: Params,
+             config: CalibrationConfig, seed: int) -> _Rollout:
+    """Guide the car to ``grid`` and track ``reference`` once (module doc steps 1-3).
+
+    Raises :class:`GuideTimeout` or :class:`~mjdrift.sim.SimulationError` from the guide and
+    :class:`_TrackingFailed` from the tracking."""
+    guide = run_guide(grid, direction, params, config, seed)
     sim = guide.sim
-    info.update(guide_radius=guide.radius, guide_beta=abs(float(grid[1])),
-                switch_time_s=guide.switch_step * sim.control_dt)
-
-    tracker = PrimitiveTracker(params, config.tracking, ideal)
+    tracker = PrimitiveTracker(params, config.tracking, reference)
     states = [sim.measured.copy()]
     commands: list[tuple[float, float]] = []
     statuses: list[TrackingStatus] = []
@@ -377,10 +449,8 @@ def calibrate_primitive(ideal: Primitive, params: Params | None = None,
             commands.append((delta, omega))
             states.append(sim.step(delta, omega).measured.copy())
     except SimulationError as exc:
-        reached = reduced_from_full(states[0])
-        return result(False, f"SimulationError while tracking at step {len(commands)} "
-                             f"({exc.kind}): {exc}", None, reached,
-                      scaled_distance(reached, grid, metric))
+        raise _TrackingFailed(f"SimulationError while tracking at step {len(commands)} "
+                              f"({exc.kind}): {exc}", reduced_from_full(states[0])) from exc
     # The last row's command: what the tracker asks for at the final state (never applied
     # inside the primitive; it keeps tau's columns aligned sample by sample).
     commands.append(tracker(states[-1], tracker.steps))
@@ -390,16 +460,139 @@ def calibrate_primitive(ideal: Primitive, params: Params | None = None,
     tau = np.column_stack([reduced, cmd[:, 1], cmd[:, 0]])  # r, beta, V, omega, delta
     poses = full[:, :3].copy()
     poses[:, 2] = np.unwrap(poses[:, 2])
-    dx_b, dy_b, dpsi = displacement_from_poses(poses)
-    reached = reduced[0].copy()
-    dist0 = scaled_distance(reached, grid, metric)
+    term = scaled_distance(reduced[-1], target_state(direction, config.acceptance),
+                           config.metric)
+    return _Rollout(reference, guide, tau, displacement_from_poses(poses), statuses, term)
+
+
+_OCP_CACHE: dict[str, InertiaDriftOcp] = {}  # per process: a build costs seconds
+
+
+def _ocp_for(design: Design) -> InertiaDriftOcp:
+    from mjdrift.primitives.trajopt import InertiaDriftOcp
+
+    key = design.key()
+    if key not in _OCP_CACHE:
+        _OCP_CACHE.clear()  # one design per run; do not keep old solvers alive
+        _OCP_CACHE[key] = InertiaDriftOcp(design.bike, design.trajopt)
+    return _OCP_CACHE[key]
+
+
+def _knots(prim: Primitive, ocp: InertiaDriftOcp) -> tuple[Any, Any, float] | None:
+    """(X, U, T) of the optimiser's knots stored in ``prim.info``, if they fit ``ocp``."""
+    info = prim.info
+    try:
+        X, U = np.asarray(info["knots_X"], float), np.asarray(info["knots_U"], float)
+        T = float(info["T_opt"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    return (X, U, T) if X.shape == (ocp.N + 1, 3) and U.shape == (ocp.N, 2) else None
+
+
+def _resolve(ideal: Primitive, target: np.ndarray, design: Design,
+             previous: Primitive) -> tuple[Primitive | None, OcpSolution, str]:
+    """Eq. opt from the ideal's grid point to the shifted ``target`` (in the ideal's own
+    direction: the problem is mirror-symmetric), started from ``previous``'s knots (the last
+    reference, so the re-solve stays on the same local optimum), else from a cold guess.
+    Returns (primitive or None, the solution, "ok" or why it was refused)."""
+    from mjdrift.primitives.trajopt import to_primitive
+
+    ocp = _ocp_for(design)
+    sol = ocp.solve(ideal.grid_point, target, guess=_knots(previous, ocp))
+    eps = design.trajopt.ocp.eps
+    # As trajopt's grid solves: IPOPT's flag alone can leave the terminal constraint violated.
+    if not sol.success:
+        return None, sol, f"IPOPT: {sol.status}"
+    if sol.terminal_error > 1.01 * eps:
+        return None, sol, f"terminal error {sol.terminal_error:.3g} > eps {eps:g}"
+    prim = to_primitive(ocp, sol, ideal.grid_point, info={"resolved_for": "calibration"})
+    return prim, sol, "ok"
+
+
+def calibrate_primitive(ideal: Primitive, params: Params | None = None,
+                        config: CalibrationConfig | None = None,
+                        seed: int = 0, design: Design | None = None) -> CalibrationResult:
+    """Guide, track, iterate and check one ideal primitive on the MuJoCo car (module doc).
+
+    ``design`` is the model and optimiser of the re-solves (default
+    :meth:`Design.packaged`; only used when ``config.iteration.iterations > 0``).
+    Deterministic for a given ``seed`` (no pose noise: calibration sees the true state).
+    """
+    t_start = time.perf_counter()
+    params = params if params is not None else load_params()
+    config = config if config is not None else load_calibration_config()
+    metric, acc, it_cfg = config.metric, config.acceptance, config.iteration
+    grid = np.asarray(ideal.grid_point, float)
+    direction = ideal.direction
     target = target_state(direction, acc)
-    term = scaled_distance(reduced[-1], target, metric)
+    info: dict[str, Any] = {"seed": seed, "guide": "sustained-drift controller"}
+
+    def result(accepted: bool, reason: str, real: Primitive | None = None,
+               reached: np.ndarray | None = None, dist: float | None = None,
+               term: float | None = None) -> CalibrationResult:
+        return CalibrationResult(tuple(float(v) for v in grid), direction, accepted, reason,
+                                 real, reached, dist, term, time.perf_counter() - t_start, info)
+
+    try:
+        first = _rollout(ideal, grid, direction, params, config, seed)
+    except GuideTimeout as exc:
+        return result(False, str(exc))
+    except SimulationError as exc:
+        return result(False, f"SimulationError during the guide ({exc.kind}): {exc}")
+    except _TrackingFailed as exc:
+        return result(False, str(exc), None, exc.reached,
+                      scaled_distance(exc.reached, grid, metric))
+
+    history: list[dict[str, Any]] = [{"iteration": 0, "reference_target": target.tolist(),
+                                      "terminal_state": first.terminal.tolist(),
+                                      "terminal_error": first.terminal_error}]
+    best, best_k, last = first, 0, first
+    reference_target = target.copy()
+    if it_cfg.count and design is None:
+        design = Design.packaged(params)
+    for k in range(1, it_cfg.count + 1):
+        # Move the optimiser's target against the miss of the last rollout (a fixed-point
+        # iteration on the terminal state; the guide is deterministic, so every rollout
+        # starts from the same switch state and only the reference differs).
+        reference_target = reference_target - it_cfg.gain * (last.terminal - target)
+        entry: dict[str, Any] = {"iteration": k, "reference_target": reference_target.tolist()}
+        history.append(entry)
+        assert design is not None
+        reference, sol, why = _resolve(ideal, reference_target, design, last.reference)
+        entry["trajopt"] = {"status": sol.status, "T_opt": sol.T, "cost": sol.cost,
+                            "iterations": sol.iterations, "solve_time_s": sol.solve_time_s}
+        if reference is None:
+            entry["failed"] = f"trajopt: {why}"
+            break
+        try:
+            last = _rollout(reference, grid, direction, params, config, seed)
+        except (GuideTimeout, SimulationError, _TrackingFailed) as exc:
+            entry["failed"] = f"rollout: {exc}"
+            break
+        entry.update(terminal_state=last.terminal.tolist(), terminal_error=last.terminal_error)
+        if last.terminal_error < best.terminal_error:
+            best, best_k = last, k
+
+    guide, statuses, tau = best.guide, best.statuses, best.tau
+    reached = best.reached
+    dist0 = scaled_distance(reached, grid, metric)
+    term = best.terminal_error
     err = np.array([(s.e_r, s.e_beta, s.e_V) for s in statuses])
+    if best_k == 0:
+        reference_info: dict[str, Any] = {"kind": "ideal"}
+    else:
+        ref = best.reference.info
+        reference_info = {"kind": "re-solved", "iteration": best_k,
+                          "target": history[best_k]["reference_target"],
+                          **{key: ref[key] for key in ("T_opt", "cost", "status", "N",
+                                                       "knots_X", "knots_U", "input_hold")}}
     info.update(
+        guide_radius=guide.radius,
+        guide_beta=abs(float(grid[1])),
+        switch_time_s=guide.switch_step * guide.sim.control_dt,
         reached_state=reached.tolist(),
         distance_from_grid=dist0,
-        terminal_state=reduced[-1].tolist(),
+        terminal_state=best.terminal.tolist(),
         terminal_error=term,
         target=target.tolist(),
         tolerance=acc.tolerance,
@@ -409,13 +602,19 @@ def calibrate_primitive(ideal: Primitive, params: Params | None = None,
         ideal_displacement=list(ideal.displacement),
         gains=[config.tracking.k_V, config.tracking.k_beta, config.tracking.k_r,
                config.tracking.feedforward_advance],
+        iteration={"iterations": it_cfg.count, "gain": it_cfg.gain, "chosen": best_k,
+                   "first_terminal_error": first.terminal_error, "history": history},
+        reference=reference_info,
     )
     accepted = term <= acc.tolerance
-    reason = (f"accepted: terminal error {term:.3f} <= {acc.tolerance:g}" if accepted else
-              f"terminal error {term:.3f} > tolerance {acc.tolerance:g} "
-              f"(terminal state {np.round(reduced[-1], 3).tolist()}, "
-              f"target {target.tolist()})")
+    chosen = (f" (rollout {best_k} of {len(history) - 1} re-solves; first rollout "
+              f"{first.terminal_error:.3f})" if it_cfg.count else "")
+    reason = (f"accepted: terminal error {term:.3f} <= {acc.tolerance:g}{chosen}" if accepted
+              else f"terminal error {term:.3f} > tolerance {acc.tolerance:g}{chosen} "
+                   f"(terminal state {np.round(best.terminal, 3).tolist()}, "
+                   f"target {target.tolist()})")
     info["reason"] = reason
+    dx_b, dy_b, dpsi = best.displacement
     real = Primitive(direction=direction, kind="real", dt=ideal.dt, tau=tau, dx_b=dx_b,
                      dy_b=dy_b, dpsi=dpsi, grid_point=tuple(float(v) for v in grid),
                      info={"calibration": json_ready(info)})
@@ -427,11 +626,11 @@ def calibrate_primitive(ideal: Primitive, params: Params | None = None,
 # --------------------------------------------------------------------------------------------
 
 
-def _calibrate_job(job: tuple[int, Primitive, Params | None, CalibrationConfig | None, int]
+def _calibrate_job(job: tuple[int, Primitive, Params, CalibrationConfig, int, Design | None]
                    ) -> tuple[int, CalibrationResult]:
-    index, ideal, params, config, seed = job
+    index, ideal, params, config, seed, design = job
     try:
-        return index, calibrate_primitive(ideal, params, config, seed)
+        return index, calibrate_primitive(ideal, params, config, seed, design)
     except Exception as exc:  # noqa: BLE001 - a worker must report, not die, on any failure
         return index, CalibrationResult(tuple(ideal.grid_point), ideal.direction, False,
                                         f"calibration crashed: {type(exc).__name__}: {exc}",
@@ -441,8 +640,10 @@ def _calibrate_job(job: tuple[int, Primitive, Params | None, CalibrationConfig |
 def calibrate_many(ideals: Iterable[Primitive], workers: int = 2,
                    on_result: Callable[[CalibrationResult], None] | None = None, *,
                    params: Params | None = None, config: CalibrationConfig | None = None,
-                   seed: int = 0, progress: bool = True) -> list[CalibrationResult]:
-    """Calibrate ``ideals`` in ``workers`` processes; results in input order.
+                   seed: int = 0, progress: bool = True,
+                   design: Design | None = None) -> list[CalibrationResult]:
+    """Calibrate ``ideals`` in ``workers`` processes; results in input order (``design``: see
+    :func:`calibrate_primitive`; each worker builds its optimiser once).
 
     ``on_result`` is called in the calling process as each primitive finishes (in completion
     order), so the caller can save it atomically and resume later by skipping those already
@@ -454,7 +655,9 @@ def calibrate_many(ideals: Iterable[Primitive], workers: int = 2,
     ideals = list(ideals)
     params = params if params is not None else load_params()
     config = config if config is not None else load_calibration_config()
-    jobs = [(i, p, params, config, seed) for i, p in enumerate(ideals)]
+    if config.iteration.count and design is None:
+        design = Design.packaged(params)  # read once here, not per worker
+    jobs = [(i, p, params, config, seed, design) for i, p in enumerate(ideals)]
     results: list[CalibrationResult | None] = [None] * len(jobs)
     bar = None
     if progress:

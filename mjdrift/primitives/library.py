@@ -431,6 +431,11 @@ Written by `mjdrift.primitives.library` (do not edit by hand: every file is chec
   grid_point}`. Only listed files are part of the library.
 - `ideal/*.json`: primitives optimised on the bicycle model; `real/*.json`: the same manoeuvres
   recorded on the MuJoCo car. Name: `<direction>_r<r0>_b<beta0>_v<V0>.json`.
+- Calibration iterates (`calibration.toml [iteration]`): the optimiser's target is moved
+  against the car's terminal miss, the new reference is tracked from the same start, and the
+  rollout nearest the target becomes the real primitive. `info.calibration.iteration` holds
+  every rollout, `info.calibration.reference` the re-solved reference (target and knots);
+  `ideal/` always holds the original optimiser primitives.
 - Each primitive file is a JSON object: `schema_version`, `kind` ("ideal"/"real"),
   `direction` ("ccw_to_cw"/"cw_to_ccw"), `grid_point` [r0 rad/s, beta0 rad, V0 m/s], `dt` (s),
   `columns` ["r", "beta", "V", "omega", "delta"], `tau` (T rows of those columns in rad/s, rad,

@@ -2,10 +2,16 @@
 -> library (-> lookup table), resumable.
 
 Progress is kept in ``<out>/calibration_state.json`` (one entry per ideal primitive, keyed by
-its file name, with the sha256 of the ideal file it was calibrated from); each accepted real
+its file name, with the sha256 of the ideal file it was calibrated from and of the settings
+that change the result: the whole calibration config, including the ``[iteration]`` settings,
+and, when iterating, the design model and optimiser of the re-solves); each accepted real
 primitive is written atomically as soon as it arrives. An interrupted run therefore loses at
 most the primitives in flight, and ``resume`` redoes only what is missing or was calibrated
-from a different ideal primitive.
+from a different ideal primitive or with other settings (a resumed run never mixes them).
+
+Calibration iterates (``calibration.toml [iteration]``, see
+:mod:`mjdrift.primitives.calibration`): the re-solved references are provenance in each real
+primitive's info; ``ideal/`` always holds the original optimiser primitives.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from mjdrift.primitives import library as lib
 from mjdrift.primitives.calibration import (
     CalibrationConfig,
     CalibrationResult,
+    Design,
     calibrate_many,
     load_calibration_config,
 )
@@ -51,6 +58,17 @@ def _atomic_json(path: Path, obj: Any) -> None:
 
 def _sha(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def settings_sha256(config: CalibrationConfig, design: Design) -> str:
+    """sha256 of what, besides the ideal primitive, decides a calibration result: the
+    effective calibration config (after the friction scaling) and, if it iterates, the design
+    model and optimiser settings of the re-solves."""
+    cal = {k: v for k, v in dataclasses.asdict(config).items() if k != "source"}
+    text = json.dumps({"calibration": cal,
+                       "design": design.key() if config.iteration.count else None},
+                      sort_keys=True, allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _load_state(path: Path) -> dict[str, Any]:
@@ -128,6 +146,10 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
                                   alat=calibration_config.guide.alat * friction_scale),
         acceptance=dataclasses.replace(acceptance, target_r=acceptance.target_r * grow,
                                        target_V=acceptance.target_V * grow))
+    design = Design(bike, trajopt_config)  # the re-solves use the ideal library's design
+    settings = settings_sha256(calibration_config, design)
+    iteration = {"iterations": calibration_config.iteration.count,
+                 "gain": calibration_config.iteration.gain}
     keys = {}
     for p in ideals:
         rel = lib.primitive_filename(p)  # "ideal/<name>.json"
@@ -135,6 +157,7 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
     todo = [p for p in ideals
             if state.get(keys[id(p)][0], {}).get("ideal_sha256") != keys[id(p)][1]
             or state[keys[id(p)][0]].get("friction_scale", 1.0) != friction_scale
+            or state[keys[id(p)][0]].get("settings_sha256") != settings
             or (state[keys[id(p)][0]].get("accepted") and not (out / "real" / keys[id(p)][0])
                 .is_file())]
     log(f"calibration: {len(ideals) - len(todo)} of {len(ideals)} already done, "
@@ -157,19 +180,22 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
             "reached_state": None if res.reached_state is None
             else [float(v) for v in res.reached_state],
             "wall_time_s": res.wall_time_s, "friction_scale": friction_scale,
+            "settings_sha256": settings, "iteration": iteration,
+            **_iteration_summary(res.info.get("iteration")),
         }
         _atomic_json(state_path, state)
 
     if todo:
         calibrate_many(todo, workers=workers, on_result=on_result, progress=progress,
-                       params=params, config=calibration_config)
+                       params=params, config=calibration_config, design=design)
     entries = [state[keys[id(p)][0]] for p in ideals]
     accepted = [e for e in entries if e["accepted"]]
     rejected = [{"direction": e["direction"], "grid_point": e["grid_point"],
                  "reason": e["reason"]} for e in entries if not e["accepted"]]
     provenance = {
         "builder": "scripts/calibrate.py (mjdrift.primitives.pipeline)",
-        "calibration": {"accepted": len(accepted), "total": len(entries)},
+        "calibration": {"accepted": len(accepted), "total": len(entries),
+                        "iteration": iteration},
         "friction": params.tyre.friction, "friction_scale": friction_scale,
     }
     table_dir = None
@@ -195,6 +221,12 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
         "primitives": entries,
         "distance_from_grid": _stats([e["distance_from_grid"] for e in entries]),
         "terminal_error": _stats([e["terminal_error"] for e in entries]),
+        "iteration": {
+            **iteration,
+            "first_terminal_error": _stats([e.get("first_terminal_error") for e in entries]),
+            "chosen_counts": {str(k): sum(1 for e in entries if e.get("chosen_iteration") == k)
+                              for k in range(iteration["iterations"] + 1)},
+        },
     }
     _atomic_json(out / REPORT_FILE, report)
     try:
@@ -224,6 +256,16 @@ def _scaled_design(bike: BicycleParams, config: TrajoptConfig,
         config, ocp=ocp, target=(r * grow, beta, v * grow),
         grid=(tuple(x * grow for x in r0), beta0, tuple(x * grow for x in v0)))
     return dataclasses.replace(bike, D=bike.D * friction_scale), config
+
+
+def _iteration_summary(it: dict | None) -> dict[str, Any]:
+    """State-file fields of a result's ``info["iteration"]`` (none if the run failed early)."""
+    if not it:
+        return {"first_terminal_error": None, "chosen_iteration": None, "iteration_errors": []}
+    return {"first_terminal_error": it["first_terminal_error"],
+            "chosen_iteration": it["chosen"],
+            "iteration_errors": [h.get("terminal_error", h.get("failed"))
+                                 for h in it["history"]]}
 
 
 def _stats(values: list[float | None]) -> dict[str, float | None]:

@@ -396,10 +396,16 @@ class InertiaDriftOcp:
         x_des: Any | None = None,
         *,
         neighbour: OcpSolution | None = None,
+        guess: tuple[Any, Any, float] | None = None,
     ) -> OcpSolution:
         """Solve eq. opt from x0 (r0, beta0, V0) to x_des (default the config target).
 
-        With ``neighbour`` the solve is warm-started (primal and dual) from that solution."""
+        With ``neighbour`` the solve is warm-started (primal and dual) from that solution.
+        With ``guess`` = (X (N+1, 3), U (N, 2) of (delta, omega), T s) the cold solver starts
+        from that primal point instead of :meth:`cold_guess` (e.g. a stored primitive's knots,
+        whose multipliers are not stored)."""
+        if neighbour is not None and guess is not None:
+            raise ValueError("pass neighbour or guess, not both")
         x0 = np.asarray(x0, dtype=float).reshape(3)
         x_des = np.asarray(self.config.target if x_des is None else x_des, float).reshape(3)
         # The speed ceiling never excludes the start itself (grid speeds may exceed it).
@@ -419,7 +425,15 @@ class InertiaDriftOcp:
             args["lam_g0"] = neighbour.lam_g
             solver = self._warm
         else:
-            args["x0"] = self.cold_guess(x0, x_des)
+            if guess is None:
+                args["x0"] = self.cold_guess(x0, x_des)
+            else:
+                X, U, T = (np.asarray(guess[0], float), np.asarray(guess[1], float),
+                           float(guess[2]))
+                if X.shape != (self.N + 1, 3) or U.shape != (self.N, 2):
+                    raise ValueError(f"guess needs X ({self.N + 1}, 3) and U ({self.N}, 2), "
+                                     f"got {X.shape} and {U.shape}")
+                args["x0"] = self._pack(X, U, T)
             solver = self._cold
         start = time.perf_counter()
         out = solver(**args)

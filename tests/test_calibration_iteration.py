@@ -1,0 +1,272 @@
+"""Iterative calibration (calibration.toml [iteration]; mjdrift.primitives.calibration step 4):
+the target shift, keep-the-best, failure handling, the config checks, one real iteration on
+the MuJoCo car, and the pipeline's resume bookkeeping of the settings."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from mjdrift.bicycle import load_bicycle
+from mjdrift.params import ParameterError
+from mjdrift.primitives import calibration as cal
+from mjdrift.primitives.calibration import (
+    Design,
+    calibrate_primitive,
+    load_calibration_config,
+    target_state,
+)
+from mjdrift.primitives.pipeline import REPORT_FILE, STATE_FILE, calibrate_library
+from mjdrift.primitives.trajopt import InertiaDriftOcp, load_trajopt_config, to_primitive
+
+CENTRE = (1.9, -1.0, 1.9)
+
+
+def _with_iteration(config, iterations, gain=None):
+    it = dataclasses.replace(config.iteration, iterations=float(iterations),
+                             gain=config.iteration.gain if gain is None else gain)
+    return dataclasses.replace(config, iteration=it)
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load_calibration_config()
+
+
+@pytest.fixture(scope="module")
+def design(params):
+    return Design(load_bicycle(), load_trajopt_config(params=params))
+
+
+@pytest.fixture(scope="module")
+def ideal(design):
+    """The optimiser's primitive at the grid centre, as the pipeline stores it."""
+    ocp = InertiaDriftOcp(design.bike, design.trajopt)
+    sol = ocp.solve(CENTRE)
+    assert sol.success, sol.status
+    return to_primitive(ocp, sol, CENTRE)
+
+
+# --- configuration ------------------------------------------------------------------------
+
+@pytest.mark.parametrize("line, message", [
+    ("iterations = 1.5", "iterations: must be a whole number"),
+    ("iterations = -1", "iterations: must be a whole number"),
+    ("iterations = 6", "iterations: must be a whole number in [0, 5]"),
+    ("gain = 0.0", "gain: must be in (0, 2]"),
+    ("gain = 2.5", "gain: must be in (0, 2]"),
+])
+def test_iteration_settings_are_validated(tmp_path, line, message):
+    text = cal.CALIBRATION_FILE.read_text()
+    key = line.split(" = ")[0]
+    lines = [line if ln.startswith(f"{key} = ") else ln for ln in text.splitlines()]
+    bad = tmp_path / "calibration.toml"
+    bad.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ParameterError, match=r"\[iteration\]\." + key) as info:
+        load_calibration_config(bad)
+    assert message in str(info.value)
+
+
+def test_missing_iteration_section_is_named(tmp_path):
+    text = cal.CALIBRATION_FILE.read_text().split("[iteration]")[0]
+    bad = tmp_path / "calibration.toml"
+    bad.write_text(text)
+    with pytest.raises(ParameterError, match=r"missing section \[iteration\]"):
+        load_calibration_config(bad)
+
+
+def test_packaged_settings_iterate(config):
+    assert 1 <= config.iteration.count <= 3 and 0 < config.iteration.gain <= 1
+
+
+# --- the iteration logic, with scripted rollouts (no MuJoCo, no optimiser) ------------------
+
+def _fake_rollout(terminals):
+    """A stand-in for cal._rollout whose k-th call ends at terminals[k]; records references."""
+    calls = []
+
+    def rollout(reference, grid, direction, params, config, seed):
+        k = len(calls)
+        calls.append(reference)
+        if isinstance(terminals[k], Exception):
+            raise terminals[k]
+        target = target_state(direction, config.acceptance)
+        tau = np.tile([*CENTRE, 80.0, 0.1], (5, 1))
+        tau[-1, :3] = terminals[k]
+        guide = SimpleNamespace(radius=1.0, switch_step=100, sim=SimpleNamespace(
+            control_dt=0.01))
+        status = cal.TrackingStatus()
+        err = cal.scaled_distance(terminals[k], target, config.metric)
+        return cal._Rollout(reference, guide, tau, (1.0, 2.0, 3.0), [status] * 4, err)
+
+    return rollout, calls
+
+
+def _fake_resolve(fail_at=None):
+    targets = []
+
+    def resolve(ideal, target, design, previous):
+        targets.append(np.array(target))
+        sol = SimpleNamespace(status="Solve_Succeeded", T=3.0, cost=1.0, iterations=30,
+                              solve_time_s=0.1)
+        if len(targets) == fail_at:
+            return None, sol, "IPOPT: Infeasible_Problem_Detected"
+        info = {"T_opt": 3.0, "cost": 1.0, "status": "ok", "N": 60, "knots_X": [[0.0]],
+                "knots_U": [[0.0]], "input_hold": "zoh_period_mean",
+                "tag": f"re-solve {len(targets)}"}
+        return dataclasses.replace(ideal, info=info), sol, "ok"
+
+    return resolve, targets
+
+
+def test_target_moves_against_the_last_miss_and_the_best_rollout_is_kept(
+        params, config, ideal, monkeypatch):
+    target = target_state("ccw_to_cw", config.acceptance)
+    miss = np.array([0.1, -0.06, 0.12])
+    terminals = [target + miss, target + 0.2 * miss, target - 0.5 * miss, target + 0.4 * miss]
+    rollout, calls = _fake_rollout(terminals)
+    resolve, targets = _fake_resolve()
+    monkeypatch.setattr(cal, "_rollout", rollout)
+    monkeypatch.setattr(cal, "_resolve", resolve)
+    cfg = _with_iteration(config, 3, gain=0.5)
+    res = calibrate_primitive(ideal, params, cfg, design=Design(None, None))
+    # target_k+1 = target_k - gain (terminal_k - target), accumulated over the iterations.
+    expected, t = [], target.copy()
+    for term in terminals[:3]:
+        t = t - 0.5 * (term - target)
+        expected.append(t.copy())
+    np.testing.assert_allclose(targets, expected)
+    assert calls[0] is ideal and calls[2].info["tag"] == "re-solve 2"
+    it = res.real.info["calibration"]["iteration"]
+    assert it["chosen"] == 1 and [h["iteration"] for h in it["history"]] == [0, 1, 2, 3]
+    errors = [h["terminal_error"] for h in it["history"]]
+    assert res.terminal_error == min(errors) == errors[1]
+    assert it["first_terminal_error"] == errors[0]
+    np.testing.assert_allclose(res.real.terminal_state, terminals[1])
+    ref = res.real.info["calibration"]["reference"]
+    assert ref["kind"] == "re-solved" and ref["iteration"] == 1
+    assert ref["target"] == pytest.approx(expected[0].tolist())
+    assert "rollout 1 of 3 re-solves" in res.reason
+
+
+def test_a_failed_re_solve_ends_the_iteration_and_keeps_the_first_rollout(
+        params, config, ideal, monkeypatch):
+    target = target_state("ccw_to_cw", config.acceptance)
+    rollout, calls = _fake_rollout([target + 0.05, target])
+    resolve, targets = _fake_resolve(fail_at=1)
+    monkeypatch.setattr(cal, "_rollout", rollout)
+    monkeypatch.setattr(cal, "_resolve", resolve)
+    res = calibrate_primitive(ideal, params, _with_iteration(config, 3),
+                              design=Design(None, None))
+    assert len(calls) == 1 and len(targets) == 1
+    it = res.real.info["calibration"]["iteration"]
+    assert it["chosen"] == 0 and "Infeasible" in it["history"][1]["failed"]
+    assert res.real.info["calibration"]["reference"] == {"kind": "ideal"}
+
+
+def test_a_failed_re_solved_rollout_is_recorded_not_fatal(params, config, ideal, monkeypatch):
+    target = target_state("ccw_to_cw", config.acceptance)
+    blow_up = cal._TrackingFailed("SimulationError while tracking at step 7 (blowup): x",
+                                  np.array(CENTRE))
+    rollout, calls = _fake_rollout([target + 0.05, target + 0.01, blow_up])
+    resolve, _ = _fake_resolve()
+    monkeypatch.setattr(cal, "_rollout", rollout)
+    monkeypatch.setattr(cal, "_resolve", resolve)
+    res = calibrate_primitive(ideal, params, _with_iteration(config, 3),
+                              design=Design(None, None))
+    it = res.real.info["calibration"]["iteration"]
+    assert len(calls) == 3 and len(it["history"]) == 3
+    assert it["chosen"] == 1 and "step 7" in it["history"][2]["failed"]
+    assert res.accepted
+
+
+# --- one real iteration on the MuJoCo car ------------------------------------------------------
+
+def test_iteration_on_the_car_moves_the_terminal_state_to_the_target(params, config, ideal,
+                                                                     design):
+    before = ideal.tau.copy()
+    one = calibrate_primitive(ideal, params, _with_iteration(config, 0), design=design)
+    res = calibrate_primitive(ideal, params, _with_iteration(config, 2), design=design)
+    np.testing.assert_array_equal(ideal.tau, before)  # the ideal primitive is not touched
+    it = res.real.info["calibration"]["iteration"]
+    history = it["history"]
+    assert len(history) == 3 and all("failed" not in h for h in history)
+    # The first rollout is exactly the single-rollout calibration ...
+    assert it["first_terminal_error"] == one.terminal_error
+    np.testing.assert_allclose(history[1]["reference_target"],
+                               np.array(history[0]["reference_target"])
+                               - config.iteration.gain * (np.array(one.real.terminal_state)
+                                                          - one.real.info["calibration"]
+                                                          ["target"]))
+    # ... every rollout starts from the same switch state (deterministic guide) ...
+    np.testing.assert_array_equal(res.real.initial_state, one.real.initial_state)
+    # ... and on this grid point the re-solved reference ends much nearer the target
+    # (measured: 0.37 -> 0.07).
+    assert res.terminal_error == min(h["terminal_error"] for h in history)
+    assert res.terminal_error < 0.5 * one.terminal_error
+    ref = res.real.info["calibration"]["reference"]
+    assert ref["kind"] == "re-solved" and len(ref["knots_X"]) == ref["N"] + 1
+    # The re-solve is recorded as provenance and reproduces the reference that was tracked.
+    ocp = cal._ocp_for(design)
+    sol = ocp.solve(CENTRE, ref["target"], guess=(ref["knots_X"], ref["knots_U"],
+                                                  ref["T_opt"]))
+    assert sol.success and sol.T == pytest.approx(ref["T_opt"], abs=1e-3)
+
+
+# --- the pipeline: settings in the state file, ideal/ untouched ----------------------------
+
+def _sha(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_pipeline_records_the_settings_and_resumes_only_with_the_same(tmp_path, config):
+    trajopt = dataclasses.replace(load_trajopt_config(), grid=((1.9,), (-1.0,), (1.9,)))
+    cfg = _with_iteration(dataclasses.replace(config, acceptance=dataclasses.replace(
+        config.acceptance, tolerance=50.0)), 1)
+
+    def run(c):
+        return calibrate_library(tmp_path, workers=1, progress=False, log=lambda s: None,
+                                 trajopt_config=trajopt, calibration_config=c, table=False)
+
+    first = run(cfg)
+    ideal_files = sorted((tmp_path / "ideal").glob("*.json"))
+    ideal_sha = {p.name: _sha(p) for p in ideal_files}
+    assert first["accepted"] == 2 and first["iteration"]["iterations"] == 1
+    assert sum(first["iteration"]["chosen_counts"].values()) == 2
+    state = json.loads((tmp_path / STATE_FILE).read_text())
+    assert all(e["iteration"] == {"iterations": 1, "gain": cfg.iteration.gain}
+               and len(e["iteration_errors"]) == 2 for e in state.values())
+    # Same settings: everything is reused. Other iteration settings: everything is redone.
+    assert run(cfg)["resumed"] == 2
+    other = run(_with_iteration(cfg, 1, gain=0.5))
+    assert other["resumed"] == 0 and other["iteration"]["gain"] == 0.5
+    state = json.loads((tmp_path / STATE_FILE).read_text())
+    assert all(e["iteration"]["gain"] == 0.5 for e in state.values())
+    # ideal/ holds the original optimiser primitives (the re-solves are only provenance).
+    assert {p.name: _sha(p) for p in (tmp_path / "ideal").glob("*.json")} == ideal_sha
+    target = [float(v) for v in trajopt.target]
+    doc = json.loads(next((tmp_path / "ideal").glob("ccw_to_cw*.json")).read_text())
+    assert doc["info"]["target"] == target
+    real = json.loads(next((tmp_path / "real").glob("ccw_to_cw*.json")).read_text())
+    assert real["info"]["calibration"]["iteration"]["gain"] == 0.5
+    saved = json.loads((tmp_path / REPORT_FILE).read_text())
+    assert saved["iteration"]["first_terminal_error"]["median"] is not None
+
+
+def test_trajopt_guess_is_checked(design, ideal):
+    ocp = cal._ocp_for(design)
+    knots = cal._knots(ideal, ocp)
+    assert knots is not None
+    with pytest.raises(ValueError, match="not both"):
+        ocp.solve(CENTRE, guess=knots, neighbour=object())
+    with pytest.raises(ValueError, match="guess needs X"):
+        ocp.solve(CENTRE, guess=(knots[0][:-1], knots[1], knots[2]))
+    # Started from its own optimum, the solve stays there (a few iterations, same T).
+    sol = ocp.solve(CENTRE, guess=knots)
+    assert sol.success and sol.T == pytest.approx(knots[2], abs=1e-4)
+    assert cal._knots(dataclasses.replace(ideal, info={}), ocp) is None
