@@ -199,12 +199,17 @@ def per_lap(log: Mapping[str, np.ndarray], mask: np.ndarray, laps_completed: int
     """Settled maxima of every lap in the log, complete or not (a lap cut short by a failure
     or the time limit has ``complete`` false)."""
     lap = np.asarray(log["lap"]).astype(int)
+    mode = np.asarray(log["mode"])
+    # Sample i is the first of a sustained drift handed over from an inertia drift.
+    handover = np.zeros(mode.size, dtype=bool)
+    handover[1:] = (mode[1:] == "sustained") & (mode[:-1] == "inertia")
     records = []
     for k in range(1, int(lap.max(initial=0)) + 1):
         sel = mask & (lap == k)
         rec: dict[str, Any] = {"lap": k, **error_maxima(log, sel),
                                "complete": k <= laps_completed,
-                               "settled_samples": int(sel.sum())}
+                               "settled_samples": int(sel.sum()),
+                               "handovers": int(np.sum(handover & (lap == k)))}
         rec["bounded"] = _within(rec, bounds)
         records.append(rec)
     return records
@@ -217,16 +222,24 @@ def _within(maxima: Mapping[str, Any], bounds: BoundsConfig) -> bool:
 
 
 def growth(laps: list[dict[str, Any]]) -> dict[str, Any] | None:
-    """Last complete lap's maxima over the first complete settled lap's, per error.
+    """Last complete lap's maxima over the first comparable settled lap's, per error.
 
+    Comparable: a complete lap with as many hand-overs from inertia drift as the last one.
+    On several circles lap 1 starts at the entry, so it lacks the landing on the first circle
+    (the 8-shape's lap 1 has one hand-over, every later lap two) and its maxima miss that
+    landing's after-effects; it is compared only on a single circle (no hand-overs at all).
     A ratio near (or below) 1 means no lap-to-lap growth. None with fewer than two complete
     laps; a ratio is None when the first lap's maximum is 0.
     """
     done = [rec for rec in laps if rec["complete"] and rec["settled_samples"] > 0]
     if len(done) < 2:
         return None
-    first, last = done[0], done[-1]
-    out: dict[str, Any] = {"first_lap": first["lap"], "last_lap": last["lap"]}
+    last = done[-1]
+    alike = [rec for rec in done[:-1] if rec.get("handovers") == last.get("handovers")]
+    first = alike[0] if alike else done[0]
+    out: dict[str, Any] = {"first_lap": first["lap"], "last_lap": last["lap"],
+                           "rule": "last complete lap over the first complete lap with as "
+                                   "many hand-overs"}
     for name in ERRORS:
         a, b = first[f"max_abs_{name}"], last[f"max_abs_{name}"]
         out[name] = {"first": a, "last": b, "ratio": (b / a) if a else None}

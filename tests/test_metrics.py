@@ -117,6 +117,24 @@ def test_per_lap_maxima_and_growth(settings):
         np.sqrt((0.02**2 + 0.03**2 + 0.01**2) / (9.0 / DT)), rel=1e-3)
 
 
+def test_growth_compares_laps_with_the_same_hand_overs(settings):
+    """Two circles: lap 1 (from the entry) has one landing, later laps two; the growth's
+    reference is lap 2, the first lap like the last."""
+    segments = [("entry", 2.0), ("sustained", 3.0), ("inertia", 1.0), ("sustained", 3.0),
+                ("inertia", 1.0), ("sustained", 3.0), ("inertia", 1.0), ("sustained", 3.0),
+                ("inertia", 1.0), ("sustained", 3.0), ("inertia", 1.0), ("sustained", 3.0)]
+    # Laps close at the start of the 2nd and 4th inertia drifts (back to the first circle).
+    log = make_log(segments, lap_times=(8.99, 16.99))
+    poke(log, "e_dir", 8.0, 0.01)   # lap 1: only the landing on circle 1 (at 6 s)
+    poke(log, "e_dir", 12.0, 0.05)  # lap 2: landings on circle 0 (10 s) and 1 (14 s)
+    poke(log, "e_dir", 20.0, 0.06)  # lap 3
+    s = summary_of(log, settings, laps_completed=3)
+    assert [r["handovers"] for r in s["per_lap"]] == [1, 2, 2]
+    g = s["growth"]
+    assert (g["first_lap"], g["last_lap"]) == (2, 3)
+    assert g["e_dir"]["ratio"] == pytest.approx(1.2)
+
+
 def test_partial_lap_is_reported_as_incomplete_and_growth_needs_two_laps(settings):
     log = make_log([("entry", 2.0), ("sustained", 5.0)], lap_times=(5.0,))
     s = summary_of(log, settings, laps_completed=1, laps_requested=3,
