@@ -16,8 +16,9 @@ What :func:`run_benchmarks` measures (keys of the JSON written by ``scripts/benc
   summary) with the planner's reference method (default "online"), and
   ``closed_loop_vs_raw``: its physics steps per second over the raw rate; ``closed_loop``
   has the details (per-mode control-step statistics, the time spent building references at
-  the switches, a breakdown of the wall time), ``closed_loop_table`` the same run with the
-  lookup table (the real-time reference);
+  the switches, a breakdown of the wall time, ``setup_s``: the simulator's construction
+  inside the run, cold as in a fresh process and cached as in these runs),
+  ``closed_loop_table`` the same run with the lookup table (the real-time reference);
 - ``control_step_us``: median, p99, max, mean and count over 1 ms of the driver call
   (planner + controllers) of every step of that run;
 - ``weights_us``, ``predict_us``: :meth:`WeightSolver.solve` and :meth:`PrimitiveSet.predict`
@@ -139,6 +140,9 @@ def sustained_drift_rate(sim: Simulator, params: Params, steps: int = 2000,
 
 # --- the closed loop -------------------------------------------------------------------------
 
+_clock_ns = time.perf_counter_ns
+
+
 class TimedDriver:
     """Wraps a driver of :mod:`mjdrift.episode` and records the wall time (ns) of every call
     and the mode it was made in; everything else is the wrapped driver's.
@@ -174,11 +178,13 @@ class TimedDriver:
             prims.predict, prims.reference = recorded_predict, timed_reference
 
     def __call__(self, state, t):
+        # Runs every control step inside the timed loop: as little as recording can be (the
+        # mode before the call is the one mirrored after the previous call).
         driver = self._driver
-        self.call_modes.append(driver.mode)
-        t0 = time.perf_counter_ns()
+        self.call_modes.append(self.mode)
+        t0 = _clock_ns()
         command = driver(state, t)
-        self.durations.append(time.perf_counter_ns() - t0)
+        self.durations.append(_clock_ns() - t0)
         self.mode = driver.mode
         self.target_index = driver.target_index
         return command
@@ -197,10 +203,14 @@ def _make_driver(task, params: Params, reference: str, library: Path | None):
 
 
 def _timed_run(task, laps: int, params: Params, reference: str, library: Path | None,
-               max_time: float | None):
+               max_time: float | None, instrumented: bool = True):
+    """One run through :func:`run_episode`: (result, driver, wall s). ``instrumented`` wraps
+    the driver in a :class:`TimedDriver`; otherwise the run is exactly what a user runs."""
     from mjdrift.episode import run_episode
 
-    driver = TimedDriver(_make_driver(task, params, reference, library))
+    driver = _make_driver(task, params, reference, library)
+    if instrumented:
+        driver = TimedDriver(driver)
     start = time.perf_counter()
     result = run_episode(task, laps, params=params, progress=False, driver=driver,
                          max_time=max_time, reference=reference)
@@ -217,10 +227,15 @@ def closed_loop(params: Params | None = None, laps: int = 2, *, task_name: str =
     ``repeats`` runs (all identical: the simulation is deterministic), with the wall times of
     all of them in ``all_wall_s``.
 
-    The driver (with its primitive library, loaded beforehand: not part of the run) is wrapped
-    by :class:`TimedDriver`, which adds under a microsecond per step. ``rtf`` is simulated
+    The driver (with its primitive library, loaded beforehand: not part of the run) of the
+    first run is wrapped by :class:`TimedDriver` (the per-step figures: ``control_step_us``,
+    ``driver_s``, ``reference_s``, ...); the other repeats run the bare driver, as a user
+    does, and the fastest of all gives the wall times (the recording adds under a microsecond
+    per step). ``rtf`` is simulated
     seconds per wall second of the whole ``run_episode`` call (simulator set-up, loop, log and
-    summary); ``loop_rtf`` of its control loop only; ``loop_rtf_without_reference`` of the loop
+    summary; the set-up reuses the platform the driver's construction built, as every run but
+    the first of a process does: ``setup_s`` has both costs); ``loop_rtf`` of its control loop
+    only; ``loop_rtf_without_reference`` of the loop
     minus the time spent building the references at the switches
     (``PrimitiveSet.reference``, ``reference_s``). With ``raw_rate`` (mj_step/s measured in the
     same process), ``vs_raw`` is the closed loop's physics steps per second over it, and
@@ -241,11 +256,15 @@ def closed_loop(params: Params | None = None, laps: int = 2, *, task_name: str =
     for _ in range(max(1, repeats)):
         raw_i = mj_step_rate(paired_raw, paired_raw_steps, 1) if paired_raw is not None \
             else None
-        run = _timed_run(task, laps, params, reference, library, max_time)
+        # The first run times every driver call; the others run the bare driver, so the
+        # fastest wall time is of the run as a user runs it, without the recording.
+        run = _timed_run(task, laps, params, reference, library, max_time,
+                         instrumented=not runs)
         runs.append(run)
         if paired_raw is not None:
             pairs.append((raw_i, run, physics_replay(run[0], params, 1)))
-    result, driver, wall = min(runs, key=lambda r: r[2])
+    driver = runs[0][1]
+    result, _, wall = min(runs, key=lambda r: r[2])
     summary = result.summary
     sim_s = float(summary["sim_time_s"])
     loop_wall = float(summary["wall_time_s"])
@@ -269,6 +288,7 @@ def closed_loop(params: Params | None = None, laps: int = 2, *, task_name: str =
         "reference_s": float(sum(driver.reference_ns) / 1e9),
         "predict_calls": len(driver.queries),
         "all_wall_s": [float(r[2]) for r in runs],
+        "setup_s": setup_timing(params),
     }
     rest = loop_wall - out["reference_s"]
     out["loop_rtf_without_reference"] = sim_s / rest if rest > 0 else None
@@ -295,6 +315,29 @@ def closed_loop(params: Params | None = None, laps: int = 2, *, task_name: str =
     return out
 
 
+def setup_timing(params: Params, repeats: int = 3) -> dict[str, float]:
+    """Wall time (s) of building a :class:`Simulator` (compiled and settled model): ``cold``
+    as the first run of a process pays it, ``cached`` as every later run on the same platform
+    does (the platform is built once per process, :func:`mjdrift.sim.settled_platform`); the
+    best of ``repeats`` each. The closed-loop runs above are of the cached kind (the driver's
+    construction builds the platform first)."""
+    from mjdrift import sim as sim_module
+
+    def best(fn) -> float:
+        out = math.inf
+        for _ in range(max(1, repeats)):
+            start = time.perf_counter()
+            fn()
+            out = min(out, time.perf_counter() - start)
+        return out
+
+    def cold() -> None:
+        sim_module.clear_platform_cache()
+        Simulator(params)
+
+    return {"cold": best(cold), "cached": best(lambda: Simulator(params))}
+
+
 def physics_replay(result, params: Params, repeats: int = 3) -> dict[str, Any]:
     """The physics of a closed-loop run alone: the logged commands (clipped as
     :meth:`Simulator.step` clips them) replayed with raw ``mj_step`` from the same start, best
@@ -318,7 +361,7 @@ def physics_replay(result, params: Params, repeats: int = 3) -> dict[str, Any]:
         for delta, omega in commands:
             ctrl[steer] = delta
             ctrl[drive] = omega
-            mujoco.mj_step(model, data, nstep=substeps)
+            mujoco.mj_step(model, data, substeps)  # as Simulator.advance calls it
         best = min(best, time.perf_counter() - start)
     end = sim.physics.full_state()
     logged = np.array([log[k][-1] for k in ("x", "y", "psi")])

@@ -144,6 +144,7 @@ class LapCounter:
 
     def __init__(self, task: Task):
         self.task = task
+        self._circles = len(task.circles)
         self.started = False
         self.completed = 0
         self.angle = 0.0  # rad travelled around the circle since the start (single circle)
@@ -153,8 +154,8 @@ class LapCounter:
     def update(self, x: float, y: float, target: int) -> bool:
         """Feed one sample (true position in m, current target); True when a lap was just
         completed."""
-        if len(self.task.circles) > 1:
-            done = self.started and self._target == len(self.task.circles) - 1 and target == 0
+        if self._circles > 1:
+            done = self.started and self._target == self._circles - 1 and target == 0
             self._target = target
             self.started = True
             self.completed += done
@@ -278,19 +279,23 @@ def run_episode(
                         library, command_line)
     config["controller"] = controller
 
-    dt = params.sim.control_dt
-    n_max = int(math.ceil(max_time / dt)) + 2
-    states = np.full((n_max, 6), np.nan)
-    commands = np.full((n_max, 2), np.nan)
-    times = np.zeros(n_max)
-    targets = np.zeros(n_max, dtype=int)
-    lap_col = np.zeros(n_max, dtype=int)
+    # Per-step records in lists, made arrays after the run (an append is a fraction of a
+    # numpy item write; the loop runs between physics calls, so its every operation counts
+    # against the real-time factor). Every state is a new array: the list keeps them.
+    states: list[np.ndarray] = []
+    times: list[float] = []
+    deltas: list[float] = []
+    omegas: list[float] = []
     modes: list[str] = []
+    targets: list[int] = []
+    lap_col: list[int] = []
     frame_dt = 1.0 / settings.video.fps
     frame_times: list[float] = []
     frames: list[np.ndarray] = []
     counter = LapCounter(task)
     failure: str | None = None
+    data = sim.physics.data
+    advance = sim.advance
 
     true = sim.reset(task.start)
     wall0 = time.perf_counter()
@@ -301,23 +306,28 @@ def run_episode(
     k = 0
     try:
         while True:
-            t = sim.time
+            t = data.time
             if record_frames and t >= len(frames) * frame_dt - 1e-9:
                 frame_times.append(t)
-                frames.append(sim.physics.data.qpos.copy())
+                frames.append(data.qpos.copy())
             try:
                 delta, omega = driver(sim.measured, t)
             except EntryError as exc:
                 failure = f"entry failed: {exc}"
                 break
-            times[k], states[k], commands[k] = t, true, (delta, omega)
-            modes.append(driver.mode)
-            targets[k] = driver.target_index
+            mode, target = driver.mode, driver.target_index
+            times.append(t)
+            states.append(true)
+            deltas.append(delta)
+            omegas.append(omega)
+            modes.append(mode)
+            targets.append(target)
             done = False
-            if driver.mode != "entry" or counter.started:
-                done = counter.update(true[0], true[1], driver.target_index)
+            if mode != "entry" or counter.started:
+                done = counter.update(true[0], true[1], target)
             # The sample that closes a lap belongs to that lap, not to the next one.
-            lap_col[k] = counter.completed + (not done) if counter.started else 0
+            lap = counter.completed + (not done) if counter.started else 0
+            lap_col.append(lap)
             k += 1
             # The last lap ends as the final inertia drift starts: run on until its hand-over
             # has been judged, so every transition of the run has an outcome.
@@ -329,21 +339,22 @@ def run_episode(
                 failure = f"time limit {max_time:g} s reached {where}"
                 break
             try:
-                true = sim.step(delta, omega).state
+                true = advance(delta, omega)
             except SimulationError as exc:
                 failure = f"simulation failed ({exc.kind}): {exc}"
                 break
             if t - shown >= 0.5:
                 bar.update(round(t - shown, 2))
                 shown = t
-                lap = int(lap_col[k - 1])
                 bar.set_postfix_str(f"{driver.mode}, lap {lap}/{laps}" if lap else driver.mode)
     finally:
         bar.close()
     wall = time.perf_counter() - wall0
 
-    log = _build_log(task, times[:k], states[:k], commands[:k], modes, targets[:k],
-                     lap_col[:k])
+    commands = np.column_stack([np.array(deltas, dtype=float), np.array(omegas, dtype=float)])
+    log = _build_log(task, np.array(times, dtype=float),
+                     np.array(states, dtype=float).reshape(k, 6), commands, modes,
+                     np.array(targets, dtype=int), np.array(lap_col, dtype=int))
     summary = summarize(log, task=task.name, laps_requested=laps,
                         laps_completed=counter.completed, failure=failure, wall_time=wall,
                         config=config, settings=settings)

@@ -16,6 +16,7 @@ floats back, so the results can go straight into logs and summaries.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -66,6 +67,10 @@ class Circle:
 
     ``center`` (x, y) in m, ``radius`` in m, ``direction`` ``"ccw"`` (drift with beta < 0)
     or ``"cw"`` (beta > 0).
+
+    Derived (read-only, like the fields): ``beta_sign``, the sign of the sideslip on this
+    circle, -1 for ccw and +1 for cw (the paper's convention); ``yaw_rate_sign``, the sign of
+    the yaw rate r while circling, +1 for ccw and -1 for cw.
     """
 
     center: tuple[float, float]
@@ -82,16 +87,11 @@ class Circle:
             raise ValueError(f"Circle direction must be 'ccw' or 'cw', got {self.direction!r}")
         object.__setattr__(self, "center", center)
         object.__setattr__(self, "radius", float(self.radius))
-
-    @property
-    def beta_sign(self) -> int:
-        """Sign of the sideslip on this circle: -1 for ccw, +1 for cw (paper's convention)."""
-        return -1 if self.direction == "ccw" else 1
-
-    @property
-    def yaw_rate_sign(self) -> int:
-        """Sign of the yaw rate r while circling: +1 for ccw, -1 for cw."""
-        return -self.beta_sign
+        # The signs as plain attributes, not properties: the controllers read them on every
+        # control step. Not fields: equality, hashing and the dict form stay the fields'.
+        beta_sign = -1 if self.direction == "ccw" else 1
+        object.__setattr__(self, "beta_sign", beta_sign)
+        object.__setattr__(self, "yaw_rate_sign", -beta_sign)
 
     def beta_ref(self, magnitude: float = 1.0) -> float:
         """Reference sideslip (rad) on this circle for a given positive ``magnitude``."""
@@ -208,6 +208,36 @@ def drift_errors(x: Any, y: Any, psi: Any, beta: Any, circle: Circle,
         )
     return _dir_errors(x, y, psi, beta, circle.center[0], circle.center[1], circle.radius,
                        beta_ref)
+
+
+def drift_errors_on(circle: Circle, beta_ref: Any = None) -> Callable[..., tuple]:
+    """:func:`drift_errors` against one fixed ``circle`` and ``beta_ref``, checked once: a
+    function ``(x, y, psi, beta) -> (e_slip, e_pos, e_dir)`` of Python floats.
+
+    For the controllers and monitors that judge every control step against the same circle;
+    the same formulas as the scalar path of :func:`drift_errors`, so the same bits."""
+    if beta_ref is None:
+        beta_ref = circle.beta_ref(1.0)
+    beta_ref = float(beta_ref)
+    sign = _sign(beta_ref)
+    if sign != circle.beta_sign:
+        raise ValueError(
+            f"beta_ref {beta_ref!r} has the wrong sign for a {circle.direction} circle "
+            f"(expected sign {circle.beta_sign:+d})"
+        )
+    xc, yc = circle.center
+    radius = circle.radius
+    quarter_turn = sign * math.pi / 2.0
+    hypot, atan2, pi = math.hypot, math.atan2, math.pi
+
+    def errors(x: float, y: float, psi: float, beta: float) -> tuple[float, float, float]:
+        # _dir_errors_scalar with _wrap_scalar, inlined: two calls less per step.
+        e_dir = -((pi - (psi + beta - atan2(yc - y, xc - x) - quarter_turn)) % TWO_PI - pi)
+        if e_dir <= -pi:
+            e_dir += TWO_PI
+        return beta - beta_ref, hypot(x - xc, y - yc) - radius, e_dir + 0.0
+
+    return errors
 
 
 def drift_errors_many(x: Any, y: Any, psi: Any, beta: Any, xc: Any, yc: Any, radius: Any,

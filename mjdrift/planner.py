@@ -35,7 +35,7 @@ from mjdrift.control.sustained import SustainedDriftController
 from mjdrift.control.tracking import PrimitiveTracker, TrackingGains
 from mjdrift.datadriven.reference import PrimitiveSet
 from mjdrift.driver import ModeEvent
-from mjdrift.geometry import body_to_world, drift_errors, wrap_angle
+from mjdrift.geometry import body_to_world, drift_errors_on, wrap_angle
 from mjdrift.params import Params, SettleParams
 from mjdrift.tasks import Task
 
@@ -65,6 +65,10 @@ class PlannerDriver:
         self.events: list[ModeEvent] = [ModeEvent(0.0, "entry", 0, "start: run-up")]
         self.monitor = self._monitor(0, params.settle)
         self.transitions: list[dict] = []
+        # The drift errors against each circle of the task at its reference sideslip (checked
+        # once; the inertia drift and the prediction judge them every control step).
+        self._errors_on = [drift_errors_on(c, task.beta_ref_of(i))
+                           for i, c in enumerate(task.circles)]
         self.references: list = []  # the averaged primitive tracked in each transition
         self._revolutions = 0.0
         self._bearing: float | None = None
@@ -105,7 +109,8 @@ class PlannerDriver:
         return "ccw_to_cw" if self.task.circles[self.target_index].direction == "ccw" \
             else "cw_to_ccw"
 
-    def predicted_error(self, state: np.ndarray) -> tuple[float, np.ndarray, object]:
+    def predicted_error(self, state: np.ndarray) -> tuple[float, tuple[float, float, float],
+                                                            object]:
         """Scaled predicted terminal error against the next circle, its components and the
         prediction it came from."""
         # Python floats: this runs every control step, and numpy costs more than it saves on
@@ -120,23 +125,23 @@ class PlannerDriver:
             self._reduced_mean = np.array(reduced)
         else:
             alpha = min(1.0, self.dt / self.p.state_filter) if self.p.state_filter > 0 else 1.0
-            mean = self._reduced_mean
-            for i in range(3):
-                mean[i] += alpha * (reduced[i] - mean[i])
+            mean = self._reduced_mean.tolist()
+            self._reduced_mean = np.array([m + alpha * (r - m)
+                                           for m, r in zip(mean, reduced, strict=True)])
         pred = self.primitives.predict(self.direction(), self._reduced_mean)
         dx, dy, dpsi = pred.displacement
         xe, ye, psie = body_to_world((x, y, psi), dx, dy, dpsi)
         nxt = self.task.next_index(self.target_index)
-        e_slip, e_pos, e_dir = drift_errors(xe, ye, psie, float(pred.terminal[1]),
-                                            self.task.circles[nxt], self.task.beta_ref_of(nxt))
+        e_slip, e_pos, e_dir = self._errors_on[nxt](xe, ye, psie, float(pred.terminal[1]))
         p = self.p
         e_hat = math.sqrt((e_slip / p.scale_e_slip) ** 2 + (e_pos / p.scale_e_pos) ** 2
                           + (e_dir / p.scale_e_dir) ** 2)
-        return e_hat, np.array([e_slip, e_pos, e_dir]), pred
+        return e_hat, (e_slip, e_pos, e_dir), pred
 
     def _advance_revolutions(self, state: np.ndarray) -> None:
         circle = self.task.circles[self.target_index]
-        bearing = math.atan2(state[1] - circle.center[1], state[0] - circle.center[0])
+        x, y = float(state[0]), float(state[1])
+        bearing = math.atan2(y - circle.center[1], x - circle.center[0])
         if self._bearing is not None:
             step = circle.yaw_rate_sign * wrap_angle(bearing - self._bearing)
             self._revolutions += step / (2.0 * math.pi)
@@ -249,13 +254,13 @@ class PlannerDriver:
         tracker = self._tracker
         command = tracker(state, self._k)
         self._k += 1
-        x, y, psi, xdot, ydot, _ = state
+        x, y, psi, xdot, ydot, _ = (state.tolist() if isinstance(state, np.ndarray)
+                                    else [float(v) for v in state])
         self._yaw_travel += wrap_angle(psi - self._last_psi)
         self._last_psi = psi
         beta = wrap_angle(math.atan2(ydot, xdot) - psi)
         circle = self.task.circles[self.target_index]
-        e_slip, e_pos, e_dir = drift_errors(x, y, psi, beta, circle,
-                                            self.task.beta_ref_of(self.target_index))
+        e_slip, e_pos, e_dir = self._errors_on[self.target_index](x, y, psi, beta)
         long_enough = self._k >= self.p.handover_min_fraction * tracker.steps
         if (long_enough and abs(e_slip) <= self.p.handover_e_slip) or tracker.done:
             record = self.transitions[-1]

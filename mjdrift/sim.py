@@ -16,6 +16,8 @@ Perturbations (tyre friction scale, actuator transport delay) are applied throug
 
 from __future__ import annotations
 
+import copy
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +37,9 @@ DRIVE = "drive"
 TYRE_PREFIX = "tyre_"
 WHEEL_JOINTS = ("wheel_front_left", "wheel_front_right", "wheel_rear_left", "wheel_rear_right")
 STEER_JOINTS = ("steer_left", "steer_right")
+# Rounding margin of the per-step pre-tests of the motion checks (squared speed, tilt cosine):
+# they may fire a little early, never late; the exact test decides.
+_PRETEST_MARGIN = 1e-12
 
 
 class SimulationError(RuntimeError):
@@ -117,6 +122,49 @@ def build_model(
     return spec.compile()
 
 
+def _scene_signature(scene: Path) -> tuple:
+    """Name, modification time and size of every file next to ``scene`` (the scene and the
+    files it includes): a changed file makes :func:`settled_platform` compile again."""
+    return tuple(sorted((f.name, st.st_mtime_ns, st.st_size) for f in scene.parent.iterdir()
+                        if f.is_file() and (st := f.stat())))
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_platform(params: Params, perturbation: Perturbation, scene: Path,
+                       signature: tuple) -> tuple[mujoco.MjModel, np.ndarray, tuple]:
+    """The compiled, settled platform: (model, rest qpos, CoM offset). ``signature``
+    (:func:`_scene_signature`) only keys the cache."""
+    model = build_model(params, perturbation, scene)
+    physics = CarPhysics(model)
+    physics.settle()
+    return model, physics.rest_qpos, physics.com_offset
+
+
+def settled_platform(params: Params, perturbation: Perturbation,
+                      scene: Path) -> tuple[mujoco.MjModel, np.ndarray, tuple]:
+    """:func:`build_model` and :meth:`CarPhysics.settle` of a platform, once per process.
+
+    Compiling the scene (~17 ms) and settling it (~12 ms) cost as much as ~250 control steps
+    of a run; a process that runs several episodes on one platform (benchmark repeats,
+    evaluations, tests) would pay them every time. Both are deterministic functions of the
+    parameters, the perturbation and the scene files, so a copy of the cached model and
+    rest configuration is exactly what a fresh compile and settle would give."""
+    scene = Path(scene).resolve()
+    key = (params, perturbation, scene, _scene_signature(scene))
+    try:
+        hash(key)
+    except TypeError:  # parameters that cannot key a cache (a mutable field): no cache
+        return _compiled_platform.__wrapped__(*key)
+    model, rest_qpos, com_offset = _compiled_platform(*key)
+    return copy.copy(model), rest_qpos.copy(), com_offset
+
+
+def clear_platform_cache() -> None:
+    """Forget the platforms built so far (:func:`settled_platform`): the next
+    :class:`Simulator` compiles and settles again."""
+    _compiled_platform.cache_clear()
+
+
 class CarPhysics:
     """Named accessors on a compiled car model and its data (the dm_control ``Physics`` idea).
 
@@ -173,29 +221,29 @@ class CarPhysics:
 
     def full_state(self) -> np.ndarray:
         """(x, y, psi, xdot, ydot, psidot) of the CoM, world frame."""
-        i, j = self._qpos, self._qvel
-        # One read each of the free joint's 7 qpos and 6 qvel, as Python floats (indexing a
-        # numpy array element by element costs ~0.1 us an element; the arithmetic is the
-        # same IEEE double arithmetic either way).
-        qx, qy, _, w, a, b, c = self.data.qpos[i : i + 7].tolist()
-        vx, vy, _, wx, wy, wz = self.data.qvel[j : j + 6].tolist()
-        return np.array(self._com_state(qx, qy, w, a, b, c, vx, vy, wx, wy, wz))
+        return np.array(self.com_state(self.data.qpos.tolist(), self.data.qvel.tolist()))
 
-    def _com_state(self, qx: float, qy: float, w: float, a: float, b: float, c: float,
-                   vx: float, vy: float, wx: float, wy: float,
-                   wz: float) -> tuple[float, float, float, float, float, float]:
-        """CoM full state from the free joint's position, quaternion (w, a, b, c), linear
-        velocity and body-frame angular velocity."""
-        # Rotation matrix rows of the chassis quaternion (only what the planar state needs).
-        r00 = 1 - 2 * (b * b + c * c)
-        r01 = 2 * (a * b - w * c)
-        r02 = 2 * (a * c + w * b)
-        r10 = 2 * (a * b + w * c)
-        r11 = 1 - 2 * (a * a + c * c)
-        r12 = 2 * (b * c - w * a)
-        r20 = 2 * (a * c - w * b)
-        r21 = 2 * (b * c + w * a)
-        r22 = 1 - 2 * (a * a + b * b)
+    def com_state(self, qpos: list[float],
+                  qvel: list[float]) -> tuple[float, float, float, float, float, float]:
+        """The CoM full state of :meth:`full_state` from ``qpos`` and ``qvel`` read as lists of
+        Python floats (one read each: indexing a numpy array element by element costs
+        ~0.1 us an element; the arithmetic is the same IEEE double arithmetic either way)."""
+        i, j = self._qpos, self._qvel
+        # The free joint: position, quaternion (w, a, b, c), linear velocity and body-frame
+        # angular velocity.
+        qx, qy, _, w, a, b, c = qpos[i : i + 7]
+        vx, vy, _, wx, wy, wz = qvel[j : j + 6]
+        # Rotation matrix of the chassis quaternion (float literals: no int-to-float
+        # conversion per operation, same values).
+        r00 = 1.0 - 2.0 * (b * b + c * c)
+        r01 = 2.0 * (a * b - w * c)
+        r02 = 2.0 * (a * c + w * b)
+        r10 = 2.0 * (a * b + w * c)
+        r11 = 1.0 - 2.0 * (a * a + c * c)
+        r12 = 2.0 * (b * c - w * a)
+        r20 = 2.0 * (a * c - w * b)
+        r21 = 2.0 * (b * c + w * a)
+        r22 = 1.0 - 2.0 * (a * a + b * b)
         ox, oy, oz = self.com_offset
         # World-frame angular velocity and CoM offset.
         gx = r00 * wx + r01 * wy + r02 * wz
@@ -270,9 +318,9 @@ class Simulator:
     ):
         self.params = params if params is not None else load_params()
         self.perturbation = perturbation
-        self.model = build_model(self.params, perturbation, scene)
+        self.model, rest_qpos, com_offset = settled_platform(self.params, perturbation, scene)
         self.physics = CarPhysics(self.model)
-        self.physics.settle()
+        self.physics.rest_qpos, self.physics.com_offset = rest_qpos, com_offset
         self.substeps = self.params.sim.substeps
         self.control_dt = self.params.sim.control_dt
         self.noise = noise
@@ -293,13 +341,30 @@ class Simulator:
         self._max_angle, self._omega_max = st.max_angle, dr.omega_max
         self._max_speed, self._max_tilt = checks.max_speed, checks.max_tilt
         self._steering_id, self._drive_id = self.physics.steering_id, self.physics.drive_id
-        self.command = np.zeros(2)
+        # The motion checks of every step as cheap pre-tests (squared speed, cosine of the
+        # tilt); _check_motion decides and words the error when one fires.
+        self._max_speed_squared = self._max_speed ** 2 * (1.0 - _PRETEST_MARGIN)
+        self._min_tilt_cosine = math.cos(self._max_tilt) + _PRETEST_MARGIN
+        # The buffers of mjData (views, stable for the lifetime of the data) and the free
+        # joint's addresses, looked up once.
+        data = self.physics.data
+        self._data, self._ctrl = data, data.ctrl
+        self._qpos_buffer, self._qvel_buffer = data.qpos, data.qvel
+        self._free_qpos, self._free_qvel = self.physics._qpos, self.physics._qvel
+        self._com_state = self.physics.com_state
+        self._command = (0.0, 0.0)  # (delta, omega) as held, after saturation
         self.measured = np.zeros(6)
         self.reset()
 
     @property
     def time(self) -> float:
         return self.physics.time
+
+    @property
+    def command(self) -> np.ndarray:
+        """The command held now, (delta, omega) after saturation (a new array: kept as floats,
+        it costs the step nothing)."""
+        return np.array(self._command)
 
     def reset(
         self,
@@ -341,7 +406,7 @@ class Simulator:
         self._warnings = data.warning.number.copy()
         self._warning_counts = data.warning.number
         self._warnings_bytes = self._warnings.tobytes()
-        self.command = np.array([delta, omega])
+        self._command = (delta, omega)
         true = self.physics.full_state()
         if self._estimator is not None:
             self._estimator.reset(true[:3], true[3:])
@@ -364,31 +429,55 @@ class Simulator:
 
     def step(self, delta: float, omega: float) -> StepResult:
         """Hold (delta, omega) for one control period; return the new states."""
-        delta, omega = self._check_command(delta, omega)
-        physics = self.physics
-        data = physics.data
-        ctrl = data.ctrl
+        return StepResult(self.advance(delta, omega), self.measured)
+
+    def advance(self, delta: float, omega: float) -> np.ndarray:
+        """:meth:`step` without the :class:`StepResult`: the new true full state (the
+        controller's view is ``measured``). The closed loop's path."""
+        # Everything here runs once per control period, between physics calls that evict
+        # the interpreter's caches, so it is written flat, on Python floats and on buffers
+        # looked up once (a method call or a numpy scalar costs more than the arithmetic).
+        delta, omega = float(delta), float(omega)
+        if not (math.isfinite(delta) and math.isfinite(omega)):
+            raise ValueError(f"command must be finite, got delta={delta}, omega={omega}")
+        # _check_command's clip, with comparisons instead of min/max calls (the same results
+        # for finite numbers).
+        max_angle, omega_max = self._max_angle, self._omega_max
+        if delta > max_angle:
+            delta = max_angle
+        elif delta < -max_angle:
+            delta = -max_angle
+        if omega < 0.0:
+            omega = 0.0
+        elif omega > omega_max:
+            omega = omega_max
+        ctrl = self._ctrl
         ctrl[self._steering_id] = delta
         ctrl[self._drive_id] = omega
-        command = self.command
-        command[0] = delta
-        command[1] = omega
-        mujoco.mj_step(self.model, data, nstep=self.substeps)
+        self._command = (delta, omega)
+        data = self._data
+        mujoco.mj_step(self.model, data, self.substeps)  # nstep; positional: cheaper call
         # The health checks of _check_health and the full state, from one read of qpos and
         # qvel as Python floats (the step's cost is then mostly the physics).
-        self._check_warnings(data)
-        qpos, qvel = data.qpos.tolist(), data.qvel.tolist()
-        self._check_motion(data, qpos, qvel)
-        i, j = physics._qpos, physics._qvel
-        qx, qy, _, w, a, b, c = qpos[i : i + 7]
-        vx, vy, _, wx, wy, wz = qvel[j : j + 6]
-        true = np.array(physics._com_state(qx, qy, w, a, b, c, vx, vy, wx, wy, wz))
+        if self._warning_counts.tobytes() != self._warnings_bytes:
+            self._check_warnings(data)
+        qpos, qvel = self._qpos_buffer.tolist(), self._qvel_buffer.tolist()
+        # A NaN or inf anywhere makes a sum non-finite.
+        if not (math.isfinite(sum(qpos)) and math.isfinite(sum(qvel))):
+            raise SimulationError("state became NaN/inf", float(data.time), "nan")
+        i, j = self._free_qpos, self._free_qvel
+        vx, vy, vz = qvel[j : j + 3]
+        a, b = qpos[i + 4], qpos[i + 5]  # quaternion x, y
+        if (vx * vx + vy * vy + vz * vz > self._max_speed_squared
+                or 1.0 - 2.0 * (a * a + b * b) < self._min_tilt_cosine):
+            self._check_motion(data, qpos, qvel)  # near a limit: the exact test, and the error
+        true = np.array(self._com_state(qpos, qvel))
         if self._estimator is not None:
             noisy_pose = self._noise_model.measure(true[:3])
             self.measured = np.asarray(self._estimator.update(noisy_pose), dtype=float)
         else:
             self.measured = true
-        return StepResult(state=true, measured=self.measured)
+        return true
 
     def _check_health(self) -> None:
         data = self.physics.data

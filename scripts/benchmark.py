@@ -60,6 +60,10 @@ def main(argv=None) -> int:
         if isinstance(value, float) or (isinstance(value, dict) and key in (
                 "control_step_us", "online_barycenter_ms", "calibration_s")):
             print(f"{key:>32}: {show(value)}")
+    setup = (results.get("closed_loop") or {}).get("setup_s")
+    if setup:
+        print(f"{'simulator set-up':>32}: {setup['cold'] * 1e3:.1f} ms in a fresh process, "
+              f"{setup['cached'] * 1e3:.1f} ms in the closed loops (platform built once)")
     table = results.get("closed_loop_table") or {}
     if "rtf" in table:
         print(f"{'closed loop with the table':>32}: rtf {table['rtf']:.1f}, vs raw "

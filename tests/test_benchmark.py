@@ -71,6 +71,8 @@ def test_closed_loop_figures(short_loop):
         assert _positive(cl[key]), key
     assert cl["loop_wall_s"] <= cl["wall_s"]
     assert len(cl["all_wall_s"]) == 2 and min(cl["all_wall_s"]) == cl["wall_s"]
+    assert set(cl["setup_s"]) == {"cold", "cached"}
+    assert all(_positive(v) for v in cl["setup_s"].values())
     _check_stats(cl["control_step_us"], 31)
     assert cl["control_step_us_by_mode"]["entry"]["count"] == 31
     assert cl["control_step_us_by_mode"]["inertia"]["count"] == 0

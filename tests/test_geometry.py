@@ -10,6 +10,7 @@ from mjdrift.geometry import (
     body_to_world,
     drift_errors,
     drift_errors_many,
+    drift_errors_on,
     mirror_displacement,
     mirror_inputs,
     mirror_pose,
@@ -157,6 +158,17 @@ def test_drift_errors_vectorised_matches_scalar():
     # drift_errors itself broadcasts over arrays for one circle.
     _, _, e = drift_errors(x, y, psi, beta, CCW)
     assert isinstance(e, np.ndarray) and e.shape == (n,)
+
+
+def test_drift_errors_on_a_fixed_circle_gives_the_same_bits():
+    """The per-step form (circle and reference checked once) is drift_errors, bit for bit."""
+    rng = np.random.default_rng(1)
+    for circle, bref in ((Circle((0.3, -1.0), 1.2, "ccw"), -0.9), (CW, 1.1), (CCW, None)):
+        errors = drift_errors_on(circle, bref)
+        for x, y, psi, beta in rng.uniform(-4, 4, (200, 4)).tolist() + [[0.3, -1.0, PI, 0.0]]:
+            assert errors(x, y, psi, beta) == drift_errors(x, y, psi, beta, circle, bref)
+    with pytest.raises(ValueError, match="wrong sign"):
+        drift_errors_on(CCW, 1.0)
 
 
 # --- body-frame placement --------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """The MuJoCo platform: model structure, parameters applied, actuator lag/delay, locked
 differential, state conventions, determinism, and loud failure on bad input or instability."""
 
+import dataclasses
 import math
 import xml.etree.ElementTree as ET
 
@@ -15,6 +16,8 @@ from mjdrift.sim import (
     SimulationError,
     Simulator,
     build_model,
+    clear_platform_cache,
+    settled_platform,
 )
 
 
@@ -240,3 +243,82 @@ def test_reset_prefills_filters_and_delay_buffers(params):
     for _ in range(10):
         mujoco.mj_step(model, data)
         assert data.act[acts] == pytest.approx([0.2, 90.0], rel=1e-9)
+
+
+def test_advance_is_step_without_the_result(params):
+    a, b = Simulator(params), Simulator(params)
+    for s in (a, b):
+        s.reset((0.0, 0.0, 0.3), (1.0, 0.2, 0.0))
+    for k in range(30):
+        command = (0.3 * math.sin(k / 5), 40.0 + k)
+        result = a.step(*command)
+        state = b.advance(*command)
+        assert np.array_equal(result.state, state) and result.measured is a.measured
+        assert np.array_equal(a.command, b.command)
+    assert np.array_equal(state, b.full_state())
+
+
+@pytest.mark.parametrize(("factor", "kind"), [(0.9, None), (1.5, "blowup")])
+def test_speed_check(params, factor, kind):
+    sim = Simulator(params)
+    sim.reset()
+    sim.physics.data.qpos[2] += 0.3  # in the air: nothing slows the chassis within a step
+    sim.physics.data.qvel[0] = factor * params.checks.max_speed
+    if kind is None:
+        sim.step(0.0, 0.0)
+        return
+    with pytest.raises(SimulationError) as info:
+        sim.step(0.0, 0.0)
+    assert info.value.kind == kind
+
+
+@pytest.mark.parametrize(("factor", "kind"), [(0.9, None), (1.3, "rollover")])
+def test_tilt_check(params, factor, kind):
+    sim = Simulator(params)
+    sim.reset()
+    roll = factor * params.checks.max_tilt
+    data = sim.physics.data
+    data.qpos[2] += 0.5
+    data.qpos[3:7] = [math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0]
+    mujoco.mj_forward(sim.model, data)
+    if kind is None:
+        sim.step(0.0, 0.0)
+        assert sim.physics.tilt() == pytest.approx(roll, abs=0.05)
+        return
+    with pytest.raises(SimulationError) as info:
+        sim.step(0.0, 0.0)
+    assert info.value.kind == kind
+
+
+def test_platform_is_built_once_per_process_and_copied(params):
+    def tyre_friction(s):
+        return s.model.geom("tyre_front_left").friction[0]
+
+    clear_platform_cache()
+    fresh = Simulator(params)  # compiled and settled
+    cached = Simulator(params)
+    assert cached.model is not fresh.model  # a copy: changing one cannot change the other
+    for name in ("geom_friction", "actuator_gainprm", "actuator_dynprm", "body_mass"):
+        assert np.array_equal(getattr(cached.model, name), getattr(fresh.model, name))
+    assert np.array_equal(cached.physics.rest_qpos, fresh.physics.rest_qpos)
+    assert cached.physics.com_offset == fresh.physics.com_offset
+    cached.model.geom_friction[:] = 0.0
+    assert tyre_friction(Simulator(params)) == tyre_friction(fresh) > 0
+    # The same steps from the same start, compiled or cached.
+    cached = Simulator(params)
+    for s in (fresh, cached):
+        s.reset((0.0, 0.0, 0.0), (1.0, 0.0, 0.0))
+    for _ in range(20):
+        assert np.array_equal(fresh.advance(0.2, 50.0), cached.advance(0.2, 50.0))
+    # Another platform is another model.
+    slippery = Simulator(params, Perturbation(friction_scale=0.5))
+    assert tyre_friction(slippery) == pytest.approx(0.5 * tyre_friction(fresh))
+
+
+def test_parameters_that_cannot_key_the_cache_still_build(params):
+    odd = dataclasses.replace(params, source=["not", "hashable"])
+    model, rest_qpos, com_offset = settled_platform(odd, Perturbation(), SCENE_FILE)
+    reference, reference_qpos, reference_offset = settled_platform(params, Perturbation(),
+                                                                   SCENE_FILE)
+    assert np.array_equal(rest_qpos, reference_qpos) and com_offset == reference_offset
+    assert np.array_equal(model.geom_friction, reference.geom_friction)

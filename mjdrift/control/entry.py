@@ -47,11 +47,11 @@ class EntryManoeuvre:
         self._kick_at = along  # distance along the run-up line to the tangent point
 
     def __call__(self, state: np.ndarray, t: float) -> tuple[float, float]:
+        if self.phase == "drift":  # most calls: straight to the controller
+            return self.sustained(state)
         p = self.p
         x, y, psi, xdot, ydot, _ = state
         speed = math.hypot(xdot, ydot)
-        if self.phase == "drift":
-            return self.sustained(state)
         if t > p.timeout:
             raise EntryError(
                 f"entry manoeuvre did not reach |beta| >= {p.handover_beta} rad within "

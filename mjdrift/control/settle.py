@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from mjdrift.geometry import Circle, drift_errors, wrap_angle
+from mjdrift.geometry import Circle, drift_errors_on, wrap_angle
 from mjdrift.params import SettleParams
 
 
@@ -29,25 +29,34 @@ class SettleMonitor:
         self.thresholds = thresholds
         self.dt = dt
         self.filter_tau = filter_tau
-        self.errors: np.ndarray | None = None
         self.inside_since: float | None = None
         self.settled = False
+        self._drift_errors = drift_errors_on(circle, beta_ref)
+        self._errors: tuple[float, float, float] | None = None
+
+    @property
+    def errors(self) -> np.ndarray | None:
+        """The last (filtered) (e_slip, e_pos, e_dir); None before the first update."""
+        return None if self._errors is None else np.array(self._errors)
 
     def update(self, state: np.ndarray, t: float) -> bool:
-        x, y, psi, xdot, ydot, _ = state
+        # Python floats: this runs every control step (the same IEEE arithmetic as numpy's
+        # on 3-vectors, without the array overhead).
+        x, y, psi, xdot, ydot, _ = (state.tolist() if isinstance(state, np.ndarray)
+                                    else [float(v) for v in state])
         beta = wrap_angle(math.atan2(ydot, xdot) - psi)
-        errors = np.array(drift_errors(x, y, psi, beta, self.circle, self.beta_ref))
-        if self.errors is None or self.filter_tau <= 0:
-            self.errors = errors
-        else:
+        e_slip, e_pos, e_dir = self._drift_errors(x, y, psi, beta)
+        previous = self._errors
+        if previous is not None and self.filter_tau > 0:
             alpha = min(1.0, self.dt / self.filter_tau)
-            step = errors - self.errors
-            step[2] = wrap_angle(step[2])  # e_dir lives on the circle: no mean of +pi and -pi
-            self.errors = self.errors + alpha * step
-            self.errors[2] = wrap_angle(self.errors[2])
-        e_slip, e_pos, e_dir = np.abs(self.errors)
+            f_slip, f_pos, f_dir = previous
+            e_slip = f_slip + alpha * (e_slip - f_slip)
+            e_pos = f_pos + alpha * (e_pos - f_pos)
+            # e_dir lives on the circle: no mean of +pi and -pi.
+            e_dir = wrap_angle(f_dir + alpha * wrap_angle(e_dir - f_dir))
+        self._errors = (e_slip, e_pos, e_dir)
         s = self.thresholds
-        if e_slip <= s.e_slip and e_pos <= s.e_pos and e_dir <= s.e_dir:
+        if abs(e_slip) <= s.e_slip and abs(e_pos) <= s.e_pos and abs(e_dir) <= s.e_dir:
             if self.inside_since is None:
                 self.inside_since = t
             if t - self.inside_since >= s.hold - 1e-9:

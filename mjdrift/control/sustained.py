@@ -23,8 +23,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mjdrift.geometry import Circle, drift_errors
+from mjdrift.geometry import TWO_PI, Circle, drift_errors_on
 from mjdrift.params import Params
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    """``min(max(x, lo), hi)`` without the two builtin calls (which cost several times the
+    comparisons on every control step); the same result, NaN included."""
+    if lo > x:
+        x = lo
+    if hi < x:
+        x = hi
+    return x
 
 
 @dataclass
@@ -65,6 +75,9 @@ class SustainedDriftController:
         self.circle = circle
         self.beta_ref = circle.beta_ref(abs(beta_ref))
         self.mirror = float(circle.beta_sign)  # +1 flips a clockwise drift to counter-clockwise
+        self._errors = drift_errors_on(circle, self.beta_ref)
+        g = self.gains
+        self._slip_ratio = g.slip_ratio + g.slip_ratio_slope * (abs(self.beta_ref) - 1.0)
 
     def reset(self, alat: float | None = None) -> None:
         """Clear integrators; keep (or set) the lateral-acceleration estimate."""
@@ -75,9 +88,7 @@ class SustainedDriftController:
 
     def feedforward_omega(self, speed: float) -> float:
         """Wheel speed (rad/s) that holds ``speed`` (m/s) at the reference sideslip."""
-        g = self.gains
-        ratio = g.slip_ratio + g.slip_ratio_slope * (abs(self.beta_ref) - 1.0)
-        return speed * ratio / self.wheel_radius
+        return speed * self._slip_ratio / self.wheel_radius
 
     def __call__(self, state: np.ndarray) -> tuple[float, float]:
         g = self.gains
@@ -85,8 +96,8 @@ class SustainedDriftController:
         x, y, psi, xdot, ydot, psidot = (state.tolist() if isinstance(state, np.ndarray)
                                          else [float(v) for v in state])
         speed = math.hypot(xdot, ydot)
-        beta = math.remainder(math.atan2(ydot, xdot) - psi, 2 * math.pi)
-        e_slip, e_pos, e_dir = drift_errors(x, y, psi, beta, self.circle, self.beta_ref)
+        beta = math.remainder(math.atan2(ydot, xdot) - psi, TWO_PI)
+        e_slip, e_pos, e_dir = self._errors(x, y, psi, beta)
         m = self.mirror
         # Normalised (counter-clockwise) quantities: beta < 0, r > 0, e_dir > 0 inward.
         e_n = -m * e_slip
@@ -95,7 +106,7 @@ class SustainedDriftController:
 
         radius = self.circle.radius
         kappa = 1.0 / radius + g.pos_kp * e_pos - g.dir_kd * dir_n
-        kappa = min(max(kappa, g.curvature_min), g.curvature_max)
+        kappa = _clip(kappa, g.curvature_min, g.curvature_max)
 
         # Lateral acceleration actually achieved; only trusted while really drifting.
         if speed > 0.5 and abs(e_slip) < 0.3:
@@ -104,21 +115,23 @@ class SustainedDriftController:
         speed_ref = math.sqrt(self.alat / kappa)
 
         # Steering: sideslip loop with anti-windup.
-        self.beta_int = min(max(self.beta_int + g.beta_ki * e_n * self.dt, -g.beta_int_limit),
-                            g.beta_int_limit)
+        self.beta_int = _clip(self.beta_int + g.beta_ki * e_n * self.dt, -g.beta_int_limit,
+                              g.beta_int_limit)
         delta_n = g.steer_ff + g.beta_kp * e_n + self.beta_int - g.yaw_kr * (r_n - speed * kappa)
         # Steering demand beyond the lock cannot add sideslip; the wheels must (below).
-        overdrive = max(0.0, delta_n - self.max_steer)
-        delta = -m * min(max(delta_n, -self.max_steer), self.max_steer)
+        excess = delta_n - self.max_steer
+        overdrive = excess if excess > 0.0 else 0.0  # max(0.0, excess)
+        delta = -m * _clip(delta_n, -self.max_steer, self.max_steer)
 
         # Wheel speed: feedforward plus PI on speed, integral clamped.
         e_v = speed_ref - speed
-        self.speed_int = min(max(self.speed_int + g.speed_ki * e_v * self.dt,
-                                 -g.speed_int_limit), g.speed_int_limit)
+        self.speed_int = _clip(self.speed_int + g.speed_ki * e_v * self.dt,
+                               -g.speed_int_limit, g.speed_int_limit)
         # Missing sideslip calls for faster wheels (as in the paper's tracking law).
-        omega = (self.feedforward_omega(speed_ref) + g.speed_kp * e_v + self.speed_int
+        omega = (speed_ref * self._slip_ratio / self.wheel_radius  # feedforward_omega
+                 + g.speed_kp * e_v + self.speed_int
                  + g.beta_omega_k * e_n + g.lock_omega_k * overdrive)
-        omega = min(max(omega, 0.0), self.omega_max)
+        omega = _clip(omega, 0.0, self.omega_max)
 
         self.status = SustainedStatus(e_slip, e_pos, e_dir, kappa, speed_ref, self.alat)
         return delta, omega
