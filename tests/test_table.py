@@ -312,3 +312,24 @@ def test_real_kind_with_scattered_starts(tmp_path):
     assert a["weights"].shape == (27, 7) and a["projected"].sum() > 0
     prim, info = table.query("ccw_to_cw", states[0])
     assert prim.kind == "real" and info["index"] == (0, 0, 0) and info["distance"] < 0.5
+
+
+def test_the_reference_is_the_entry_the_planner_predicted_from(built):
+    """The planner predicts from a filtered state and switches a step later: the tracked
+    table entry must be the predicted one, not the entry of the state at the switch."""
+    from mjdrift.datadriven.reference import PrimitiveSet
+    from mjdrift.primitives.library import load_library
+
+    lib_dir, out = built
+    table = load_table(out, config=CONFIG)
+    primitives = PrimitiveSet.from_library(load_library(lib_dir, kind="ideal"), "table",
+                                           table=table)
+    axes = table.grid("ccw_to_cw")
+    planned = np.array([axes[0][0], axes[1][1], axes[2][1]])
+    moved = np.array([axes[0][2], axes[1][1], axes[2][1]])  # two grid steps away in r
+    prediction = primitives.predict("ccw_to_cw", planned)
+    tracked = primitives.reference("ccw_to_cw", moved, prediction)
+    assert tracked.grid_point == pytest.approx(tuple(planned))
+    assert tracked.displacement == pytest.approx(prediction.displacement)
+    alone = primitives.reference("ccw_to_cw", moved)
+    assert alone.grid_point == pytest.approx(tuple(moved))

@@ -39,6 +39,7 @@ class Prediction:
     T: int  # samples
     displacement: tuple[float, float, float]  # dx_b (m), dy_b (m), dpsi (rad)
     terminal: np.ndarray  # (r, beta, V) at the end
+    entry: Primitive | None = None  # the lookup-table entry predicted from (table method)
 
 
 class PrimitiveSet:
@@ -86,7 +87,7 @@ class PrimitiveSet:
             prim, info = self.table.query(direction, state)
             return Prediction(self.table.weights(direction, info["index"]), info["projected"],
                               info["hull_distance"], prim.T, prim.displacement,
-                              prim.terminal_state)
+                              prim.terminal_state, prim)
         result = self._solvers[direction].solve(np.asarray(state, dtype=float))
         T, dx_b, dy_b, dpsi, r, beta, v = (result.weights @ self._linear[direction]).tolist()
         return Prediction(result.weights, result.projected, result.distance, int(round(T)),
@@ -99,10 +100,16 @@ class PrimitiveSet:
         return self.primitives[direction][int(np.argmin(d))]
 
     def reference(self, direction: str, state, prediction: Prediction | None = None) -> Primitive:
-        """The averaged primitive to track from reduced ``state``, by :attr:`method`."""
+        """The averaged primitive to track from reduced ``state``, by :attr:`method`.
+
+        With a ``prediction`` (what the planner switched on), the reference is the one that
+        prediction describes: its table entry, or the average with its weights, so the plan
+        and the tracked manoeuvre agree even when ``state`` has moved since."""
         if self.method == "nearest":
             return self.nearest(direction, state)
         if self.method == "table":
+            if prediction is not None and prediction.entry is not None:
+                return prediction.entry
             return self.table.query(direction, state)[0]
         if prediction is None:
             prediction = self.predict(direction, state)
