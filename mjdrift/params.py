@@ -191,6 +191,7 @@ class PlannerParams:
     approach_patience: float  # s
     approach_gain: float  # rad per m of landing error
     approach_max: float  # rad
+    tracking_yaw_gain: float  # rad of steering per rad of yaw lag behind the primitive
 
     def validate(self, where: str) -> None:
         _positive(self, where, "init_e_pos", "init_e_slip", "init_e_dir", "end_error",
@@ -198,7 +199,7 @@ class PlannerParams:
                   "settle_timeout")
         _non_negative(self, where, "dwell", "handover_min_fraction", "state_filter",
                       "fallback_margin", "approach_time", "approach_patience", "approach_gain",
-                      "approach_max")
+                      "approach_max", "tracking_yaw_gain")
         if abs(self.approach_offset) > self.approach_max:
             raise ParameterError(f"{where}.approach_offset: |{self.approach_offset}| exceeds "
                                  f"approach_max {self.approach_max}")

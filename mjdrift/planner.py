@@ -225,7 +225,8 @@ class PlannerDriver:
         reduced = (psidot, wrap_angle(math.atan2(ydot, xdot) - psi), math.hypot(xdot, ydot))
         direction = self.direction()
         reference = self.primitives.reference(direction, reduced, pred)
-        self._tracker = PrimitiveTracker(self.params, self.gains, reference)
+        self._tracker = PrimitiveTracker(self.params, self.gains, reference,
+                                         self.p.tracking_yaw_gain)
         self.references.append(reference)
         self._k = 0
         self._yaw_travel, self._last_psi = 0.0, float(psi)

@@ -61,6 +61,27 @@ def test_law_feedforward_plus_feedback(params):
     assert not (s.delta_saturated or s.omega_saturated)
 
 
+def test_yaw_feedback_steers_a_car_that_turns_too_little(params):
+    """r_bar = 2 rad/s: after 0.1 s the reference has turned 0.2 rad; a car that has not
+    turned at all (but has the reference's yaw rate now) steers 0.2 k_psi more into the turn.
+    Without yaw_gain the command is the plain law."""
+    g = TrackingGains(k_V=20.0, k_beta=100.0, k_r=0.5, feedforward_advance=0.0)
+    ref = _primitive(np.tile([2.0, -1.0, 1.9, 80.0, 0.1], (20, 1)))
+    with_yaw, plain = PrimitiveTracker(params, g, ref, 0.8), PrimitiveTracker(params, g, ref)
+    for k in range(11):
+        d_yaw, _ = with_yaw(_state(2.0, -1.0, 1.9, psi=0.3), k)
+        d_plain, _ = plain(_state(2.0, -1.0, 1.9, psi=0.3), k)
+    assert d_plain == pytest.approx(0.1)
+    assert d_yaw == pytest.approx(0.1 + 0.8 * 0.2)
+    # Turning with the reference: no correction.
+    exact = PrimitiveTracker(params, g, ref, 0.8)
+    for k in range(11):
+        d, _ = exact(_state(2.0, -1.0, 1.9, psi=0.3 + 0.02 * k), k)
+    assert d == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="yaw_gain"):
+        PrimitiveTracker(params, g, ref, -1.0)
+
+
 def test_commands_clip_to_actuator_limits(params):
     g = TrackingGains(k_V=20.0, k_beta=100.0, k_r=0.5, feedforward_advance=0.0)
     ref = _primitive(np.tile([1.9, -1.0, 1.9, 80.0, 0.1], (5, 1)))

@@ -4,7 +4,12 @@ At control step k (period ``primitive.dt``, the control period) with reference s
 ``(r_bar, beta_bar, V_bar, omega_bar, delta_bar)``::
 
     omega = omega_bar - k_V (V - V_bar) - k_beta (|beta| - |beta_bar|)
-    delta = delta_bar - k_r (r - r_bar)
+    delta = delta_bar - k_r (r - r_bar) - k_psi (psi_travel - psi_bar_travel)
+
+The last term (optional, ``yaw_gain``; the planner uses it, calibration does not) feeds back
+the yaw the car has turned since the switch against the reference's (the trapezoidal integral
+of r_bar): the yaw-rate term alone lets a small yaw-rate deficit add up to a heading error,
+which moves where the manoeuvre ends.
 
 Units: r in rad/s, beta in rad, V in m/s, omega in rad/s (wheel speed), delta in rad (front
 wheel angle, + left). The law is mirror-invariant (|beta|, and r with delta change sign
@@ -97,7 +102,8 @@ class PrimitiveTracker:
     exhausted when the car reaches sample T - 1. Calls beyond that hold the last sample.
     """
 
-    def __init__(self, params: Params, gains: TrackingGains, primitive: Primitive):
+    def __init__(self, params: Params, gains: TrackingGains, primitive: Primitive,
+                 yaw_gain: float = 0.0):
         if abs(primitive.dt - params.sim.control_dt) > 1e-9:
             raise ValueError(f"primitive dt {primitive.dt} s differs from the control period "
                              f"{params.sim.control_dt} s: resample it first")
@@ -117,6 +123,15 @@ class PrimitiveTracker:
         self._last = primitive.T - 1
         self.status = TrackingStatus()
         self._last_k = -1
+        if not (math.isfinite(yaw_gain) and yaw_gain >= 0):
+            raise ValueError(f"yaw_gain must be a number >= 0 (rad/rad), got {yaw_gain}")
+        self.yaw_gain = float(yaw_gain)
+        # Reference yaw turned since the switch (rad), and the car's, accumulated per call.
+        r = self._r
+        self._yaw_ref_l = np.concatenate(
+            [[0.0], np.cumsum(0.5 * (r[1:] + r[:-1]) * primitive.dt)]).tolist()
+        self._yaw_travel = 0.0
+        self._last_psi: float | None = None
 
     @property
     def steps(self) -> int:
@@ -145,6 +160,11 @@ class PrimitiveTracker:
         e_v = speed - self._v_l[j]
         omega = self._omega_l[j_ff] - g.k_V * e_v - g.k_beta * e_beta
         delta = self._delta_l[j_ff] - g.k_r * e_r
+        if self.yaw_gain:
+            if self._last_psi is not None:
+                self._yaw_travel += math.remainder(psi - self._last_psi, 2.0 * math.pi)
+            self._last_psi = psi
+            delta -= self.yaw_gain * (self._yaw_travel - self._yaw_ref_l[j])
         omega_c = min(max(omega, 0.0), self.omega_max)
         delta_c = min(max(delta, -self.max_steer), self.max_steer)
         self.status = TrackingStatus(j, e_r, e_beta, e_v, delta_c != delta, omega_c != omega)
