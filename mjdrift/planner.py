@@ -14,7 +14,8 @@ Modes (the driver interface of :mod:`mjdrift.episode`):
   scaled to one number. The switch happens at the best moment: the first local minimum of
   e_hat below eps_end (one control step after it, when e_hat starts rising again);
 - ``inertia`` towards circle k+1: the averaged primitive (by the reference method of the
-  :class:`PrimitiveSet`) tracked with the feedforward/feedback law; it ends when |e_slip|
+  :class:`PrimitiveSet`) tracked with the feedforward/feedback law plus yaw feedback
+  (``tracking_yaw_gain``); it ends when |e_slip|
   against circle k+1 is below eps_slip (after a minimum fraction of the primitive) or when the
   primitive is exhausted, and the sustained-drift controller takes over on circle k+1.
 
