@@ -34,7 +34,6 @@ from mjdrift.bicycle import load_bicycle
 from mjdrift.control.entry import EntryManoeuvre
 from mjdrift.control.model_inversion import InversionGains, ModelInversionController
 from mjdrift.control.settle import SettleMonitor
-from mjdrift.control.sustained import SustainedDriftController
 from mjdrift.driver import ModeEvent
 from mjdrift.geometry import Circle, drift_errors, wrap_angle
 from mjdrift.params import (
@@ -170,10 +169,8 @@ class CrossingDriver:
         self.c = config.crossing
         self.dt = params.sim.control_dt
         self.settle_filter = settle_filter
-        self.sustained = SustainedDriftController(params, task.circles[0], task.beta_ref,
-                                                  wheel_radius)
-        self.entry = EntryManoeuvre(params, task.circles[0], task.start, self.sustained,
-                                    wheel_radius)
+        self.entry = EntryManoeuvre.for_task(task, params, wheel_radius)
+        self.sustained = self.entry.sustained
         self.crossings = task_crossings(task)
         self.mode = "entry"
         self.target_index = 0

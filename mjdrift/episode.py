@@ -31,7 +31,6 @@ from tqdm import tqdm
 
 from mjdrift.control.entry import EntryError, EntryManoeuvre
 from mjdrift.control.settle import SettleMonitor
-from mjdrift.control.sustained import SustainedDriftController
 from mjdrift.driver import Driver, ModeEvent
 from mjdrift.files import file_sha256, json_ready, package_version
 from mjdrift.geometry import drift_errors_many, wrap_angle
@@ -71,10 +70,8 @@ class SingleCircleDriver:
         self.settle = params.settle
         self.monitor = SettleMonitor(self.circle, task.beta_ref_of(0), params.settle,
                                      params.sim.control_dt, settle_filter)
-        self.sustained = SustainedDriftController(params, self.circle, task.beta_ref,
-                                                  wheel_radius)
-        self.entry = EntryManoeuvre(params, self.circle, task.start, self.sustained,
-                                    wheel_radius)
+        self.entry = EntryManoeuvre.for_task(task, params, wheel_radius)
+        self.sustained = self.entry.sustained
         self.mode = "entry"
         self.target_index = 0
         self.events = [ModeEvent(0.0, "entry", 0, "start: run-up from rest")]

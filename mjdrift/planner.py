@@ -32,7 +32,6 @@ import numpy as np
 
 from mjdrift.control.entry import EntryManoeuvre
 from mjdrift.control.settle import SettleMonitor
-from mjdrift.control.sustained import SustainedDriftController
 from mjdrift.control.tracking import PrimitiveTracker, TrackingGains
 from mjdrift.datadriven.reference import PrimitiveSet
 from mjdrift.driver import ModeEvent
@@ -57,10 +56,8 @@ class PlannerDriver:
         self.gains = gains
         self.dt = params.sim.control_dt
         self.settle_filter = settle_filter
-        self.sustained = SustainedDriftController(params, task.circles[0], task.beta_ref,
-                                                  wheel_radius)
-        self.entry = EntryManoeuvre(params, task.circles[0], task.start, self.sustained,
-                                    wheel_radius)
+        self.entry = EntryManoeuvre.for_task(task, params, wheel_radius)
+        self.sustained = self.entry.sustained
         self.mode = "entry"
         self.target_index = 0
         self.events: list[ModeEvent] = [ModeEvent(0.0, "entry", 0, "start: run-up")]
@@ -83,7 +80,6 @@ class PlannerDriver:
         self._pending: dict | None = None  # the last hand-over, until its drift settles
         self._reduced_mean: np.ndarray | None = None
         self._prev_prediction: tuple = ()
-        self._yaw_travel, self._last_psi = 0.0, 0.0
         # The approach: the sideslip magnitude offset (rad) held on the last stretch before
         # an inertia drift, per direction, learned from the landings (see _approach_step).
         self._offset = {d: params.planner.approach_offset for d in ("ccw_to_cw", "cw_to_ccw")}
@@ -230,7 +226,6 @@ class PlannerDriver:
                                          self.p.tracking_yaw_gain)
         self.references.append(reference)
         self._k = 0
-        self._yaw_travel, self._last_psi = 0.0, float(psi)
         origin = self.target_index
         self.target_index = self.task.next_index(origin)
         record = {
@@ -258,8 +253,6 @@ class PlannerDriver:
         self._k += 1
         x, y, psi, xdot, ydot, _ = (state.tolist() if isinstance(state, np.ndarray)
                                     else [float(v) for v in state])
-        self._yaw_travel += wrap_angle(psi - self._last_psi)
-        self._last_psi = psi
         beta = wrap_angle(math.atan2(ydot, xdot) - psi)
         circle = self.task.circles[self.target_index]
         e_slip, e_pos, e_dir = self._errors_on[self.target_index](x, y, psi, beta)
@@ -270,7 +263,8 @@ class PlannerDriver:
             record.update({"t_handover": t,
                            "actual": {"e_slip": e_slip, "e_pos": e_pos, "e_dir": e_dir},
                            "ended_by": "sideslip reached" if by_slip else "primitive end"})
-            record["actual_displacement"] = self._displacement(record["pose"], x, y)
+            record["actual_displacement"] = self._displacement(record["pose"], x, y,
+                                                               tracker.yaw_travel)
             self._learn_offset(record["direction"], e_pos)
             self.sustained.set_target(circle, self.task.beta_ref)
             self.sustained.reset()
@@ -279,12 +273,12 @@ class PlannerDriver:
             self._enter_sustained(t, "hand-over from inertia drift", dict(record["actual"]))
         return command
 
-    def _displacement(self, start_pose, x: float, y: float) -> list[float]:
+    def _displacement(self, start_pose, x: float, y: float, yaw_travel: float) -> list[float]:
         """Where the inertia drift has taken the car: (dx_b, dy_b, dpsi) (m, m, rad) in the
         body frame of the switch, comparable with ``predicted_displacement``."""
         x0, y0, psi0 = start_pose
         c, s = math.cos(psi0), math.sin(psi0)
-        return [c * (x - x0) + s * (y - y0), -s * (x - x0) + c * (y - y0), self._yaw_travel]
+        return [c * (x - x0) + s * (y - y0), -s * (x - x0) + c * (y - y0), yaw_travel]
 
     def _approach(self, t: float) -> None:
         """Start the approach: hold the sideslip ``approach_offset`` (learned) above the

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from mjdrift.benchmark import run_benchmarks
+from mjdrift.datadriven import REFERENCE_METHODS
 from mjdrift.files import json_ready
 
 
@@ -23,7 +24,7 @@ def main(argv=None) -> int:
     parser.add_argument("--laps", type=int, default=2,
                         help="laps of the figure-8 closed loop (default 2)")
     parser.add_argument("--reference", default="online",
-                        choices=("online", "table", "linear", "nearest"),
+                        choices=REFERENCE_METHODS,
                         help="reference method of the planner (default: online)")
     parser.add_argument("--no-profile", action="store_true",
                         help="skip the cProfile run of the closed loop")

@@ -34,6 +34,7 @@ import traceback
 from pathlib import Path
 
 from mjdrift.cli import OneLineParser, UsageError, check_run_options
+from mjdrift.datadriven import REFERENCE_METHODS
 from mjdrift.files import file_sha256, package_version
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
@@ -47,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--laps", type=int, default=10, help="laps of the 8-shape (default 10)")
     p.add_argument("--out", type=Path, default=Path("runs/compare_baselines"), metavar="DIR",
                    help="output folder (default runs/compare_baselines)")
-    p.add_argument("--reference", choices=("online", "table", "linear", "nearest"),
+    p.add_argument("--reference", choices=REFERENCE_METHODS,
                    default="online",
                    help="how the planner averages primitives (default online; see run_task.py)")
     p.add_argument("--max-time", type=float, default=None, metavar="S",

@@ -28,6 +28,7 @@ import sys
 from pathlib import Path
 
 from mjdrift.cli import OneLineParser, UsageError, check_run_options
+from mjdrift.datadriven import REFERENCE_METHODS
 
 EXIT_BOUNDED, EXIT_DIVERGED, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -43,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", action="store_true",
                    help="noisy motion-capture pose + Kalman filter for the controller")
     p.add_argument("--seed", type=int, default=0, help="random seed of the noise (default 0)")
-    p.add_argument("--reference", choices=("online", "table", "linear", "nearest"),
+    p.add_argument("--reference", choices=REFERENCE_METHODS,
                    default="online",
                    help="how the planner averages primitives: the soft-DTW barycenter for the "
                         "exact state (default, online: about 1-2 s per switch, not real time), "

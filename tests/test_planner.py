@@ -48,10 +48,10 @@ def test_threshold_is_eps_end_until_a_revolution_has_been_watched():
 
 def test_displacement_is_measured_in_the_body_frame_of_the_switch():
     planner = _planner()
-    planner._yaw_travel = -3.5
     start = (1.0, 2.0, math.pi / 2)  # facing +y: body x is world +y
     # The car went 2.4 m forward (world +y) and 2.2 m to its right (world +x).
-    assert planner._displacement(start, 1.0 + 2.2, 2.0 + 2.4) == pytest.approx([2.4, -2.2, -3.5])
+    assert planner._displacement(start, 1.0 + 2.2, 2.0 + 2.4, -3.5) == pytest.approx(
+        [2.4, -2.2, -3.5])
 
 
 def test_prediction_places_the_primitive_at_the_current_pose():

@@ -10,12 +10,16 @@ params.toml [entry].
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mjdrift.control.sustained import SustainedDriftController
 from mjdrift.geometry import Circle, wrap_angle
 from mjdrift.params import Params
+
+if TYPE_CHECKING:
+    from mjdrift.tasks import Task
 
 
 class EntryError(RuntimeError):
@@ -29,6 +33,15 @@ class EntryManoeuvre:
     along psi. ``phase`` is "runup", "kick" or "drift"; ``handover_time`` is when the
     sustained-drift controller took over (None before).
     """
+
+    @classmethod
+    def for_task(cls, task: Task, params: Params, wheel_radius: float) -> EntryManoeuvre:
+        """The entry onto ``task``'s first circle, handing over to a new sustained-drift
+        controller on that circle at the task's sideslip (``.sustained``), as every driver
+        starts."""
+        circle = task.circles[0]
+        sustained = SustainedDriftController(params, circle, task.beta_ref, wheel_radius)
+        return cls(params, circle, task.start, sustained, wheel_radius)
 
     def __init__(self, params: Params, circle: Circle, start: tuple[float, float, float],
                  sustained: SustainedDriftController, wheel_radius: float):

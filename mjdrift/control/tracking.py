@@ -126,12 +126,18 @@ class PrimitiveTracker:
         if not (math.isfinite(yaw_gain) and yaw_gain >= 0):
             raise ValueError(f"yaw_gain must be a number >= 0 (rad/rad), got {yaw_gain}")
         self.yaw_gain = float(yaw_gain)
-        # Reference yaw turned since the switch (rad), and the car's, accumulated per call.
+        # Reference yaw turned since the switch (rad), and the car's, accumulated per call
+        # (the car's is also what the planner records as the manoeuvre's dpsi).
         r = self._r
         self._yaw_ref_l = np.concatenate(
             [[0.0], np.cumsum(0.5 * (r[1:] + r[:-1]) * primitive.dt)]).tolist()
         self._yaw_travel = 0.0
         self._last_psi: float | None = None
+
+    @property
+    def yaw_travel(self) -> float:
+        """Yaw (rad, counter-clockwise +) the car has turned since the first call."""
+        return self._yaw_travel
 
     @property
     def steps(self) -> int:
@@ -160,10 +166,10 @@ class PrimitiveTracker:
         e_v = speed - self._v_l[j]
         omega = self._omega_l[j_ff] - g.k_V * e_v - g.k_beta * e_beta
         delta = self._delta_l[j_ff] - g.k_r * e_r
+        if self._last_psi is not None:
+            self._yaw_travel += math.remainder(psi - self._last_psi, 2.0 * math.pi)
+        self._last_psi = psi
         if self.yaw_gain:
-            if self._last_psi is not None:
-                self._yaw_travel += math.remainder(psi - self._last_psi, 2.0 * math.pi)
-            self._last_psi = psi
             delta -= self.yaw_gain * (self._yaw_travel - self._yaw_ref_l[j])
         omega_c = min(max(omega, 0.0), self.omega_max)
         delta_c = min(max(delta, -self.max_steer), self.max_steer)

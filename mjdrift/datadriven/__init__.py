@@ -22,6 +22,10 @@ from typing import Any
 
 from mjdrift.params import CONFIG_DIR, ParameterError, load_sections
 
+# How the planner turns the primitives into a reference (mjdrift.datadriven.reference); here,
+# light to import, for the command lines' choices.
+REFERENCE_METHODS = ("online", "table", "linear", "nearest")
+
 DATADRIVEN_FILE = CONFIG_DIR / "datadriven.toml"
 
 

@@ -21,12 +21,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mjdrift.datadriven import DataDrivenConfig, load_datadriven_config
+from mjdrift.datadriven import REFERENCE_METHODS, DataDrivenConfig, load_datadriven_config
 from mjdrift.datadriven.barycenter import ChannelScaler, linear_average, softdtw_average
 from mjdrift.datadriven.weights import WeightSolver
 from mjdrift.primitives.primitive import DIRECTIONS, Primitive
 
-METHODS = ("table", "online", "linear", "nearest")
+METHODS = REFERENCE_METHODS
 
 
 @dataclass(frozen=True)
