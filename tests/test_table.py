@@ -333,3 +333,23 @@ def test_the_reference_is_the_entry_the_planner_predicted_from(built):
     assert tracked.displacement == pytest.approx(prediction.displacement)
     alone = primitives.reference("ccw_to_cw", moved)
     assert alone.grid_point == pytest.approx(tuple(moved))
+
+
+def test_nearest_method_predicts_and_tracks_the_same_primitive(built):
+    """``nearest``: the prediction is the nearest primitive's own outcome, and the tracked
+    primitive is the predicted one even after the state has moved to another's."""
+    from mjdrift.datadriven.reference import PrimitiveSet
+    from mjdrift.primitives.library import load_library
+
+    lib_dir, _ = built
+    primitives = PrimitiveSet.from_library(load_library(lib_dir, kind="ideal"), "nearest")
+    prims = primitives.primitives["ccw_to_cw"]
+    planned = np.asarray(prims[0].initial_state) + np.array([0.05, 0.0, 0.0])
+    prediction = primitives.predict("ccw_to_cw", planned)
+    assert prediction.entry is prims[0]
+    assert prediction.displacement == pytest.approx(prims[0].displacement)
+    assert prediction.T == prims[0].T
+    assert prediction.weights[0] == 1.0 and prediction.weights.sum() == 1.0
+    moved = prims[-1].initial_state
+    assert primitives.reference("ccw_to_cw", moved, prediction) is prims[0]
+    assert primitives.reference("ccw_to_cw", moved) is prims[-1]

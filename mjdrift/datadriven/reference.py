@@ -39,7 +39,7 @@ class Prediction:
     T: int  # samples
     displacement: tuple[float, float, float]  # dx_b (m), dy_b (m), dpsi (rad)
     terminal: np.ndarray  # (r, beta, V) at the end
-    entry: Primitive | None = None  # the lookup-table entry predicted from (table method)
+    entry: Primitive | None = None  # the primitive predicted from (table and nearest methods)
 
 
 class PrimitiveSet:
@@ -81,8 +81,17 @@ class PrimitiveSet:
     def predict(self, direction: str, state) -> Prediction:
         """Weights for reduced ``state`` (r, beta, V) and the averaged primitive's outcome.
 
-        With the table, the prediction is the one of the table entry that would be tracked
-        (its own T, displacement and terminal state), so plan and reference agree."""
+        With the table or the nearest primitive, the prediction is the one of the primitive
+        that would be tracked (its own T, displacement and terminal state), so plan and
+        reference agree."""
+        if self.method == "nearest":
+            index = self._nearest_index(direction, state)
+            prim = self.primitives[direction][index]
+            weights = np.zeros(len(self.primitives[direction]))
+            weights[index] = 1.0
+            result = self._solvers[direction].solve(np.asarray(state, dtype=float))
+            return Prediction(weights, result.projected, result.distance, prim.T,
+                              prim.displacement, prim.terminal_state, prim)
         if self.method == "table":
             prim, info = self.table.query(direction, state)
             return Prediction(self.table.weights(direction, info["index"]), info["projected"],
@@ -93,23 +102,28 @@ class PrimitiveSet:
         return Prediction(result.weights, result.projected, result.distance, int(round(T)),
                           (dx_b, dy_b, dpsi), np.array((r, beta, v)))
 
-    def nearest(self, direction: str, state) -> Primitive:
-        """The primitive whose initial state is nearest to ``state`` (scaled metric)."""
+    def _nearest_index(self, direction: str, state) -> int:
         d = np.linalg.norm((self._initial[direction] - np.asarray(state, dtype=float))
                            / self._scales, axis=1)
-        return self.primitives[direction][int(np.argmin(d))]
+        return int(np.argmin(d))
+
+    def nearest(self, direction: str, state) -> Primitive:
+        """The primitive whose initial state is nearest to ``state`` (scaled metric)."""
+        return self.primitives[direction][self._nearest_index(direction, state)]
 
     def reference(self, direction: str, state, prediction: Prediction | None = None) -> Primitive:
         """The averaged primitive to track from reduced ``state``, by :attr:`method`.
 
         With a ``prediction`` (what the planner switched on), the reference is the one that
-        prediction describes: its table entry, or the average with its weights, so the plan
-        and the tracked manoeuvre agree even when ``state`` has moved since."""
+        prediction describes: its table entry or nearest primitive, or the average with its
+        weights, so the plan and the tracked manoeuvre agree even when ``state`` has moved
+        since."""
+        if self.method in ("nearest", "table") and prediction is not None \
+                and prediction.entry is not None:
+            return prediction.entry
         if self.method == "nearest":
             return self.nearest(direction, state)
         if self.method == "table":
-            if prediction is not None and prediction.entry is not None:
-                return prediction.entry
             return self.table.query(direction, state)[0]
         if prediction is None:
             prediction = self.predict(direction, state)
