@@ -4,6 +4,7 @@ bicycle model, calibration on the MuJoCo car, library on disk.
     python scripts/calibrate.py [--out DIR] [--workers N] [--no-resume] [--no-table]
                                 [--friction-scale F]
     python scripts/calibrate.py --check [DIR]
+    python scripts/calibrate.py --upgrade-provenance DIR [--build-config CONFIG_DIR]
 
 Each primitive is calibrated iteratively (mjdrift/config/calibration.toml [iteration]): the
 optimiser's target is moved against the car's terminal miss and the rollout nearest the target
@@ -11,6 +12,11 @@ is kept (see mjdrift/primitives/calibration.py). Resumable: finished primitives 
 mjdrift/primitives/pipeline.py; a change of the calibration settings redoes them), so an
 interrupted run (Ctrl-C, kill) continues where it stopped. ``--check`` validates a library
 without changing it: exit 0 with a one-line summary, or exit 2 naming the problem.
+``--upgrade-provenance`` adds per-section config hashes to the manifest of a library built
+before they were recorded, so that it is judged stale only by the config sections it depends on
+(mjdrift.primitives.library.upgrade_provenance): only if each recorded whole-file sha256 equals
+that of the current config file, or of the file of that name in ``--build-config`` (the build's
+files, e.g. from ``git show <commit>:mjdrift/config/params.toml``); exit 2 otherwise.
 """
 
 import argparse
@@ -18,7 +24,12 @@ import os
 import sys
 from pathlib import Path
 
-from mjdrift.primitives.library import DEFAULT_DIR, LibraryError, check_library
+from mjdrift.primitives.library import (
+    DEFAULT_DIR,
+    LibraryError,
+    check_library,
+    upgrade_provenance,
+)
 
 
 def main(argv=None) -> int:
@@ -36,7 +47,30 @@ def main(argv=None) -> int:
                              "(default 1; use a separate --out)")
     parser.add_argument("--check", nargs="?", const=DEFAULT_DIR, type=Path, metavar="DIR",
                         help="validate the library in DIR (default %(const)s) and exit")
+    parser.add_argument("--upgrade-provenance", type=Path, metavar="DIR",
+                        help="add per-section config hashes to the manifest of the library in "
+                             "DIR (built before they were recorded) and exit")
+    parser.add_argument("--build-config", type=Path, metavar="CONFIG_DIR",
+                        help="with --upgrade-provenance: config files the library was built "
+                             "from, used instead of mjdrift/config/ where present (each must "
+                             "have the sha256 the manifest recorded)")
     args = parser.parse_args(argv)
+    if args.build_config is not None and args.upgrade_provenance is None:
+        print("calibrate.py: --build-config needs --upgrade-provenance", file=sys.stderr)
+        return 2
+    if args.upgrade_provenance is not None:
+        if args.build_config is not None and not args.build_config.is_dir():
+            print(f"calibrate.py: --build-config {args.build_config} is not a directory",
+                  file=sys.stderr)
+            return 2
+        try:
+            print(upgrade_provenance(args.upgrade_provenance, build_config=args.build_config,
+                                     by="scripts/calibrate.py --upgrade-provenance"))
+            print(check_library(args.upgrade_provenance))
+        except LibraryError as exc:
+            print(f"calibrate.py --upgrade-provenance: {exc}", file=sys.stderr)
+            return 2
+        return 0
     if args.check is not None:
         try:
             print(check_library(args.check))

@@ -1,15 +1,17 @@
 """The calibration pipeline end to end on a one-point grid: ideal -> MuJoCo -> library,
-resume, and ``calibrate.py --check``."""
+resume, what a config change redoes, ``calibrate.py --check`` and ``--upgrade-provenance``."""
 
 import dataclasses
 import importlib.util
 import json
+import shutil
 from pathlib import Path
 
 import pytest
 
+from mjdrift import params as _params
 from mjdrift.primitives.calibration import load_calibration_config
-from mjdrift.primitives.library import load_library
+from mjdrift.primitives.library import UNKNOWN, load_library
 from mjdrift.primitives.pipeline import REPORT_FILE, STATE_FILE, calibrate_library
 from mjdrift.primitives.trajopt import load_trajopt_config
 
@@ -74,6 +76,144 @@ def test_resume_does_only_what_is_missing(built, configs):
                                 trajopt_config=configs[0], calibration_config=configs[1],
                               table=False)
     assert resumed["resumed"] == 1 and resumed["accepted"] == 2
+
+
+CONFIG_FILES = ("params.toml", "bicycle.toml", "trajopt.toml", "calibration.toml")
+
+
+@pytest.fixture
+def copies(built, tmp_path, monkeypatch):
+    """A copy of the built library and of the config files it hashes (the copy made the
+    config directory, so the tests edit it, never mjdrift/config)."""
+    out = tmp_path / "library"
+    shutil.copytree(built[0], out)
+    cfg = tmp_path / "config"
+    cfg.mkdir()
+    for name in CONFIG_FILES:
+        shutil.copy(_params.CONFIG_DIR / name, cfg / name)
+    monkeypatch.setattr(_params, "CONFIG_DIR", cfg)
+    return out, cfg
+
+
+def _edit(path, old, new):
+    text = path.read_text()
+    assert old in text, f"{old!r} not in {path}"
+    path.write_text(text.replace(old, new, 1))
+
+
+def _rerun(out, configs):
+    logs = []
+    report = calibrate_library(out, workers=1, progress=False, log=logs.append,
+                               trajopt_config=configs[0], calibration_config=configs[1],
+                               table=False)
+    return report, "\n".join(logs)
+
+
+def test_the_build_records_what_it_can_vouch_for(built):
+    prov = json.loads((built[0] / "manifest.json").read_text())["provenance"]
+    sections = prov["config_section_sha256"]
+    assert {"sim", "tyre", "planner"} <= set(sections["params.toml"])
+    # The calibration settings were passed in (loose tolerance), not calibration.toml's.
+    assert sections["calibration.toml"] == UNKNOWN
+    assert load_library(built[0], "real").unverified == ["calibration.toml"]
+
+
+def test_a_planner_edit_or_a_comment_redoes_nothing(copies, configs):
+    out, cfg = copies
+    _edit(cfg / "params.toml", "[planner]\n", "[planner]\n# retuned\n")
+    _edit(cfg / "params.toml", "dwell = ", "dwell = 1.25 # ")
+    _edit(cfg / "params.toml", "[tyre]\n", "[tyre]\n# a comment only\n")
+    report, log = _rerun(out, configs)
+    assert "ideal primitives: reusing 2" in log and "redoing" not in log
+    assert report["resumed"] == 2 and report["accepted"] == 2
+
+
+def test_a_tyre_edit_recalibrates_but_keeps_the_ideal_set(copies, configs):
+    out, cfg = copies
+    ideal_bytes = {p.name: p.read_bytes() for p in (out / "ideal").glob("*.json")}
+    _edit(cfg / "params.toml", "friction = ", "friction = 0.36 # ")
+    report, log = _rerun(out, configs)
+    assert "ideal primitives: reusing 2" in log
+    assert "params.toml[tyre] changed since the recorded calibrations: redoing all 2" in log
+    assert report["resumed"] == 0 and report["accepted"] == 2
+    assert {p.name: p.read_bytes() for p in (out / "ideal").glob("*.json")} == ideal_bytes
+    assert load_library(out, "real").stale == []  # the manifest records the new [tyre]
+    again, log = _rerun(out, configs)
+    assert again["resumed"] == 2 and "redoing" not in log
+
+
+def test_a_cleared_calibration_survives_an_interruption(copies, configs, monkeypatch):
+    # The clear is recorded in the manifest at once: a resume after an interruption keeps
+    # what was recalibrated since instead of clearing again.
+    from mjdrift.primitives import pipeline
+
+    out, cfg = copies
+    _edit(cfg / "params.toml", "beta_kp = ", "beta_kp = 1.1 # ")
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "calibrate_many", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        _rerun(out, configs)
+    assert not list((out / "real").glob("*.json"))
+    assert json.loads((out / STATE_FILE).read_text()) == {}
+    assert pipeline._stale_calibrations(out) == []
+
+
+def test_an_ideal_dependency_edit_re_solves(copies, configs):
+    out, cfg = copies
+    _edit(cfg / "trajopt.toml", "[ocp]\n", "[ocp]\n# comment\n")  # comments never count
+    report, log = _rerun(out, configs)
+    assert "reusing 2" in log and report["resumed"] == 2
+    _edit(cfg / "params.toml", "[steering]\n", "[steering]\nunused = 1\n")  # hash only
+    report, log = _rerun(out, configs)
+    assert "params.toml[steering] changed since their build" in log
+    assert "solving the trajectory optimisation grid" in log and report["resumed"] == 0
+
+
+def _old_style(out):
+    manifest = json.loads((out / "manifest.json").read_text())
+    for key in ("config_section_sha256", "section_hashes_added"):
+        manifest["provenance"].pop(key, None)
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+
+
+def test_upgrade_provenance_command(copies, capsys):
+    out, cfg = copies
+    _old_style(out)
+    script = _script()
+    assert script.main(["--check", str(out)]) == 0
+    assert "not verified (content at the build unknown): calibration.toml" in (
+        capsys.readouterr().out)
+    assert script.main(["--upgrade-provenance", str(out)]) == 0
+    printed = capsys.readouterr().out
+    # Built with a loose tolerance, not calibration.toml's: the library disproves the file.
+    assert "added config section hashes" in printed and "recorded as unknown" in printed
+    assert "calibrated with other settings" in printed and "models match" in printed
+    prov = json.loads((out / "manifest.json").read_text())["provenance"]
+    assert prov["section_hashes_added"]["by"] == "scripts/calibrate.py --upgrade-provenance"
+    assert prov["config_section_sha256"]["calibration.toml"] == UNKNOWN
+    assert len(load_library(out, "real")) == 2
+    assert script.main(["--upgrade-provenance", str(out)]) == 0
+    assert "already records" in capsys.readouterr().out
+
+
+def test_upgrade_provenance_command_refuses(copies, capsys, tmp_path):
+    out, cfg = copies
+    _old_style(out)
+    data = (out / "manifest.json").read_bytes()
+    _edit(cfg / "params.toml", "[planner]\n", "[planner]\n# retuned\n")
+    script = _script()
+    assert script.main(["--upgrade-provenance", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "cannot add config section hashes" in err and "params.toml has sha256" in err
+    assert (out / "manifest.json").read_bytes() == data
+    assert script.main(["--build-config", str(cfg)]) == 2
+    assert "needs --upgrade-provenance" in capsys.readouterr().err
+    assert script.main(["--upgrade-provenance", str(out), "--build-config",
+                        str(tmp_path / "nowhere")]) == 2
+    assert "not a directory" in capsys.readouterr().err
 
 
 def test_check_command(built, capsys):

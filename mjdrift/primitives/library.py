@@ -23,14 +23,20 @@ Each primitive file is one JSON object (UTF-8)::
 
 Floats are written with Python's shortest round-trip repr, so a load gives back the exact
 doubles.  ``manifest.json`` holds ``schema_version``, ``created_utc``, ``provenance`` (sha256 of
-the car and scene models and of params/bicycle/trajopt.toml, tyre friction, tool versions, any
-caller fields) and ``files``: [{path, sha256, kind, direction, grid_point}].  Only files listed
-there are loaded; every write goes to a temporary sibling first and is moved into place with
-``os.replace``, so an interrupted run leaves either the old or the new file, never half of one.
+the car and scene models, whole-file sha256 of params/bicycle/trajopt.toml in ``config_sha256``,
+per-section sha256 of those and calibration.toml in ``config_section_sha256``, tyre friction,
+tool versions, any caller fields) and ``files``: [{path, sha256, kind, direction,
+grid_point}].  Only files listed there are loaded; every write goes to a temporary sibling
+first and is moved into place with ``os.replace``, so an interrupted run leaves either the old
+or the new file, never half of one.
 
 :func:`load_library` checks all of it and raises :class:`LibraryError` naming the file and the
 fix; a library built for other models (models/*.xml changed) is refused: re-run
-``python scripts/calibrate.py``.
+``python scripts/calibrate.py``.  A changed config is not an error but reported
+(:attr:`Library.stale`), judged only on the sections the primitives depend on
+(:data:`LIBRARY_DEPENDENCIES`): a comment or a planner gain in params.toml does not make a
+library stale.  :func:`upgrade_provenance` adds the section hashes to a library built before
+they were recorded.
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -61,14 +68,60 @@ __all__ = [
     "write_manifest",
     "load_library",
     "check_library",
+    "LIBRARY_DEPENDENCIES",
+    "config_section_hashes",
+    "config_record",
+    "config_changes",
+    "read_manifest",
+    "upgrade_provenance",
 ]
 
 LIBRARY_SCHEMA_VERSION = 1
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "primitives"
 MANIFEST = "manifest.json"
 MODEL_FILES = (CAR_FILE, SCENE_FILE)
-_CONFIG_FILES = ("params.toml", "bicycle.toml", "trajopt.toml")
+_CONFIG_FILES = ("params.toml", "bicycle.toml", "trajopt.toml")  # whole-file config_sha256
 _FIX = "re-run `python scripts/calibrate.py`"
+
+SECTION_HASHES = "config_section_sha256"  # provenance key: {file: {section: sha256}}
+ALL_SECTIONS = "*"  # every top-level key of the file is a dependency
+UNKNOWN = "unknown"  # recorded instead of a file's sections when the build's are not known
+_UNREADABLE = "unreadable"  # a config file that is not valid TOML now
+
+# The config sections each kind of primitive is computed from: the one source of truth for
+# Library.stale, check_library and the pipeline's reuse decisions (pipeline.py).  A section is
+# a top-level key of the TOML file (a table, or a scalar such as schema_version, which may
+# change what every value means).  params.toml, in (read via trajopt.load_trajopt_config, or
+# by the MuJoCo car, the guide and the tracker in calibration.py):
+#   sim         dt of the primitives (control_dt) for both kinds; physics_dt, gravity of the car
+#   steering    max_angle bounds trajopt's delta; lag, delay, servo gains of the car
+#   drive       omega_max bounds trajopt's omega; lag, delay, motor of the car
+#   tyre        real only: friction of the car's wheel contacts
+#   checks      real only: speed/tilt limits whose SimulationError rejects a calibration
+#   sustained   real only: the guide holds the drift with the sustained-drift controller
+# params.toml, out:
+#   estimation  calibration sees the true state (Simulator without noise: no Kalman filter)
+#   entry       the guide resets the car onto the drift; no start from rest
+#   settle      the guide has its own settle bounds (calibration.toml [guide])
+#   planner     read by the planner only (tracking_yaw_gain: calibration tracks without it)
+# bicycle.toml, trajopt.toml (all sections): the design model and optimiser of the ideal
+# primitives and of the calibration's re-solves.  calibration.toml (all sections, real only):
+# tracking gains, guide, metric, acceptance and iteration settings.
+LIBRARY_DEPENDENCIES: dict[str, dict[str, tuple[str, ...] | str]] = {
+    "ideal": {
+        "params.toml": ("schema_version", "sim", "steering", "drive"),
+        "bicycle.toml": ALL_SECTIONS,
+        "trajopt.toml": ALL_SECTIONS,
+    },
+    "real": {
+        "params.toml": ("schema_version", "sim", "steering", "drive", "tyre", "checks",
+                        "sustained"),
+        "bicycle.toml": ALL_SECTIONS,
+        "trajopt.toml": ALL_SECTIONS,
+        "calibration.toml": ALL_SECTIONS,
+    },
+}
+_SECTION_FILES = tuple(dict.fromkeys(f for deps in LIBRARY_DEPENDENCIES.values() for f in deps))
 
 
 class LibraryError(ValueError):
@@ -140,16 +193,57 @@ def _write_readme(directory: Path) -> None:
         _atomic_write(path, text)
 
 
-def default_provenance(params: _params.Params | None = None) -> dict[str, Any]:
-    """Hashes of the models and config files, tyre friction and tool versions (JSON-ready)."""
-    params = params if params is not None else _params.load_params()
-    config = {}
+def _section_sha256(value: Any) -> str:
+    """sha256 of a parsed TOML value as canonical JSON (sorted keys, no whitespace): comments,
+    layout and key order of the file do not change it."""
+    text = json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=False,
+                      default=str)  # TOML dates and times as their ISO text
+    return _sha256_bytes(text.encode("utf-8"))
+
+
+def _sections_of(data: bytes, where: str) -> dict[str, str]:
+    """{top-level key: sha256} of a TOML file's content; raises ParameterError if not TOML."""
+    try:
+        doc = tomllib.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise _params.ParameterError(f"{where}: not valid TOML ({exc})") from None
+    return {key: _section_sha256(value) for key, value in doc.items()}
+
+
+def config_section_hashes() -> dict[str, dict[str, str] | str | None]:
+    """{file: {section: sha256}} of every config file a library depends on, as they are now
+    (None for a missing file, ``"unreadable"`` for one that is not valid TOML)."""
+    hashes: dict[str, dict[str, str] | str | None] = {}
+    for name in _SECTION_FILES:
+        path = _params.CONFIG_DIR / name
+        if not path.is_file():
+            hashes[name] = None
+            continue
+        try:
+            hashes[name] = _sections_of(path.read_bytes(), str(path))
+        except _params.ParameterError:
+            hashes[name] = _UNREADABLE
+    return hashes
+
+
+def config_record() -> dict[str, Any]:
+    """The provenance fields describing the config files now: whole-file ``config_sha256``
+    (params/bicycle/trajopt.toml, for readers) and per-section ``config_section_sha256``
+    (what staleness is judged on)."""
+    whole = {}
     for name in _CONFIG_FILES:
         path = _params.CONFIG_DIR / name
-        config[name] = _sha256_file(path) if path.is_file() else None
+        whole[name] = _sha256_file(path) if path.is_file() else None
+    return {"config_sha256": whole, SECTION_HASHES: config_section_hashes()}
+
+
+def default_provenance(params: _params.Params | None = None) -> dict[str, Any]:
+    """Hashes of the models and config files (:func:`config_record`), tyre friction and tool
+    versions (JSON-ready)."""
+    params = params if params is not None else _params.load_params()
     return {
         "model_sha256": _model_hashes(),
-        "config_sha256": config,
+        **config_record(),
         "friction": params.tyre.friction,
         "versions": {name: package_version(name)
                      for name in ("mjdrift", "mujoco", "casadi", "numpy")},
@@ -195,9 +289,13 @@ def write_manifest(
         "files": files,
     }
     path = directory / MANIFEST
-    _atomic_write(path, (json.dumps(manifest, indent=1, allow_nan=False) + "\n").encode())
+    _atomic_write(path, _manifest_bytes(manifest))
     _write_readme(directory)
     return path
+
+
+def _manifest_bytes(manifest: dict[str, Any]) -> bytes:
+    return (json.dumps(manifest, indent=1, allow_nan=False) + "\n").encode()
 
 
 # --------------------------------------------------------------------------------------------
@@ -214,9 +312,13 @@ class Library:
     provenance: dict[str, Any]
     created_utc: str
     _by_direction: dict[str, list[Primitive]] = field(repr=False)
-    # Config files changed since the library was built (not an error: e.g. a retuned
-    # controller gain in params.toml does not invalidate primitives, but worth reporting).
+    # Config sections this kind depends on (LIBRARY_DEPENDENCIES) changed since the build,
+    # e.g. "params.toml[tyre]"; whole files ("params.toml") for a library that recorded only
+    # whole-file hashes.  Not an error (the primitives still load), but worth reporting.
     stale: list[str] = field(default_factory=list)
+    # Config files this kind depends on whose content at the build is not known (recorded
+    # as "unknown", or never recorded): not judged stale, but they cannot be vouched for.
+    unverified: list[str] = field(default_factory=list)
 
     def primitives(self, direction: str) -> list[Primitive]:
         """The primitives starting in ``direction`` (a new list), sorted by grid point with
@@ -241,6 +343,12 @@ def _parse(path: Path, data: bytes) -> dict[str, Any]:
     if not isinstance(doc, dict):
         raise LibraryError(f"{path}: expected a JSON object; {_FIX}")
     return doc
+
+
+def read_manifest(directory: str | Path) -> dict[str, Any]:
+    """The parsed ``manifest.json`` of ``directory``, checked for schema, the provenance and
+    files fields and the models' hashes (not the files themselves); raises LibraryError."""
+    return _read_manifest(Path(directory))
 
 
 def _read_manifest(directory: Path) -> dict[str, Any]:
@@ -347,17 +455,67 @@ def _load_entries(directory: Path, manifest: dict[str, Any], kind: str) -> list[
     return prims
 
 
-def _stale_configs(provenance: dict[str, Any]) -> list[str]:
-    recorded = provenance.get("config_sha256")
+def _dependencies(kinds: tuple[str, ...] | list[str]) -> dict[str, tuple[str, ...] | str]:
+    """{file: sections} the primitives of ``kinds`` depend on, merged (in declaration order)."""
+    merged: dict[str, tuple[str, ...] | str] = {}
+    for kind in kinds:
+        for name, sections in LIBRARY_DEPENDENCIES[kind].items():
+            before = merged.get(name, ())
+            if ALL_SECTIONS in (before, sections):
+                merged[name] = ALL_SECTIONS
+            else:
+                merged[name] = tuple(dict.fromkeys((*before, *sections)))
+    return merged
+
+
+def config_changes(provenance: dict[str, Any],
+                   kinds: tuple[str, ...] | list[str] = KINDS) -> tuple[list[str], list[str]]:
+    """(stale, unverified) config dependencies of the ``kinds`` primitives of a library with
+    ``provenance``, against the config files now.
+
+    stale: sections whose hash differs, as ``"params.toml[tyre]"`` (``"calibration.toml"``
+    alone if that file is missing or unreadable now).  A library whose provenance has no
+    section hashes (built before they were recorded) is judged on whole files, as then:
+    ``"params.toml"``.  unverified: files recorded as ``"unknown"`` or not at all; not
+    stale, reported so that nobody takes them for checked."""
+    deps = _dependencies(kinds)
+    recorded = provenance.get(SECTION_HASHES)
     if not isinstance(recorded, dict):
-        return []
-    stale = []
-    for name in _CONFIG_FILES:
+        return _whole_file_changes(provenance, deps)
+    current = config_section_hashes()
+    stale: list[str] = []
+    unverified: list[str] = []
+    for name, wanted in deps.items():
+        then = recorded.get(name, UNKNOWN)
+        if then == UNKNOWN:
+            unverified.append(name)
+            continue
+        now = current.get(name)
+        if not (isinstance(then, dict) and isinstance(now, dict)):
+            if then != now:  # the file appeared, disappeared or is unreadable
+                stale.append(name if now is not None else f"{name} (missing)")
+            continue
+        keys = (list(dict.fromkeys((*now, *then))) if wanted == ALL_SECTIONS else wanted)
+        stale.extend(f"{name}[{key}]" for key in keys if then.get(key) != now.get(key))
+    return stale, unverified
+
+
+def _whole_file_changes(provenance: dict[str, Any],
+                        deps: dict[str, tuple[str, ...] | str]) -> tuple[list[str], list[str]]:
+    """The rule of libraries with only whole-file ``config_sha256``: any byte of a recorded
+    file changed makes it stale; a dependency not recorded (calibration.toml) is unverified."""
+    recorded = provenance.get("config_sha256")
+    recorded = recorded if isinstance(recorded, dict) else {}
+    stale, unverified = [], []
+    for name in deps:
+        if name not in recorded:
+            unverified.append(name)
+            continue
         path = _params.CONFIG_DIR / name
         now = _sha256_file(path) if path.is_file() else None
-        if name in recorded and recorded[name] != now:
+        if recorded[name] != now:
             stale.append(name)
-    return stale
+    return stale, unverified
 
 
 def load_library(directory: str | Path | None = None, kind: str = "real") -> Library:
@@ -385,13 +543,15 @@ def load_library(directory: str | Path | None = None, kind: str = "real") -> Lib
         values.sort(key=lambda p, s=sign: tuple(a * b for a, b in zip(p.grid_point, s,
                                                                       strict=True)))
     provenance = manifest["provenance"]
+    stale, unverified = config_changes(provenance, (kind,))
     return Library(
         directory=directory,
         kind=kind,
         provenance=provenance,
         created_utc=str(manifest.get("created_utc", "")),
         _by_direction=by_direction,
-        stale=_stale_configs(provenance),
+        stale=stale,
+        unverified=unverified,
     )
 
 
@@ -404,19 +564,104 @@ def check_library(directory: str | Path | None = None) -> str:
     if not kinds:
         raise LibraryError(f"{directory / MANIFEST}: lists no primitive files; {_FIX}")
     parts = []
-    stale: list[str] = []
     for kind in kinds:
         lib = load_library(directory, kind)
         counts = "/".join(str(len(lib.primitives(d))) for d in DIRECTIONS)
         durations = [p.duration for d in DIRECTIONS for p in lib.primitives(d)]
         parts.append(f"{len(lib)} {kind} ({counts} {'/'.join(DIRECTIONS)}, "
                      f"T {min(durations):.2f}-{max(durations):.2f} s)")  # fmt: skip
-        stale = lib.stale
+    stale, unverified = config_changes(manifest["provenance"], kinds)
     summary = f"{directory}: " + ", ".join(parts) + f"; built {manifest.get('created_utc')}"
     summary += "; models match"
     if stale:
         summary += f"; changed since the build: {', '.join(stale)}"
+    if unverified:
+        summary += (f"; not verified (content at the build unknown): "
+                    f"{', '.join(unverified)}")
     return summary
+
+
+_CALIBRATION_FILE = "calibration.toml"  # a dependency never hashed by the old provenance
+_ROOT = DEFAULT_DIR.parent
+
+
+def _shown(path: Path) -> str:
+    """``path`` relative to the repository if inside it (provenance stays machine-neutral)."""
+    try:
+        return str(path.resolve().relative_to(_ROOT))
+    except ValueError:
+        return str(path)
+
+
+def upgrade_provenance(directory: str | Path, *, build_config: str | Path | None = None,
+                       by: str = "mjdrift.primitives.library.upgrade_provenance") -> str:
+    """Add per-section config hashes to the manifest of a library built before they were
+    recorded (only whole-file ``config_sha256``); returns a one-line summary.
+
+    Only content proven to be the build's is hashed: for params/bicycle/trajopt.toml the
+    current config file, or ``build_config/<name>`` if that exists (e.g. the committed file
+    from ``git show`` when the working copy has moved on), and only if its sha256 equals the
+    recorded one.  calibration.toml was never hashed: its current sections are recorded only
+    if the library proves them (:func:`mjdrift.primitives.pipeline.calibration_settings_match`:
+    the calibration state's settings sha256 and the real primitives' info), else
+    ``"unknown"`` (not judged, reported by :func:`check_library`).  What was done is recorded
+    in ``provenance["section_hashes_added"]``.  Only ``manifest.json`` is rewritten: it lists
+    the primitive files' sha256, not its own, so the library loads as before.  Raises
+    LibraryError, changing nothing, if the library does not load or a file is not proven."""
+    directory = Path(directory)
+    check_library(directory)  # every listed file intact before the manifest is touched
+    manifest = _read_manifest(directory)
+    path = directory / MANIFEST
+    prov = manifest["provenance"]
+    if isinstance(prov.get(SECTION_HASHES), dict):
+        return f"{path}: already records config section hashes; unchanged"
+    recorded = prov.get("config_sha256")
+    recorded = recorded if isinstance(recorded, dict) else {}
+    sections: dict[str, Any] = {}
+    sources: dict[str, str] = {}
+    problems = []
+    for name in _CONFIG_FILES:
+        supplied = Path(build_config) / name if build_config is not None else None
+        source = supplied if supplied is not None and supplied.is_file() else (
+            _params.CONFIG_DIR / name)
+        if name not in recorded:
+            problems.append(f"{name}: no sha256 recorded at the build")
+            continue
+        data = source.read_bytes() if source.is_file() else None
+        sha = _sha256_bytes(data) if data is not None else None
+        if sha != recorded[name]:
+            problems.append(f"{source} has sha256 {sha}, the build recorded {recorded[name]}")
+            continue
+        try:
+            sections[name] = _sections_of(data, str(source)) if data is not None else None
+        except _params.ParameterError as exc:
+            problems.append(str(exc))
+            continue
+        sources[name] = _shown(source)
+    if problems:
+        raise LibraryError(
+            f"{path}: cannot add config section hashes: {'; '.join(problems)}.  Only a file "
+            f"whose sha256 equals the recorded one proves what the library was built from: "
+            f"pass the build's files as build_config (e.g. extracted with `git show "
+            f"<commit>:mjdrift/config/params.toml`) or {_FIX}"
+        )
+    # Lazy import: the pipeline imports this module.
+    from mjdrift.primitives.pipeline import calibration_settings_match
+
+    verified, detail = calibration_settings_match(directory, manifest)
+    sections[_CALIBRATION_FILE] = (config_section_hashes()[_CALIBRATION_FILE] if verified
+                                   else UNKNOWN)
+    prov[SECTION_HASHES] = sections
+    prov["section_hashes_added"] = {
+        "by": by,
+        "utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "from": {name: f"{src} (sha256 equals config_sha256)" for name, src in sources.items()},
+        _CALIBRATION_FILE: ("current file, verified: " if verified else "unknown: ") + detail,
+    }
+    _atomic_write(path, _manifest_bytes(manifest))
+    return (f"{path}: added config section hashes ({', '.join(_CONFIG_FILES)} proven by their "
+            f"recorded sha256; {_CALIBRATION_FILE} "
+            f"{'verified' if verified else 'recorded as unknown'}: {detail})")
 
 
 _README = """\
@@ -426,9 +671,15 @@ Written by `mjdrift.primitives.library` (do not edit by hand: every file is chec
 `manifest.json` on load).
 
 - `manifest.json`: `schema_version`, `created_utc`, `provenance` (sha256 of `models/rc_car.xml`
-  and `models/scene.xml`, of `params.toml`, `bicycle.toml`, `trajopt.toml`, tyre friction, tool
-  versions, builder fields) and `files`: a list of `{path, sha256, kind, direction,
-  grid_point}`. Only listed files are part of the library.
+  and `models/scene.xml`; `config_sha256`: whole-file sha256 of `params.toml`, `bicycle.toml`,
+  `trajopt.toml`; `config_section_sha256`: sha256 of each top-level section of those and of
+  `calibration.toml`, as canonical JSON, or `"unknown"`; tyre friction, tool versions, builder
+  fields) and `files`: a list of `{path, sha256, kind, direction, grid_point}`. Only listed
+  files are part of the library.
+- A config change is reported, not refused, and judged only on the sections the primitives
+  depend on (`LIBRARY_DEPENDENCIES` in `mjdrift/primitives/library.py`; e.g. not
+  `params.toml [planner]`, nor comments). `python scripts/calibrate.py --upgrade-provenance
+  DIR` adds the section hashes to a library built before they were recorded.
 - `ideal/*.json`: primitives optimised on the bicycle model; `real/*.json`: the same manoeuvres
   recorded on the MuJoCo car. Name: `<direction>_r<r0>_b<beta0>_v<V0>.json`.
 - Calibration iterates (`calibration.toml [iteration]`): the optimiser's target is moved

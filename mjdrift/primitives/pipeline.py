@@ -12,6 +12,12 @@ from a different ideal primitive or with other settings (a resumed run never mix
 Calibration iterates (``calibration.toml [iteration]``, see
 :mod:`mjdrift.primitives.calibration`): the re-solved references are provenance in each real
 primitive's info; ``ideal/`` always holds the original optimiser primitives.
+
+What a changed config redoes follows the library's rule (``library.LIBRARY_DEPENDENCIES``,
+the same as ``Library.stale``): the ideal set is re-solved only if a section the ideal
+primitives depend on changed, all calibrations are redone only if one the real primitives
+depend on changed since the manifest was written (e.g. ``params.toml [tyre]``), and a comment
+or a ``[planner]`` value in params.toml redoes nothing.
 """
 
 from __future__ import annotations
@@ -28,9 +34,10 @@ from typing import Any
 
 import numpy as np
 
+from mjdrift import params as _params
 from mjdrift.bicycle import BicycleParams, load_bicycle
 from mjdrift.files import atomic_write
-from mjdrift.params import load_params
+from mjdrift.params import ParameterError, load_params
 from mjdrift.primitives import library as lib
 from mjdrift.primitives.calibration import (
     CalibrationConfig,
@@ -50,6 +57,9 @@ from mjdrift.primitives.trajopt import (
 STATE_FILE = "calibration_state.json"
 REPORT_FILE = "calibration_report.json"
 FIGURE_FILE = "calibration.png"
+# Provenance fields describing the configs: a build records its own (lib.config_record), never
+# the ones inherited from the ideal set's manifest or from a migration.
+_CONFIG_KEYS = ("config_sha256", lib.SECTION_HASHES, "section_hashes_added")
 
 
 def _atomic_json(path: Path, obj: Any) -> None:
@@ -81,10 +91,24 @@ def _load_state(path: Path) -> dict[str, Any]:
     return state if isinstance(state, dict) else {}
 
 
+def _stale_calibrations(out: Path) -> list[str]:
+    """Why the calibrations recorded in ``out`` (state file, real/) may not be reused: the
+    config sections the real primitives depend on that changed since the manifest was written
+    (``lib.config_changes``, the rule of ``Library.stale``), or why the manifest cannot say.
+    Empty: reusable.  The manifest is written at the end of every run, when the ideal set is
+    rebuilt and when a change clears the calibrations, so it describes the configs the
+    recorded calibrations were made with."""
+    try:
+        provenance = lib.read_manifest(out)["provenance"]
+    except lib.LibraryError as exc:
+        return [f"no usable manifest ({exc})"]
+    return lib.config_changes(provenance, ("real",))[0]
+
+
 def _ideal_set(out: Path, resume: bool, log: Callable[[str], None],
                config: TrajoptConfig, bike: BicycleParams) -> lib.Library:
-    """The ideal library in ``out``: reused when resuming and still valid (same configs, the
-    same design model and target), else rebuilt."""
+    """The ideal library in ``out``: reused when resuming and still valid (no section it
+    depends on changed, the same design model and target), else rebuilt."""
     expected = 2 * len(grid_points(config))
     if resume:
         try:
@@ -94,6 +118,8 @@ def _ideal_set(out: Path, resume: bool, log: Callable[[str], None],
             if not ideal.stale and len(ideal) == expected and same:
                 log(f"ideal primitives: reusing {len(ideal)} in {out}/ideal")
                 return ideal
+            if ideal.stale:
+                log(f"ideal primitives: {', '.join(ideal.stale)} changed since their build")
         except lib.LibraryError:
             pass
     log("ideal primitives: solving the trajectory optimisation grid (CasADi/IPOPT)")
@@ -127,6 +153,8 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
+    record = lib.config_record()  # the configs this run reads, for its manifest
+    changed = _stale_calibrations(out) if resume else []  # before _ideal_set rewrites it
     trajopt_config = trajopt_config if trajopt_config is not None else load_trajopt_config()
     bike, trajopt_config = _scaled_design(load_bicycle(), trajopt_config, friction_scale)
     ideal_lib = _ideal_set(out, resume, log, trajopt_config, bike)
@@ -138,14 +166,21 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
         params.tyre, friction=params.tyre.friction * friction_scale))
     calibration_config = (calibration_config if calibration_config is not None
                           else load_calibration_config())
-    grow = math.sqrt(friction_scale)  # see _scaled_design
-    acceptance = calibration_config.acceptance
-    calibration_config = dataclasses.replace(
-        calibration_config,
-        guide=dataclasses.replace(calibration_config.guide,
-                                  alat=calibration_config.guide.alat * friction_scale),
-        acceptance=dataclasses.replace(acceptance, target_r=acceptance.target_r * grow,
-                                       target_V=acceptance.target_V * grow))
+    if not _is_packaged(calibration_config):
+        # Settings passed in, not calibration.toml's: the manifest must not claim its sections.
+        record[lib.SECTION_HASHES]["calibration.toml"] = lib.UNKNOWN
+    calibration_config = _scaled_calibration(calibration_config, friction_scale)
+    base = {**{k: v for k, v in ideal_lib.provenance.items() if k not in _CONFIG_KEYS},
+            **record}
+    if state and changed:
+        log(f"calibration: {', '.join(changed)} changed since the recorded calibrations: "
+            f"redoing all {len(ideals)}")
+        state = {}
+        _atomic_json(state_path, state)
+        for old in (out / "real").glob("*.json"):
+            old.unlink()
+        # Record the configs now, so a resume after an interruption keeps the new results.
+        lib.write_manifest(out, base, kinds=("ideal",))
     design = Design(bike, trajopt_config)  # the re-solves use the ideal library's design
     settings = settings_sha256(calibration_config, design)
     iteration = {"iterations": calibration_config.iteration.count,
@@ -200,7 +235,7 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
     }
     table_dir = None
     if accepted:
-        lib.write_manifest(out, {**ideal_lib.provenance, **provenance})
+        lib.write_manifest(out, {**base, **provenance})
         if table:
             from mjdrift.datadriven.table import build_table
 
@@ -234,6 +269,95 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
     except lib.LibraryError:
         pass
     return report
+
+
+def _scaled_calibration(config: CalibrationConfig, friction_scale: float) -> CalibrationConfig:
+    """The calibration settings for a car with ``friction_scale`` times the grip: the guide's
+    lateral acceleration scaled with it, the acceptance target's r and V with its square root
+    (the drift on the 1 m circle of that car, see :func:`_scaled_design`)."""
+    grow = math.sqrt(friction_scale)
+    acceptance = config.acceptance
+    return dataclasses.replace(
+        config,
+        guide=dataclasses.replace(config.guide, alat=config.guide.alat * friction_scale),
+        acceptance=dataclasses.replace(acceptance, target_r=acceptance.target_r * grow,
+                                       target_V=acceptance.target_V * grow))
+
+
+def _is_packaged(config: CalibrationConfig) -> bool:
+    """Whether ``config`` holds exactly the values of the config directory's calibration.toml
+    (the file whose section hashes the manifest records)."""
+    try:
+        packaged = load_calibration_config(_params.CONFIG_DIR / "calibration.toml")
+    except ParameterError:
+        return False
+    return dataclasses.replace(config, source="") == dataclasses.replace(packaged, source="")
+
+
+def calibration_settings_match(directory: str | Path,
+                               manifest: dict[str, Any]) -> tuple[bool, str]:
+    """Whether the calibrations of the library in ``directory`` (its parsed ``manifest``)
+    provably used the current calibration.toml: (verdict, the evidence or why not).  For
+    libraries built before the manifest hashed that file (``lib.upgrade_provenance``).
+
+    Both are required: every listed ideal primitive has a state-file entry calibrated from
+    that very file (``ideal_sha256``) with the ``settings_sha256`` recomputed from the current
+    calibration.toml (and, as the build hashed it, the current design model and optimiser) at
+    the library's ``friction_scale``; and every listed real primitive (its sha256 checked
+    against the manifest) records the current tracking gains, iteration settings and
+    acceptance tolerance in its info.  Any doubt gives False."""
+    directory = Path(directory)
+    scale = manifest["provenance"].get("friction_scale", 1.0)
+    cfg = _params.CONFIG_DIR
+    try:
+        params = load_params(cfg / "params.toml")
+        trajopt = load_trajopt_config(cfg / "trajopt.toml", params=params)
+        bike, trajopt = _scaled_design(load_bicycle(cfg / "bicycle.toml"), trajopt, scale)
+        config = _scaled_calibration(load_calibration_config(cfg / "calibration.toml"), scale)
+    except ParameterError as exc:
+        return False, f"the current config files do not load ({exc})"
+    settings = settings_sha256(config, Design(bike, trajopt))
+    state = _load_state(directory / STATE_FILE)
+    files = [e for e in manifest["files"] if isinstance(e, dict)]
+    ideal = [e for e in files if e.get("kind") == "ideal"]
+    real = [e for e in files if e.get("kind") == "real"]
+    if not state:
+        return False, f"no readable {STATE_FILE} to compare with"
+    if not real:
+        return False, "the library has no real primitives"
+    for entry in ideal:
+        name = Path(str(entry.get("path"))).name
+        rec = state.get(name)
+        if not isinstance(rec, dict) or rec.get("ideal_sha256") != entry.get("sha256"):
+            return False, f"{STATE_FILE} has no calibration of {entry.get('path')} as listed"
+        if (rec.get("friction_scale", 1.0) != scale
+                or rec.get("settings_sha256") != settings):
+            return False, (f"{STATE_FILE}: {name} was calibrated with other settings than "
+                           f"the current calibration.toml's (settings_sha256 differs)")
+    tracking, iteration = config.tracking, config.iteration
+    expected = {"gains": [tracking.k_V, tracking.k_beta, tracking.k_r,
+                          tracking.feedforward_advance],
+                "iteration": [iteration.count, iteration.gain],
+                "tolerance": config.acceptance.tolerance}
+    for entry in real:
+        rel = str(entry.get("path"))
+        if not (state.get(Path(rel).name) or {}).get("accepted"):
+            return False, f"{STATE_FILE} does not record {rel} as accepted"
+        data = (directory / rel).read_bytes()
+        if hashlib.sha256(data).hexdigest() != entry.get("sha256"):
+            return False, f"{rel}: sha256 does not match the manifest"
+        try:
+            info = json.loads(data)["info"]["calibration"]
+            it = info["iteration"]
+            got = {"gains": info["gains"], "iteration": [it["iterations"], it["gain"]],
+                   "tolerance": info["tolerance"]}
+        except (ValueError, KeyError, TypeError) as exc:
+            return False, f"{rel}: no calibration settings in its info ({exc!r})"
+        if got != expected:
+            return False, f"{rel}: its info records other settings ({got}, now {expected})"
+    return True, (f"{STATE_FILE} settings_sha256 of all {len(ideal)} calibrations and the "
+                  f"tracking gains, iteration and tolerance in all {len(real)} real "
+                  f"primitives match it")
 
 
 def _scaled_design(bike: BicycleParams, config: TrajoptConfig,
