@@ -127,13 +127,70 @@ class _Axis:
         self.p22 = p22 - 2.0 * k2 * p12 + k2 * k2 * (p11 + r)
 
 
+class _Planar:
+    """Kalman filter of the planar position: state (x, y, xdot, ydot), position measured.
+
+    The velocity is modelled as turning at ``coupling`` times the yaw rate handed to
+    :meth:`predict` (a coordinated turn) plus white acceleration of PSD ``psd`` per axis. A
+    drifting car's velocity turns at the yaw rate plus the sideslip rate, and the sideslip
+    rate is zero in a sustained drift: there the constant-velocity model (``coupling`` 0)
+    must explain the whole centripetal acceleration (~3.6 m/s^2) as noise, which both lags
+    the velocity direction and forces a large PSD. With ``coupling`` 0 this is exactly two
+    independent constant-velocity filters.
+    """
+
+    def __init__(self, dt: float, psd: float, meas_var: float, coupling: float) -> None:
+        self.dt = dt
+        self.coupling = coupling
+        q11, q12, q22 = psd * dt**3 / 3.0, psd * dt**2 / 2.0, psd * dt
+        self.Q = np.array([[q11, 0.0, q12, 0.0], [0.0, q11, 0.0, q12],
+                           [q12, 0.0, q22, 0.0], [0.0, q12, 0.0, q22]])
+        self.r = meas_var
+        self.x = np.zeros(4)
+        self.P = np.zeros((4, 4))
+
+    def reset(self, pos: tuple[float, float], vel: tuple[float, float],
+              vel_var: tuple[float, float]) -> None:
+        self.x = np.array([pos[0], pos[1], vel[0], vel[1]], dtype=float)
+        # The first pose is a measurement, so its variance is the measurement variance.
+        self.P = np.diag([self.r, self.r, vel_var[0], vel_var[1]])
+
+    def predict(self, yaw_rate: float) -> None:
+        """Propagate one period, the velocity turning at ``coupling * yaw_rate`` (rad/s)."""
+        dt = self.dt
+        turn = self.coupling * yaw_rate * dt
+        c, s = math.cos(turn), math.sin(turn)
+        # Position integrates the velocity at mid-period (half the turn), exact for a turn
+        # at constant rate to second order.
+        ch, sh = math.cos(0.5 * turn), math.sin(0.5 * turn)
+        F = np.array([[1.0, 0.0, dt * ch, -dt * sh], [0.0, 1.0, dt * sh, dt * ch],
+                      [0.0, 0.0, c, -s], [0.0, 0.0, s, c]])
+        self.x = F @ self.x
+        self.P = F @ self.P @ F.T + self.Q
+
+    def correct(self, zx: float, zy: float) -> None:
+        """Correct with a measured position (m)."""
+        P = self.P
+        S = P[:2, :2] + self.r * np.eye(2)
+        K = np.linalg.solve(S, P[:2, :]).T  # P H^T S^-1 (S symmetric)
+        innovation = np.array([zx - self.x[0], zy - self.x[1]])
+        self.x = self.x + K @ innovation
+        # Joseph form: keeps P symmetric positive definite with the tiny floor R.
+        A = np.eye(4)
+        A[:, :2] -= K
+        self.P = A @ P @ A.T + self.r * (K @ K.T)
+
+
 class PoseKalmanFilter:
     """Kalman filter estimating (x, y, psi, xdot, ydot, psidot) from motion-capture poses.
 
-    Three independent constant-velocity filters (x, y and psi), each driven by continuous
-    white acceleration of PSD ``accel_psd`` ((m/s^2)^2 s) for x, y and ``yaw_accel_psd``
-    ((rad/s^2)^2 s) for psi, discretised over the control period ``dt`` (s). Measurement
-    variances are ``pos_noise_std**2`` and ``yaw_noise_std**2`` (floored when 0).
+    A constant-yaw-rate filter of psi, driven by continuous white yaw acceleration of PSD
+    ``yaw_accel_psd`` ((rad/s^2)^2 s), and a filter of the planar position whose velocity
+    turns at ``turn_coupling`` times the estimated yaw rate (a coordinated turn; 0 gives
+    two independent constant-velocity filters), driven by white acceleration of PSD
+    ``accel_psd`` ((m/s^2)^2 s) per axis; both discretised over the control period ``dt``
+    (s). Measurement variances are ``pos_noise_std**2`` and ``yaw_noise_std**2`` (floored
+    when 0).
 
     Yaw is tracked unwrapped internally and every yaw innovation is wrapped to (-pi, pi], so
     a measurement that jumps from +pi to -pi is seen as the small step it is. :attr:`state`
@@ -155,8 +212,7 @@ class PoseKalmanFilter:
         yaw_std = max(params.yaw_noise_std, YAW_STD_FLOOR)
         self.params = params
         self.dt = float(dt)
-        self._x = _Axis(self.dt, params.accel_psd, pos_std**2)
-        self._y = _Axis(self.dt, params.accel_psd, pos_std**2)
+        self._xy = _Planar(self.dt, params.accel_psd, pos_std**2, params.turn_coupling)
         self._psi = _Axis(self.dt, params.yaw_accel_psd, yaw_std**2)
         self._initialised = False
 
@@ -179,8 +235,7 @@ class PoseKalmanFilter:
         x, y, psi = self._checked(pose, "pose")
         vx, vy, vpsi = self._checked(velocity, "velocity")
         sx, sy, spsi = self._checked(velocity_std, "velocity_std")
-        self._x.reset(x, vx, sx * sx)
-        self._y.reset(y, vy, sy * sy)
+        self._xy.reset((x, y), (vx, vy), (sx * sx, sy * sy))
         self._psi.reset(psi, vpsi, spsi * spsi)
         self._initialised = True
         return self.state
@@ -193,25 +248,19 @@ class PoseKalmanFilter:
         zx, zy, zpsi = self._checked(measured_pose, "measured_pose")
         if not self._initialised:
             return self.reset((zx, zy, zpsi))
-        ax, ay, apsi = self._x, self._y, self._psi
-        ax.correct(zx - ax.predict())
-        ay.correct(zy - ay.predict())
+        xy, apsi = self._xy, self._psi
+        # The velocity turns at the yaw rate predicted for mid-period (constant-rate model:
+        # the current estimate).
+        xy.predict(apsi.v)
+        xy.correct(zx, zy)
         apsi.correct(wrap_angle(zpsi - apsi.predict()))
         return self.state
 
     @property
     def state(self) -> np.ndarray:
         """Current estimate (x, y, psi_wrapped, xdot, ydot, psidot) in m, rad, m/s, rad/s."""
-        return np.array(
-            (
-                self._x.p,
-                self._y.p,
-                wrap_angle(self._psi.p),
-                self._x.v,
-                self._y.v,
-                self._psi.v,
-            )
-        )
+        x, y, vx, vy = self._xy.x.tolist()
+        return np.array((x, y, wrap_angle(self._psi.p), vx, vy, self._psi.v))
 
     @property
     def yaw_unwrapped(self) -> float:
@@ -221,8 +270,8 @@ class PoseKalmanFilter:
     @property
     def std(self) -> np.ndarray:
         """Posterior std of (x, y, psi, xdot, ydot, psidot) in m, rad, m/s, rad/s."""
-        axes = (self._x, self._y, self._psi)
-        return np.sqrt([a.p11 for a in axes] + [a.p22 for a in axes])
+        d = np.diag(self._xy.P).tolist()
+        return np.sqrt([d[0], d[1], self._psi.p11, d[2], d[3], self._psi.p22])
 
     @staticmethod
     def _checked(values: Sequence[float] | np.ndarray, name: str) -> tuple[float, float, float]:

@@ -87,9 +87,13 @@ class EstimationParams:
     yaw_noise_std: float  # rad
     accel_psd: float  # (m/s^2)^2 s
     yaw_accel_psd: float  # (rad/s^2)^2 s
+    turn_coupling: float  # velocity turns at this times the yaw rate (0 constant velocity)
 
     def validate(self, where: str) -> None:
         _non_negative(self, where, "pos_noise_std", "yaw_noise_std")
+        if not 0.0 <= self.turn_coupling <= 1.0:
+            raise ParameterError(f"{where}.turn_coupling: must be in [0, 1], got "
+                                 f"{self.turn_coupling}")
         _positive(self, where, "accel_psd", "yaw_accel_psd")
 
 

@@ -240,3 +240,24 @@ def test_wrap_angle_range() -> None:
     assert abs(wrap_angle(3 * math.pi / 2) + math.pi / 2) < 1e-12
     for a in (math.pi + 4e-16, math.pi + 1e-15, -math.pi - 1e-15, 1e6, -1e6):
         assert -math.pi < wrap_angle(a) <= math.pi
+
+
+def test_coordinated_turn_follows_the_turning_velocity(est: EstimationParams) -> None:
+    # On the drift circle the velocity turns at the yaw rate: the coordinated-turn model
+    # (turn_coupling 1) need not explain the centripetal acceleration as noise, so its
+    # velocity-vector error is smaller than the constant-velocity model's at the same PSD,
+    # the more so the smaller the PSD (which the constant-velocity model cannot afford).
+    # Measured (seed 1): velocity RMS 0.180 -> 0.161 m/s at the configured accel_psd 2,
+    # 0.154 -> 0.097 m/s at 0.5; speed RMS unchanged (0.111, 0.067).
+    for psd, ratio in ((est.accel_psd, 0.95), (0.5, 0.7)):
+        errors = {c: circle_errors(dataclasses.replace(est, accel_psd=psd, turn_coupling=c),
+                                   seed=1) for c in (0.0, 1.0)}
+        assert errors[1.0]["velocity"] < ratio * errors[0.0]["velocity"]
+        assert errors[1.0]["speed"] < 1.05 * errors[0.0]["speed"]
+
+
+def test_turn_coupling_is_validated(est: EstimationParams) -> None:
+    from mjdrift.params import ParameterError
+
+    with pytest.raises(ParameterError, match="turn_coupling"):
+        dataclasses.replace(est, turn_coupling=1.5).validate("[estimation]")
