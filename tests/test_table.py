@@ -353,3 +353,50 @@ def test_nearest_method_predicts_and_tracks_the_same_primitive(built):
     moved = prims[-1].initial_state
     assert primitives.reference("ccw_to_cw", moved, prediction) is prims[0]
     assert primitives.reference("ccw_to_cw", moved) is prims[-1]
+
+
+def test_candidates_leave_out_slow_primitives_in_table_and_reference(built, tmp_path):
+    """[candidates] min_speed: primitives whose speed drops below it are left out of the
+    table's averages and of PrimitiveSet's, and the table records which it averaged."""
+    import dataclasses
+
+    from mjdrift.datadriven import CandidateParams, load_datadriven_config
+    from mjdrift.datadriven.reference import PrimitiveSet
+    from mjdrift.primitives.library import load_library
+
+    lib_dir, _ = built
+    # The synthetic primitives start at V0 1.5 or 2.3 and ramp to 1.9: at 1.6 m/s the four
+    # slow starts of each direction are left out.
+    dd = dataclasses.replace(load_datadriven_config(), candidates=CandidateParams(1.6))
+    out = build_table(lib_dir, "ideal", out_dir=tmp_path / "table", workers=1, config=CONFIG,
+                      datadriven=dd, progress=False)
+    table = load_table(out, lib_dir, config=CONFIG, datadriven=dd)
+    assert not table.stale
+    for d in ("ccw_to_cw", "cw_to_ccw"):
+        assert table.manifest["directions"][d]["primitives"] == 4
+        assert np.all(table.arrays[d]["library_states"][:, 2] > 2.0)
+        assert table.weights(d, (0, 0, 0)).shape == (4,)
+    # Built with other candidates than the current settings: still loads, reported stale.
+    assert "table.toml/datadriven.toml" in load_table(out, lib_dir, config=CONFIG).stale
+
+    lib = load_library(lib_dir, kind="ideal")
+    filtered = PrimitiveSet.from_library(lib, "online", config=dd)
+    assert filtered.excluded == {"ccw_to_cw": 4, "cw_to_ccw": 4}
+    assert all(p.tau[:, 2].min() >= 1.6 for p in filtered.primitives["ccw_to_cw"])
+    assert PrimitiveSet.from_library(lib, "online").excluded == {"ccw_to_cw": 0,
+                                                                 "cw_to_ccw": 0}
+    nothing = dataclasses.replace(dd, candidates=CandidateParams(2.5))
+    with pytest.raises(ValueError, match="min_speed"):
+        PrimitiveSet.from_library(lib, "online", config=nothing)
+
+
+def test_candidate_settings_are_validated():
+    from mjdrift.datadriven import CandidateParams, load_datadriven_config
+
+    assert load_datadriven_config().candidates.min_speed == 0.5  # the packaged setting
+    with pytest.raises(ParameterError, match="min_speed"):
+        CandidateParams(-0.1).validate("[candidates]")
+    with pytest.raises(ParameterError, match="min_speed"):
+        CandidateParams(7.0).validate("[candidates]")
+    prim = _primitive(1.9, -1.0, 1.5, T=40)
+    assert CandidateParams(1.5).admits(prim) and not CandidateParams(1.51).admits(prim)
