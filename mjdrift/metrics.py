@@ -93,6 +93,25 @@ class VideoConfig:
 
 
 @dataclass(frozen=True)
+class GrowthConfig:
+    """No lap-to-lap growth: last <= limit * first + slack, per error; slacks in m, rad, rad."""
+
+    limit: float
+    slack_e_pos: float
+    slack_e_slip: float
+    slack_e_dir: float
+
+    def validate(self, where: str) -> None:
+        _check(self, where, lambda v: v >= 1, "must be >= 1", "limit")
+        _check(self, where, lambda v: v >= 0, "must be >= 0", "slack_e_pos", "slack_e_slip",
+               "slack_e_dir")
+
+    def slack(self, name: str) -> float:
+        """The slack of error ``name`` (one of :data:`ERRORS`)."""
+        return getattr(self, f"slack_{name}")
+
+
+@dataclass(frozen=True)
 class MetricsConfig:
     """All run settings (``metrics.toml``)."""
 
@@ -100,11 +119,14 @@ class MetricsConfig:
     window: WindowConfig
     episode: EpisodeConfig
     video: VideoConfig
+    # Default: no slack, the plain ratio test (code building a config without it keeps its
+    # meaning); the packaged file sets it.
+    growth: GrowthConfig = GrowthConfig(1.2, 0.0, 0.0, 0.0)
     source: str = "<memory>"
 
 
 _SECTIONS = {"bounds": BoundsConfig, "window": WindowConfig, "episode": EpisodeConfig,
-             "video": VideoConfig}
+             "video": VideoConfig, "growth": GrowthConfig}
 
 
 def load_metrics_config(path: str | Path | None = None) -> MetricsConfig:
@@ -221,7 +243,8 @@ def _within(maxima: Mapping[str, Any], bounds: BoundsConfig) -> bool:
                for n in ERRORS)
 
 
-def growth(laps: list[dict[str, Any]]) -> dict[str, Any] | None:
+def growth(laps: list[dict[str, Any]], config: GrowthConfig | None = None
+           ) -> dict[str, Any] | None:
     """Last complete lap's maxima over the first comparable settled lap's, per error.
 
     Comparable: a complete lap with as many hand-overs from inertia drift as the last one.
@@ -230,6 +253,11 @@ def growth(laps: list[dict[str, Any]]) -> dict[str, Any] | None:
     landing's after-effects; it is compared only on a single circle (no hand-overs at all).
     A ratio near (or below) 1 means no lap-to-lap growth. None with fewer than two complete
     laps; a ratio is None when the first lap's maximum is 0.
+
+    With ``config``, each error is also judged: ``within`` is last <= limit * first + slack
+    (the slack is the resolution below which a per-lap maximum does not show growth: the
+    maxima of laps that do the same scatter by a few hundredths), and ``out["within"]`` is
+    True when every error is.
     """
     done = [rec for rec in laps if rec["complete"] and rec["settled_samples"] > 0]
     if len(done) < 2:
@@ -243,6 +271,12 @@ def growth(laps: list[dict[str, Any]]) -> dict[str, Any] | None:
     for name in ERRORS:
         a, b = first[f"max_abs_{name}"], last[f"max_abs_{name}"]
         out[name] = {"first": a, "last": b, "ratio": (b / a) if a else None}
+        if config is not None and a is not None and b is not None:
+            out[name]["within"] = bool(b <= config.limit * a + config.slack(name))
+    if config is not None:
+        out["limit"] = config.limit
+        out["slack"] = {name: config.slack(name) for name in ERRORS}
+        out["within"] = all(out[name].get("within", False) for name in ERRORS)
     return out
 
 
@@ -287,7 +321,7 @@ def summarize(log: Mapping[str, np.ndarray], *, task: str, laps_requested: int,
         "entry_time_s": entry_time(t, mode),
         "settled": settled,
         "per_lap": laps,
-        "growth": growth(laps),
+        "growth": growth(laps, settings.growth),
         "bounds": {name: getattr(settings.bounds, name) for name in ERRORS},
         "bounded": bool(bounded),
         "failure": failure,

@@ -54,6 +54,8 @@ def row(name: str, summary: dict) -> dict:
         "max_e_pos_m": settled["max_abs_e_pos"], "max_e_slip_rad": settled["max_abs_e_slip"],
         "max_e_dir_rad": settled["max_abs_e_dir"],
         "growth": {k: ratio(k) for k in ("e_pos", "e_slip", "e_dir")},
+        # last <= limit * first + slack for every error (metrics.toml [growth])
+        "growth_within": growth.get("within"),
         "within_box": confined["within_box"],
         "max_distance_to_circles_m": confined["max_distance_to_circles_m"],
         "entry_s": summary["entry_time_s"], "failure": summary["failure"],
@@ -65,10 +67,12 @@ def markdown(rows: list[dict]) -> str:
         return "-" if v is None else format(v, fmt)
 
     lines = ["| run | bounded | laps | transitions | max e_pos (m) | max e_slip (rad) | "
-             "max e_dir (rad) | growth pos/slip/dir | in box | far (m) | entry (s) |",
+             "max e_dir (rad) | growth pos/slip/dir (within?) | in box | far (m) | entry (s) |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         g = "/".join(num(r["growth"][k], ".2f") for k in ("e_pos", "e_slip", "e_dir"))
+        within = r.get("growth_within")
+        g += "" if within is None else (" ok" if within else " NO")
         lines.append(
             f"| {r['run']} | {'yes' if r['bounded'] else 'NO'} | {r['laps']} | "
             f"{r['transitions']} | {num(r['max_e_pos_m'], '.3f')} | "

@@ -111,7 +111,10 @@ def report(summary: dict, out: Path) -> str:
     if g is not None:
         ratios = ", ".join(f"{n} {g[n]['ratio']:.2f}" if g[n]["ratio"] is not None
                            else f"{n} n/a" for n in ("e_pos", "e_slip", "e_dir"))
-        lines.append(f"last/first lap max: {ratios}")
+        within = g.get("within")
+        judged = "" if within is None else (
+            "; within the growth limit" if within else "; GROWS beyond the growth limit")
+        lines.append(f"last/first lap max: {ratios}{judged}")
     if summary.get("transitions") is not None:
         lines.append(f"{summary['config'].get('controller', 'planner')}: "
                      f"{summary['transitions_succeeded']}/{summary['transitions_attempted']} "

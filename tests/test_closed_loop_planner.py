@@ -14,8 +14,6 @@ from mjdrift.tasks import load_task
 MAX_E_POS = 0.15  # m
 MAX_E_SLIP = 0.25  # rad
 MAX_E_DIR = 0.35  # rad
-GROWTH = 1.2  # last lap <= first lap * GROWTH + slack
-SLACK = {"e_pos": 0.02, "e_slip": 0.02, "e_dir": 0.03}
 
 
 def _run(task, laps):
@@ -35,11 +33,11 @@ def _check(summary, laps):
     assert settled["max_abs_e_pos"] <= MAX_E_POS
     assert settled["max_abs_e_slip"] <= MAX_E_SLIP
     assert settled["max_abs_e_dir"] <= MAX_E_DIR
-    laps_done = [lap for lap in summary["per_lap"] if lap["complete"]]
-    first, last = laps_done[0], laps_done[-1]
-    for name, slack in SLACK.items():
-        key = f"max_abs_{name}"
-        assert last[key] <= GROWTH * first[key] + slack, (name, first[key], last[key])
+    # No lap-to-lap growth, as the summary judges it (metrics.toml [growth]: the last lap
+    # against the first one like it, within 1.2 x + the slack); one lap has nothing to judge.
+    growth = summary["growth"]
+    if laps >= 2:
+        assert growth["within"], growth
     # The confined space: the circles' bounding box plus 0.5 m (entry included) and, after
     # the entry, within 0.6 m of some target circle.
     confined = summary["confined"]

@@ -112,6 +112,11 @@ def test_per_lap_maxima_and_growth(settings):
     assert g["e_pos"]["ratio"] == pytest.approx(0.5)
     assert g["e_slip"]["ratio"] == pytest.approx(4.0)
     assert g["e_dir"]["ratio"] == pytest.approx(0.4)
+    # Judged with metrics.toml [growth]: last <= 1.2 first + slack. e_slip 0.04 against
+    # 1.2 x 0.01 + 0.02 = 0.032 grew; e_pos and e_dir shrank.
+    assert (g["limit"], g["slack"]) == (1.2, {"e_pos": 0.02, "e_slip": 0.02, "e_dir": 0.03})
+    assert [g[n]["within"] for n in ("e_pos", "e_slip", "e_dir")] == [True, False, True]
+    assert g["within"] is False
     assert s["settled"]["max_abs_e_pos"] == pytest.approx(0.03)
     assert s["settled"]["rms_e_pos"] == pytest.approx(
         np.sqrt((0.02**2 + 0.03**2 + 0.01**2) / (9.0 / DT)), rel=1e-3)
@@ -201,3 +206,25 @@ def test_bad_settings_file(tmp_path, edit, match):
     bad.write_text(body.replace(edit[0], edit[1], 1))
     with pytest.raises(ParameterError, match=match):
         load_metrics_config(bad)
+
+
+def test_growth_slack_is_the_resolution_of_a_lap_maximum():
+    """A ratio of two small maxima above the limit is within it once the slack is counted;
+    the slack is configured, validated, and absent without a config."""
+    from mjdrift.metrics import GrowthConfig, ParameterError, growth
+
+    def lap(n, e_dir):
+        return {"lap": n, "complete": True, "settled_samples": 10, "handovers": 2,
+                "max_abs_e_pos": 0.1, "max_abs_e_slip": 0.19, "max_abs_e_dir": e_dir}
+
+    laps = [lap(1, 0.047), lap(2, 0.05), lap(3, 0.061)]
+    judged = growth(laps, GrowthConfig(1.2, 0.02, 0.02, 0.03))
+    assert judged["e_dir"]["ratio"] == pytest.approx(0.061 / 0.047)
+    assert judged["e_dir"]["within"] and judged["within"]
+    strict = growth(laps, GrowthConfig(1.2, 0.0, 0.0, 0.0))
+    assert not strict["e_dir"]["within"] and not strict["within"]
+    assert "within" not in growth(laps) and "within" not in growth(laps)["e_dir"]
+    with pytest.raises(ParameterError, match="limit"):
+        GrowthConfig(0.9, 0.0, 0.0, 0.0).validate("[growth]")
+    with pytest.raises(ParameterError, match="slack_e_dir"):
+        GrowthConfig(1.2, 0.0, 0.0, -0.01).validate("[growth]")
