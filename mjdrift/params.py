@@ -196,6 +196,7 @@ class PlannerParams:
     approach_gain: float  # rad per m of landing error
     approach_max: float  # rad
     tracking_yaw_gain: float  # rad of steering per rad of yaw lag behind the primitive
+    tracking_rate_scale: float  # fraction of calibration.toml k_r the planner's tracker uses
 
     def validate(self, where: str) -> None:
         _positive(self, where, "init_e_pos", "init_e_slip", "init_e_dir", "end_error",
@@ -203,7 +204,7 @@ class PlannerParams:
                   "settle_timeout")
         _non_negative(self, where, "dwell", "handover_min_fraction", "state_filter",
                       "fallback_margin", "approach_time", "approach_patience", "approach_gain",
-                      "approach_max", "tracking_yaw_gain")
+                      "approach_max", "tracking_yaw_gain", "tracking_rate_scale")
         if abs(self.approach_offset) > self.approach_max:
             raise ParameterError(f"{where}.approach_offset: |{self.approach_offset}| exceeds "
                                  f"approach_max {self.approach_max}")

@@ -14,8 +14,8 @@ Modes (the driver interface of :mod:`mjdrift.episode`):
   scaled to one number. The switch happens at the best moment: the first local minimum of
   e_hat below eps_end (one control step after it, when e_hat starts rising again);
 - ``inertia`` towards circle k+1: the averaged primitive (by the reference method of the
-  :class:`PrimitiveSet`) tracked with the feedforward/feedback law plus yaw feedback
-  (``tracking_yaw_gain``); it ends when |e_slip|
+  :class:`PrimitiveSet`) tracked with the feedforward/feedback law (yaw-rate gain scaled by
+  ``tracking_rate_scale``) plus yaw feedback (``tracking_yaw_gain``); it ends when |e_slip|
   against circle k+1 is below eps_slip (after a minimum fraction of the primitive) or when the
   primitive is exhausted, and the sustained-drift controller takes over on circle k+1.
 
@@ -26,6 +26,7 @@ below eps_init for the ``[settle]`` hold time) before the next switch.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -54,6 +55,10 @@ class PlannerDriver:
         self.p = params.planner
         self.primitives = primitives
         self.gains = gains
+        # The planner's tracker: calibration's law with its yaw-rate gain scaled
+        # ([planner] tracking_rate_scale) and yaw feedback added (tracking_yaw_gain).
+        self._tracking_gains = dataclasses.replace(gains,
+                                                   k_r=gains.k_r * self.p.tracking_rate_scale)
         self.dt = params.sim.control_dt
         self.settle_filter = settle_filter
         self.entry = EntryManoeuvre.for_task(task, params, wheel_radius)
@@ -222,7 +227,7 @@ class PlannerDriver:
         reduced = (psidot, wrap_angle(math.atan2(ydot, xdot) - psi), math.hypot(xdot, ydot))
         direction = self.direction()
         reference = self.primitives.reference(direction, reduced, pred)
-        self._tracker = PrimitiveTracker(self.params, self.gains, reference,
+        self._tracker = PrimitiveTracker(self.params, self._tracking_gains, reference,
                                          self.p.tracking_yaw_gain)
         self.references.append(reference)
         self._k = 0

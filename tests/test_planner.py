@@ -104,3 +104,15 @@ def test_approach_offset_beyond_its_limit_is_rejected():
     bad = dataclasses.replace(params.planner, approach_offset=0.3, approach_max=0.15)
     with pytest.raises(ParameterError, match="approach_offset"):
         bad.validate("planner")
+
+
+def test_tracker_gains_scale_only_the_yaw_rate_gain():
+    gains = load_tracking_gains()
+    planner = _planner(tracking_rate_scale=0.5)
+    assert planner._tracking_gains.k_r == pytest.approx(0.5 * gains.k_r)
+    assert (planner._tracking_gains.k_V, planner._tracking_gains.k_beta) == (gains.k_V,
+                                                                            gains.k_beta)
+    assert planner.gains == gains  # calibration's law itself is untouched
+    negative = dataclasses.replace(load_params().planner, tracking_rate_scale=-0.1)
+    with pytest.raises(ParameterError, match="tracking_rate_scale"):
+        negative.validate("[planner]")
