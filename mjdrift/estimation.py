@@ -180,6 +180,43 @@ class _Planar:
         A[:, :2] -= K
         self.P = A @ P @ A.T + self.r * (K @ K.T)
 
+    def estimate(self) -> list[float]:
+        """(x, y, xdot, ydot) in m, m/s."""
+        return self.x.tolist()
+
+    def variances(self) -> list[float]:
+        """Posterior variances of (x, y, xdot, ydot)."""
+        return np.diag(self.P).tolist()
+
+
+class _AxisPair:
+    """x and y as two independent constant-velocity filters: :class:`_Planar` with coupling
+    0, in plain floats (the default filter runs every control step with --noise, and the
+    4x4 numpy algebra costs about six times as much)."""
+
+    def __init__(self, dt: float, psd: float, meas_var: float) -> None:
+        self._x = _Axis(dt, psd, meas_var)
+        self._y = _Axis(dt, psd, meas_var)
+
+    def reset(self, pos: tuple[float, float], vel: tuple[float, float],
+              vel_var: tuple[float, float]) -> None:
+        self._x.reset(pos[0], vel[0], vel_var[0])
+        self._y.reset(pos[1], vel[1], vel_var[1])
+
+    def predict(self, yaw_rate: float) -> None:  # no coupling: the yaw rate plays no part
+        self._x.predict()
+        self._y.predict()
+
+    def correct(self, zx: float, zy: float) -> None:
+        self._x.correct(zx - self._x.p)
+        self._y.correct(zy - self._y.p)
+
+    def estimate(self) -> list[float]:
+        return [self._x.p, self._y.p, self._x.v, self._y.v]
+
+    def variances(self) -> list[float]:
+        return [self._x.p11, self._y.p11, self._x.p22, self._y.p22]
+
 
 class PoseKalmanFilter:
     """Kalman filter estimating (x, y, psi, xdot, ydot, psidot) from motion-capture poses.
@@ -212,7 +249,9 @@ class PoseKalmanFilter:
         yaw_std = max(params.yaw_noise_std, YAW_STD_FLOOR)
         self.params = params
         self.dt = float(dt)
-        self._xy = _Planar(self.dt, params.accel_psd, pos_std**2, params.turn_coupling)
+        self._xy = (_Planar(self.dt, params.accel_psd, pos_std**2, params.turn_coupling)
+                    if params.turn_coupling else _AxisPair(self.dt, params.accel_psd,
+                                                           pos_std**2))
         self._psi = _Axis(self.dt, params.yaw_accel_psd, yaw_std**2)
         self._initialised = False
 
@@ -259,7 +298,7 @@ class PoseKalmanFilter:
     @property
     def state(self) -> np.ndarray:
         """Current estimate (x, y, psi_wrapped, xdot, ydot, psidot) in m, rad, m/s, rad/s."""
-        x, y, vx, vy = self._xy.x.tolist()
+        x, y, vx, vy = self._xy.estimate()
         return np.array((x, y, wrap_angle(self._psi.p), vx, vy, self._psi.v))
 
     @property
@@ -270,7 +309,7 @@ class PoseKalmanFilter:
     @property
     def std(self) -> np.ndarray:
         """Posterior std of (x, y, psi, xdot, ydot, psidot) in m, rad, m/s, rad/s."""
-        d = np.diag(self._xy.P).tolist()
+        d = self._xy.variances()
         return np.sqrt([d[0], d[1], self._psi.p11, d[2], d[3], self._psi.p22])
 
     @staticmethod
