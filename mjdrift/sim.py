@@ -26,8 +26,9 @@ import mujoco
 import numpy as np
 
 from mjdrift.params import Params, load_params
+from mjdrift.resources import models_dir
 
-MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+MODELS_DIR = models_dir()
 SCENE_FILE = MODELS_DIR / "scene.xml"
 CAR_FILE = MODELS_DIR / "rc_car.xml"
 

@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from mjdrift import params as _params
+from mjdrift.resources import shipped_library_dir
 from mjdrift.files import atomic_write as _atomic_write
 from mjdrift.files import package_version
 from mjdrift.primitives.primitive import COLUMNS, DIRECTIONS, KINDS, Primitive
@@ -77,7 +78,7 @@ __all__ = [
 ]
 
 LIBRARY_SCHEMA_VERSION = 1
-DEFAULT_DIR = Path(__file__).resolve().parents[2] / "primitives"
+DEFAULT_DIR = shipped_library_dir()
 MANIFEST = "manifest.json"
 MODEL_FILES = (CAR_FILE, SCENE_FILE)
 _CONFIG_FILES = ("params.toml", "bicycle.toml", "trajopt.toml")  # whole-file config_sha256
@@ -582,7 +583,7 @@ def check_library(directory: str | Path | None = None) -> str:
 
 
 _CALIBRATION_FILE = "calibration.toml"  # a dependency never hashed by the old provenance
-_ROOT = DEFAULT_DIR.parent
+_ROOT = Path(_params.__file__).resolve().parents[1]  # the checkout, or site-packages
 
 
 def _shown(path: Path) -> str:
