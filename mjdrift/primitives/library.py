@@ -52,10 +52,10 @@ from typing import Any
 import numpy as np
 
 from mjdrift import params as _params
-from mjdrift.resources import shipped_library_dir
 from mjdrift.files import atomic_write as _atomic_write
 from mjdrift.files import package_version
 from mjdrift.primitives.primitive import COLUMNS, DIRECTIONS, KINDS, Primitive
+from mjdrift.resources import shipped_library_dir
 from mjdrift.sim import CAR_FILE, SCENE_FILE
 
 __all__ = [
