@@ -112,6 +112,33 @@ class GrowthConfig:
 
 
 @dataclass(frozen=True)
+class TargetsConfig:
+    """The environment's own target schedule, for controllers that do not name their target:
+    after ``dwell`` revolutions on a circle, the target passes to the next circle when the car
+    goes through the tangency point within ``gate`` m (:class:`mjdrift.env.DriftTask`)."""
+
+    dwell: float  # revolutions
+    gate: float  # m
+
+    def validate(self, where: str) -> None:
+        _check(self, where, lambda v: v >= 0, "must be >= 0", "dwell")
+        _check(self, where, lambda v: v > 0, "must be > 0", "gate")
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """The environment's reward per control step: ``-(e_pos |e_pos| + e_slip |e_slip| +
+    e_dir |e_dir|) * control_dt`` against the current target (weights per m, rad, rad)."""
+
+    e_pos: float
+    e_slip: float
+    e_dir: float
+
+    def validate(self, where: str) -> None:
+        _check(self, where, lambda v: v >= 0, "must be >= 0", "e_pos", "e_slip", "e_dir")
+
+
+@dataclass(frozen=True)
 class MetricsConfig:
     """All run settings (``metrics.toml``)."""
 
@@ -122,11 +149,14 @@ class MetricsConfig:
     # Default: no slack, the plain ratio test (code building a config without it keeps its
     # meaning); the packaged file sets it.
     growth: GrowthConfig = GrowthConfig(1.2, 0.0, 0.0, 0.0)
+    targets: TargetsConfig = TargetsConfig(0.5, 0.5)
+    reward: RewardConfig = RewardConfig(1.0, 1.0, 0.5)
     source: str = "<memory>"
 
 
 _SECTIONS = {"bounds": BoundsConfig, "window": WindowConfig, "episode": EpisodeConfig,
-             "video": VideoConfig, "growth": GrowthConfig}
+             "video": VideoConfig, "growth": GrowthConfig, "targets": TargetsConfig,
+             "reward": RewardConfig}
 
 
 def load_metrics_config(path: str | Path | None = None) -> MetricsConfig:

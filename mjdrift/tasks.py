@@ -41,6 +41,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from mjdrift.geometry import DIRECTIONS, Circle, Pose, mirror_pose, transform_pose, wrap_angle
 
 TASK_DIR = Path(__file__).resolve().parent / "config" / "tasks"
@@ -368,3 +370,50 @@ def describe(task: Task) -> str:
         f"{math.degrees(psi):.0f} deg; the task spans x {xmin:.2f}..{xmax:.2f} m, "
         f"y {ymin:.2f}..{ymax:.2f} m. Source: {task.source}."
     )
+
+
+@dataclass(frozen=True)
+class Crossing:
+    """Where a drift on circle ``a`` hands over to the touching circle ``b``.
+
+    ``point`` (m, world) is the tangency point on the centre line, splitting the centre
+    distance in the ratio of the radii (the exact contact point of touching circles, and the
+    natural choice when the task's 2 % tangency tolerance leaves a small gap or overlap);
+    ``tangent`` the unit direction of travel there on ``a`` (for touching circles of opposite
+    senses it is also ``b``'s direction of travel, so the car can go straight on).
+    """
+
+    point: np.ndarray
+    tangent: np.ndarray
+
+    @classmethod
+    def between(cls, a: Circle, b: Circle) -> Crossing:
+        ca, cb = np.asarray(a.center, float), np.asarray(b.center, float)
+        d = float(np.linalg.norm(cb - ca))
+        if d <= 0:
+            raise ValueError(f"circles {a} and {b} share a centre: no crossing point")
+        u = (cb - ca) / d
+        point = ca + u * d * a.radius / (a.radius + b.radius)
+        # Travel direction on a at bearing u: u turned +90 deg counter-clockwise, -90 cw.
+        tangent = a.yaw_rate_sign * np.array([-u[1], u[0]])
+        return cls(point, tangent)
+
+    def along(self, xy) -> float:
+        """Signed distance (m) of world point ``xy`` past the crossing along the tangent."""
+        return float((np.asarray(xy, float) - self.point) @ self.tangent)
+
+    def passed(self, prev_xy, xy, gate: float) -> bool:
+        """True when the step from ``prev_xy`` to ``xy`` (world, m) goes through the line
+        through ``point`` normal to ``tangent`` in the direction of travel, within ``gate`` m
+        of the point."""
+        near = float(np.linalg.norm(np.asarray(xy, float) - self.point)) <= gate
+        return near and self.along(prev_xy) < 0.0 <= self.along(xy)
+
+
+def task_crossings(task: Task) -> list[Crossing]:
+    """Crossing ``k``: from circle ``k`` to circle ``k + 1`` (cyclic); empty for one circle."""
+    n = len(task.circles)
+    if n < 2:
+        return []
+    return [Crossing.between(task.circles[k], task.circles[task.next_index(k)])
+            for k in range(n)]

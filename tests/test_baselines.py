@@ -14,12 +14,10 @@ import pytest
 
 from mjdrift.baselines import (
     BASELINES_FILE,
-    Crossing,
     ModelInversionDriver,
     NoPlannerDriver,
     load_baselines_config,
     make_baseline_driver,
-    task_crossings,
 )
 from mjdrift.bicycle import drift_equilibrium, load_bicycle, reduced_dynamics
 from mjdrift.control.model_inversion import (
@@ -31,7 +29,7 @@ from mjdrift.control.model_inversion import (
 from mjdrift.episode import make_driver, run_episode
 from mjdrift.geometry import Circle, mirror_pose
 from mjdrift.params import ParameterError, load_params
-from mjdrift.tasks import load_task
+from mjdrift.tasks import Crossing, load_task, task_crossings
 
 SCRIPTS = Path(__file__).resolve().parent.parent / "scripts"
 

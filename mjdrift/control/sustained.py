@@ -86,6 +86,21 @@ class SustainedDriftController:
         if alat is not None:
             self.alat = alat
 
+    def steady_start(self, speed: float) -> tuple[tuple[float, float, float],
+                                                  tuple[float, float, float], float,
+                                                  tuple[float, float]]:
+        """A start in the steady drift this controller holds on its circle at ``speed`` m/s:
+        (pose, world velocity, wheel speed, command) at bearing 0 of the circle, (xc + R, yc),
+        moving along the tangent in the circle's sense at the reference sideslip."""
+        circle = self.circle
+        heading = circle.yaw_rate_sign * math.pi / 2  # direction of travel at (R, 0)
+        omega = self.feedforward_omega(speed)
+        steer = -circle.beta_sign * self.gains.steer_ff
+        pose = (circle.center[0] + circle.radius, circle.center[1], heading - self.beta_ref)
+        velocity = (speed * math.cos(heading), speed * math.sin(heading),
+                    circle.yaw_rate_sign * speed / circle.radius)
+        return pose, velocity, omega, (steer, omega)
+
     def feedforward_omega(self, speed: float) -> float:
         """Wheel speed (rad/s) that holds ``speed`` (m/s) at the reference sideslip."""
         return speed * self._slip_ratio / self.wheel_radius
