@@ -5,6 +5,11 @@ lags/delays/limits, estimation noise, controller gains); ``bicycle.toml`` holds 
 design model, written by ``scripts/identify.py``. Every file is validated on load: a missing
 file, a missing key, a wrong type or an out-of-range value raises :class:`ParameterError`
 naming the file, the key and what to do.
+
+``load_params(overlay=...)`` merges an overlay ``{section: {key: value}}`` onto the file's data
+before validation (built from ``--params FILE`` / ``--set section.key=value`` by
+:mod:`mjdrift.overrides`): an unknown section or key is an error, the values are checked
+exactly like the file's, and :attr:`Params.overrides` records what was overridden.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, TypeVar
@@ -214,7 +220,11 @@ class PlannerParams:
 
 @dataclass(frozen=True)
 class Params:
-    """All platform parameters (``params.toml``)."""
+    """All platform parameters (``params.toml``).
+
+    ``overrides`` records the overlay applied on load (:func:`load_params`): sorted
+    ``(section, key, value)`` triples with the values as validated, ``()`` for none.
+    """
 
     sim: SimParams
     tyre: TyreParams
@@ -227,10 +237,17 @@ class Params:
     settle: SettleParams
     planner: PlannerParams
     source: str = "<memory>"
+    overrides: tuple[tuple[str, str, Any], ...] = ()
 
     def replace(self, **sections: Any) -> Params:
-        """A copy with whole sections replaced, e.g. ``p.replace(tyre=TyreParams(0.3))``."""
+        """A copy with whole sections replaced, e.g. ``p.replace(tyre=TyreParams(0.3))``
+        (``overrides`` is kept as it is: it records the load, not later replacements)."""
         return dataclasses.replace(self, **sections)
+
+    @property
+    def overrides_dict(self) -> dict[str, Any]:
+        """The overrides, JSON-ready: ``{"planner.dwell": 0.5}`` (``{}`` for none)."""
+        return {f"{section}.{key}": value for section, key, value in self.overrides}
 
 
 _SECTIONS = {
@@ -259,6 +276,11 @@ def read_toml(path: str | Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
         raise ParameterError(f"{path}: not valid TOML ({exc}); fix the syntax") from None
+    except UnicodeDecodeError as exc:
+        raise ParameterError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start}); "
+                             "save it as UTF-8 TOML") from None
+    except OSError as exc:
+        raise ParameterError(f"{path}: cannot read ({exc.strerror or exc})") from None
 
 
 def build_section(cls: type[T], table: Any, where: str) -> T:
@@ -297,9 +319,47 @@ def check_schema(data: dict[str, Any], path: Path) -> None:
         )
 
 
-def load_sections(path: Path, sections: dict[str, type]) -> dict[str, Any]:
+def check_overlay(overlay: Any, where: str, sections: Mapping[str, type] | None = None) -> None:
+    """Check that ``overlay`` is ``{section: {key: value}}`` naming only sections of
+    ``sections`` (name -> dataclass; default: those of ``params.toml``) and keys of their
+    dataclasses; the values are checked later, on load.  Raises :class:`ParameterError`
+    prefixed by ``where``, listing the valid names."""
+    sections = _SECTIONS if sections is None else sections
+    if not isinstance(overlay, Mapping):
+        raise ParameterError(f"{where}: expected a table of [section] tables, "
+                             f"got {type(overlay).__name__}")
+    for name, table in overlay.items():
+        if name not in sections:
+            raise ParameterError(f"{where}: unknown section [{name}] "
+                                 f"(known: {', '.join(sections)})")
+        if not isinstance(table, Mapping):
+            raise ParameterError(f"{where}: [{name}] must be a table of keys, got {table!r}")
+        known = [f.name for f in fields(sections[name]) if f.name != "source"]
+        for key in table:
+            if key not in known:
+                raise ParameterError(f"{where}: unknown key {name}.{key} "
+                                     f"(known keys of [{name}]: {', '.join(known)})")
+
+
+def _overridden(overlay: Mapping[str, Mapping[str, Any]], *names: str) -> str:
+    """`` (overridden: planner.dwell=-1)`` for the overridden keys among ``names`` (a section,
+    all its keys, or ``section.key``), to append to a validation message: the value at fault
+    may not be the file's."""
+    items = [f"{section}.{key}={value!r}" for section, table in overlay.items()
+             for key, value in table.items()
+             if section in names or f"{section}.{key}" in names]
+    return f" (overridden: {', '.join(items)})" if items else ""
+
+
+def load_sections(path: Path, sections: dict[str, type], *,
+                  overlay: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
     """Read a versioned TOML file whose top level is exactly ``sections`` (name -> dataclass)
-    plus ``schema_version``; every section built and validated by :func:`build_section`."""
+    plus ``schema_version``; every section built and validated by :func:`build_section`.
+    ``overlay`` (``{section: {key: value}}``, names checked by :func:`check_overlay`) replaces
+    single values of the file before validation."""
+    overlay = overlay or {}
+    if overlay:
+        check_overlay(overlay, "overrides", sections)
     data = read_toml(path)
     check_schema(data, path)
     unknown = sorted(set(data) - set(sections) - {"schema_version"})
@@ -309,14 +369,35 @@ def load_sections(path: Path, sections: dict[str, type]) -> dict[str, Any]:
     for name, cls in sections.items():
         if name not in data:
             raise ParameterError(f"{path}: missing section [{name}]")
-        built[name] = build_section(cls, data[name], f"{path}[{name}]")
+        where = f"{path}[{name}]"
+        table = data[name]
+        extra = overlay.get(name)
+        if not extra:
+            built[name] = build_section(cls, table, where)
+            continue
+        if not isinstance(table, dict) or not set(extra) <= set(table):
+            build_section(cls, table, where)  # the file's own table is broken: say so
+        try:
+            built[name] = build_section(cls, {**table, **extra}, where)
+        except ParameterError as exc:
+            raise ParameterError(f"{exc}{_overridden(overlay, name)}") from None
     return built
 
 
-def load_params(path: str | Path | None = None) -> Params:
-    """Load and validate the platform parameters (default: the packaged ``params.toml``)."""
+def load_params(path: str | Path | None = None, *,
+                overlay: Mapping[str, Mapping[str, Any]] | None = None) -> Params:
+    """Load and validate the platform parameters (default: the packaged ``params.toml``).
+
+    ``overlay`` (``{section: {key: value}}``, e.g. from :func:`mjdrift.overrides.build_overlay`)
+    is merged onto the file's values before validation; an unknown section or key raises
+    :class:`ParameterError` listing the valid names.  The applied values are recorded in
+    :attr:`Params.overrides`.  Without an overlay the result is exactly the file's."""
     path = Path(path) if path is not None else PARAMS_FILE
-    params = Params(**load_sections(path, _SECTIONS), source=str(path))
+    overlay = overlay or {}
+    sections = load_sections(path, _SECTIONS, overlay=overlay)
+    overrides = tuple(sorted((name, key, getattr(sections[name], key))
+                             for name, table in overlay.items() for key in table))
+    params = Params(**sections, source=str(path), overrides=overrides)
     if params.steering.delay > 0 or params.drive.delay > 0:
         for name in ("steering", "drive"):
             delay = getattr(params, name).delay
@@ -324,6 +405,7 @@ def load_params(path: str | Path | None = None) -> Params:
                 raise ParameterError(
                     f"{path}[{name}].delay: {delay} s is shorter than one physics step "
                     f"({params.sim.physics_dt} s); use 0 or at least one step"
+                    f"{_overridden(overlay, f'{name}.delay', 'sim.physics_dt')}"
                 )
     return params
 
