@@ -1,6 +1,6 @@
 """Baselines for consecutive drift without the primitive planner (issue 7, paper section V).
 
-Two drivers with the interface of :mod:`mjdrift.episode` (``__call__(state, t) -> (delta,
+Two drivers with the interface of :mod:`mjdrift.driver` (``__call__(state, t) -> (delta,
 omega)``, ``mode``, ``target_index``, ``events``, ``transitions``, ``busy``):
 
 - ``no_planner`` (:class:`NoPlannerDriver`): the entry manoeuvre, then the sustained-drift

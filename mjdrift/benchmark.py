@@ -12,7 +12,7 @@ What :func:`run_benchmarks` measures (keys of the JSON written by ``scripts/benc
   with its health checks) against that; ``sustained_drift_*``: the sustained-drift
   controller in the loop (``sustained_controller_us`` per call);
 - ``closed_loop_rtf``: simulated seconds per wall-clock second of a full figure-8 run through
-  :func:`mjdrift.episode.run_episode` (entry, planner, controllers, physics, logging,
+  :func:`mjdrift.runner.run_episode` (entry, planner, controllers, physics, logging,
   summary) with the planner's reference method (default "online"), and
   ``closed_loop_vs_raw``: its physics steps per second over the raw rate; ``closed_loop``
   has the details (per-mode control-step statistics, the time spent building references at
@@ -96,7 +96,7 @@ def _start_drift(sim: Simulator) -> None:
 
 def mj_step_rate(sim: Simulator, steps: int = 20000, repeats: int = 3) -> float:
     """Raw ``mj_step`` per second of the scene in a drift with constant controls."""
-    model, data = sim.model, sim.physics.data
+    model, data = sim.model, sim.data
 
     def run():
         _start_drift(sim)
@@ -144,7 +144,7 @@ _clock_ns = time.perf_counter_ns
 
 
 class TimedDriver:
-    """Wraps a driver of :mod:`mjdrift.episode` and records the wall time (ns) of every call
+    """Wraps a driver of :mod:`mjdrift.driver` and records the wall time (ns) of every call
     and the mode it was made in; everything else is the wrapped driver's.
 
     A planner's primitive set (``driver.primitives``) is instrumented too: the queries of
@@ -194,7 +194,7 @@ class TimedDriver:
 
 
 def _make_driver(task, params: Params, reference: str, library: Path | None):
-    from mjdrift.episode import make_driver
+    from mjdrift.controllers import make_driver
     from mjdrift.metrics import load_metrics_config
 
     settle_filter = load_metrics_config().window.settle_filter
@@ -206,7 +206,7 @@ def _timed_run(task, laps: int, params: Params, reference: str, library: Path | 
                max_time: float | None, instrumented: bool = True):
     """One run through :func:`run_episode`: (result, driver, wall s). ``instrumented`` wraps
     the driver in a :class:`TimedDriver`; otherwise the run is exactly what a user runs."""
-    from mjdrift.episode import run_episode
+    from mjdrift.runner import run_episode
 
     driver = _make_driver(task, params, reference, library)
     if instrumented:
@@ -347,7 +347,7 @@ def physics_replay(result, params: Params, repeats: int = 3) -> dict[str, Any]:
     ``mj_step_per_s`` (other contact states: the run-up from rest, the transitions)."""
     log = result.log
     sim = Simulator(params)
-    model, data = sim.model, sim.physics.data
+    model, data = sim.model, sim.data
     steer, drive = sim.physics.steering_id, sim.physics.drive_id
     substeps = params.sim.substeps
     commands = [sim._check_command(d, o) for d, o in
@@ -431,7 +431,7 @@ def profile_closed_loop(params: Params | None = None, laps: int = 2, *,
     """cProfile of one closed-loop run (driver construction excluded): the ``top`` functions
     by cumulative and by own time, and own time summed per module (file, or package for
     third-party code). ``share`` is of the profiled total."""
-    from mjdrift.episode import run_episode
+    from mjdrift.runner import run_episode
     from mjdrift.tasks import load_task
 
     params = params if params is not None else load_params()
@@ -478,7 +478,7 @@ def profile_closed_loop(params: Params | None = None, laps: int = 2, *,
 
 def realistic_queries(result, max_queries: int | None = None) -> dict[str, np.ndarray]:
     """Reduced states (r, beta, V) the car had in sustained drift during ``result`` (an
-    :class:`~mjdrift.episode.EpisodeResult`), per inertia-drift direction (from the targeted
+    :class:`~mjdrift.runner.Episode`), per inertia-drift direction (from the targeted
     circle's sense), in time order."""
     log = result.log
     mode = np.asarray(log["mode"])
@@ -651,7 +651,7 @@ def run_benchmarks(params: Params | None = None, *, laps: int = 2, reference: st
     conservative when other processes load the machine. ``raw_steps``, ``control_steps`` and
     ``max_time`` (s, of every closed-loop run; default: the episode's own limit) shorten the
     measurements (tests)."""
-    from mjdrift.episode import load_primitive_set
+    from mjdrift.controllers import load_primitive_set
     from mjdrift.primitives.library import LibraryError
 
     params = params if params is not None else load_params()

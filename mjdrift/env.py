@@ -23,8 +23,9 @@ The target: a controller that plans its own switches (the primitive planner, the
 names its target (:func:`mjdrift.runner.run` passes it on with :meth:`DriftTask.report`);
 otherwise the task moves the target on at each tangency point after ``metrics.toml
 [targets] dwell`` revolutions. Reward per step: ``metrics.toml [reward]``. The episode ends
-(discount 0) when the simulation fails (NaN, MuJoCo warning, blow-up, roll-over) or the time
-limit passes, and (discount 1) when the requested laps are done.
+with discount 0 when the simulation fails (NaN, MuJoCo warning, blow-up, roll-over) or the
+action is not finite, with discount 1 when the requested laps are done or the time limit
+passes (a run judges that as a failure: the laps were not done).
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ from mjdrift.physics import CarPhysics, Perturbation, SimulationError
 from mjdrift.tasks import Task, load_task, task_crossings
 
 START_MODES = ("rest", "drift")
+NOMINAL = Perturbation()  # frozen: safe to share as a default
 # Rounding margin of the per-step pre-tests of the motion checks (squared speed, tilt cosine):
 # they may fire a little early, never late; the exact test decides.
 _PRETEST_MARGIN = 1e-12
@@ -192,13 +194,8 @@ class DriftTask(control.Task):
         self.task, self.params, self.settings = task, params, settings
         self.noise, self.seed, self.start = noise, seed, start
         self.laps, self.max_time, self.record_frames = laps, max_time, record_frames
-        self.rng = np.random.default_rng(seed)
         self._noise_model = self._estimator = None
-        if noise:
-            from mjdrift.estimation import PoseKalmanFilter, PoseNoise
-
-            self._noise_model = PoseNoise(params.estimation, self.rng)
-            self._estimator = PoseKalmanFilter(params.estimation, params.sim.control_dt)
+        self.reseed(seed)
         st, dr, checks = params.steering, params.drive, params.checks
         self._max_angle, self._omega_max = st.max_angle, dr.omega_max
         self._max_speed, self._max_tilt = checks.max_speed, checks.max_tilt
@@ -209,7 +206,19 @@ class DriftTask(control.Task):
         self._errors_on = [drift_errors_on(c, task.beta_ref_of(i))
                            for i, c in enumerate(task.circles)]
         self._frame_dt = 1.0 / settings.video.fps
+        self.logging = True  # off: no episode log, laps or schedule (mjdrift.sim.Simulator)
         self._drift_start = None  # cached settled drift (start="drift")
+
+    def reseed(self, seed: int) -> None:
+        """Restart the pose noise from ``seed`` (the next episode's noise is reproducible)."""
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        if self.noise:
+            from mjdrift.estimation import PoseKalmanFilter, PoseNoise
+
+            self._noise_model = PoseNoise(self.params.estimation, self.rng)
+            self._estimator = PoseKalmanFilter(self.params.estimation,
+                                               self.params.sim.control_dt)
 
     # --- episode state -------------------------------------------------------------------
     def initialize_episode(self, physics: CarPhysics) -> None:
@@ -217,7 +226,9 @@ class DriftTask(control.Task):
         self.record = EpisodeRecord()
         self.counter = LapCounter(self.task)
         self.failure: str | None = None
+        self.error: SimulationError | None = None  # the simulation's failure, if that ended it
         self.finished = False  # the requested laps are done
+        self.timed_out = False  # the time limit ended the episode (a failure, truncated)
         self.wall_start = time.perf_counter()
         self.t0 = 0.0  # s, the episode's start time (a drift start begins later)
         self.controller_events: list[ModeEvent] = []
@@ -286,7 +297,9 @@ class DriftTask(control.Task):
                 if monitor.update(self.true, physics.time_s):
                     break
                 # The true state, no sensing: the noise stream is the episode's alone.
-                self.before_step(controller(self.true), physics, log=False)
+                self.logging, logging = False, self.logging
+                self.before_step(controller(self.true), physics)
+                self.logging = logging
                 physics.step(p.sim.substeps)
                 self.true = self._checked_state(physics)
             else:
@@ -328,13 +341,13 @@ class DriftTask(control.Task):
                                   maximum=[self._max_angle, self._omega_max],
                                   name="delta_rad,omega_rad_per_s")
 
-    def before_step(self, action, physics: CarPhysics, log: bool = True) -> None:
+    def before_step(self, action, physics: CarPhysics) -> None:
         """Log the sample the action was chosen on, count laps, then hold the action."""
         delta, omega = float(action[0]), float(action[1])
         if not (math.isfinite(delta) and math.isfinite(omega)):
             self.fail(f"controller gave a non-finite command (delta={delta}, omega={omega})")
             delta, omega = self.command  # hold the last one for the final step
-        if log:
+        if self.logging:
             self._log(physics, delta, omega)
         # The clip of saturate(), with comparisons instead of min/max calls (the same
         # results for finite numbers; this runs every control step).
@@ -382,9 +395,11 @@ class DriftTask(control.Task):
         if self.laps is not None and counter.completed >= self.laps and not self.busy:
             self.finished = True
         elif self.max_time is not None and t - self.t0 >= self.max_time - 1e-9:
-            where = (f"after {counter.completed} of {self.laps} laps" if counter.started
+            of = f" of {self.laps}" if self.laps is not None else ""
+            where = (f"after {counter.completed}{of} laps" if counter.started
                      else "before the entry settled")
             self.failure = f"time limit {self.max_time:g} s reached {where}"
+            self.timed_out = True
 
     def after_step(self, physics: CarPhysics) -> None:
         """Check the new state (a failure ends the episode) and sense it."""
@@ -393,6 +408,7 @@ class DriftTask(control.Task):
         try:
             self.true = self._checked_state(physics)
         except SimulationError as exc:
+            self.error = exc
             self.failure = f"simulation failed ({exc.kind}): {exc}"
             return
         if self._estimator is not None:
@@ -480,6 +496,8 @@ class DriftTask(control.Task):
             * self.params.sim.control_dt
 
     def get_termination(self, physics: CarPhysics) -> float | None:
+        if self.timed_out:
+            return 1.0  # truncated: the state itself is not terminal
         if self.failure is not None:
             return 0.0
         if self.finished:
@@ -536,11 +554,24 @@ def load(task: str | Task = "figure8", *, friction_scale: float = 1.0,
     :class:`DriftTask`); ``time_limit`` (s) ends an episode (None: unlimited); ``laps`` ends
     it when done.
     """
+    perturbation = Perturbation(friction_scale=friction_scale,
+                                delay=None if delay_ms is None else delay_ms / 1000.0)
+    return make_environment(task, perturbation, noise=noise, seed=seed, start=start,
+                            time_limit=time_limit, laps=laps, params=params,
+                            settings=settings, record_frames=record_frames)
+
+
+def make_environment(task: str | Task, perturbation: Perturbation = NOMINAL, *,
+                     noise: bool = False, seed: int | None = None,
+                     start: str | StartState = "rest", time_limit: float | None = None,
+                     laps: int | None = None, params: Params | None = None,
+                     settings: MetricsConfig | None = None,
+                     record_frames: bool = False) -> control.Environment:
+    """:func:`load` with the platform perturbation given as a
+    :class:`~mjdrift.physics.Perturbation` (delay in s)."""
     task = task if isinstance(task, Task) else load_task(task)
     params = params if params is not None else load_params()
     settings = settings if settings is not None else load_metrics_config()
-    perturbation = Perturbation(friction_scale=friction_scale,
-                                delay=None if delay_ms is None else delay_ms / 1000.0)
     if time_limit is not None and not (math.isfinite(time_limit) and time_limit > 0):
         raise ValueError(f"time_limit must be a positive number of seconds, got {time_limit!r}")
     physics = CarPhysics.build(params, perturbation)

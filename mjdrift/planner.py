@@ -1,6 +1,6 @@
 """The primitive-based planner: the finite-state machine of the paper's Fig. 4.
 
-Modes (the driver interface of :mod:`mjdrift.episode`):
+Modes (the driver interface of :mod:`mjdrift.driver`):
 
 - ``entry``: the guide manoeuvre from rest onto circle 0, until the drift there has settled;
 - ``sustained`` on circle k: the sustained-drift controller. Once the car has done ``dwell``

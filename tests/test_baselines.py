@@ -26,9 +26,10 @@ from mjdrift.control.model_inversion import (
     model_function,
     solve_inputs,
 )
-from mjdrift.episode import make_driver, run_episode
+from mjdrift.controllers import make_driver
 from mjdrift.geometry import Circle, mirror_pose
 from mjdrift.params import ParameterError, load_params
+from mjdrift.runner import run_episode
 from mjdrift.tasks import Crossing, load_task, task_crossings
 
 SCRIPTS = Path(__file__).resolve().parent.parent / "scripts"

@@ -13,7 +13,8 @@ import math
 import numpy as np
 import pytest
 
-from mjdrift.episode import LapCounter, run_episode
+from mjdrift.env import LapCounter
+from mjdrift.runner import run_episode
 from mjdrift.tasks import load_task
 
 LAPS = 3

@@ -4,7 +4,6 @@ directory, and recovery of known tyre parameters from data made by the bicycle m
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
 import math
 
@@ -15,8 +14,6 @@ from mjdrift import bicycle as bk
 from mjdrift import identification as ident
 from mjdrift.params import BICYCLE_FILE
 from mjdrift.sim import Simulator
-
-SCRIPT = BICYCLE_FILE.parents[2] / "scripts" / "identify.py"
 
 
 @pytest.fixture(scope="module")
@@ -29,10 +26,9 @@ def _sha(path) -> str:
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("identify_script", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    from mjdrift.cli import identify
+
+    return identify
 
 
 # ---------------------------------------------------------------------- vehicle constants
@@ -53,7 +49,7 @@ def test_composite_yaw_inertia_matches_point_masses(vc):
     # Independent estimate: every body as a point mass at its CoM plus its own inertia about
     # a vertical axis; the wheels' y-axis spin inertia does not enter.
     sim = Simulator()
-    m, d = sim.model, sim.physics.data
+    m, d = sim.model, sim.data
     sim.reset()
     chassis = m.body("chassis").id
     com = d.subtree_com[chassis]

@@ -9,16 +9,16 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjdrift.sim import (
+from mjdrift.physics import (
     CAR_FILE,
     SCENE_FILE,
     Perturbation,
     SimulationError,
-    Simulator,
     build_model,
     clear_platform_cache,
     settled_platform,
 )
+from mjdrift.sim import Simulator
 
 
 def test_scene_structure(sim):
@@ -215,7 +215,7 @@ def test_commands_saturate_at_the_limits(sim, params):
 
 def test_instability_raises_a_clear_error(sim):
     sim.reset()
-    sim.physics.data.qvel[:] = 1e12  # a blow-up, as a diverging integrator would produce
+    sim.data.qvel[:] = 1e12  # a blow-up, as a diverging integrator would produce
     with pytest.raises(SimulationError) as info:
         sim.step(0.0, 0.0)
     assert "t = " in str(info.value)
@@ -238,7 +238,7 @@ def test_reset_prefills_filters_and_delay_buffers(params):
     """Starting in steady motion: the delayed, filtered command is the reset command at once."""
     sim = Simulator(params, Perturbation(delay=0.04))
     sim.reset((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), wheel_speed=90.0, command=(0.2, 90.0))
-    model, data = sim.model, sim.physics.data
+    model, data = sim.model, sim.data
     acts = [model.actuator_actadr[model.actuator(n).id] for n in ("steering", "drive")]
     for _ in range(10):
         mujoco.mj_step(model, data)
@@ -262,8 +262,8 @@ def test_advance_is_step_without_the_result(params):
 def test_speed_check(params, factor, kind):
     sim = Simulator(params)
     sim.reset()
-    sim.physics.data.qpos[2] += 0.3  # in the air: nothing slows the chassis within a step
-    sim.physics.data.qvel[0] = factor * params.checks.max_speed
+    sim.data.qpos[2] += 0.3  # in the air: nothing slows the chassis within a step
+    sim.data.qvel[0] = factor * params.checks.max_speed
     if kind is None:
         sim.step(0.0, 0.0)
         return
@@ -277,7 +277,7 @@ def test_tilt_check(params, factor, kind):
     sim = Simulator(params)
     sim.reset()
     roll = factor * params.checks.max_tilt
-    data = sim.physics.data
+    data = sim.data
     data.qpos[2] += 0.5
     data.qpos[3:7] = [math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0]
     mujoco.mj_forward(sim.model, data)

@@ -1,0 +1,180 @@
+"""Controllers as plug-ins: anything that maps a dm_env ``TimeStep`` to an action.
+
+A controller is any callable ``controller(timestep) -> (delta, omega)`` (rad, rad/s), with an
+optional ``reset(env)`` called at the start of each episode. The observation it gets is
+:class:`mjdrift.env.DriftTask`'s (``state``, ``reduced``, ``errors``, ``target``, ...).
+
+A controller that plans its own switches may also expose ``mode`` ("entry", "sustained",
+"inertia"), ``target_index`` (its target circle), ``busy`` (a transition still being judged)
+and ``events`` (:class:`~mjdrift.driver.ModeEvent`); :func:`mjdrift.runner.run` passes them
+to the task, so the log, laps and metrics follow them. The project's controllers are built by
+:func:`make`::
+
+    controller = mjdrift.controllers.make("planner", reference="table")
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from mjdrift.control.single_circle import SingleCircleDriver
+from mjdrift.driver import Driver, ModeEvent
+from mjdrift.params import Params
+from mjdrift.tasks import Task
+
+# name: what it is (the command line's --controller choices)
+CONTROLLERS = {
+    "planner": "the primitive planner (entry + sustained drift on a single circle)",
+    "sustained": "entry, then sustained drift on the first circle only",
+    "no_planner": "sustained-drift controller, target switched at the tangency points",
+    "model_inversion": "bicycle-model inversion, sideslip flipped at the tangency points",
+}
+# What drives several circles: the primitive planner or a baseline (mjdrift.baselines).
+DRIVERS = ("planner", "no_planner", "model_inversion")
+
+
+class Controller(Protocol):
+    """What :func:`mjdrift.runner.run` drives the environment with (module docstring)."""
+
+    def __call__(self, timestep) -> Any: ...
+
+
+class DriverController:
+    """A project driver (``driver(measured_state, t) -> (delta, omega)``, with mode, target
+    and events) as a controller; the driver is built for the environment's task at
+    :meth:`reset` by ``build(task, params, wheel_radius, settle_filter)``."""
+
+    def __init__(self, name: str, build: Callable[..., Driver], config: dict | None = None):
+        self.name = name
+        self._build = build
+        self.config = dict(config or {})  # recorded in the run's summary
+        self.driver: Driver | None = None
+
+    def reset(self, env) -> None:
+        task = env.task
+        self.driver = self._build(task.task, task.params, env.physics.wheel_radius,
+                                  task.settings.window.settle_filter)
+
+    def __call__(self, timestep) -> tuple[float, float]:
+        obs = timestep.observation
+        return self.driver(obs["state"], float(obs["time"]))
+
+    # What the driver reports (mode, target, events, its transitions and references).
+    @property
+    def mode(self) -> str:
+        return self.driver.mode
+
+    @property
+    def target_index(self) -> int:
+        return self.driver.target_index
+
+    @property
+    def busy(self) -> bool:
+        return bool(getattr(self.driver, "busy", False))
+
+    @property
+    def events(self) -> list[ModeEvent]:
+        return list(self.driver.events) if self.driver is not None else []
+
+    @property
+    def transitions(self) -> list[dict] | None:
+        return getattr(self.driver, "transitions", None)
+
+    @property
+    def references(self) -> list:
+        return list(getattr(self.driver, "references", []))
+
+
+def load_primitive_set(library: Path | None = None, reference: str = "online"):
+    """The calibrated (real) primitives of ``library`` (default: the shipped ``primitives/``)
+    for the planner; raises :class:`~mjdrift.primitives.library.LibraryError` naming the fix."""
+    from mjdrift.datadriven.reference import PrimitiveSet
+    from mjdrift.primitives.library import DEFAULT_DIR, load_library
+
+    library = Path(library) if library is not None else DEFAULT_DIR
+    table = None
+    if reference == "table":
+        from mjdrift.datadriven.table import load_table
+
+        table = load_table(library / "table", library)
+    return PrimitiveSet.from_library(load_library(library, kind="real"), reference, table=table)
+
+
+def make_driver(task: Task, params: Params, wheel_radius: float,
+                library: Path | None = None, settle_filter: float = 0.0,
+                reference: str = "online", controller: str = "planner",
+                primitives=None) -> Driver:
+    """The driver for ``task``: entry + sustained drift for one circle, the primitive planner
+    (with the real primitives of ``library``, averaged by ``reference``) for several.
+
+    ``controller`` (one of :data:`CONTROLLERS`) other than "planner" picks a baseline of
+    :mod:`mjdrift.baselines` instead, for any number of circles. ``settle_filter`` (s) is the
+    time constant of the errors judged by the settle tests.
+    """
+    if controller not in DRIVERS:
+        raise ValueError(f"unknown controller {controller!r} (known: {', '.join(DRIVERS)})")
+    if controller != "planner":
+        from mjdrift.baselines import make_baseline_driver
+
+        return make_baseline_driver(controller, task, params, wheel_radius, settle_filter)
+    if len(task.circles) == 1:
+        return SingleCircleDriver(task, params, wheel_radius, settle_filter)
+    from mjdrift.control.tracking import load_tracking_gains
+    from mjdrift.planner import PlannerDriver
+
+    if primitives is None:
+        primitives = load_primitive_set(library, reference)
+    return PlannerDriver(task, params, wheel_radius, primitives, load_tracking_gains(),
+                         settle_filter)
+
+
+def make(name: str = "planner", *, library: str | Path | None = None,
+         reference: str = "online") -> DriverController:
+    """The project's controller ``name`` (one of :data:`CONTROLLERS`).
+
+    ``planner``: the primitive planner with the real primitives of ``library`` (default: the
+    shipped library) averaged by ``reference`` (see ``mjdrift.datadriven.REFERENCE_METHODS``);
+    on a one-circle task it is the entry and sustained drift. Raises ValueError for an unknown
+    name and :class:`~mjdrift.primitives.library.LibraryError` for an unusable library.
+    """
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown controller {name!r} (known: {', '.join(CONTROLLERS)})")
+    library = Path(library) if library is not None else None
+    if name == "sustained":
+        def build(task, params, wheel_radius, settle_filter):
+            from mjdrift.tasks import Task
+
+            single = Task(f"{task.name}[0]", task.radius, task.circles[:1], task.beta_ref,
+                          task.start)
+            return SingleCircleDriver(single, params, wheel_radius, settle_filter)
+
+        return DriverController(name, build, {"controller": name})
+    if name == "planner":
+        primitives: dict[str, Any] = {}
+
+        def build(task, params, wheel_radius, settle_filter):
+            if len(task.circles) > 1 and "set" not in primitives:
+                primitives["set"] = load_primitive_set(library, reference)
+            return make_driver(task, params, wheel_radius, library, settle_filter, reference,
+                               "planner", primitives=primitives.get("set"))
+
+        return DriverController(name, build, {"controller": name, "reference": reference,
+                                              "library": None if library is None
+                                              else str(library)})
+    from mjdrift.baselines import load_baselines_config, make_baseline_driver
+
+    config = load_baselines_config()  # fail now on a bad baselines.toml
+
+    def build(task, params, wheel_radius, settle_filter):
+        return make_baseline_driver(name, task, params, wheel_radius, settle_filter, config)
+
+    return DriverController(name, build, {"controller": name})
+
+
+def as_action(command) -> np.ndarray:
+    """``(delta, omega)`` as the environment's action array."""
+    return np.asarray(command, dtype=np.float64).reshape(2)
