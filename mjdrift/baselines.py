@@ -35,7 +35,7 @@ from mjdrift.control.entry import EntryManoeuvre
 from mjdrift.control.model_inversion import InversionGains, ModelInversionController
 from mjdrift.control.settle import SettleMonitor
 from mjdrift.driver import ModeEvent
-from mjdrift.geometry import Circle, drift_errors, wrap_angle
+from mjdrift.geometry import Circle, drift_errors, lateral_acceleration, wrap_angle
 from mjdrift.params import (
     CONFIG_DIR,
     ParameterError,
@@ -140,6 +140,15 @@ class CrossingDriver:
     def busy(self) -> bool:
         """A flip is under way or its hand-over has not been judged yet."""
         return self.mode == "inertia" or self._pending is not None
+
+    def begin_in_drift(self, state: np.ndarray, t: float, command: tuple[float, float]) -> None:
+        """Start in the sustained drift on circle 0 the car is already in (no entry)."""
+        self.sustained.reset(alat=lateral_acceleration(state))
+        self.mode = "sustained"
+        self._revolutions, self._bearing = 0.0, None
+        self._last_command = command
+        self._entry_settled(state)
+        self.events.append(ModeEvent(t, "sustained", 0, "drift start"))
 
     # --- subclass hooks ----------------------------------------------------------------------
     def _drift(self, state: np.ndarray) -> tuple[float, float]:

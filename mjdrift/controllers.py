@@ -58,6 +58,8 @@ class DriverController:
         task = env.task
         self.driver = self._build(task.task, task.params, env.physics.wheel_radius,
                                   task.settings.window.settle_filter)
+        if task.start == "drift":  # already drifting on circle 0: no entry
+            self.driver.begin_in_drift(task.measured, env.physics.time_s, task.command)
 
     def __call__(self, timestep) -> tuple[float, float]:
         obs = timestep.observation

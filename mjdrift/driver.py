@@ -37,3 +37,8 @@ class Driver(Protocol):
     events: list[ModeEvent]
 
     def __call__(self, state: np.ndarray, t: float) -> tuple[float, float]: ...
+
+    def begin_in_drift(self, state: np.ndarray, t: float,
+                       command: tuple[float, float]) -> None:
+        """Start in the settled sustained drift on circle 0 the car is in (the environment's
+        ``start="drift"``), holding ``command``, instead of with the entry from rest."""

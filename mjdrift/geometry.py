@@ -316,3 +316,9 @@ def mirror_reduced_state(r: Any, beta: Any, v: Any) -> tuple[Any, Any, Any]:
 def mirror_inputs(delta: Any, omega: Any) -> tuple[Any, Any]:
     """Inputs of the mirrored motion: (delta, omega) -> (-delta, omega) (rad, rad/s)."""
     return _out(-np.asarray(delta, float)), _out(omega)
+
+
+def lateral_acceleration(state: Any) -> float:
+    """V |r| (m/s^2) of a full state (x, y, psi, xdot, ydot, psidot): the centripetal
+    acceleration of steady motion on a circle, the sustained-drift controller's speed law."""
+    return float(math.hypot(state[3], state[4]) * abs(state[5]))

@@ -36,7 +36,7 @@ from mjdrift.control.settle import SettleMonitor
 from mjdrift.control.tracking import PrimitiveTracker, TrackingGains
 from mjdrift.datadriven.reference import PrimitiveSet
 from mjdrift.driver import ModeEvent
-from mjdrift.geometry import body_to_world, drift_errors_on, wrap_angle
+from mjdrift.geometry import body_to_world, drift_errors_on, lateral_acceleration, wrap_angle
 from mjdrift.params import Params, SettleParams
 from mjdrift.tasks import Task
 
@@ -148,6 +148,11 @@ class PlannerDriver:
             step = circle.yaw_rate_sign * wrap_angle(bearing - self._bearing)
             self._revolutions += step / (2.0 * math.pi)
         self._bearing = bearing
+
+    def begin_in_drift(self, state: np.ndarray, t: float, command: tuple[float, float]) -> None:
+        """Start in the sustained drift on circle 0 the car is already in (no entry)."""
+        self.sustained.reset(alat=lateral_acceleration(state))
+        self._enter_sustained(t, "drift start")
 
     # --- the state machine -------------------------------------------------------------------
     def __call__(self, state: np.ndarray, t: float) -> tuple[float, float]:

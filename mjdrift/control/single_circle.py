@@ -8,6 +8,7 @@ import numpy as np
 from mjdrift.control.entry import EntryManoeuvre
 from mjdrift.control.settle import SettleMonitor
 from mjdrift.driver import ModeEvent
+from mjdrift.geometry import lateral_acceleration
 from mjdrift.params import Params
 from mjdrift.tasks import Task
 
@@ -36,6 +37,12 @@ class SingleCircleDriver:
         self.target_index = 0
         self.events = [ModeEvent(0.0, "entry", 0, "start: run-up from rest")]
         self._phase = self.entry.phase
+
+    def begin_in_drift(self, state: np.ndarray, t: float, command: tuple[float, float]) -> None:
+        """Start in the sustained drift the car is already in (no entry)."""
+        self.sustained.reset(alat=lateral_acceleration(state))
+        self.mode = "sustained"
+        self.events.append(ModeEvent(t, "sustained", 0, "drift start"))
 
     def __call__(self, state: np.ndarray, t: float) -> tuple[float, float]:
         if self.mode == "sustained":
