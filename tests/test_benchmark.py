@@ -2,7 +2,6 @@
 thresholds (timings depend on the machine and its load)."""
 
 import functools
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -11,10 +10,9 @@ import numpy as np
 import pytest
 
 from mjdrift import benchmark as bench
-from mjdrift.episode import load_primitive_set
+from mjdrift.controllers import load_primitive_set
 from mjdrift.sim import Simulator
 
-ROOT = Path(__file__).resolve().parent.parent
 STAT_KEYS = {"count", "median", "p99", "max", "mean", "over_1ms"}
 
 
@@ -245,10 +243,8 @@ def test_run_benchmarks_keys_and_types(quick_results):
 
 
 def test_script_writes_json(monkeypatch, tmp_path, quick_results):
-    spec = importlib.util.spec_from_file_location("benchmark_script",
-                                                  ROOT / "scripts" / "benchmark.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    from mjdrift.cli import benchmark as script
+
     seen = {}
 
     def fake_run(**kwargs):

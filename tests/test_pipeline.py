@@ -2,7 +2,6 @@
 resume, what a config change redoes, ``calibrate.py --check`` and ``--upgrade-provenance``."""
 
 import dataclasses
-import importlib.util
 import json
 import shutil
 from pathlib import Path
@@ -19,11 +18,9 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("calibrate_script", ROOT / "scripts" /
-                                                  "calibrate.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    from mjdrift.cli import calibrate
+
+    return calibrate
 
 
 @pytest.fixture(scope="module")

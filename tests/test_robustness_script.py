@@ -1,20 +1,14 @@
-"""scripts/robustness.py: the table rows it builds from run summaries, and bad input."""
+"""mjdrift robustness: the table rows it builds from run summaries, and bad input."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
-
 
 def _script():
-    spec = importlib.util.spec_from_file_location("robustness_script",
-                                                  ROOT / "scripts" / "robustness.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    from mjdrift.cli import robustness
+
+    return robustness
 
 
 SUMMARY = {

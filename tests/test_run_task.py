@@ -1,19 +1,18 @@
-"""The run_task.py command line: exit codes and one-line messages for bad input, a real short
-run and its outputs, and a tiny video (skipped only without an OpenGL backend)."""
+"""The run command line (python -m mjdrift.cli.run): exit codes and one-line messages for bad
+input, a real short run and its outputs, and a tiny video (skipped only without OpenGL)."""
 
 import csv
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "run_task.py"
+COMMAND = [sys.executable, "-m", "mjdrift.cli.run"]
 
 
 def run_cli(*args, cwd=None, timeout=300):
-    return subprocess.run([sys.executable, str(SCRIPT), *map(str, args)], capture_output=True,
+    return subprocess.run([*COMMAND, *map(str, args)], capture_output=True,
                           text=True, cwd=cwd, timeout=timeout)
 
 

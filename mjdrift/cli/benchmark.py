@@ -1,6 +1,8 @@
 """Measure platform throughput and write it to a JSON file.
 
-    python scripts/benchmark.py --out bench.json [--laps N] [--calibrate [--no-table]]
+    mjdrift benchmark --out bench.json [--laps N] [--calibrate [--no-table]]
+
+(``python scripts/benchmark.py ...`` is the same.)
 
 Everything runs in one process, so the ratios (closed loop vs raw physics) are fair; absolute
 rates depend on the machine and on what else it runs. See mjdrift/benchmark.py for what each
@@ -16,9 +18,11 @@ from mjdrift.benchmark import run_benchmarks
 from mjdrift.datadriven import REFERENCE_METHODS
 from mjdrift.files import json_ready
 
+PROG = "benchmark.py"  # the name in messages when not run as `mjdrift benchmark`
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+
+def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("benchmark.json"),
                         help="JSON file to write (default: benchmark.json)")
     parser.add_argument("--laps", type=int, default=2,
@@ -37,6 +41,11 @@ def main(argv=None) -> int:
     parser.add_argument("--workers", type=int, default=2,
                         help="processes for calibration and table builds (default 2)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    return parser
+
+
+def main(argv: list[str] | None = None, prog: str = PROG) -> int:
+    parser = build_parser(prog)
     args = parser.parse_args(argv)
     if args.laps < 1 or args.workers < 1:
         parser.error("--laps and --workers must be >= 1")
@@ -80,4 +89,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(prog="python -m mjdrift.cli.benchmark"))

@@ -1,10 +1,14 @@
 """Rebuild the inertia-drift primitive library for the car: trajectory optimisation on the
 bicycle model, calibration on the MuJoCo car, library on disk.
 
-    python scripts/calibrate.py [--out DIR] [--workers N] [--no-resume] [--no-table]
-                                [--friction-scale F]
-    python scripts/calibrate.py --check [DIR]
-    python scripts/calibrate.py --upgrade-provenance DIR [--build-config CONFIG_DIR]
+    mjdrift calibrate [--out DIR] [--workers N] [--no-resume] [--no-table] [--friction-scale F]
+    mjdrift calibrate --check [DIR]
+    mjdrift calibrate --upgrade-provenance DIR [--build-config CONFIG_DIR]
+
+(``python scripts/calibrate.py ...`` is the same.) The default ``--out`` is the shipped library
+in a checkout (``primitives/``) and ``~/.local/share/mjdrift/primitives`` for an installed copy
+(:func:`mjdrift.resources.default_calibration_out`); an installed copy's own package is never
+written.
 
 Each primitive is calibrated iteratively (mjdrift/config/calibration.toml [iteration]): the
 optimiser's target is moved against the car's terminal miss and the rollout nearest the target
@@ -30,12 +34,18 @@ from mjdrift.primitives.library import (
     check_library,
     upgrade_provenance,
 )
+from mjdrift.resources import default_calibration_out
+
+PROG = "calibrate.py"  # the name in messages when not run as `mjdrift calibrate`
+# What the provenance of an upgraded library names as its author, per prog.
+_BY = {PROG: "scripts/calibrate.py"}
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=DEFAULT_DIR,
-                        help=f"library directory (default {DEFAULT_DIR})")
+def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
+    out = default_calibration_out()
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=out,
+                        help=f"library directory (default {out})")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                         help="parallel calibration processes (default: number of cores)")
     parser.add_argument("--no-resume", action="store_true",
@@ -54,39 +64,44 @@ def main(argv=None) -> int:
                         help="with --upgrade-provenance: config files the library was built "
                              "from, used instead of mjdrift/config/ where present (each must "
                              "have the sha256 the manifest recorded)")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None, prog: str = PROG) -> int:
+    args = build_parser(prog).parse_args(argv)
     if args.build_config is not None and args.upgrade_provenance is None:
-        print("calibrate.py: --build-config needs --upgrade-provenance", file=sys.stderr)
+        print(f"{prog}: --build-config needs --upgrade-provenance", file=sys.stderr)
         return 2
     if args.upgrade_provenance is not None:
         if args.build_config is not None and not args.build_config.is_dir():
-            print(f"calibrate.py: --build-config {args.build_config} is not a directory",
+            print(f"{prog}: --build-config {args.build_config} is not a directory",
                   file=sys.stderr)
             return 2
         try:
             print(upgrade_provenance(args.upgrade_provenance, build_config=args.build_config,
-                                     by="scripts/calibrate.py --upgrade-provenance"))
+                                     by=f"{_BY.get(prog, prog)} --upgrade-provenance"))
             print(check_library(args.upgrade_provenance))
         except LibraryError as exc:
-            print(f"calibrate.py --upgrade-provenance: {exc}", file=sys.stderr)
+            print(f"{prog} --upgrade-provenance: {exc}", file=sys.stderr)
             return 2
         return 0
     if args.check is not None:
         try:
             print(check_library(args.check))
         except LibraryError as exc:
-            print(f"calibrate.py --check: {exc}", file=sys.stderr)
+            print(f"{prog} --check: {exc}", file=sys.stderr)
             return 2
         return 0
     if args.workers < 1:
-        print(f"calibrate.py: --workers must be >= 1, got {args.workers}", file=sys.stderr)
+        print(f"{prog}: --workers must be >= 1, got {args.workers}", file=sys.stderr)
         return 2
     if not 0.2 <= args.friction_scale <= 5.0:
-        print(f"calibrate.py: --friction-scale must be in [0.2, 5], got {args.friction_scale}",
+        print(f"{prog}: --friction-scale must be in [0.2, 5], got {args.friction_scale}",
               file=sys.stderr)
         return 2
-    if args.friction_scale != 1.0 and args.out == DEFAULT_DIR:
-        print("calibrate.py: --friction-scale needs its own --out DIR (the shipped library is "
+    nominal = {DEFAULT_DIR.resolve(), default_calibration_out().resolve()}
+    if args.friction_scale != 1.0 and args.out.resolve() in nominal:
+        print(f"{prog}: --friction-scale needs its own --out DIR (the default library is "
               "the nominal car's)", file=sys.stderr)
         return 2
     from mjdrift.primitives.pipeline import calibrate_library
@@ -114,4 +129,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(prog="python -m mjdrift.cli.calibrate"))

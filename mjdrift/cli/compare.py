@@ -2,13 +2,14 @@
 
 Usage::
 
-    python scripts/compare_baselines.py [--laps N] [--out DIR] [--reference METHOD]
-                                        [--max-time S] [--quiet]
+    mjdrift compare [--laps N] [--out DIR] [--reference METHOD] [--max-time S] [--quiet]
+
+(``python scripts/compare_baselines.py ...`` is the same.)
 
 Runs the built-in ``figure8`` task with each controller - ``planner`` (the proposed method),
 ``no_planner`` (sustained-drift controller, target switched at the crossing point) and
 ``model_inversion`` (bicycle-model inversion, sideslip reference flipped at the crossing) -
-through the same runner and metrics (:func:`mjdrift.episode.run_episode`), and writes:
+through the same runner and metrics (:func:`mjdrift.runner.run_episode`), and writes:
 
 - ``DIR/comparison.json``: per method bounded, laps completed, settled error maxima,
   transitions attempted / succeeded, lap-to-lap growth, confinement, failure; provenance
@@ -41,16 +42,17 @@ EXIT_OK, EXIT_BAD_INPUT = 0, 2
 METHODS = ("planner", "no_planner", "model_inversion")
 TASK = "figure8"
 FRAME_MARGIN = 1.5  # m, the figure shows the task's bounding box grown by this much
+PROG = "compare_baselines.py"  # the name in messages when not run as `mjdrift compare`
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = OneLineParser(prog="compare_baselines.py", description=__doc__.split("\n\n")[0])
+def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
+    p = OneLineParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("--laps", type=int, default=10, help="laps of the 8-shape (default 10)")
     p.add_argument("--out", type=Path, default=Path("runs/compare_baselines"), metavar="DIR",
                    help="output folder (default runs/compare_baselines)")
     p.add_argument("--reference", choices=REFERENCE_METHODS,
                    default="online",
-                   help="how the planner averages primitives (default online; see run_task.py)")
+                   help="how the planner averages primitives (default online; see the run command)")
     p.add_argument("--max-time", type=float, default=None, metavar="S",
                    help="simulated time limit per method in s (default from metrics.toml)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -61,7 +63,7 @@ def check_options(args: argparse.Namespace) -> None:
     check_run_options(args.laps, args.max_time, args.out)
 
 
-def provenance(argv: list[str]) -> dict:
+def provenance(argv: list[str], prog: str = PROG) -> dict:
     """What produced the comparison: command line, input hashes, versions, time."""
     import mujoco
     import numpy
@@ -71,7 +73,7 @@ def provenance(argv: list[str]) -> dict:
     from mjdrift.primitives.library import DEFAULT_DIR, MANIFEST
 
     return {
-        "command_line": ["compare_baselines.py", *argv],
+        "command_line": [*prog.split(), *argv],
         "created_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "library": str(DEFAULT_DIR),
         "library_manifest_sha256": file_sha256(DEFAULT_DIR / MANIFEST),
@@ -110,10 +112,10 @@ def method_record(summary: dict, run_dir: Path) -> dict:
 
 
 def run_method(method: str, laps: int, args: argparse.Namespace, argv: list[str],
-               out: Path, say) -> tuple[dict, object]:
+               out: Path, say, prog: str = PROG) -> tuple[dict, object]:
     """Run one method; returns (its comparison record, the episode result or None)."""
-    from mjdrift.episode import run_episode
     from mjdrift.plots import plot_errors, plot_path
+    from mjdrift.runner import run_episode
     from mjdrift.tasks import load_task
 
     task = load_task(TASK)
@@ -124,7 +126,7 @@ def run_method(method: str, laps: int, args: argparse.Namespace, argv: list[str]
     try:
         result = run_episode(task, laps, progress=progress, max_time=args.max_time,
                              controller=method, reference=args.reference,
-                             command_line=["compare_baselines.py", *argv])
+                             command_line=[*prog.split(), *argv])
     except Exception as exc:  # a controller crashing is a result of the comparison too
         (run_dir / "error.txt").write_text(traceback.format_exc())
         say(f"  {method}: crashed after {time.perf_counter() - start:.0f} s: {exc}")
@@ -220,17 +222,17 @@ def plot_comparison(results: dict, records: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     argv = sys.argv[1:] if argv is None else argv
     try:
-        args = build_parser().parse_args(argv)
+        args = build_parser(prog).parse_args(argv)
         check_options(args)
     except UsageError as exc:
-        print(f"compare_baselines.py: error: {exc}", file=sys.stderr)
+        print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
     from mjdrift.baselines import load_baselines_config
-    from mjdrift.episode import load_primitive_set
+    from mjdrift.controllers import load_primitive_set
     from mjdrift.files import json_ready
     from mjdrift.metrics import load_metrics_config
     from mjdrift.params import ParameterError, load_params
@@ -242,10 +244,10 @@ def main(argv: list[str] | None = None) -> int:
         load_primitive_set(None, args.reference)
         args.out.mkdir(parents=True, exist_ok=True)
     except (ParameterError, ValueError) as exc:  # LibraryError is a ValueError
-        print(f"compare_baselines.py: error: {exc}", file=sys.stderr)
+        print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except OSError as exc:
-        print(f"compare_baselines.py: error: cannot create --out {args.out}: {exc.strerror}",
+        print(f"{prog}: error: cannot create --out {args.out}: {exc.strerror}",
               file=sys.stderr)
         return EXIT_BAD_INPUT
 
@@ -257,12 +259,12 @@ def main(argv: list[str] | None = None) -> int:
     for i, method in enumerate(METHODS, 1):
         say(f"[{i}/{len(METHODS)}] {method}: {TASK}, {args.laps} laps ...")
         records[method], results[method] = run_method(method, args.laps, args, argv,
-                                                      args.out, say)
+                                                      args.out, say, prog)
         rec = records[method]
         say(describe(method, rec) + (f"  [{rec['wall_time_s']:.0f} s wall]"
                                      if "wall_time_s" in rec else ""))
     comparison = {"task": TASK, "laps_requested": args.laps, "reference": args.reference,
-                  "methods": records, "provenance": provenance(argv)}
+                  "methods": records, "provenance": provenance(argv, prog)}
     path = args.out / "comparison.json"
     path.write_text(json.dumps(json_ready(comparison), indent=2, allow_nan=False) + "\n")
     plot_comparison(results, records, args.out / "comparison.png")
@@ -272,4 +274,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(prog="python -m mjdrift.cli.compare"))

@@ -1,6 +1,8 @@
 """One inertia drift from N random sustained-drift states, for each reference method.
 
-    python scripts/evaluate_inertia.py [--trials N] [--seed S] [--library DIR] [--out DIR]
+    mjdrift evaluate [--trials N] [--seed S] [--library DIR] [--out DIR]
+
+(``python scripts/evaluate_inertia.py ...`` is the same.)
 
 Writes DIR/inertia_report.json, DIR/average.png (two primitives and their average) and
 DIR/tracking.png (reference vs actual during one inertia drift). See mjdrift/evaluation.py.
@@ -11,17 +13,24 @@ import json
 import sys
 from pathlib import Path
 
+PROG = "evaluate_inertia.py"  # the name in messages when not run as `mjdrift evaluate`
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+
+def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=40, help="trials per method (default 40)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--library", type=Path, default=None,
                         help="primitive library (default: the shipped primitives/)")
-    parser.add_argument("--out", type=Path, default=Path("runs/evaluate_inertia"))
-    args = parser.parse_args(argv)
+    parser.add_argument("--out", type=Path, default=Path("runs/evaluate_inertia"),
+                        help="output folder (default runs/evaluate_inertia)")
+    return parser
+
+
+def main(argv: list[str] | None = None, prog: str = PROG) -> int:
+    args = build_parser(prog).parse_args(argv)
     if args.trials < 1:
-        print(f"evaluate_inertia.py: --trials must be >= 1, got {args.trials}", file=sys.stderr)
+        print(f"{prog}: --trials must be >= 1, got {args.trials}", file=sys.stderr)
         return 2
     from mjdrift.evaluation import evaluate, plot_average_example, plot_tracking_example
     from mjdrift.primitives.library import DEFAULT_DIR, LibraryError, load_library
@@ -31,7 +40,7 @@ def main(argv=None) -> int:
         real = load_library(library, kind="real")
         ideal = load_library(library, kind="ideal")
     except LibraryError as exc:
-        print(f"evaluate_inertia.py: {exc}", file=sys.stderr)
+        print(f"{prog}: {exc}", file=sys.stderr)
         return 2
     table = None
     try:
@@ -39,7 +48,7 @@ def main(argv=None) -> int:
 
         table = load_table(library / "table", library)
     except LibraryError as exc:
-        print(f"evaluate_inertia.py: lookup table unavailable ({exc}); lut_barycenter skipped",
+        print(f"{prog}: lookup table unavailable ({exc}); lut_barycenter skipped",
               file=sys.stderr)
     report, results = evaluate(real, ideal, args.trials, args.seed, table,
                                progress=lambda s: print(s, file=sys.stderr))
@@ -61,4 +70,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(prog="python -m mjdrift.cli.evaluate"))

@@ -1,12 +1,14 @@
 """Run the consecutive-drift target and robustness runs of the planner and tabulate them.
 
-    python scripts/robustness.py [--out DIR] [--only NAME ...] [--quiet]
+    mjdrift robustness [--out DIR] [--only NAME ...] [--quiet]
 
-Every run goes through ``scripts/run_task.py`` (its own folder under ``--out``, default
-``runs/robustness``) and is summarised in ``DIR/robustness.json`` and ``DIR/robustness.md``
-(one row per run: bounded, laps, transitions, settled error maxima, last/first-lap growth,
-confined space, entry time). Runs that already have a summary are reused; delete a folder to
-redo it. Exit status 0 when every run was bounded, 1 otherwise, 2 for bad input.
+(``python scripts/robustness.py ...`` is the same.) Every run goes through the run command
+(``python -m mjdrift.cli.run`` in a subprocess, in the current directory; its own folder under
+``--out``, default ``runs/robustness`` in the current directory) and is summarised in
+``DIR/robustness.json`` and ``DIR/robustness.md`` (one row per run: bounded, laps,
+transitions, settled error maxima, last/first-lap growth, confined space, entry time). Runs
+that already have a summary are reused; delete a folder to redo it. Exit status 0 when every
+run was bounded, 1 otherwise, 2 for bad input.
 """
 
 from __future__ import annotations
@@ -17,9 +19,12 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from mjdrift.resources import shipped_library_dir
 
-# name: run_task.py arguments (the issue's target runs, then the perturbations)
+PROG = "robustness.py"  # the name in messages when not run as `mjdrift robustness`
+SHIPPED = "primitives/"  # a --library in RUNS starting so is a folder of the shipped library
+
+# name: run arguments (the issue's target runs, then the perturbations)
 RUNS = {
     "figure8_20": ["figure8", "--laps", "20"],
     "three_circle_10": ["three_circle", "--laps", "10"],
@@ -36,6 +41,17 @@ RUNS = {
     "noise_s1": ["figure8", "--laps", "5", "--noise", "--seed", "1"],
     "noise_s2": ["figure8", "--laps", "5", "--noise", "--seed", "2"],
 }
+
+
+def run_arguments(name: str) -> list[str]:
+    """The run command's arguments of RUNS[name], a shipped library's folder resolved through
+    :func:`mjdrift.resources.shipped_library_dir` (so it works from any directory and from an
+    installed copy)."""
+    args = list(RUNS[name])
+    for i in range(len(args) - 1):
+        if args[i] == "--library" and args[i + 1].startswith(SHIPPED):
+            args[i + 1] = str(shipped_library_dir() / args[i + 1][len(SHIPPED):])
+    return args
 
 
 def row(name: str, summary: dict) -> dict:
@@ -82,14 +98,18 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("runs/robustness"), metavar="DIR",
                         help="output folder (default runs/robustness)")
     parser.add_argument("--only", nargs="+", metavar="NAME", choices=sorted(RUNS),
                         help="run only these (default: all)")
     parser.add_argument("--quiet", action="store_true", help="no per-run report")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None, prog: str = PROG) -> int:
+    args = build_parser(prog).parse_args(argv)
     names = args.only or list(RUNS)
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -97,12 +117,13 @@ def main(argv: list[str] | None = None) -> int:
         folder = args.out / name
         summary_file = folder / "summary.json"
         if not summary_file.is_file():
-            print(f"[{i}/{len(names)}] {name}: run_task.py {' '.join(RUNS[name])}", flush=True)
+            print(f"[{i}/{len(names)}] {name}: run {' '.join(RUNS[name])}", flush=True)
             proc = subprocess.run(
-                [sys.executable, str(ROOT / "scripts" / "run_task.py"), *RUNS[name],
-                 "--out", str(folder), "--quiet"], cwd=ROOT, capture_output=True, text=True)
+                [sys.executable, "-m", "mjdrift.cli.run", *run_arguments(name),
+                 "--out", str(folder), "--quiet"], capture_output=True, text=True)
             if proc.returncode == 2 or not summary_file.is_file():
-                print(f"{name}: run_task.py failed: {proc.stderr.strip()}", file=sys.stderr)
+                print(f"{prog}: {name}: the run failed: {proc.stderr.strip()}",
+                      file=sys.stderr)
                 return 2
             if not args.quiet:
                 print(proc.stdout.rstrip(), flush=True)
@@ -117,4 +138,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(prog="python -m mjdrift.cli.robustness"))

@@ -2,10 +2,12 @@
 
 Usage::
 
-    python scripts/run_task.py TASK [--laps N] [--friction-scale F] [--delay-ms D] [--noise]
-                               [--seed S] [--library DIR] [--out DIR] [--video]
-                               [--camera track|top] [--max-time S] [--quiet]
-                               [--controller planner|no_planner|model_inversion]
+    mjdrift run TASK [--laps N] [--friction-scale F] [--delay-ms D] [--noise]
+                     [--seed S] [--library DIR] [--out DIR] [--video]
+                     [--camera track|top] [--max-time S] [--quiet]
+                     [--controller planner|no_planner|model_inversion]
+
+(``python scripts/run_task.py ...`` and ``python -m mjdrift.cli.run ...`` are the same.)
 
 TASK is a built-in task name (circle, figure8, three_circle, olympic_rings) or a task file
 (TOML). Outputs go to ``--out`` (default: a new folder ``runs/<timestamp>-<task>``):
@@ -31,10 +33,11 @@ from mjdrift.cli import OneLineParser, UsageError, check_run_options
 from mjdrift.datadriven import REFERENCE_METHODS
 
 EXIT_BOUNDED, EXIT_DIVERGED, EXIT_BAD_INPUT = 0, 1, 2
+PROG = "run_task.py"  # the name in messages when not run as `mjdrift run`
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = OneLineParser(prog="run_task.py", description=__doc__.split("\n\n")[0])
+def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
+    p = OneLineParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("task", metavar="TASK", help="built-in task name or task file (TOML)")
     p.add_argument("--laps", type=int, default=3, help="laps to drive (default 3)")
     p.add_argument("--friction-scale", type=float, default=1.0, metavar="F",
@@ -126,13 +129,13 @@ def report(summary: dict, out: Path) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     argv = sys.argv[1:] if argv is None else argv
     try:
-        args = build_parser().parse_args(argv)
+        args = build_parser(prog).parse_args(argv)
         check_options(args)
     except UsageError as exc:
-        print(f"run_task.py: error: {exc}", file=sys.stderr)
+        print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
     # The GL backend must be chosen before anything imports mujoco (all mjdrift imports below).
@@ -143,10 +146,11 @@ def main(argv: list[str] | None = None) -> int:
         video_backend = select_gl_backend()
 
     from mjdrift.baselines import load_baselines_config
-    from mjdrift.episode import load_primitive_set, run_episode
+    from mjdrift.controllers import load_primitive_set
     from mjdrift.metrics import load_metrics_config
     from mjdrift.params import ParameterError, load_params
     from mjdrift.plots import plot_errors, plot_inertia, plot_path
+    from mjdrift.runner import run_episode
     from mjdrift.sim import Perturbation
     from mjdrift.tasks import TaskError, load_task
 
@@ -161,20 +165,20 @@ def main(argv: list[str] | None = None) -> int:
         delay = None if args.delay_ms is None else args.delay_ms / 1000.0
         perturbation = Perturbation(friction_scale=args.friction_scale, delay=delay)
     except (TaskError, ParameterError, ValueError) as exc:  # LibraryError is a ValueError
-        print(f"run_task.py: error: {exc}", file=sys.stderr)
+        print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     out = args.out if args.out is not None else default_out(task.name)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        print(f"run_task.py: error: cannot create --out {out}: {exc.strerror}", file=sys.stderr)
+        print(f"{prog}: error: cannot create --out {out}: {exc.strerror}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
     progress = not args.quiet and sys.stderr.isatty()
     result = run_episode(task, args.laps, params=params, perturbation=perturbation,
                          noise=args.noise, seed=args.seed, progress=progress,
                          max_time=args.max_time, settings=settings, record_frames=args.video,
-                         library=args.library, command_line=["run_task.py", *argv],
+                         library=args.library, command_line=[*prog.split(), *argv],
                          reference=args.reference, controller=args.controller)
     result.write_summary(out / "summary.json")
     result.write_log(out / "log.csv")
@@ -201,4 +205,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(prog="python -m mjdrift.cli.run"))
