@@ -259,11 +259,11 @@ class CarPhysics(dm_mujoco.Physics):
 
     def wheel_speeds(self) -> np.ndarray:
         """Rotational speed of the four wheels (rad/s): FL, FR, RL, RR."""
-        return self.named.data.qvel[list(WHEEL_JOINTS)].copy()
+        return self.raw_data.qvel[self.wheel_dofs]  # fancy indexing: a copy
 
     def steer_angles(self) -> np.ndarray:
         """Knuckle angles (rad, + left): left, right."""
-        return self.named.data.qpos[list(STEER_JOINTS)].copy()
+        return self.raw_data.qpos[self.steer_qpos]
 
     def steering_angle(self) -> float:
         """Front wheel angle (rad, + left): the mean of the two knuckles."""

@@ -178,3 +178,19 @@ def test_gymnasium_seed_reproduces_the_noise():
     first = [env.reset(seed=7)[0]] + [env.step([0.1, 100.0])[0] for _ in range(5)]
     second = [env.reset(seed=7)[0]] + [env.step([0.1, 100.0])[0] for _ in range(5)]
     assert all(np.array_equal(a, b) for a, b in zip(first, second, strict=True))
+
+
+def test_physics_named_reads_agree_with_dm_control_indexing():
+    env = mjdrift.load("circle", start="drift")
+    env.reset()
+    physics = env.physics
+    from mjdrift.physics import STEER_JOINTS, WHEEL_JOINTS
+
+    assert np.array_equal(physics.wheel_speeds(), physics.named.data.qvel[list(WHEEL_JOINTS)])
+    assert np.array_equal(physics.steer_angles(), physics.named.data.qpos[list(STEER_JOINTS)])
+    x, y, psi, xdot, ydot, psidot = physics.full_state()
+    assert physics.pose().tolist() == [x, y, psi]
+    assert physics.planar_velocity().tolist() == [xdot, ydot, psidot]
+    r, beta, speed = physics.reduced_state()
+    assert r == psidot and speed == pytest.approx(math.hypot(xdot, ydot))
+    assert beta == pytest.approx(-1.0, abs=0.1)  # the counter-clockwise drift of the start
