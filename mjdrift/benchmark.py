@@ -318,10 +318,10 @@ def closed_loop(params: Params | None = None, laps: int = 2, *, task_name: str =
 def setup_timing(params: Params, repeats: int = 3) -> dict[str, float]:
     """Wall time (s) of building a :class:`Simulator` (compiled and settled model): ``cold``
     as the first run of a process pays it, ``cached`` as every later run on the same platform
-    does (the platform is built once per process, :func:`mjdrift.sim.settled_platform`); the
+    does (the platform is built once per process, :func:`mjdrift.physics.settled_platform`); the
     best of ``repeats`` each. The closed-loop runs above are of the cached kind (the driver's
     construction builds the platform first)."""
-    from mjdrift import sim as sim_module
+    from mjdrift import physics as physics_module
 
     def best(fn) -> float:
         out = math.inf
@@ -332,7 +332,7 @@ def setup_timing(params: Params, repeats: int = 3) -> dict[str, float]:
         return out
 
     def cold() -> None:
-        sim_module.clear_platform_cache()
+        physics_module.clear_platform_cache()
         Simulator(params)
 
     return {"cold": best(cold), "cached": best(lambda: Simulator(params))}
