@@ -43,7 +43,8 @@ _BY = {PROG: "scripts/calibrate.py"}
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     out = default_calibration_out()
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    summary = " ".join(__doc__.split("\n\n")[0].split())  # the docstring's first sentence
+    parser = argparse.ArgumentParser(prog=prog, description=summary)
     parser.add_argument("--out", type=Path, default=out,
                         help=f"library directory (default {out})")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,

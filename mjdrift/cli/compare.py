@@ -135,7 +135,7 @@ def run_method(method: str, laps: int, args: argparse.Namespace, argv: list[str]
                 "transitions_attempted": None, "transitions_succeeded": None,
                 "run_dir": str(run_dir)}, None
     result.write_summary(run_dir / "summary.json")
-    result.write_log(run_dir / "log.csv")
+    result.write_log(run_dir)  # log.csv, log.npz, log.columns.json
     from mjdrift.metrics import load_metrics_config
 
     plot_path(task, result.log, run_dir / "path.png", title=f"{TASK}: {method}")

@@ -181,7 +181,7 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
                          library=args.library, command_line=[*prog.split(), *argv],
                          reference=args.reference, controller=args.controller)
     result.write_summary(out / "summary.json")
-    result.write_log(out / "log.csv")
+    result.write_log(out)  # log.csv, log.npz, log.columns.json
     plot_path(task, result.log, out / "path.png")
     plot_errors(result.log, out / "errors.png", settings.window.handover_exclusion)
     if result.references:
