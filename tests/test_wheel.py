@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -107,7 +108,8 @@ def _snapshot(folder: Path) -> dict[str, tuple[int, int]]:
 
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory):
-    """(wheel, venv, site-packages/mjdrift, a clean environment) of a fresh install."""
+    """(wheel, venv, site-packages/mjdrift, a clean environment) of a fresh install; the
+    environment (1.5 GB) is deleted afterwards."""
     base = tmp_path_factory.mktemp("wheel")
     dist = base / "dist"
     _check(_run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", dist, ROOT],
@@ -124,7 +126,8 @@ def installed(tmp_path_factory):
                        env=env)).stdout.strip()
     package = Path(site) / "mjdrift"
     assert package.is_dir()
-    return wheel, venv, package, env
+    yield wheel, venv, package, env
+    shutil.rmtree(base, ignore_errors=True)
 
 
 def test_wheel_contents(installed):
