@@ -272,6 +272,7 @@ class DriftTask(control.Task):
             self.measured = self.true.copy()
         else:
             self.measured = self.true
+        self._version, self._sensed_for = 0, None  # _version counts the sensed states
 
     def _start_in_drift(self, physics: CarPhysics) -> None:
         """Reset into a sustained drift on circle 0 and hold it with the sustained-drift
@@ -416,6 +417,7 @@ class DriftTask(control.Task):
             self.measured = np.asarray(self._estimator.update(noisy_pose), dtype=float)
         else:
             self.measured = self.true
+        self._version += 1
 
     def _checked_state(self, physics: CarPhysics) -> np.ndarray:
         data = physics.raw_data
@@ -459,22 +461,30 @@ class DriftTask(control.Task):
             raise SimulationError(f"car rolled over (tilt {tilt:.2f} rad)", float(data.time),
                                   "rollover")
 
+    def _sensed(self) -> tuple[list[float], tuple[float, float, float]]:
+        """(r, beta, V) and (e_slip, e_pos, e_dir) of the observed state against the current
+        target, computed once per state and target (reward and observation share them)."""
+        key = (self._version, self.target)
+        if self._sensed_for != key:
+            x, y, psi, xdot, ydot, psidot = self.measured.tolist()
+            beta = wrap_angle(math.atan2(ydot, xdot) - psi)
+            self._sensed_values = ([psidot, beta, math.hypot(xdot, ydot)],
+                                   self._errors_on[self.target](x, y, psi, beta))
+            self._sensed_for = key
+        return self._sensed_values
+
     def current_errors(self) -> tuple[float, float, float]:
         """(e_slip, e_pos, e_dir) of the observed state against the current target."""
-        x, y, psi, xdot, ydot, _ = self.measured.tolist()
-        beta = wrap_angle(math.atan2(ydot, xdot) - psi)
-        return self._errors_on[self.target](x, y, psi, beta)
+        return self._sensed()[1]
 
     def get_observation(self, physics: CarPhysics) -> collections.OrderedDict:
-        state = self.measured
-        x, y, psi, xdot, ydot, psidot = state.tolist()
-        beta = wrap_angle(math.atan2(ydot, xdot) - psi)
+        reduced, errors = self._sensed()
         k = self.target
         circle = self.task.circles[k]
         return collections.OrderedDict(
-            state=np.array(state, dtype=np.float64),
-            reduced=np.array([psidot, beta, math.hypot(xdot, ydot)]),
-            errors=np.array(self._errors_on[k](x, y, psi, beta)),
+            state=self.measured.copy(),
+            reduced=np.array(reduced),
+            errors=np.array(errors),
             target=np.array([*circle.center, circle.radius, self.task.beta_ref_of(k)]),
             target_index=np.array(k, dtype=np.int64),
             time=np.array(physics.raw_data.time),
