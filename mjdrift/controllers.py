@@ -135,12 +135,13 @@ def make_driver(task: Task, params: Params, wheel_radius: float,
 
 
 def make(name: str = "planner", *, library: str | Path | None = None,
-         reference: str = "online") -> DriverController:
+         reference: str = "online", preload: bool = False) -> DriverController:
     """The project's controller ``name`` (one of :data:`CONTROLLERS`).
 
     ``planner``: the primitive planner with the real primitives of ``library`` (default: the
     shipped library) averaged by ``reference`` (see ``mjdrift.datadriven.REFERENCE_METHODS``);
-    on a one-circle task it is the entry and sustained drift. Raises ValueError for an unknown
+    on a one-circle task it is the entry and sustained drift. The library is loaded at the
+    first multi-circle episode, or now with ``preload``. Raises ValueError for an unknown
     name and :class:`~mjdrift.primitives.library.LibraryError` for an unusable library.
     """
     if name not in CONTROLLERS:
@@ -157,6 +158,8 @@ def make(name: str = "planner", *, library: str | Path | None = None,
         return DriverController(name, build, {"controller": name})
     if name == "planner":
         primitives: dict[str, Any] = {}
+        if preload:
+            primitives["set"] = load_primitive_set(library, reference)
 
         def build(task, params, wheel_radius, settle_filter):
             if len(task.circles) > 1 and "set" not in primitives:

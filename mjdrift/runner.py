@@ -115,6 +115,20 @@ class Episode:
         atomic_write(directory / "log.columns.json",
                      (json.dumps(meta, indent=2) + "\n").encode())
 
+    def save_video(self, path: str | Path, *, camera: str = "track", progress: bool = False,
+                   settings=None) -> int:
+        """Render the recorded frames to ``path`` (mp4) with the car's trail; returns the
+        number of frames. Raises :class:`mjdrift.render.RenderError` when rendering is
+        impossible here (no frames recorded, no OpenGL backend)."""
+        from mjdrift.metrics import load_metrics_config
+        from mjdrift.render import RenderError, render_video
+
+        if not len(self.frames):
+            raise RenderError("no frames recorded: run with record_frames=True")
+        settings = settings if settings is not None else load_metrics_config().video
+        return render_video(self.frames, self.frame_times, self.task, self.log, path,
+                            settings, camera=camera, progress=progress)
+
     def save(self, directory: str | Path, *, video: bool = False, camera: str = "track",
              progress: bool = False, video_settings=None) -> list[Path]:
         """Write summary.json, log.csv / log.npz / log.columns.json, path.png, errors.png,
@@ -136,15 +150,8 @@ class Episode:
                          out / "inertia.png")
             written.append(out / "inertia.png")
         if video:
-            from mjdrift.metrics import load_metrics_config
-            from mjdrift.render import RenderError, render_video
-
-            if not len(self.frames):
-                raise RenderError("no frames recorded: run with record_frames=True")
-            settings = video_settings if video_settings is not None else \
-                load_metrics_config().video
-            render_video(self.frames, self.frame_times, self.task, self.log,
-                         out / "video.mp4", settings, camera=camera, progress=progress)
+            self.save_video(out / "video.mp4", camera=camera, progress=progress,
+                            settings=video_settings)
             written.append(out / "video.mp4")
         return written
 

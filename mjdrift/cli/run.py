@@ -3,18 +3,21 @@
 Usage::
 
     mjdrift run TASK [--laps N] [--friction-scale F] [--delay-ms D] [--noise]
-                     [--seed S] [--library DIR] [--out DIR] [--video]
+                     [--seed S] [--start rest|drift] [--library DIR] [--out DIR] [--video]
                      [--camera track|top] [--max-time S] [--quiet]
-                     [--controller planner|no_planner|model_inversion]
+                     [--controller planner|sustained|no_planner|model_inversion]
+                     [--set SECTION.KEY=VALUE ...] [--params FILE]
 
 (``python scripts/run_task.py ...`` and ``python -m mjdrift.cli.run ...`` are the same.)
 
 TASK is a built-in task name (circle, figure8, three_circle, olympic_rings) or a task file
 (TOML). Outputs go to ``--out`` (default: a new folder ``runs/<timestamp>-<task>``):
-summary.json, log.csv, path.png, errors.png and, with ``--video``, video.mp4.
-``--controller`` picks what drives the circles: the primitive planner (default) or one of the
-baselines of mjdrift.baselines (no_planner, model_inversion; settings in
-config/baselines.toml).
+summary.json, log.csv / log.npz / log.columns.json, path.png, errors.png (inertia.png for the
+planner) and, with ``--video``, video.mp4. ``--controller`` picks what drives the circles: the
+primitive planner (default), the sustained-drift controller on the first circle, or one of
+the baselines of mjdrift.baselines (no_planner, model_inversion; settings in
+config/baselines.toml). ``--set`` and ``--params`` override ``params.toml`` values for this
+run (validated like the file, recorded in summary.json).
 
 Exit status: 0 when the run stayed bounded, 1 when it diverged or failed (the outputs are
 still written), 2 for bad input (task file, parameters, option values) with a one-line
@@ -31,6 +34,11 @@ from pathlib import Path
 
 from mjdrift.cli import OneLineParser, UsageError, check_run_options
 from mjdrift.datadriven import REFERENCE_METHODS
+
+# The names of the controllers and the starts (kept here: importing mjdrift.controllers or
+# mjdrift.env would load MuJoCo before the GL backend is chosen); test_run_task checks them.
+CONTROLLERS = ("planner", "sustained", "no_planner", "model_inversion")
+START_MODES = ("rest", "drift")
 
 EXIT_BOUNDED, EXIT_DIVERGED, EXIT_BAD_INPUT = 0, 1, 2
 PROG = "run_task.py"  # the name in messages when not run as `mjdrift run`
@@ -53,11 +61,21 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
                         "exact state (default, online: about 1-2 s per switch, not real time), "
                         "the pre-computed lookup table (microseconds), a linear time warp, or "
                         "the nearest single primitive")
-    p.add_argument("--controller", choices=("planner", "no_planner", "model_inversion"),
-                   default="planner",
-                   help="what drives the circles: the primitive planner (default), the "
+    p.add_argument("--controller", choices=tuple(CONTROLLERS), default="planner",
+                   help="what drives the circles: the primitive planner (default), "
+                        "sustained drift on the first circle only (sustained), the "
                         "sustained-drift controller with the target switched at the crossing "
                         "points (no_planner), or bicycle-model inversion (model_inversion)")
+    p.add_argument("--start", choices=START_MODES, default="rest",
+                   help="rest: at the task's start pose at rest, with the entry manoeuvre "
+                        "(default); drift: already in a settled sustained drift on the first "
+                        "circle")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   dest="assignments",
+                   help="override one params.toml value for this run (repeatable), e.g. "
+                        "--set planner.dwell=1.0")
+    p.add_argument("--params", type=Path, default=None, metavar="FILE",
+                   help="a TOML overlay on params.toml ([section] tables of keys to change)")
     p.add_argument("--library", type=Path, default=None, metavar="DIR",
                    help="primitive library folder (used by the inertia-drift planner)")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
@@ -145,25 +163,28 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
 
         video_backend = select_gl_backend()
 
-    from mjdrift.baselines import load_baselines_config
-    from mjdrift.controllers import load_primitive_set
+    from mjdrift import controllers
+    from mjdrift.env import make_environment
     from mjdrift.metrics import load_metrics_config
+    from mjdrift.overrides import build_overlay
     from mjdrift.params import ParameterError, load_params
-    from mjdrift.plots import plot_errors, plot_inertia, plot_path
-    from mjdrift.runner import run_episode
-    from mjdrift.sim import Perturbation
+    from mjdrift.physics import Perturbation
+    from mjdrift.render import GL_BACKENDS, RenderError
+    from mjdrift.runner import run
     from mjdrift.tasks import TaskError, load_task
 
     try:
         task = load_task(args.task)
-        if args.controller != "planner":
-            load_baselines_config()  # fail now on a bad config/baselines.toml
-        elif len(task.circles) > 1:  # fail now, not after the entry, if the library is unusable
-            load_primitive_set(args.library, args.reference)
-        params = load_params()
+        # fails now, not after the entry, on a bad baselines.toml or an unusable library
+        controller = controllers.make(args.controller, library=args.library,
+                                      reference=args.reference,
+                                      preload=len(task.circles) > 1)
+        params = load_params(overlay=build_overlay(args.params, args.assignments))
         settings = load_metrics_config()
         delay = None if args.delay_ms is None else args.delay_ms / 1000.0
         perturbation = Perturbation(friction_scale=args.friction_scale, delay=delay)
+        env = make_environment(task, perturbation, noise=args.noise, seed=args.seed,
+                               start=args.start, params=params, settings=settings)
     except (TaskError, ParameterError, ValueError) as exc:  # LibraryError is a ValueError
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -175,29 +196,17 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
         return EXIT_BAD_INPUT
 
     progress = not args.quiet and sys.stderr.isatty()
-    result = run_episode(task, args.laps, params=params, perturbation=perturbation,
-                         noise=args.noise, seed=args.seed, progress=progress,
-                         max_time=args.max_time, settings=settings, record_frames=args.video,
-                         library=args.library, command_line=[*prog.split(), *argv],
-                         reference=args.reference, controller=args.controller)
-    result.write_summary(out / "summary.json")
-    result.write_log(out)  # log.csv, log.npz, log.columns.json
-    plot_path(task, result.log, out / "path.png")
-    plot_errors(result.log, out / "errors.png", settings.window.handover_exclusion)
-    if result.references:
-        plot_inertia(result.log, result.summary["transitions"], result.references,
-                     out / "inertia.png")
+    result = run(env, controller, laps=args.laps, max_time=args.max_time, progress=progress,
+                 record_frames=args.video, command_line=[*prog.split(), *argv])
+    result.save(out)
     if args.video:
-        from mjdrift.render import GL_BACKENDS, RenderError, render_video
-
         try:
             if video_backend is None:
                 raise RenderError("offscreen rendering unavailable: no OpenGL backend works "
                                   f"here (tried MUJOCO_GL={', '.join(GL_BACKENDS)})")
-            n = render_video(result.frames, result.frame_times, task, result.log,
-                             out / "video.mp4", settings.video, camera=args.camera,
-                             progress=progress)
-            print(f"video: {n} frames -> {out / 'video.mp4'}")
+            result.save_video(out / "video.mp4", camera=args.camera, progress=progress,
+                              settings=settings.video)
+            print(f"video: {len(result.frames)} frames -> {out / 'video.mp4'}")
         except RenderError as exc:
             print(f"video skipped: {exc}", file=sys.stderr)
     print(report(result.summary, out))
