@@ -64,13 +64,24 @@ class Summary:
         return out
 
     def __getitem__(self, key: str) -> Any:
-        """``summary["bounded"]`` reads as ``summary.bounded`` (the JSON's view)."""
-        if key not in {f.name for f in dataclasses.fields(self)}:
+        """``summary["bounded"]`` reads as ``summary.bounded``: the view of the JSON, where a
+        run without transition records has no ``transitions`` key."""
+        if key not in _SUMMARY_KEYS or (key == "transitions" and self.transitions is None):
             raise KeyError(key)
         return getattr(self, key)
 
     def get(self, key: str, default: Any = None) -> Any:
-        return getattr(self, key, default)
+        try:
+            return self[key]
+        except KeyError:
+            return default
+
+    def __contains__(self, key: str) -> bool:
+        return self.get(key, _MISSING) is not _MISSING
+
+
+_SUMMARY_KEYS = frozenset(f.name for f in dataclasses.fields(Summary))
+_MISSING = object()
 
 
 @dataclass
