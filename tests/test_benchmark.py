@@ -11,6 +11,7 @@ import pytest
 
 from mjdrift import benchmark as bench
 from mjdrift.controllers import load_primitive_set
+from mjdrift.runner import Summary
 from mjdrift.sim import Simulator
 
 STAT_KEYS = {"count", "median", "p99", "max", "mean", "over_1ms"}
@@ -89,7 +90,7 @@ def test_closed_loop_figures(short_loop):
         assert len(paired[key]) == 2
     assert all(_positive(v) for v in paired["vs_raw"] + paired["raw_per_s"])
     assert _positive(paired["vs_raw_median"]) and _positive(paired["physics_vs_raw_median"])
-    assert isinstance(cl["_result"].summary, dict)
+    assert isinstance(cl["_result"].summary, Summary)
     json.dumps({k: v for k, v in cl.items() if not k.startswith("_")})
 
 

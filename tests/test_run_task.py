@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 COMMAND = [sys.executable, "-m", "mjdrift.cli.run"]
@@ -98,8 +99,10 @@ def test_circle_two_laps(tmp_path):
     assert cfg["task"]["circles"] == [{"center": [0.0, 0.0], "direction": "ccw"}]
     assert cfg["command_line"][-4:] == ["2", "--out", str(out), "--quiet"]
     lines = (out / "log.csv").read_text().splitlines()
-    assert lines[0].startswith("#") and "e_pos [m]" in lines[0]
-    rows = list(csv.DictReader(lines[1:]))
+    rows = list(csv.DictReader(lines))  # the header is the first line: pandas-readable
+    columns = json.loads((out / "log.columns.json").read_text())["columns"]
+    assert columns["e_pos"] == "m" and list(columns) == list(rows[0])
+    assert set(np.load(out / "log.npz").files) == set(columns)
     assert list(rows[0])[:14] == ["t", "x", "y", "psi", "r", "beta", "V", "delta", "omega",
                                   "mode", "target", "e_slip", "e_pos", "e_dir"]
     assert {r["mode"] for r in rows} == {"entry", "sustained"}
