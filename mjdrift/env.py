@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import collections
 import math
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,7 +40,6 @@ from dm_env import specs
 
 from mjdrift.control.settle import SettleMonitor
 from mjdrift.control.sustained import SustainedDriftController
-from mjdrift.driver import ModeEvent
 from mjdrift.geometry import drift_errors_many, drift_errors_on, wrap_angle
 from mjdrift.metrics import MetricsConfig, load_metrics_config
 from mjdrift.params import Params, load_params
@@ -127,6 +125,19 @@ class EpisodeRecord:
     laps: list[int] = field(default_factory=list)
     frame_times: list[float] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)  # qpos at the video rate
+
+    def truncate(self) -> None:
+        """Cut the per-step lists to the samples all of them have (and the frames to their
+        times): an exception or interrupt in the middle of logging a step may leave one
+        list a sample longer than the others."""
+        per_step = (self.times, self.states, self.deltas, self.omegas, self.modes,
+                    self.targets, self.laps)
+        n = min(map(len, per_step))
+        for values in per_step:
+            del values[n:]
+        m = min(len(self.frame_times), len(self.frames))
+        del self.frame_times[m:]
+        del self.frames[m:]
 
 
 class _OwnSchedule:
@@ -222,16 +233,13 @@ class DriftTask(control.Task):
 
     # --- episode state -------------------------------------------------------------------
     def initialize_episode(self, physics: CarPhysics) -> None:
-        self._physics = physics
         self.record = EpisodeRecord()
         self.counter = LapCounter(self.task)
         self.failure: str | None = None
         self.error: SimulationError | None = None  # the simulation's failure, if that ended it
         self.finished = False  # the requested laps are done
         self.timed_out = False  # the time limit ended the episode (a failure, truncated)
-        self.wall_start = time.perf_counter()
         self.t0 = 0.0  # s, the episode's start time (a drift start begins later)
-        self.controller_events: list[ModeEvent] = []
         if self.start == "drift":
             self._start_in_drift(physics)
             self.t0 = physics.time_s
