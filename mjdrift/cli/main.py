@@ -18,7 +18,7 @@ PROG = "mjdrift"
 
 # command: one line for --help (the code is the module mjdrift.cli.<command>; the old front
 # end scripts/<name>.py runs the same: run_task, calibrate, identify, evaluate_inertia,
-# compare_baselines, robustness, benchmark)
+# compare_baselines, robustness, benchmark, sweep)
 COMMANDS: dict[str, str] = {
     "run": "run a drift task in MuJoCo: summary, log, figures, video",
     "calibrate": "rebuild the primitive library and its lookup table, or check one",
@@ -27,6 +27,7 @@ COMMANDS: dict[str, str] = {
     "compare": "the 8-shape with the planner and both baselines, side by side",
     "robustness": "the planner's target and robustness runs, tabulated",
     "benchmark": "throughput of physics, closed loop and planner, written to JSON",
+    "sweep": "Monte-Carlo robustness sweep on Dask: success rate per parameter bin",
 }
 
 

@@ -1,0 +1,482 @@
+"""Sweep configuration: what a Monte-Carlo robustness sweep runs, and its samples.
+
+A sweep file (TOML, ``schema_version = 1``; the shipped ones are in ``mjdrift/config/sweeps/``)
+describes either a distribution to sample or a fixed list of named runs:
+
+- ``[sweep]``: ``name``, ``runs`` (samples drawn; ``--runs`` overrides), ``seed`` (``--seed``
+  overrides), ``tasks`` (built-in names or task files relative to the sweep file; one drawn
+  per sample), ``laps``, ``start`` (a list of "rest" / "drift", one drawn per sample) and
+  optionally ``max_time_s`` (simulated time limit of a run; default ``metrics.toml``).
+- ``[controller]``: ``name`` (planner, sustained, no_planner, model_inversion) and
+  ``reference`` (online, table, linear, nearest).
+- ``[[friction]]`` (one table per range): ``scale = [low, high]`` (uniform), ``library``
+  ("nominal" = the shipped library, the name of a shipped library folder such as
+  "friction_0.8", or a library folder relative to the sweep file) and ``weight`` (the chance
+  of this range relative to the others; default 1).
+- ``[delay]``: ``ms = [low, high]``, both actuators' transport delay, uniform (no table:
+  ``params.toml``'s delays).
+- ``[noise]``: ``probability`` of pose noise (motion-capture noise and the Kalman filter) per
+  run, and ``seed``: "drawn" (from the sample's generator) or a fixed integer.
+- ``[placement]`` (optional): ``rotation_deg = [low, high]`` and
+  ``translation_m = [[xlow, xhigh], [ylow, yhigh]]``: the task rotated about the world origin
+  and then moved, uniformly (:meth:`mjdrift.tasks.Task.transform`).
+- ``[report]``: ``goal`` (success rate the report compares every bin against) and ``bins``
+  (equal-width bins per sampled range in the report).
+- ``[output]``: ``save_runs`` (also write each run's folder, ``DIR/<name>/``: summary.json,
+  log and figures).
+- ``[[case]]`` (instead of the distributions): a fixed run per table with ``name`` and any of
+  ``task``, ``laps``, ``controller``, ``reference``, ``library``, ``friction_scale``,
+  ``delay_ms``, ``noise``, ``seed``, ``start``, ``rotation_deg``, ``translation_m``,
+  ``max_time_s`` (the rest from ``[sweep]`` / ``[controller]``; nominal platform).
+
+Sample ``i`` of a distribution depends only on ``(seed, i)``: it is drawn from
+``numpy.random.default_rng([seed, i])``, one uniform number per parameter in a fixed order
+(so a sweep resumes or extends with the same samples, and changing one distribution leaves
+the other parameters of every sample as they were). Nothing here imports MuJoCo.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+SWEEPS_DIR = Path(__file__).resolve().parent / "config" / "sweeps"
+DEFAULT_CONFIG = SWEEPS_DIR / "default.toml"
+NOMINAL = "nominal"  # the shipped library (mjdrift.resources.shipped_library_dir())
+# The names the controllers and reference methods go by (mjdrift.controllers.CONTROLLERS,
+# mjdrift.datadriven.REFERENCE_METHODS; kept here so that loading a config imports no MuJoCo;
+# tests/test_sweep.py checks they agree).
+CONTROLLERS = ("planner", "sustained", "no_planner", "model_inversion")
+REFERENCES = ("online", "table", "linear", "nearest")
+STARTS = ("rest", "drift")
+MAX_DELAY_MS = 500.0  # mjdrift.physics.Perturbation's limit
+NOISE_SEED_LIMIT = 2**31 - 1
+# The order of the uniform numbers drawn for a sample (one each, always all of them).
+DRAWS = ("task", "friction_range", "friction_scale", "delay", "noise", "start",
+         "rotation", "translation_x", "translation_y")
+
+
+class SweepConfigError(ValueError):
+    """A sweep file that cannot be used: one line naming the file and the key."""
+
+
+@dataclass(frozen=True)
+class FrictionRange:
+    """Friction scale uniform in [low, high], driven with ``library``."""
+
+    low: float
+    high: float
+    library: str = NOMINAL  # "nominal", a shipped library folder's name, or an absolute path
+    weight: float = 1.0
+
+
+@dataclass(frozen=True)
+class Range:
+    """A uniform range [low, high] (low == high: a fixed value)."""
+
+    low: float
+    high: float
+
+    def at(self, u: float) -> float:
+        return self.low + u * (self.high - self.low) if self.high > self.low else self.low
+
+    @property
+    def varies(self) -> bool:
+        return self.high > self.low
+
+
+@dataclass(frozen=True)
+class Placement:
+    rotation_deg: Range = Range(0.0, 0.0)
+    translation_x_m: Range = Range(0.0, 0.0)
+    translation_y_m: Range = Range(0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Sample:
+    """Everything that determines one run (the row's ``params``)."""
+
+    index: int
+    name: str
+    task: str  # a built-in name or an absolute task file path
+    laps: int
+    controller: str
+    reference: str
+    library: str  # "nominal", a shipped library folder's name, or an absolute path
+    friction_scale: float
+    delay_ms: float | None  # None: params.toml's delays
+    noise: bool
+    seed: int
+    start: str
+    rotation_deg: float = 0.0
+    translation_m: tuple[float, float] = (0.0, 0.0)
+    max_time_s: float | None = None  # None: metrics.toml's time limit
+
+    def to_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["translation_m"] = list(self.translation_m)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Sample:
+        data = dict(data)
+        data["translation_m"] = tuple(data.get("translation_m", (0.0, 0.0)))
+        return cls(**data)
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """A validated sweep file (see the module docstring)."""
+
+    name: str
+    source: str
+    runs: int
+    seed: int
+    tasks: tuple[str, ...]
+    laps: int
+    start: tuple[str, ...]
+    controller: str
+    reference: str
+    friction: tuple[FrictionRange, ...] = (FrictionRange(1.0, 1.0),)
+    delay_ms: Range | None = None
+    noise_probability: float = 0.0
+    noise_seed: int | None = None  # None: drawn per sample
+    placement: Placement = Placement()
+    max_time_s: float | None = None
+    goal: float = 0.98
+    bins: int = 5
+    save_runs: bool = False
+    cases: tuple[Sample, ...] = field(default=())
+
+    @property
+    def fixed(self) -> bool:
+        """A list of named runs rather than a distribution."""
+        return bool(self.cases)
+
+    def with_overrides(self, runs: int | None = None, seed: int | None = None) -> SweepConfig:
+        """The config with ``--runs`` / ``--seed`` applied (SweepConfigError if unusable)."""
+        changes: dict[str, Any] = {}
+        if runs is not None:
+            if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
+                raise SweepConfigError(f"runs must be a whole number >= 1, got {runs!r}")
+            if self.fixed and runs > len(self.cases):
+                raise SweepConfigError(f"{self.source}: lists {len(self.cases)} runs "
+                                       f"([[case]]), cannot run {runs}")
+            changes["runs"] = runs
+        if seed is not None:
+            if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+                raise SweepConfigError(f"seed must be a whole number >= 0, got {seed!r}")
+            changes["seed"] = seed
+        return _replace(self, **changes)
+
+    def samples(self, runs: int | None = None) -> list[Sample]:
+        """Samples 0 .. runs-1 (default ``self.runs``)."""
+        n = self.runs if runs is None else runs
+        if self.fixed:
+            return list(self.cases[:n])
+        return [self.sample(i) for i in range(n)]
+
+    def sample(self, index: int) -> Sample:
+        """Sample ``index``: a function of (seed, index) and the distributions only."""
+        if self.fixed:
+            return self.cases[index]
+        rng = np.random.default_rng([self.seed, index])
+        u = dict(zip(DRAWS, rng.random(len(DRAWS)).tolist(), strict=True))
+        drawn_seed = int(rng.integers(0, NOISE_SEED_LIMIT))
+        task = self.tasks[_pick(u["task"], [1.0] * len(self.tasks))]
+        friction = self.friction[_pick(u["friction_range"], [r.weight for r in self.friction])]
+        noise = u["noise"] < self.noise_probability
+        p = self.placement
+        return Sample(
+            index=index, name=f"s{index:05d}", task=task, laps=self.laps,
+            controller=self.controller, reference=self.reference, library=friction.library,
+            friction_scale=Range(friction.low, friction.high).at(u["friction_scale"]),
+            delay_ms=None if self.delay_ms is None else self.delay_ms.at(u["delay"]),
+            noise=noise,
+            seed=(drawn_seed if self.noise_seed is None else self.noise_seed) if noise else 0,
+            start=self.start[_pick(u["start"], [1.0] * len(self.start))],
+            rotation_deg=p.rotation_deg.at(u["rotation"]),
+            translation_m=(p.translation_x_m.at(u["translation_x"]),
+                           p.translation_y_m.at(u["translation_y"])),
+            max_time_s=self.max_time_s)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready description (the sweep's manifest)."""
+        out = asdict(self)
+        out["cases"] = [c.to_dict() for c in self.cases]
+        return out
+
+
+def _replace(config: SweepConfig, **changes: Any) -> SweepConfig:
+    values = {f.name: getattr(config, f.name) for f in fields(config)}
+    values.update(changes)
+    return SweepConfig(**values)
+
+
+def _pick(u: float, weights: Sequence[float]) -> int:
+    """The index whose share of the cumulative ``weights`` holds ``u`` in [0, 1)."""
+    total = float(sum(weights))
+    acc = 0.0
+    for i, w in enumerate(weights):
+        acc += w / total
+        if u < acc:
+            return i
+    return len(weights) - 1
+
+
+# --- reading and validating -----------------------------------------------------------------
+
+class _Reader:
+    """Checks of one sweep file's values; every error names the file and the key."""
+
+    def __init__(self, source: str, base: Path):
+        self.source = source
+        self.base = base
+
+    def fail(self, where: str, message: str) -> SweepConfigError:
+        return SweepConfigError(f"{self.source}: {where}: {message}")
+
+    def keys(self, table: Any, where: str, allowed: Sequence[str]) -> dict:
+        if not isinstance(table, dict):
+            raise self.fail(where, f"expected a table, got {type(table).__name__}")
+        unknown = sorted(set(table) - set(allowed))
+        if unknown:
+            raise self.fail(f"{where}.{unknown[0]}" if where else unknown[0],
+                            f"unknown key (valid: {', '.join(allowed)})")
+        return table
+
+    def number(self, value: Any, where: str, *, low: float | None = None,
+               high: float | None = None, positive: bool = False) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float) \
+                or not math.isfinite(value):
+            raise self.fail(where, f"must be a finite number, got {value!r}")
+        value = float(value)
+        if positive and value <= 0:
+            raise self.fail(where, f"must be > 0, got {value}")
+        if (low is not None and value < low) or (high is not None and value > high):
+            raise self.fail(where, f"must be between {low} and {high}, got {value}")
+        return value
+
+    def integer(self, value: Any, where: str, *, low: int = 0) -> int:
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise self.fail(where, f"must be a whole number >= {low}, got {value!r}")
+        return value
+
+    def string(self, value: Any, where: str, choices: Sequence[str] | None = None) -> str:
+        if not isinstance(value, str) or not value:
+            raise self.fail(where, f"must be a non-empty string, got {value!r}")
+        if choices is not None and value not in choices:
+            raise self.fail(where, f"must be one of {', '.join(choices)}, got {value!r}")
+        return value
+
+    def range(self, value: Any, where: str, **limits: Any) -> Range:
+        if not isinstance(value, list) or len(value) != 2:
+            raise self.fail(where, f"must be two numbers [low, high], got {value!r}")
+        low = self.number(value[0], f"{where}[0]", **limits)
+        high = self.number(value[1], f"{where}[1]", **limits)
+        if high < low:
+            raise self.fail(where, f"low {low} is above high {high}")
+        return Range(low, high)
+
+    def strings(self, value: Any, where: str, choices: Sequence[str] | None = None
+                ) -> tuple[str, ...]:
+        if isinstance(value, str):
+            value = [value]
+        if not isinstance(value, list) or not value:
+            raise self.fail(where, f"must be a non-empty list of strings, got {value!r}")
+        return tuple(self.string(v, f"{where}[{i}]", choices) for i, v in enumerate(value))
+
+    def task(self, value: Any, where: str) -> str:
+        from mjdrift.tasks import builtin_names
+
+        name = self.string(value, where)
+        if name in builtin_names():
+            return name
+        path = Path(name) if Path(name).is_absolute() else self.base / name
+        if not path.is_file():
+            raise self.fail(where, f"{name!r} is neither a built-in task "
+                                   f"({', '.join(builtin_names())}) nor a task file")
+        return str(path.resolve())
+
+    def library(self, value: Any, where: str) -> str:
+        name = self.string(value, where)
+        if name == NOMINAL:
+            return name
+        from mjdrift.resources import shipped_library_dir
+
+        if "/" not in name and "\\" not in name and (shipped_library_dir() / name).is_dir():
+            return name
+        path = Path(name) if Path(name).is_absolute() else self.base / name
+        if not path.is_dir():
+            raise self.fail(where, f"{name!r} is neither {NOMINAL!r}, a shipped library "
+                                   f"folder nor a library directory")
+        return str(path.resolve())
+
+
+SWEEP_KEYS = ("name", "runs", "seed", "tasks", "laps", "start", "max_time_s")
+CONTROLLER_KEYS = ("name", "reference")
+CASE_KEYS = ("name", "task", "laps", "controller", "reference", "library", "friction_scale",
+             "delay_ms", "noise", "seed", "start", "rotation_deg", "translation_m",
+             "max_time_s")
+TOP_KEYS = ("schema_version", "sweep", "controller", "friction", "delay", "noise",
+            "placement", "report", "output", "case")
+DISTRIBUTION_KEYS = ("friction", "delay", "noise", "placement")
+
+
+def load_sweep_config(path: str | Path | None = None) -> SweepConfig:
+    """Read and validate a sweep file (default: the shipped ``default.toml``); raises
+    :class:`SweepConfigError` naming the file and the key."""
+    path = Path(path) if path is not None else DEFAULT_CONFIG
+    if not path.is_file():
+        raise SweepConfigError(f"sweep config not found: {path}")
+    try:
+        with path.open("rb") as fh:
+            data = tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise SweepConfigError(f"{path}: not valid TOML ({exc})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SweepConfigError(f"{path}: cannot read ({exc})") from None
+    return sweep_config_from_dict(data, str(path), path.resolve().parent)
+
+
+def sweep_config_from_dict(data: Mapping[str, Any], source: str = "<memory>",
+                           base: Path | None = None) -> SweepConfig:
+    """:func:`load_sweep_config` on a parsed file (task and library paths relative to
+    ``base``, default the current directory)."""
+    r = _Reader(source, base if base is not None else Path.cwd())
+    data = r.keys(dict(data), "", TOP_KEYS)
+    if data.get("schema_version") != SCHEMA_VERSION:
+        raise r.fail("schema_version", f"must be {SCHEMA_VERSION}, got "
+                                       f"{data.get('schema_version')!r}")
+    sweep = r.keys(data.get("sweep", {}), "[sweep]", SWEEP_KEYS)
+    name = r.string(sweep.get("name", Path(source).stem), "[sweep] name")
+    runs = r.integer(sweep.get("runs", 1), "[sweep] runs", low=1)
+    seed = r.integer(sweep.get("seed", 0), "[sweep] seed")
+    if "tasks" not in sweep:
+        raise r.fail("[sweep] tasks", "missing (a list of task names or files)")
+    tasks = tuple(r.task(t, f"[sweep] tasks[{i}]")
+                  for i, t in enumerate(r.strings(sweep["tasks"], "[sweep] tasks")))
+    laps = r.integer(sweep.get("laps", 1), "[sweep] laps", low=1)
+    start = r.strings(sweep.get("start", ["rest"]), "[sweep] start", STARTS)
+    max_time = None
+    if "max_time_s" in sweep:
+        max_time = r.number(sweep["max_time_s"], "[sweep] max_time_s", positive=True)
+    ctl = r.keys(data.get("controller", {}), "[controller]", CONTROLLER_KEYS)
+    controller = r.string(ctl.get("name", "planner"), "[controller] name", CONTROLLERS)
+    reference = r.string(ctl.get("reference", "online"), "[controller] reference", REFERENCES)
+    report = r.keys(data.get("report", {}), "[report]", ("goal", "bins"))
+    goal = r.number(report.get("goal", 0.98), "[report] goal", low=0.0, high=1.0)
+    bins = r.integer(report.get("bins", 5), "[report] bins", low=1)
+    output = r.keys(data.get("output", {}), "[output]", ("save_runs",))
+    save_runs = output.get("save_runs", False)
+    if not isinstance(save_runs, bool):
+        raise r.fail("[output] save_runs", f"must be true or false, got {save_runs!r}")
+    common = dict(name=name, source=source, seed=seed, tasks=tasks, laps=laps, start=start,
+                  controller=controller, reference=reference, max_time_s=max_time, goal=goal,
+                  bins=bins, save_runs=save_runs)
+
+    if "case" in data:
+        given = [k for k in DISTRIBUTION_KEYS if k in data]
+        if given:
+            raise r.fail(given[0], "a sweep of [[case]] runs samples nothing: drop this table "
+                                   "(or the [[case]] tables)")
+        cases = data["case"]
+        if not isinstance(cases, list) or not cases:
+            raise r.fail("[[case]]", "must be a non-empty array of tables")
+        samples = tuple(_case(r, c, i, common) for i, c in enumerate(cases))
+        names = [s.name for s in samples]
+        dup = next((n for n in names if names.count(n) > 1), None)
+        if dup is not None:
+            raise r.fail(f"[[case]] name {dup!r}", "appears twice")
+        if "runs" in sweep and runs != len(samples):
+            raise r.fail("[sweep] runs", f"{runs} but {len(samples)} [[case]] tables")
+        return SweepConfig(runs=len(samples), cases=samples, **common)
+
+    friction = data.get("friction", [{"scale": [1.0, 1.0]}])
+    if not isinstance(friction, list) or not friction:
+        raise r.fail("[[friction]]", "must be a non-empty array of tables")
+    ranges = []
+    for i, table in enumerate(friction):
+        where = f"[[friction]] {i}"
+        table = r.keys(table, where, ("scale", "library", "weight"))
+        if "scale" not in table:
+            raise r.fail(f"{where} scale", "missing ([low, high])")
+        rng = r.range(table["scale"], f"{where} scale", positive=True)
+        ranges.append(FrictionRange(rng.low, rng.high,
+                                    r.library(table.get("library", NOMINAL), f"{where} library"),
+                                    r.number(table.get("weight", 1.0), f"{where} weight",
+                                             positive=True)))
+    delay = None
+    if "delay" in data:
+        table = r.keys(data["delay"], "[delay]", ("ms",))
+        if "ms" not in table:
+            raise r.fail("[delay] ms", "missing ([low, high] in ms)")
+        delay = r.range(table["ms"], "[delay] ms", low=0.0, high=MAX_DELAY_MS)
+    noise = r.keys(data.get("noise", {}), "[noise]", ("probability", "seed"))
+    probability = r.number(noise.get("probability", 0.0), "[noise] probability",
+                           low=0.0, high=1.0)
+    noise_seed = noise.get("seed", "drawn")
+    if noise_seed == "drawn":
+        noise_seed = None
+    else:
+        noise_seed = r.integer(noise_seed, "[noise] seed (\"drawn\" or an integer)")
+    placement = Placement()
+    if "placement" in data:
+        table = r.keys(data["placement"], "[placement]", ("rotation_deg", "translation_m"))
+        rot = r.range(table.get("rotation_deg", [0.0, 0.0]), "[placement] rotation_deg",
+                      low=-360.0, high=360.0)
+        tr = table.get("translation_m", [[0.0, 0.0], [0.0, 0.0]])
+        if not isinstance(tr, list) or len(tr) != 2:
+            raise r.fail("[placement] translation_m",
+                         f"must be [[xlow, xhigh], [ylow, yhigh]], got {tr!r}")
+        placement = Placement(rot, r.range(tr[0], "[placement] translation_m[0]"),
+                              r.range(tr[1], "[placement] translation_m[1]"))
+    return SweepConfig(runs=runs, friction=tuple(ranges), delay_ms=delay,
+                       noise_probability=probability, noise_seed=noise_seed,
+                       placement=placement, **common)
+
+
+def _case(r: _Reader, table: Any, index: int, common: dict) -> Sample:
+    where = f"[[case]] {index}"
+    table = r.keys(table, where, CASE_KEYS)
+    if "name" not in table:
+        raise r.fail(f"{where} name", "missing")
+    name = r.string(table["name"], f"{where} name")
+    where = f"[[case]] {name!r}"
+    delay = table.get("delay_ms")
+    noise = table.get("noise", False)
+    if not isinstance(noise, bool):
+        raise r.fail(f"{where} noise", f"must be true or false, got {noise!r}")
+    tr = table.get("translation_m", [0.0, 0.0])
+    if not isinstance(tr, list) or len(tr) != 2:
+        raise r.fail(f"{where} translation_m", f"must be [x, y] in m, got {tr!r}")
+    max_time = table.get("max_time_s", common["max_time_s"])
+    return Sample(
+        index=index, name=name,
+        task=r.task(table["task"], f"{where} task") if "task" in table
+        else common["tasks"][0],
+        laps=r.integer(table.get("laps", common["laps"]), f"{where} laps", low=1),
+        controller=r.string(table.get("controller", common["controller"]),
+                            f"{where} controller", CONTROLLERS),
+        reference=r.string(table.get("reference", common["reference"]), f"{where} reference",
+                           REFERENCES),
+        library=r.library(table.get("library", NOMINAL), f"{where} library"),
+        friction_scale=r.number(table.get("friction_scale", 1.0), f"{where} friction_scale",
+                                positive=True),
+        delay_ms=None if delay is None else r.number(delay, f"{where} delay_ms", low=0.0,
+                                                     high=MAX_DELAY_MS),
+        noise=noise, seed=r.integer(table.get("seed", 0), f"{where} seed"),
+        start=r.string(table.get("start", common["start"][0]), f"{where} start", STARTS),
+        rotation_deg=r.number(table.get("rotation_deg", 0.0), f"{where} rotation_deg",
+                              low=-360.0, high=360.0),
+        translation_m=(r.number(tr[0], f"{where} translation_m[0]"),
+                       r.number(tr[1], f"{where} translation_m[1]")),
+        max_time_s=None if max_time is None else r.number(max_time, f"{where} max_time_s",
+                                                          positive=True))
