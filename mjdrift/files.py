@@ -3,11 +3,18 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib.metadata
 import os
+import secrets
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
+
+# The marker in the name of a file being written: ``.<name>.<random>.partial<suffix>`` next to
+# ``<name>``; what an interrupted writer leaves (only when killed outright) is named so.
+PARTIAL = "partial"
 
 
 def atomic_write(path: str | Path, data: bytes) -> None:
@@ -26,6 +33,31 @@ def atomic_write(path: str | Path, data: bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)  # never leave a stray temporary behind
         raise
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """For writers that want a file name (matplotlib, ffmpeg): yields a temporary sibling
+    ``.<name>.<random>.partial<suffix>`` (same suffix, so the format is still inferred), moved
+    onto ``path`` with ``os.replace`` when the block ends normally and deleted when it raises
+    (an interrupt included): ``path`` is the old file or the complete new one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.{PARTIAL}{path.suffix}")
+    try:
+        yield tmp
+        if not tmp.is_file():
+            raise FileNotFoundError(f"{tmp}: the writer produced no file")
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def is_partial(name: str) -> bool:
+    """Whether ``name`` is a temporary of :func:`atomic_write` or :func:`atomic_path`."""
+    return name.startswith(".") and (f".{PARTIAL}" in name or name.endswith(".tmp"))
 
 
 def json_ready(obj):

@@ -6,6 +6,12 @@ its own switches has them passed to the task (:meth:`mjdrift.env.DriftTask.repor
 :class:`Episode` holds the log (the true state, errors against the circle targeted at each
 sample), the controller's events, the summary (:class:`Summary`, the content of
 ``summary.json``) and what a video needs; :meth:`Episode.save` writes the outputs.
+
+Every failure inside the loop ends the episode with its reason in the summary's ``failure``
+(a controller or a simulation step that raises, a non-finite command, the simulation going
+bad). An interrupt (Ctrl-C, or SIGINT/SIGTERM under a command's signal handling,
+:mod:`mjdrift.cli.guard`) ends it too, and :func:`run` raises :class:`RunInterrupted`
+carrying the episode so far (its summary's ``interrupted`` says so).
 """
 
 from __future__ import annotations
@@ -24,10 +30,11 @@ import mujoco
 import numpy as np
 from tqdm import tqdm
 
+from mjdrift.cli import guard
 from mjdrift.control.entry import EntryError
 from mjdrift.driver import ModeEvent
 from mjdrift.env import LOG_COLUMNS, DriftTask
-from mjdrift.files import atomic_write, file_sha256, json_ready, package_version
+from mjdrift.files import atomic_path, atomic_write, file_sha256, json_ready, package_version
 from mjdrift.metrics import summarize
 from mjdrift.tasks import Task
 
@@ -56,17 +63,22 @@ class Summary:
     events: list  # the controller's switches (ModeEvent as dicts)
     confined: dict  # does the path stay in the task's space
     transitions: list | None = None  # the controller's transition records, if it has them
+    # Only for an interrupted command: the signal, what it interrupted ("the run", "the
+    # outputs") and what of the outputs is missing.
+    interrupted: dict | None = None
 
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
-        if self.transitions is None:
-            out.pop("transitions")
+        for key in _OPTIONAL_KEYS:
+            if out[key] is None:
+                out.pop(key)
         return out
 
     def __getitem__(self, key: str) -> Any:
         """``summary["bounded"]`` reads as ``summary.bounded``: the view of the JSON, where a
-        run without transition records has no ``transitions`` key."""
-        if key not in _SUMMARY_KEYS or (key == "transitions" and self.transitions is None):
+        run without transition records has no ``transitions`` key (nor an ``interrupted``
+        key unless it was interrupted)."""
+        if key not in _SUMMARY_KEYS or (key in _OPTIONAL_KEYS and getattr(self, key) is None):
             raise KeyError(key)
         return getattr(self, key)
 
@@ -81,7 +93,19 @@ class Summary:
 
 
 _SUMMARY_KEYS = frozenset(f.name for f in dataclasses.fields(Summary))
+_OPTIONAL_KEYS = ("transitions", "interrupted")  # in summary.json only when not None
 _MISSING = object()
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """The run was interrupted; ``episode`` is what it did until then (its summary's
+    ``failure`` and ``interrupted`` say so), ``signum`` the signal (None: a plain
+    KeyboardInterrupt)."""
+
+    def __init__(self, episode: Episode, signum: int | None):
+        self.episode = episode
+        self.signum = signum
+        super().__init__(f"run interrupted by {guard.signal_name(signum)}")
 
 
 @dataclass
@@ -137,15 +161,19 @@ class Episode:
         if not len(self.frames):
             raise RenderError("no frames recorded: run with record_frames=True")
         settings = settings if settings is not None else load_metrics_config().video
-        return render_video(self.frames, self.frame_times, self.task, self.log, path,
-                            settings, camera=camera, progress=progress)
+        # Rendered under a temporary name: an interrupted or failed render leaves no
+        # truncated video.mp4 (a process killed outright leaves .video.mp4.*.partial.mp4).
+        with atomic_path(path) as tmp:
+            return render_video(self.frames, self.frame_times, self.task, self.log, tmp,
+                                settings, camera=camera, progress=progress)
 
     def save(self, directory: str | Path, *, video: bool = False, camera: str = "track",
              progress: bool = False, video_settings=None) -> list[Path]:
         """Write summary.json, log.csv / log.npz / log.columns.json, path.png, errors.png,
         inertia.png (when the controller tracked primitives) and with ``video`` video.mp4
         (needs ``record_frames``; raises :class:`mjdrift.render.RenderError` if rendering is
-        impossible here). Returns the files written."""
+        impossible here). Returns the files written. Every file is written atomically (a
+        temporary sibling moved into place): an interruption leaves whole files only."""
         from mjdrift.plots import plot_errors, plot_inertia, plot_path
 
         out = Path(directory)
@@ -153,12 +181,14 @@ class Episode:
         self.write_summary(out / "summary.json")
         self.write_log(out)
         written = [out / n for n in ("summary.json", "log.csv", "log.npz", "log.columns.json")]
-        plot_path(self.task, self.log, out / "path.png")
-        plot_errors(self.log, out / "errors.png", self.handover_exclusion)
+        with atomic_path(out / "path.png") as tmp:
+            plot_path(self.task, self.log, tmp)
+        with atomic_path(out / "errors.png") as tmp:
+            plot_errors(self.log, tmp, self.handover_exclusion)
         written += [out / "path.png", out / "errors.png"]
         if self.references and self.summary.transitions:
-            plot_inertia(self.log, self.summary.transitions, self.references,
-                         out / "inertia.png")
+            with atomic_path(out / "inertia.png") as tmp:
+                plot_inertia(self.log, self.summary.transitions, self.references, tmp)
             written.append(out / "inertia.png")
         if video:
             self.save_video(out / "video.mp4", camera=camera, progress=progress,
@@ -245,19 +275,53 @@ def run(env, controller, *, laps: int | None = None, max_time: float | None = No
         task.max_time = task.settings.episode.max_time(task.laps, len(task.task.circles))
     task.record_frames = record_frames
 
-    timestep = env.reset()
-    reset = getattr(controller, "reset", None)
-    if callable(reset):
-        reset(env)
-    reports = hasattr(controller, "mode") and hasattr(controller, "target_index")
     physics = env.physics
-    wall0 = time.perf_counter()
+    clock = [time.perf_counter()]  # the wall time counts from the start of the first step
+    signum: int | None = None
+    try:
+        # Signals under a command's handling are only recorded here and end the loop between
+        # two steps: the controller and the simulation are never cut in half.
+        with guard.deferred():
+            signum = _loop(env, task, controller, progress, clock)
+    except KeyboardInterrupt as exc:  # without a command's handling: a plain Ctrl-C
+        if not hasattr(task, "record"):
+            raise  # interrupted before the episode existed: nothing to summarise
+        signum = getattr(exc, "signum", None) or guard.take()
+        _interrupted(task, physics, signum)
+        raise RunInterrupted(_episode(env, controller, time.perf_counter() - clock[0],
+                                      command_line, signum), signum) from None
+    wall = time.perf_counter() - clock[0]
+    if signum is not None:
+        _interrupted(task, physics, signum)
+        raise RunInterrupted(_episode(env, controller, wall, command_line, signum), signum)
+    return _episode(env, controller, wall, command_line)
+
+
+def _loop(env, task: DriftTask, controller, progress: bool, clock: list[float]) -> int | None:
+    """The episode's steps; returns the signal that stopped it (None: it ended)."""
+    pending = guard.pending
+    physics = env.physics
+    try:
+        timestep = env.reset()
+        reset = getattr(controller, "reset", None)
+        if callable(reset):
+            reset(env)
+    except Exception as exc:  # e.g. a drift start that never settles, a controller's reset
+        if not hasattr(task, "record"):
+            raise  # the episode never began: no summary to write
+        task.fail(f"start failed: {type(exc).__name__}: {exc}")
+        return guard.take()
+    # After the reset: a controller may have its mode only once reset (DriverController).
+    reports = hasattr(controller, "mode") and hasattr(controller, "target_index")
+    clock[0] = time.perf_counter()
     bar = tqdm(total=round(task.max_time, 1), unit="s", desc=task.task.name, leave=False,
                disable=None if progress else True,
                bar_format="{desc}: {n:.1f}/{total:.0f} s sim [{elapsed}<{remaining}]{postfix}")
     shown = physics.raw_data.time
     try:
         while True:
+            if pending() is not None:
+                return guard.take()
             try:
                 action = controller(timestep)
             except EntryError as exc:
@@ -266,10 +330,14 @@ def run(env, controller, *, laps: int | None = None, max_time: float | None = No
             except Exception as exc:  # a controller's fault ends the run, with its reason
                 task.fail(f"controller raised {type(exc).__name__}: {exc}")
                 break
-            if reports:
-                task.report(controller.mode, controller.target_index,
-                            bool(getattr(controller, "busy", False)))
-            timestep = env.step(action)
+            try:
+                if reports:
+                    task.report(controller.mode, controller.target_index,
+                                bool(getattr(controller, "busy", False)))
+                timestep = env.step(action)
+            except Exception as exc:  # a bad action, or the simulation itself raised
+                task.fail(f"simulation step raised {type(exc).__name__}: {exc}")
+                break
             if timestep.last():
                 break
             t = physics.raw_data.time
@@ -280,12 +348,20 @@ def run(env, controller, *, laps: int | None = None, max_time: float | None = No
                 bar.set_postfix_str(f"{task.mode}, lap {lap}/{task.laps}" if lap else task.mode)
     finally:
         bar.close()
-    wall = time.perf_counter() - wall0
-    return _episode(env, controller, wall, command_line)
+    return guard.take()
 
 
-def _episode(env, controller, wall: float, command_line) -> Episode:
+def _interrupted(task: DriftTask, physics, signum: int | None) -> None:
+    task.fail(f"interrupted by {guard.signal_name(signum)} at t = "
+              f"{physics.raw_data.time - task.t0:.2f} s (simulated)")
+
+
+def _episode(env, controller, wall: float, command_line,
+             interrupted: int | None | bool = False) -> Episode:
+    """The Episode of the task's records; ``interrupted``: False, or the signal (None for a
+    plain KeyboardInterrupt) that stopped the run."""
     task: DriftTask = env.task
+    task.record.truncate()  # an exception mid-step may have left one list a sample longer
     log = task.log()
     config = run_config(task, env.physics, command_line,
                         dict(getattr(controller, "config", None)
@@ -301,7 +377,10 @@ def _episode(env, controller, wall: float, command_line) -> Episode:
         summary["transitions_succeeded"] = sum(1 for tr in transitions if tr.get("settled"))
     summary = Summary(**summary, events=[dataclasses.asdict(e) for e in events],
                       confined=confinement(task.task, log),
-                      transitions=list(transitions) if transitions is not None else None)
+                      transitions=list(transitions) if transitions is not None else None,
+                      interrupted=None if interrupted is False else {
+                          "signal": guard.signal_name(interrupted), "during": "the run",
+                          "sim_time_s": summary["sim_time_s"]})
     rec = task.record
     frames = np.array(rec.frames) if rec.frames else np.zeros((0, env.physics.raw_model.nq))
     return Episode(task.task, log, events, summary, env.physics.raw_model,

@@ -102,8 +102,11 @@ def test_layout_readme_and_no_temporaries(library_dir):
 
 
 def test_check_library_summary(library_dir):
-    summary = check_library(library_dir)
+    summary = check_library(library_dir, planner=False)
     assert "54 ideal" in summary and "models match" in summary and "\n" not in summary
+    # The planner needs real primitives: an ideal set alone does not pass the check.
+    with pytest.raises(LibraryError, match="lists no real primitives"):
+        check_library(library_dir)
 
 
 def test_wrong_kind_is_refused(library_dir):
@@ -208,14 +211,16 @@ def test_config_changes_are_reported_not_fatal(library_dir):
     _rewrite_manifest(library_dir, manifest)
     lib = load_library(library_dir, kind="ideal")
     assert lib.stale == ["bicycle.toml[bicycle]"] and lib.unverified == []
-    assert "changed since the build: bicycle.toml[bicycle]" in check_library(library_dir)
+    assert "changed since the build: bicycle.toml[bicycle]" in check_library(library_dir,
+                                                                             planner=False)
 
 
 # --------------------------------------------------------------------------------------------
 # Staleness per config section, on a copy of the config files (never mjdrift/config itself)
 # --------------------------------------------------------------------------------------------
 
-CONFIG_FILES = ("params.toml", "bicycle.toml", "trajopt.toml", "calibration.toml")
+CONFIG_FILES = ("params.toml", "bicycle.toml", "trajopt.toml", "calibration.toml",
+                "datadriven.toml")  # datadriven: the planner's candidates (check_library)
 
 
 @pytest.fixture
@@ -299,7 +304,7 @@ def test_edits_the_library_does_not_depend_on_are_not_stale(both_kinds, config_d
      [], ["params.toml[sustained]"]),
     (lambda cfg: _set_value(cfg / "params.toml", "checks", "max_tilt", "0.9"),
      [], ["params.toml[checks]"]),
-    (lambda cfg: _set_value(cfg / "params.toml", "sim", "control_dt", "0.02"),
+    (lambda cfg: _set_value(cfg / "params.toml", "sim", "gravity", "9.8"),
      ["params.toml[sim]"], ["params.toml[sim]"]),
     (lambda cfg: _set_value(cfg / "params.toml", "steering", "max_angle", "0.4"),
      ["params.toml[steering]"], ["params.toml[steering]"]),
@@ -316,6 +321,15 @@ def test_edits_of_a_dependency_are_stale_and_named(both_kinds, config_dir, edit,
     edit(config_dir)
     assert _stale(both_kinds) == {"ideal": ideal, "real": real}
     assert f"; changed since the build: {', '.join(real)}" in check_library(both_kinds)
+
+
+def test_another_control_period_is_refused_not_stale(both_kinds, config_dir):
+    # The planner steps primitives one sample per control period: other samples cannot be used.
+    _set_value(config_dir / "params.toml", "sim", "control_dt", "0.02")
+    for kind in ("ideal", "real"):
+        with pytest.raises(LibraryError, match=r"dt 0\.01 s is not the control period 0\.02 s"):
+            load_library(both_kinds, kind)
+    assert len(load_library(both_kinds, "real", control_dt=0.01)) == 6
 
 
 def test_several_edits_name_each_section(both_kinds, config_dir):

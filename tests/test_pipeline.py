@@ -75,7 +75,8 @@ def test_resume_does_only_what_is_missing(built, configs):
     assert resumed["resumed"] == 1 and resumed["accepted"] == 2
 
 
-CONFIG_FILES = ("params.toml", "bicycle.toml", "trajopt.toml", "calibration.toml")
+CONFIG_FILES = ("params.toml", "bicycle.toml", "trajopt.toml", "calibration.toml",
+                "datadriven.toml")  # datadriven: the planner's candidates (check_library)
 
 
 @pytest.fixture

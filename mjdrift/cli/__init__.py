@@ -1,11 +1,20 @@
-"""Command-line conventions shared by the scripts: bad input is reported as one line naming the
-problem (exit status 2), never as argparse's usage dump or a traceback."""
+"""Command-line conventions shared by the commands: bad input is reported as one line naming
+the problem (exit status 2), never as argparse's usage dump or a traceback; an interrupt
+(SIGINT, SIGTERM) stops a command with exit status 130 / 143 and one line
+(:mod:`mjdrift.cli.guard`, which also checks and locks the output folders)."""
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 from pathlib import Path
+
+EXIT_BAD_INPUT = 2
+MAX_LAPS = 1000  # laps of one closed-loop run (the 8-shape: about 8 h simulated)
+MAX_TIME_S = 36_000.0  # s, --max-time (10 h simulated)
+MAX_WORKERS = 64  # processes of the parallel commands
+FRICTION_SCALE = (0.2, 5.0)  # --friction-scale range of every command
 
 
 class UsageError(Exception):
@@ -20,11 +29,42 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def check_run_options(laps: int, max_time: float | None, out: Path | None) -> None:
-    """The options every closed-loop script shares: --laps >= 1, --max-time a positive number
-    of seconds (or None: the default), --out not an existing non-directory (UsageError)."""
-    if laps < 1:
-        raise UsageError(f"--laps must be >= 1, got {laps}")
-    if max_time is not None and not (math.isfinite(max_time) and max_time > 0):
-        raise UsageError(f"--max-time must be a positive number of seconds, got {max_time}")
+    """The options every closed-loop script shares: 1 <= --laps <= MAX_LAPS, --max-time a
+    positive number of seconds up to MAX_TIME_S (or None: the default), --out not an existing
+    non-directory (UsageError)."""
+    if not 1 <= laps <= MAX_LAPS:
+        raise UsageError(f"--laps must be >= 1 and at most {MAX_LAPS}, got {laps}")
+    if max_time is not None and not (math.isfinite(max_time) and 0 < max_time <= MAX_TIME_S):
+        raise UsageError(f"--max-time must be a positive number of seconds up to "
+                         f"{MAX_TIME_S:g}, got {max_time}")
     if out is not None and out.exists() and not out.is_dir():
         raise UsageError(f"--out: {out} exists and is not a directory")
+
+
+def check_workers(workers: int, option: str = "--workers") -> None:
+    """1 <= workers <= MAX_WORKERS (UsageError)."""
+    if not 1 <= workers <= MAX_WORKERS:
+        raise UsageError(f"{option} must be between 1 and {MAX_WORKERS}, got {workers}")
+
+
+def check_friction_scale(value: float, option: str = "--friction-scale") -> None:
+    lo, hi = FRICTION_SCALE
+    if not (math.isfinite(value) and lo <= value <= hi):
+        raise UsageError(f"{option} must be in [{lo:g}, {hi:g}], got {value}")
+
+
+def check_seed(seed: int, option: str = "--seed") -> None:
+    if not 0 <= seed < 2 ** 32:
+        raise UsageError(f"{option} must be between 0 and 2**32 - 1, got {seed}")
+
+
+def check_input_dir(path: Path, option: str) -> None:
+    """An existing, readable directory given as input (UsageError naming why not)."""
+    if os.path.lexists(path) and not path.exists():
+        raise UsageError(f"{option}: {path} is a broken symbolic link or a symlink loop")
+    if not path.exists():
+        raise UsageError(f"{option}: no such directory: {path}")
+    if not path.is_dir():
+        raise UsageError(f"{option}: {path} is not a directory")
+    if not os.access(path, os.R_OK | os.X_OK):
+        raise UsageError(f"{option}: {path} is not readable (permission denied)")

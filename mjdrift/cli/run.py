@@ -4,7 +4,7 @@ Usage::
 
     mjdrift run TASK [--laps N] [--friction-scale F] [--delay-ms D] [--noise]
                      [--seed S] [--start rest|drift] [--library DIR] [--out DIR] [--video]
-                     [--camera track|top] [--max-time S] [--quiet]
+                     [--camera track|top] [--max-time S] [--quiet] [--overwrite]
                      [--controller planner|sustained|no_planner|model_inversion]
                      [--set SECTION.KEY=VALUE ...] [--params FILE]
 
@@ -19,20 +19,33 @@ the baselines of mjdrift.baselines (no_planner, model_inversion; settings in
 config/baselines.toml). ``--set`` and ``--params`` override ``params.toml`` values for this
 run (validated like the file, recorded in summary.json).
 
+An output folder that holds an earlier run's outputs is refused unless ``--overwrite``
+(which deletes them first); a folder another mjdrift process is writing is refused.
+
 Exit status: 0 when the run stayed bounded, 1 when it diverged or failed (the outputs are
-still written), 2 for bad input (task file, parameters, option values) with a one-line
-message.
+still written), 2 for bad input (task file, parameters, option values, output folder) with a
+one-line message, 130 / 143 when SIGINT / SIGTERM stopped it (summary.json then says
+``interrupted``, with the log so far; a video being rendered is deleted).
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
+import json
 import math
 import sys
 from pathlib import Path
 
-from mjdrift.cli import OneLineParser, UsageError, check_run_options
+from mjdrift.cli import (
+    OneLineParser,
+    UsageError,
+    check_friction_scale,
+    check_input_dir,
+    check_run_options,
+    check_seed,
+    guard,
+)
 from mjdrift.datadriven import REFERENCE_METHODS
 
 # The names of the controllers and the starts (kept here: importing mjdrift.controllers or
@@ -42,6 +55,8 @@ START_MODES = ("rest", "drift")
 
 EXIT_BOUNDED, EXIT_DIVERGED, EXIT_BAD_INPUT = 0, 1, 2
 PROG = "run_task.py"  # the name in messages when not run as `mjdrift run`
+# What a run writes into its folder (an earlier run's are refused or, --overwrite, deleted).
+OUTPUTS = guard.OUTPUTS["run"]
 
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
@@ -49,7 +64,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     p.add_argument("task", metavar="TASK", help="built-in task name or task file (TOML)")
     p.add_argument("--laps", type=int, default=3, help="laps to drive (default 3)")
     p.add_argument("--friction-scale", type=float, default=1.0, metavar="F",
-                   help="multiply the tyre friction by F (default 1)")
+                   help="multiply the tyre friction by F, in [0.2, 5] (default 1)")
     p.add_argument("--delay-ms", type=float, default=None, metavar="D",
                    help="transport delay of both actuators in ms (default: params.toml)")
     p.add_argument("--noise", action="store_true",
@@ -74,12 +89,14 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
                    dest="assignments",
                    help="override one params.toml value for this run (repeatable), e.g. "
                         "--set planner.dwell=1.0")
-    p.add_argument("--params", type=Path, default=None, metavar="FILE",
+    p.add_argument("--params", type=guard.path_arg, default=None, metavar="FILE",
                    help="a TOML overlay on params.toml ([section] tables of keys to change)")
-    p.add_argument("--library", type=Path, default=None, metavar="DIR",
+    p.add_argument("--library", type=guard.path_arg, default=None, metavar="DIR",
                    help="primitive library folder (used by the inertia-drift planner)")
-    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+    p.add_argument("--out", type=guard.path_arg, default=None, metavar="DIR",
                    help="output folder (default: runs/<timestamp>-<task>)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier run's outputs in --out (deleted first)")
     p.add_argument("--video", action="store_true", help="also render video.mp4")
     p.add_argument("--camera", choices=("track", "top"), default="track",
                    help="scene camera of the video (default track)")
@@ -92,21 +109,20 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 def check_options(args: argparse.Namespace) -> None:
     """Reject option values the run cannot use (UsageError naming the option)."""
     check_run_options(args.laps, args.max_time, args.out)
-    if not (math.isfinite(args.friction_scale) and args.friction_scale > 0):
-        raise UsageError(f"--friction-scale must be a positive number, got {args.friction_scale}")
+    check_friction_scale(args.friction_scale)
     if args.delay_ms is not None and not (math.isfinite(args.delay_ms)
                                           and 0 <= args.delay_ms <= 500):
         raise UsageError(f"--delay-ms must be between 0 and 500 ms, got {args.delay_ms}")
-    if args.seed < 0:
-        raise UsageError(f"--seed must be >= 0, got {args.seed}")
-    if args.library is not None and not args.library.is_dir():
-        raise UsageError(f"--library: no such directory: {args.library}")
+    check_seed(args.seed)
+    if args.library is not None:
+        check_input_dir(args.library, "--library")
 
 
 def default_out(task_name: str) -> Path:
-    """A new folder runs/<YYYYmmdd-HHMMSS>-<task> (suffixed if it exists)."""
+    """A new folder runs/<YYYYmmdd-HHMMSS>-<task> (suffixed if it exists); the task's name,
+    which a task file chooses, made one harmless path component."""
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    base = Path("runs") / f"{stamp}-{task_name}"
+    base = Path("runs") / f"{stamp}-{guard.safe_name(task_name)}"
     out, n = base, 1
     while out.exists():
         out, n = base.with_name(f"{base.name}-{n}"), n + 1
@@ -149,6 +165,16 @@ def report(summary: dict, out: Path) -> str:
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    with guard.handling_signals():
+        try:
+            return _main(argv, prog)
+        except KeyboardInterrupt as exc:  # while loading, before the run wrote anything
+            print(f"{prog}: interrupted by {guard.signal_name(getattr(exc, 'signum', None))} "
+                  f"before the run started; nothing written", file=sys.stderr)
+            return guard.exit_status(exc)
+
+
+def _main(argv: list[str], prog: str) -> int:
     try:
         args = build_parser(prog).parse_args(argv)
         check_options(args)
@@ -169,48 +195,125 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     from mjdrift.overrides import build_overlay
     from mjdrift.params import ParameterError, load_params
     from mjdrift.physics import Perturbation
-    from mjdrift.render import GL_BACKENDS, RenderError
-    from mjdrift.runner import run
     from mjdrift.tasks import TaskError, load_task
 
     try:
         task = load_task(args.task)
+        out = args.out if args.out is not None else default_out(task.name)
+        folder = guard.OutputFolder("run", out, overwrite=args.overwrite)
+        folder.check()  # before any work
         # fails now, not after the entry, on a bad baselines.toml or an unusable library
         controller = controllers.make(args.controller, library=args.library,
                                       reference=args.reference,
                                       preload=len(task.circles) > 1)
         params = load_params(overlay=build_overlay(args.params, args.assignments))
+        _check_library_period(args, task, params)
         settings = load_metrics_config()
         delay = None if args.delay_ms is None else args.delay_ms / 1000.0
         perturbation = Perturbation(friction_scale=args.friction_scale, delay=delay)
         env = make_environment(task, perturbation, noise=args.noise, seed=args.seed,
                                start=args.start, params=params, settings=settings)
-    except (TaskError, ParameterError, ValueError) as exc:  # LibraryError is a ValueError
+    except (TaskError, ParameterError, ValueError, UsageError) as exc:
+        # LibraryError is a ValueError
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    out = args.out if args.out is not None else default_out(task.name)
     try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        print(f"{prog}: error: cannot create --out {out}: {exc.strerror}", file=sys.stderr)
+        with folder:  # created, locked against a second process, earlier outputs cleared
+            return _drive(args, argv, prog, task, env, controller, settings, out,
+                          video_backend)
+    except UsageError as exc:  # the folder is in use by another process
+        print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
+
+def _check_library_period(args: argparse.Namespace, task, params) -> None:
+    """With --set sim.control_dt (or --params) the planner's primitives must still have the
+    control period as their sample period (LibraryError naming the file otherwise)."""
+    from mjdrift.params import load_params
+    from mjdrift.primitives.library import DEFAULT_DIR, load_library
+
+    if args.controller != "planner" or len(task.circles) < 2:
+        return
+    if params.sim.control_dt == load_params().sim.control_dt:
+        return  # the library was validated against it on load
+    load_library(args.library if args.library is not None else DEFAULT_DIR, "real",
+                 control_dt=params.sim.control_dt)
+
+
+def _drive(args, argv, prog, task, env, controller, settings, out: Path,
+           video_backend) -> int:
+    """The run and its outputs, in the locked folder ``out``."""
+    from mjdrift.render import GL_BACKENDS, RenderError
+    from mjdrift.runner import RunInterrupted, run
+
     progress = not args.quiet and sys.stderr.isatty()
-    result = run(env, controller, laps=args.laps, max_time=args.max_time, progress=progress,
-                 record_frames=args.video, command_line=[*prog.split(), *argv])
-    result.save(out)
-    if args.video:
-        try:
-            if video_backend is None:
-                raise RenderError("offscreen rendering unavailable: no OpenGL backend works "
-                                  f"here (tried MUJOCO_GL={', '.join(GL_BACKENDS)})")
-            result.save_video(out / "video.mp4", camera=args.camera, progress=progress,
-                              settings=settings.video)
-            print(f"video: {len(result.frames)} frames -> {out / 'video.mp4'}")
-        except RenderError as exc:
-            print(f"video skipped: {exc}", file=sys.stderr)
+    try:
+        result = run(env, controller, laps=args.laps, max_time=args.max_time,
+                     progress=progress, record_frames=args.video,
+                     command_line=[*prog.split(), *argv])
+    except RunInterrupted as exc:
+        with guard.stopping():
+            exc.episode.write_summary(out / "summary.json")
+            exc.episode.write_log(out)
+        print(f"{prog}: interrupted by {guard.signal_name(exc.signum)} at "
+              f"{exc.episode.summary.sim_time_s:.1f} s simulated: summary.json (interrupted) "
+              f"and the log so far in {out}", file=sys.stderr)
+        return guard.exit_status(exc)
+    except Exception as exc:  # the run machinery itself failed: still a summary, exit 1
+        _write_failure_summary(out, task, args, argv, prog, exc)
+        print(f"{prog}: the run failed: {type(exc).__name__}: {exc}; summary.json in {out}",
+              file=sys.stderr)
+        return EXIT_DIVERGED
+    step = "the outputs"
+    try:
+        result.save(out)
+        if args.video:
+            step = "the video"
+            try:
+                if video_backend is None:
+                    raise RenderError("offscreen rendering unavailable: no OpenGL backend "
+                                      f"works here (tried MUJOCO_GL={', '.join(GL_BACKENDS)})")
+                result.save_video(out / "video.mp4", camera=args.camera, progress=progress,
+                                  settings=settings.video)
+                print(f"video: {len(result.frames)} frames -> {out / 'video.mp4'}")
+            except RenderError as exc:
+                print(f"video skipped: {exc}", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        with guard.stopping():
+            _mark_interrupted(result, out, exc, step)
+        print(f"{prog}: interrupted by {guard.signal_name(getattr(exc, 'signum', None))} "
+              f"while writing {step}: the run finished, summary.json (interrupted) in {out}"
+              + ("; no video.mp4" if args.video else ""), file=sys.stderr)
+        return guard.exit_status(exc)
     print(report(result.summary, out))
     return EXIT_BOUNDED if result.summary["bounded"] else EXIT_DIVERGED
+
+
+def _mark_interrupted(result, out: Path, exc: BaseException, step: str) -> None:
+    """The finished run's summary and log, the summary saying that writing the outputs was
+    interrupted and which of them are missing (figures, video); a video is never left
+    half-written (it is rendered to a temporary)."""
+    import dataclasses
+
+    signum = getattr(exc, "signum", None) or guard.pending()
+    if not (out / "log.csv").is_file():
+        result.write_log(out)  # cheap, and the run it records did finish
+    missing = [n for n in OUTPUTS if not (out / n).is_file()
+               and not (n == "inertia.png" and not result.references)
+               and not (n == "video.mp4" and not len(result.frames))]
+    result.summary = dataclasses.replace(result.summary, interrupted={
+        "signal": guard.signal_name(signum), "during": f"writing {step}", "missing": missing})
+    result.write_summary(out / "summary.json")
+
+
+def _write_failure_summary(out: Path, task, args, argv, prog, exc: Exception) -> None:
+    """A minimal summary.json when the run could not produce its own (a bug)."""
+    from mjdrift.files import atomic_write
+
+    summary = {"task": task.name, "laps_requested": args.laps, "laps_completed": 0,
+               "bounded": False, "failure": f"the run failed: {type(exc).__name__}: {exc}",
+               "config": {"command_line": [*prog.split(), *argv]}}
+    atomic_write(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
 
 
 if __name__ == "__main__":

@@ -46,6 +46,7 @@ import dataclasses
 import json
 import math
 import multiprocessing as mp
+import signal
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -54,6 +55,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from mjdrift.cli import guard
 from mjdrift.control.sustained import SustainedDriftController
 from mjdrift.control.tracking import (
     CALIBRATION_FILE,
@@ -632,9 +634,15 @@ def _calibrate_job(job: tuple[int, Primitive, Params, CalibrationConfig, int, De
     try:
         return index, calibrate_primitive(ideal, params, config, seed, design)
     except Exception as exc:  # noqa: BLE001 - a worker must report, not die, on any failure
+        if guard.is_interrupt(exc):  # e.g. a SystemError out of CasADi while interrupted:
+            raise  # not a result (a "crashed" record would be kept by a resumed run)
         return index, CalibrationResult(tuple(ideal.grid_point), ideal.direction, False,
                                         f"calibration crashed: {type(exc).__name__}: {exc}",
                                         None, None, None, None, 0.0)
+
+
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def calibrate_many(ideals: Iterable[Primitive], workers: int = 2,
@@ -647,7 +655,8 @@ def calibrate_many(ideals: Iterable[Primitive], workers: int = 2,
 
     ``on_result`` is called in the calling process as each primitive finishes (in completion
     order), so the caller can save it atomically and resume later by skipping those already
-    saved. Every primitive uses the same ``seed`` (each run is independent and deterministic).
+    saved (each call of ``on_result`` runs whole: an interrupt waits for it to return). Every
+    primitive uses the same ``seed`` (each run is independent and deterministic).
     Workers are *spawned* (fresh interpreters: no forked MuJoCo/CasADi state), so a calling
     script needs the usual ``if __name__ == "__main__":`` guard. A primitive whose calibration
     raises is returned as rejected ("calibration crashed: ..."), never lost.
@@ -669,7 +678,8 @@ def calibrate_many(ideals: Iterable[Primitive], workers: int = 2,
         index, res = item
         results[index] = res
         if on_result is not None:
-            on_result(res)
+            with guard.deferred():  # what the caller saves of one result is saved whole
+                on_result(res)
         if bar is not None:
             bar.update(1)
             bar.set_postfix(accepted=sum(1 for r in results if r is not None and r.accepted))
@@ -679,8 +689,11 @@ def calibrate_many(ideals: Iterable[Primitive], workers: int = 2,
             for job in jobs:
                 collect(_calibrate_job(job))
         else:
-            # spawn: MuJoCo and CasADi state must not be forked into the workers.
-            with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+            # spawn: MuJoCo and CasADi state must not be forked into the workers. They ignore
+            # SIGINT (a terminal's Ctrl-C reaches them too): this process stops them, and
+            # leaving the with block on an interrupt terminates them at once.
+            with mp.get_context("spawn").Pool(min(workers, len(jobs)),
+                                              initializer=_ignore_sigint) as pool:
                 for item in pool.imap_unordered(_calibrate_job, jobs):
                     collect(item)
     finally:

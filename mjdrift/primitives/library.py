@@ -32,8 +32,16 @@ or the new file, never half of one.
 
 :func:`load_library` checks all of it and raises :class:`LibraryError` naming the file and the
 fix; a library built for other models (models/*.xml changed) is refused: re-run
-``python scripts/calibrate.py``.  A changed config is not an error but reported
-(:attr:`Library.stale`), judged only on the sections the primitives depend on
+``python scripts/calibrate.py``.  The hashes only prove that nothing changed since the
+manifest was written, so the content is checked too (:func:`check_primitive`): the path is a
+``<kind>/<name>.json`` inside the library named after the primitive's own direction and grid
+point (and agreeing with its manifest entry), ``dt`` is the control period of params.toml,
+every sample within plausible ranges (speed, yaw rate, the actuator limits of params.toml),
+the displacements within what the speeds allow, the sideslip signs those of the direction
+(counter-clockwise start of ``ccw_to_cw``: beta < 0 < r at the grid point and the first
+sample, clockwise end), the first sample at the grid point (ideal) or within the gap the
+calibration recorded (real), and no two primitives identical.  A changed config is not an
+error but reported (:attr:`Library.stale`), judged only on the sections the primitives depend on
 (:data:`LIBRARY_DEPENDENCIES`): a comment or a planner gain in params.toml does not make a
 library stale.  :func:`upgrade_provenance` adds the section hashes to a library built before
 they were recorded.
@@ -44,6 +52,9 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
+import math
+import os
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -127,6 +138,50 @@ _SECTION_FILES = tuple(dict.fromkeys(f for deps in LIBRARY_DEPENDENCIES.values()
 
 class LibraryError(ValueError):
     """The primitive library is missing, corrupt, or was built for another car."""
+
+
+# Plausible content of a primitive: sanity bounds far outside any drift of the 1/10 car (the
+# shipped libraries: |r| <= 3.7 rad/s, V <= 2.7 m/s, 2.6-3.0 s, recorded grid gaps <= 1.4),
+# inside what the planner's arithmetic survives. The actuator limits and the sample period
+# come from params.toml.
+MAX_YAW_RATE = 20.0  # rad/s
+MAX_SPEED = 20.0  # m/s (params.toml [checks] max_speed calls a faster chassis a blow-up)
+DURATION_RANGE = (0.1, 30.0)  # s, (T - 1) dt
+MAX_GRID_GAP = 3.0  # scaled distance of a real primitive's first sample from its grid point
+_EXACT = 1e-9  # an ideal primitive starts at its grid point (to rounding)
+_PATH = re.compile(r"(ideal|real)/[A-Za-z0-9_.+-]+\.json")
+
+
+@dataclass(frozen=True)
+class ContentLimits:
+    """What a primitive's content is checked against (:func:`check_primitive`): the control
+    period (s), the steering limit (rad) and the wheel-speed limit (rad/s) of the platform,
+    and the scales (r, beta, V) of calibration.toml's metric (None: unknown)."""
+
+    control_dt: float
+    max_angle: float
+    omega_max: float
+    metric: tuple[float, float, float] | None = None
+
+    @classmethod
+    def current(cls, control_dt: float | None = None) -> ContentLimits:
+        """From the config directory's params.toml (``control_dt`` replaces its period, for a
+        run with other parameters) and calibration.toml (if it loads)."""
+        try:
+            params = _params.load_params(_params.CONFIG_DIR / "params.toml")
+        except _params.ParameterError as exc:
+            raise LibraryError(f"cannot check the primitives against the platform: {exc}") \
+                from None
+        metric = None
+        try:
+            from mjdrift.primitives.calibration import load_calibration_config
+
+            m = load_calibration_config(_params.CONFIG_DIR / "calibration.toml").metric
+            metric = (m.scale_r, m.scale_beta, m.scale_V)
+        except _params.ParameterError:
+            pass  # the first-sample check then compares with the recorded reached state
+        return cls(params.sim.control_dt if control_dt is None else float(control_dt),
+                   params.steering.max_angle, params.drive.omega_max, metric)
 
 
 # --------------------------------------------------------------------------------------------
@@ -353,15 +408,20 @@ def read_manifest(directory: str | Path) -> dict[str, Any]:
 
 
 def _read_manifest(directory: Path) -> dict[str, Any]:
+    if os.path.lexists(directory) and not directory.exists():
+        raise LibraryError(f"primitive library {directory}: a broken symbolic link or a "
+                           f"symlink loop")
+    if directory.exists() and not directory.is_dir():
+        raise LibraryError(f"primitive library {directory} is not a directory")
     if not directory.is_dir():
         raise LibraryError(f"primitive library {directory} not found; build it: {_FIX}")
     path = directory / MANIFEST
-    if not path.is_file():
+    if not os.path.lexists(path):
         raise LibraryError(
             f"{path} is missing: the library in {directory} is incomplete (an interrupted "
             f"build?); {_FIX}"
         )
-    manifest = _parse(path, path.read_bytes())
+    manifest = _parse(path, _read_file(path))
     version = manifest.get("schema_version")
     if version != LIBRARY_SCHEMA_VERSION:
         raise LibraryError(
@@ -432,28 +492,160 @@ def _primitive_from_doc(path: Path, doc: dict[str, Any]) -> Primitive:
         raise LibraryError(f"{path}: invalid primitive ({exc}); {_FIX}") from None
 
 
-def _load_entries(directory: Path, manifest: dict[str, Any], kind: str) -> list[Primitive]:
+def _load_entries(directory: Path, manifest: dict[str, Any], kind: str,
+                  limits: ContentLimits) -> list[Primitive]:
     prims = []
+    listed: set[str] = set()
+    seen: dict[bytes, str] = {}  # sha256 of tau -> path: no two primitives identical
+    root = directory.resolve()
     for entry in manifest["files"]:
         if not isinstance(entry, dict) or not {"path", "sha256"} <= set(entry):
             raise LibraryError(f"{directory / MANIFEST}: malformed file entry {entry!r}; {_FIX}")
         rel = str(entry["path"])
+        if not _PATH.fullmatch(rel):
+            raise LibraryError(f"{directory / MANIFEST}: file entry {rel!r} is not a "
+                               f"'<ideal|real>/<name>.json' path inside the library; {_FIX}")
+        if rel in listed:
+            raise LibraryError(f"{directory / MANIFEST}: {rel} is listed twice; {_FIX}")
+        listed.add(rel)
         if not rel.startswith(f"{kind}/"):
             continue
         path = directory / rel
-        if not path.is_file():
-            raise LibraryError(f"{path}: listed in the manifest but missing; {_FIX}")
-        data = path.read_bytes()
+        if not path.resolve().is_relative_to(root):
+            raise LibraryError(f"{path}: a link out of the library {directory}; {_FIX}")
+        data = _read_file(path, "listed in the manifest but")
         if _sha256_bytes(data) != entry["sha256"]:
             raise LibraryError(
                 f"{path}: sha256 does not match the manifest (file edited or truncated "
                 f"after the build); {_FIX}"
             )
-        prim = _primitive_from_doc(path, _parse(path, data))
+        doc = _parse(path, data)
+        prim = _primitive_from_doc(path, doc)
         if prim.kind != kind:
             raise LibraryError(f"{path}: kind {prim.kind!r} stored under {kind}/; {_FIX}")
+        check_primitive(prim, limits, path=path, rel=rel, entry=entry)
+        key = hashlib.sha256(np.ascontiguousarray(prim.tau).tobytes()).digest()
+        if key in seen:
+            raise LibraryError(f"{path}: the same samples as {seen[key]} (a duplicate, not a "
+                               f"primitive of its own); {_FIX}")
+        seen[key] = rel
         prims.append(prim)
     return prims
+
+
+def _read_file(path: Path, missing: str = "") -> bytes:
+    """The bytes of ``path``, or LibraryError naming it and what the OS said."""
+    if os.path.lexists(path) and not path.exists():
+        raise LibraryError(f"{path}: a broken symbolic link or a symlink loop; {_FIX}")
+    if not path.exists():
+        raise LibraryError(f"{path}: {missing + ' ' if missing else ''}missing; {_FIX}")
+    if path.is_dir():
+        raise LibraryError(f"{path}: a directory, expected a file; {_FIX}")
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise LibraryError(f"{path}: cannot read ({exc.strerror or exc})") from None
+
+
+def check_primitive(prim: Primitive, limits: ContentLimits, *, path: Path | str | None = None,
+                    rel: str | None = None, entry: dict[str, Any] | None = None) -> None:
+    """Raise :class:`LibraryError` (naming ``path`` and the reason) unless the content of
+    ``prim`` is plausible (module doc). ``rel`` is its path in the library and ``entry`` its
+    manifest entry, each checked against the content when given."""
+    where = str(path) if path is not None else primitive_filename(prim)
+
+    def bad(reason: str) -> LibraryError:
+        return LibraryError(f"{where}: {reason}; {_FIX}")
+
+    name = primitive_filename(prim)
+    if rel is not None and rel != name:
+        raise bad(f"the file name says {rel}, the content is a {prim.direction} primitive at "
+                  f"grid point {list(prim.grid_point)} ({name})")
+    if entry is not None:
+        for key, value in (("kind", prim.kind), ("direction", prim.direction),
+                           ("grid_point", list(prim.grid_point))):
+            if key in entry and entry[key] != value:
+                raise bad(f"the manifest lists {key} {entry[key]!r}, the file has {value!r}")
+    if not math.isclose(prim.dt, limits.control_dt, rel_tol=1e-9, abs_tol=0.0):
+        raise bad(f"dt {prim.dt:g} s is not the control period {limits.control_dt:g} s of "
+                  f"params.toml [sim] control_dt")
+    lo, hi = DURATION_RANGE
+    if not lo <= prim.duration <= hi:
+        raise bad(f"lasts {prim.duration:g} s ({prim.T} samples), outside the plausible "
+                  f"{lo:g}-{hi:g} s")
+    tau = prim.tau
+    r, beta, v, omega, delta = (tau[:, i] for i in range(5))
+    checks = (
+        ("r", np.abs(r), MAX_YAW_RATE, "rad/s", "the plausible yaw rate"),
+        ("beta", np.abs(beta), math.pi * (1 + 1e-12), "rad", "pi"),
+        ("V", np.abs(v), MAX_SPEED, "m/s", "the plausible speed"),
+        ("delta", np.abs(delta), limits.max_angle * (1 + 1e-9), "rad",
+         "params.toml [steering] max_angle"),
+        ("omega", omega, limits.omega_max * (1 + 1e-9), "rad/s",
+         "params.toml [drive] omega_max"),
+    )
+    for column, values, limit, unit, what in checks:
+        worst = float(values.max())
+        if worst > limit:
+            raise bad(f"|{column}| reaches {worst:g} {unit}, beyond {what} ({limit:g} {unit})")
+    # The optimiser meets its bound omega >= 0 to its tolerance (-1.4e-6 rad/s seen).
+    if float(v.min()) < 0 or float(omega.min()) < -1e-6 * limits.omega_max:
+        raise bad(f"V and omega must be >= 0 (min V {float(v.min()):g} m/s, min omega "
+                  f"{float(omega.min()):g} rad/s)")
+    r0, b0, v0 = prim.grid_point
+    if abs(r0) > MAX_YAW_RATE or abs(b0) >= math.pi / 2 or not 0 < v0 <= MAX_SPEED:
+        raise bad(f"grid point {list(prim.grid_point)} is not a plausible drift "
+                  f"(|r0| <= {MAX_YAW_RATE:g} rad/s, |beta0| < pi/2, 0 < V0 <= {MAX_SPEED:g} m/s)")
+    # Counter-clockwise drift: beta < 0 < r; ccw_to_cw starts so and ends clockwise.
+    start = -1.0 if prim.direction == "ccw_to_cw" else 1.0  # the sign of beta at the start
+    if not (b0 * start > 0 and r0 * start < 0):
+        raise bad(f"grid point {list(prim.grid_point)} is not a "
+                  f"{'counter-clockwise' if start < 0 else 'clockwise'} drift "
+                  f"(sign of beta0 {'-' if start < 0 else '+'}, of r0 the other), as "
+                  f"{prim.direction} starts")
+    if not beta[0] * start > 0:
+        raise bad(f"the first sample's sideslip {beta[0]:g} rad has the wrong sign for "
+                  f"{prim.direction}")
+    if not (beta[-1] * start < 0 and r[-1] * start > 0):
+        raise bad(f"the last sample (r {r[-1]:g} rad/s, beta {beta[-1]:g} rad) is not the "
+                  f"{'clockwise' if start < 0 else 'counter-clockwise'} drift {prim.direction} "
+                  f"ends in")
+    span = prim.duration * 1.1 + 0.05  # trapezoid sums of the samples, with a margin
+    if math.hypot(prim.dx_b, prim.dy_b) > float(v.max()) * span + 0.05:
+        raise bad(f"displacement ({prim.dx_b:g}, {prim.dy_b:g}) m is longer than its speeds "
+                  f"allow in {prim.duration:g} s")
+    if abs(prim.dpsi) > float(np.abs(r).max()) * span + 0.05:
+        raise bad(f"yaw change {prim.dpsi:g} rad is more than its yaw rates allow in "
+                  f"{prim.duration:g} s")
+    _check_start(prim, limits, bad)
+
+
+def _check_start(prim: Primitive, limits: ContentLimits, bad) -> None:
+    """The first sample is the grid point (ideal, or a real one without a calibration record)
+    or within the gap its calibration recorded (``info.calibration.distance_from_grid``)."""
+    first = prim.tau[0, :3]
+    grid = np.asarray(prim.grid_point)
+    record = prim.info.get("calibration") if isinstance(prim.info, dict) else None
+    gap = record.get("distance_from_grid") if isinstance(record, dict) else None
+    if prim.kind == "ideal" or gap is None:
+        if np.max(np.abs(first - grid)) > _EXACT:
+            raise bad(f"the first sample {first.tolist()} is not its grid point "
+                      f"{grid.tolist()}")
+        return
+    if isinstance(gap, bool) or not isinstance(gap, int | float) or not (
+            0 <= gap <= MAX_GRID_GAP):
+        raise bad(f"the recorded distance_from_grid {gap!r} is not a plausible gap "
+                  f"(0-{MAX_GRID_GAP:g})")
+    reached = record.get("reached_state")
+    if reached is not None and (not isinstance(reached, list) or len(reached) != 3
+                                or np.max(np.abs(first - np.asarray(reached, float))) > _EXACT):
+        raise bad(f"the first sample {first.tolist()} is not the recorded reached_state "
+                  f"{reached}")
+    if limits.metric is not None:
+        distance = float(np.linalg.norm((first - grid) / np.asarray(limits.metric)))
+        if distance > gap + 1e-6:
+            raise bad(f"the first sample is {distance:.3g} (scaled) from grid point "
+                      f"{grid.tolist()}, the calibration recorded {gap:.3g}")
 
 
 def _dependencies(kinds: tuple[str, ...] | list[str]) -> dict[str, tuple[str, ...] | str]:
@@ -519,16 +711,19 @@ def _whole_file_changes(provenance: dict[str, Any],
     return stale, unverified
 
 
-def load_library(directory: str | Path | None = None, kind: str = "real") -> Library:
+def load_library(directory: str | Path | None = None, kind: str = "real", *,
+                 control_dt: float | None = None) -> Library:
     """Load and validate the ``kind`` primitives of the library in ``directory`` (default
     :data:`DEFAULT_DIR`).  Raises :class:`LibraryError` for a missing directory or manifest,
     a schema mismatch, a models/ hash mismatch, a missing, edited, truncated or malformed file,
-    or no primitive of ``kind`` in either direction."""
+    implausible content (:func:`check_primitive`; ``control_dt`` replaces params.toml's
+    control period, for a run with other parameters), or no primitive of ``kind`` in either
+    direction."""
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
     directory = Path(directory) if directory is not None else DEFAULT_DIR
     manifest = _read_manifest(directory)
-    prims = _load_entries(directory, manifest, kind)
+    prims = _load_entries(directory, manifest, kind, ContentLimits.current(control_dt))
     by_direction: dict[str, list[Primitive]] = {d: [] for d in DIRECTIONS}
     for prim in prims:
         by_direction[prim.direction].append(prim)
@@ -556,17 +751,31 @@ def load_library(directory: str | Path | None = None, kind: str = "real") -> Lib
     )
 
 
-def check_library(directory: str | Path | None = None) -> str:
-    """Validate every kind listed in the manifest; a one-line summary, or LibraryError."""
+def check_library(directory: str | Path | None = None, *, planner: bool = True) -> str:
+    """Validate every kind listed in the manifest (every file, as :func:`load_library`); a
+    one-line summary, or LibraryError.  With ``planner`` the library must also hold what the
+    planner needs: real primitives in both directions, each direction with at least one that
+    may enter its averages (``datadriven.toml [candidates]``)."""
     directory = Path(directory) if directory is not None else DEFAULT_DIR
     manifest = _read_manifest(directory)
     kinds = sorted({str(e.get("path", "")).split("/")[0] for e in manifest["files"]
                     if isinstance(e, dict)} & set(KINDS))  # fmt: skip
     if not kinds:
         raise LibraryError(f"{directory / MANIFEST}: lists no primitive files; {_FIX}")
+    if planner and "real" not in kinds:
+        raise LibraryError(f"{directory / MANIFEST}: lists no real primitives, which the "
+                           f"planner needs (an unfinished build?); {_FIX}")
+    limits = ContentLimits.current()
+    for entry in manifest["files"]:  # every entry, also of kinds nobody loads
+        rel = str(entry.get("path", "")) if isinstance(entry, dict) else ""
+        if not _PATH.fullmatch(rel):
+            raise LibraryError(f"{directory / MANIFEST}: file entry {rel or entry!r} is not "
+                               f"an '<ideal|real>/<name>.json' path inside the library; {_FIX}")
     parts = []
     for kind in kinds:
-        lib = load_library(directory, kind)
+        lib = load_library(directory, kind, control_dt=limits.control_dt)
+        if planner and kind == "real":
+            _check_candidates(directory, lib)
         counts = "/".join(str(len(lib.primitives(d))) for d in DIRECTIONS)
         durations = [p.duration for d in DIRECTIONS for p in lib.primitives(d)]
         parts.append(f"{len(lib)} {kind} ({counts} {'/'.join(DIRECTIONS)}, "
@@ -580,6 +789,21 @@ def check_library(directory: str | Path | None = None) -> str:
         summary += (f"; not verified (content at the build unknown): "
                     f"{', '.join(unverified)}")
     return summary
+
+
+def _check_candidates(directory: Path, lib: Library) -> None:
+    from mjdrift.datadriven import load_datadriven_config
+
+    try:
+        candidates = load_datadriven_config().candidates
+    except _params.ParameterError as exc:
+        raise LibraryError(f"cannot judge the planner's candidates: {exc}") from None
+    for direction in DIRECTIONS:
+        if not any(candidates.admits(p) for p in lib.primitives(direction)):
+            raise LibraryError(
+                f"{directory / MANIFEST}: no real {direction} primitive keeps its speed >= "
+                f"{candidates.min_speed:g} m/s (datadriven.toml [candidates]): the planner has "
+                f"nothing to average; {_FIX}")
 
 
 _CALIBRATION_FILE = "calibration.toml"  # a dependency never hashed by the old provenance
@@ -610,7 +834,7 @@ def upgrade_provenance(directory: str | Path, *, build_config: str | Path | None
     the primitive files' sha256, not its own, so the library loads as before.  Raises
     LibraryError, changing nothing, if the library does not load or a file is not proven."""
     directory = Path(directory)
-    check_library(directory)  # every listed file intact before the manifest is touched
+    check_library(directory, planner=False)  # every listed file intact before the manifest
     manifest = _read_manifest(directory)
     path = directory / MANIFEST
     prov = manifest["provenance"]

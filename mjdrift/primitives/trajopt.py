@@ -48,6 +48,14 @@ trajectory (equal to the knots where they coincide).  (dx_b, dy_b, dpsi) integra
 along the samples (:func:`~mjdrift.primitives.primitive.integrate_poses`, trapezoidal rule).
 
 Frames: the reduced state is frame-free; displacements are in the initial body frame (m, rad).
+
+Interrupts: IPOPT inside CasADi polls Python's signal handlers and swallows what they raise
+(the solve returns ``NonIpopt_Exception_Thrown`` after a CasADi warning), so a Ctrl-C would
+only look like a failed solve and the grid would go on with a cold start.  Under a command's
+signal handling (:mod:`mjdrift.cli.guard`) every solve, and every grid point, runs deferred:
+it finishes (well under a second) and the interrupt is raised after it.  Without it, that
+return status is taken as the interrupt it is (these problems hold no other code that could
+throw) and raised as KeyboardInterrupt.  Nothing of an interrupted grid is written.
 """
 
 from __future__ import annotations
@@ -65,6 +73,7 @@ import numpy as np
 from mjdrift import bicycle as _bicycle
 from mjdrift import params as _params
 from mjdrift.bicycle import BicycleParams
+from mjdrift.cli import guard
 from mjdrift.params import ParameterError
 from mjdrift.primitives.primitive import Primitive, displacement_from_poses, integrate_poses
 
@@ -86,6 +95,9 @@ __all__ = [
 
 TRAJOPT_FILE = _params.CONFIG_DIR / "trajopt.toml"
 DIRECTION = "ccw_to_cw"  # the direction solved; the other one is mirrored
+# IPOPT's return status when CasADi caught an exception during the solve: with these pure-SX
+# problems only the KeyboardInterrupt raised by a signal handler (see the module doc).
+INTERRUPTED_STATUS = "NonIpopt_Exception_Thrown"
 
 
 # --------------------------------------------------------------------------------------------
@@ -403,9 +415,20 @@ class InertiaDriftOcp:
         With ``neighbour`` the solve is warm-started (primal and dual) from that solution.
         With ``guess`` = (X (N+1, 3), U (N, 2) of (delta, omega), T s) the cold solver starts
         from that primal point instead of :meth:`cold_guess` (e.g. a stored primitive's knots,
-        whose multipliers are not stored)."""
+        whose multipliers are not stored).
+
+        Raises KeyboardInterrupt (:class:`mjdrift.cli.guard.Interrupted` under a command's
+        signal handling) when interrupted, never a solution of an interrupted solve."""
         if neighbour is not None and guess is not None:
             raise ValueError("pass neighbour or guess, not both")
+        with guard.deferred():  # the interrupt, if any, is raised when the solve has ended
+            sol = self._solve(x0, x_des, neighbour, guess)
+        if sol.status == INTERRUPTED_STATUS:
+            raise KeyboardInterrupt(f"IPOPT was interrupted ({sol.status})")
+        return sol
+
+    def _solve(self, x0: Any, x_des: Any | None, neighbour: OcpSolution | None,
+               guess: tuple[Any, Any, float] | None) -> OcpSolution:
         x0 = np.asarray(x0, dtype=float).reshape(3)
         x_des = np.asarray(self.config.target if x_des is None else x_des, float).reshape(3)
         # The speed ceiling never excludes the start itself (grid speeds may exceed it).
@@ -656,41 +679,48 @@ def solve_grid(
 
         bar = tqdm(total=len(order), desc="inertia-drift OCP", unit="pt")
     for q in order:
-        point = (axes[0][q[0]], axes[1][q[1]], axes[2][q[2]])
-        attempts: list[str] = []
-        candidates: list[OcpSolution | None] = []
-        if solved:
-            nearest = min(solved, key=lambda s: sum(abs(a - b) for a, b in zip(s, q, strict=True)))
-            candidates.append(solved[nearest])
-        candidates.append(None)  # cold start as the fallback
-        best: tuple[OcpSolution, str] | None = None
-        sol = None
-        for neighbour in candidates:
-            sol = ocp.solve(point, neighbour=neighbour)
-            ok, why = _accept(sol, eps)
-            label = "warm" if neighbour is not None else "cold"
-            attempts.append(f"{label}: {why} ({sol.iterations} it, {sol.solve_time_s:.3f} s)")
-            if ok:
-                best = (sol, why)
-                break
-        if best is not None:
-            sol = best[0]
-            solved[q] = sol
-            prim = to_primitive(ocp, sol, point, info={"attempts": attempts})
-            results[q] = IdealResult(point, True, "ok", prim, sol.cost, sol.T, sol.solve_time_s,
-                                     sol.iterations, sol.warm, attempts, sol)  # fmt: skip
-        else:
-            assert sol is not None
-            reason = "; ".join(attempts)
-            results[q] = IdealResult(point, False, reason, None, sol.cost, sol.T,
-                                     sol.solve_time_s, sol.iterations, sol.warm, attempts,
-                                     sol)  # fmt: skip
+        with guard.deferred():  # one grid point at a time: never half of its attempts
+            _solve_point(ocp, q, axes, eps, solved, results)
         if bar is not None:
             bar.update(1)
     if bar is not None:
         bar.close()
     flat = [(i, j, k) for i in range(shape[0]) for j in range(shape[1]) for k in range(shape[2])]
     return [results[q] for q in flat]
+
+
+def _solve_point(ocp: InertiaDriftOcp, q: tuple[int, int, int], axes, eps: float,
+                 solved: dict, results: dict) -> None:
+    """Grid point ``q``: warm from its nearest solved neighbour, else cold (solve_grid)."""
+    point = (axes[0][q[0]], axes[1][q[1]], axes[2][q[2]])
+    attempts: list[str] = []
+    candidates: list[OcpSolution | None] = []
+    if solved:
+        nearest = min(solved, key=lambda s: sum(abs(a - b) for a, b in zip(s, q, strict=True)))
+        candidates.append(solved[nearest])
+    candidates.append(None)  # cold start as the fallback
+    best: tuple[OcpSolution, str] | None = None
+    sol = None
+    for neighbour in candidates:
+        sol = ocp.solve(point, neighbour=neighbour)
+        ok, why = _accept(sol, eps)
+        label = "warm" if neighbour is not None else "cold"
+        attempts.append(f"{label}: {why} ({sol.iterations} it, {sol.solve_time_s:.3f} s)")
+        if ok:
+            best = (sol, why)
+            break
+    if best is not None:
+        sol = best[0]
+        solved[q] = sol
+        prim = to_primitive(ocp, sol, point, info={"attempts": attempts})
+        results[q] = IdealResult(point, True, "ok", prim, sol.cost, sol.T, sol.solve_time_s,
+                                 sol.iterations, sol.warm, attempts, sol)  # fmt: skip
+    else:
+        assert sol is not None
+        reason = "; ".join(attempts)
+        results[q] = IdealResult(point, False, reason, None, sol.cost, sol.T,
+                                 sol.solve_time_s, sol.iterations, sol.warm, attempts,
+                                 sol)  # fmt: skip
 
 
 def ideal_primitives(results: list[IdealResult]) -> list[Primitive]:
@@ -740,6 +770,14 @@ def build_ideal_library(
     bike = bike if bike is not None else _bicycle.load_bicycle()
     config = config if config is not None else load_trajopt_config()
     results = solve_grid(bike, config, progress=progress)
+    with guard.deferred():  # the files and their manifest as one step
+        return _write_ideal(out_dir, results, bike, config)
+
+
+def _write_ideal(out_dir: Path, results: list[IdealResult], bike: BicycleParams,
+                 config: TrajoptConfig) -> tuple[list[IdealResult], Path]:
+    from mjdrift.primitives import library as _library
+
     written = {_library.save_primitive(out_dir, prim).name for prim in ideal_primitives(results)}
     for old in (out_dir / "ideal").glob("*.json"):
         if old.name not in written:
