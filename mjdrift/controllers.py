@@ -32,6 +32,7 @@ CONTROLLERS = {
     "sustained": "entry, then sustained drift on the first circle only",
     "no_planner": "sustained-drift controller, target switched at the tangency points",
     "model_inversion": "bicycle-model inversion, sideslip flipped at the tangency points",
+    "rl": "deep-RL baseline: a PPO policy (numpy) from a settled drift, mjdrift/rl/",
 }
 # What drives several circles: the primitive planner or a baseline (mjdrift.baselines).
 DRIVERS = ("planner", "no_planner", "model_inversion")
@@ -135,7 +136,8 @@ def make_driver(task: Task, params: Params, wheel_radius: float,
 
 
 def make(name: str = "planner", *, library: str | Path | None = None,
-         reference: str = "online", preload: bool = False) -> DriverController:
+         reference: str = "online", preload: bool = False,
+         policy: str | Path | None = None) -> DriverController:
     """The project's controller ``name`` (one of :data:`CONTROLLERS`).
 
     ``planner``: the primitive planner with the real primitives of ``library`` (default: the
@@ -143,9 +145,18 @@ def make(name: str = "planner", *, library: str | Path | None = None,
     on a one-circle task it is the entry and sustained drift. The library is loaded at the
     first multi-circle episode, or now with ``preload``. Raises ValueError for an unknown
     name and :class:`~mjdrift.primitives.library.LibraryError` for an unusable library.
+
+    ``rl``: the trained PPO policy of ``policy`` (a ``.npz`` file; default the shipped
+    ``mjdrift/policies/rl_circle.npz``) run with numpy (:class:`mjdrift.rl.controller.
+    RLController`); for ``start="drift"`` environments (it has no entry from rest). Raises
+    :class:`~mjdrift.rl.policy.PolicyError` (a ValueError) naming an unusable policy file.
     """
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r} (known: {', '.join(CONTROLLERS)})")
+    if name == "rl":
+        from mjdrift.rl.controller import RLController
+
+        return RLController(policy)
     library = Path(library) if library is not None else None
     if name == "sustained":
         def build(task, params, wheel_radius, settle_filter):
