@@ -349,7 +349,7 @@ def _connect(scheduler: str | None, workers: int | None):
         return client, None, len(client.scheduler_info(n_workers=-1)["workers"])
     n = workers or os.cpu_count() or 1
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           host="127.0.0.1", dashboard_address=None,
+                           host="127.0.0.1", dashboard_address="127.0.0.1:0",
                            silence_logs=logging.ERROR)
     return Client(cluster), cluster, n
 

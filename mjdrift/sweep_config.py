@@ -7,8 +7,9 @@ describes either a distribution to sample or a fixed list of named runs:
   overrides), ``tasks`` (built-in names or task files relative to the sweep file; one drawn
   per sample), ``laps``, ``start`` (a list of "rest" / "drift", one drawn per sample) and
   optionally ``max_time_s`` (simulated time limit of a run; default ``metrics.toml``).
-- ``[controller]``: ``name`` (planner, sustained, no_planner, model_inversion) and
-  ``reference`` (online, table, linear, nearest).
+- ``[controller]``: ``name`` (one of ``mjdrift.controllers.CONTROLLERS``: planner,
+  sustained, no_planner, model_inversion, ...) and ``reference`` (online, table, linear,
+  nearest).
 - ``[[friction]]`` (one table per range): ``scale = [low, high]`` (uniform), ``library``
   ("nominal" = the shipped library, the name of a shipped library folder such as
   "friction_0.8", or a library folder relative to the sweep file) and ``weight`` (the chance
@@ -32,7 +33,7 @@ describes either a distribution to sample or a fixed list of named runs:
 Sample ``i`` of a distribution depends only on ``(seed, i)``: it is drawn from
 ``numpy.random.default_rng([seed, i])``, one uniform number per parameter in a fixed order
 (so a sweep resumes or extends with the same samples, and changing one distribution leaves
-the other parameters of every sample as they were). Nothing here imports MuJoCo.
+the other parameters of every sample as they were).
 """
 
 from __future__ import annotations
@@ -50,17 +51,26 @@ SCHEMA_VERSION = 1
 SWEEPS_DIR = Path(__file__).resolve().parent / "config" / "sweeps"
 DEFAULT_CONFIG = SWEEPS_DIR / "default.toml"
 NOMINAL = "nominal"  # the shipped library (mjdrift.resources.shipped_library_dir())
-# The names the controllers and reference methods go by (mjdrift.controllers.CONTROLLERS,
-# mjdrift.datadriven.REFERENCE_METHODS; kept here so that loading a config imports no MuJoCo;
-# tests/test_sweep.py checks they agree).
-CONTROLLERS = ("planner", "sustained", "no_planner", "model_inversion")
-REFERENCES = ("online", "table", "linear", "nearest")
 STARTS = ("rest", "drift")
 MAX_DELAY_MS = 500.0  # mjdrift.physics.Perturbation's limit
 NOISE_SEED_LIMIT = 2**31 - 1
 # The order of the uniform numbers drawn for a sample (one each, always all of them).
 DRAWS = ("task", "friction_range", "friction_scale", "delay", "noise", "start",
          "rotation", "translation_x", "translation_y")
+
+
+def controller_names() -> tuple[str, ...]:
+    """The controllers ``mjdrift.controllers.make`` builds (the ``[controller] name``s)."""
+    from mjdrift.controllers import CONTROLLERS
+
+    return tuple(CONTROLLERS)
+
+
+def reference_names() -> tuple[str, ...]:
+    """The planner's reference methods (the ``[controller] reference``s)."""
+    from mjdrift.datadriven import REFERENCE_METHODS
+
+    return tuple(REFERENCE_METHODS)
 
 
 class SweepConfigError(ValueError):
@@ -369,8 +379,9 @@ def sweep_config_from_dict(data: Mapping[str, Any], source: str = "<memory>",
     if "max_time_s" in sweep:
         max_time = r.number(sweep["max_time_s"], "[sweep] max_time_s", positive=True)
     ctl = r.keys(data.get("controller", {}), "[controller]", CONTROLLER_KEYS)
-    controller = r.string(ctl.get("name", "planner"), "[controller] name", CONTROLLERS)
-    reference = r.string(ctl.get("reference", "online"), "[controller] reference", REFERENCES)
+    controller = r.string(ctl.get("name", "planner"), "[controller] name", controller_names())
+    reference = r.string(ctl.get("reference", "online"), "[controller] reference",
+                         reference_names())
     report = r.keys(data.get("report", {}), "[report]", ("goal", "bins"))
     goal = r.number(report.get("goal", 0.98), "[report] goal", low=0.0, high=1.0)
     bins = r.integer(report.get("bins", 5), "[report] bins", low=1)
@@ -464,9 +475,9 @@ def _case(r: _Reader, table: Any, index: int, common: dict) -> Sample:
         else common["tasks"][0],
         laps=r.integer(table.get("laps", common["laps"]), f"{where} laps", low=1),
         controller=r.string(table.get("controller", common["controller"]),
-                            f"{where} controller", CONTROLLERS),
+                            f"{where} controller", controller_names()),
         reference=r.string(table.get("reference", common["reference"]), f"{where} reference",
-                           REFERENCES),
+                           reference_names()),
         library=r.library(table.get("library", NOMINAL), f"{where} library"),
         friction_scale=r.number(table.get("friction_scale", 1.0), f"{where} friction_scale",
                                 positive=True),

@@ -1,80 +1,69 @@
 """Run the consecutive-drift target and robustness runs of the planner and tabulate them.
 
-    mjdrift robustness [--out DIR] [--only NAME ...] [--quiet]
+    mjdrift robustness [--out DIR] [--only NAME ...] [--scheduler ADDRESS | --workers N]
+                       [--quiet]
 
-(``python scripts/robustness.py ...`` is the same.) Every run goes through the run command
-(``python -m mjdrift.cli.run`` in a subprocess, in the current directory; its own folder under
-``--out``, default ``runs/robustness`` in the current directory) and is summarised in
-``DIR/robustness.json`` and ``DIR/robustness.md`` (one row per run: bounded, laps,
-transitions, settled error maxima, last/first-lap growth, confined space, entry time). Runs
-that already have a summary are reused; delete a folder to redo it. Exit status 0 when every
-run was bounded, 1 otherwise, 2 for bad input.
+(``python scripts/robustness.py ...`` is the same.) The runs are a fixed sweep,
+``mjdrift/config/sweeps/robustness.toml`` (one ``[[case]]`` per run: the 8-shape 20 laps,
+three circles 10, Olympic rings 5, the lookup table, friction x0.8 / x1.2 with the nominal and
+the matching library, 40 ms delay, noise with three seeds), run on the sweep machinery
+(:mod:`mjdrift.sweep`: a Dask LocalCluster with one warm worker per core, or the cluster of
+``--scheduler``). Each run's row goes to ``DIR/results.jsonl`` and its folder (summary.json,
+log, figures) to ``DIR/<name>/`` (default ``DIR``: ``runs/robustness`` in the current
+directory); runs that already have a row are reused (delete the row, or the file, to redo
+them). The table, one row per run (bounded, laps, transitions, settled error maxima,
+last/first-lap growth, confined space, entry time), goes to ``DIR/robustness.json`` and
+``DIR/robustness.md``. Exit status 0 when every run was bounded, 1 otherwise, 2 for bad input
+(one line).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 from pathlib import Path
 
-from mjdrift.resources import shipped_library_dir
+from mjdrift.cli import OneLineParser, UsageError
+from mjdrift.sweep_config import SWEEPS_DIR, SweepConfig, load_sweep_config
 
 PROG = "robustness.py"  # the name in messages when not run as `mjdrift robustness`
-SHIPPED = "primitives/"  # a --library in RUNS starting so is a folder of the shipped library
-
-# name: run arguments (the issue's target runs, then the perturbations)
-RUNS = {
-    "figure8_20": ["figure8", "--laps", "20"],
-    "three_circle_10": ["three_circle", "--laps", "10"],
-    "olympic_5": ["olympic_rings", "--laps", "5"],
-    "table": ["figure8", "--laps", "5", "--reference", "table"],
-    "f08_own_lib": ["figure8", "--laps", "5", "--friction-scale", "0.8",
-                    "--library", "primitives/friction_0.8"],
-    "f08_nominal_lib": ["figure8", "--laps", "5", "--friction-scale", "0.8"],
-    "f12_own_lib": ["figure8", "--laps", "5", "--friction-scale", "1.2",
-                    "--library", "primitives/friction_1.2"],
-    "f12_nominal_lib": ["figure8", "--laps", "5", "--friction-scale", "1.2"],
-    "delay40": ["figure8", "--laps", "5", "--delay-ms", "40"],
-    "noise_s0": ["figure8", "--laps", "5", "--noise", "--seed", "0"],
-    "noise_s1": ["figure8", "--laps", "5", "--noise", "--seed", "1"],
-    "noise_s2": ["figure8", "--laps", "5", "--noise", "--seed", "2"],
-}
+CONFIG = SWEEPS_DIR / "robustness.toml"
 
 
-def run_arguments(name: str) -> list[str]:
-    """The run command's arguments of RUNS[name], a shipped library's folder resolved through
-    :func:`mjdrift.resources.shipped_library_dir` (so it works from any directory and from an
-    installed copy)."""
-    args = list(RUNS[name])
-    for i in range(len(args) - 1):
-        if args[i] == "--library" and args[i + 1].startswith(SHIPPED):
-            args[i + 1] = str(shipped_library_dir() / args[i + 1][len(SHIPPED):])
-    return args
+def load_config() -> SweepConfig:
+    """The robustness runs (the fixed sweep of robustness.toml)."""
+    return load_sweep_config(CONFIG)
 
 
-def row(name: str, summary: dict) -> dict:
-    """The table row of one run's summary.json."""
-    settled, growth, confined = summary["settled"], summary.get("growth") or {}, \
-        summary["confined"]
+def run_names() -> list[str]:
+    return [case.name for case in load_config().cases]
 
-    def ratio(key):
-        g = growth.get(key)
-        return g.get("ratio") if isinstance(g, dict) else None
 
+def row(name: str, result) -> dict:
+    """The table row of one run's sweep row (:class:`mjdrift.sweep.Row`)."""
+    m = result.metrics
+    if m is None:  # the run raised before it had a summary
+        return {"run": name, "bounded": False, "laps": "-", "transitions": "-",
+                "max_e_pos_m": None, "max_e_slip_rad": None, "max_e_dir_rad": None,
+                "growth": {"e_pos": None, "e_slip": None, "e_dir": None},
+                "growth_within": None, "within_box": None, "max_distance_to_circles_m": None,
+                "entry_s": None, "failure": result.failure, "success": False,
+                "reason": result.reason}
     return {
-        "run": name, "bounded": summary["bounded"],
-        "laps": f"{summary['laps_completed']}/{summary['laps_requested']}",
-        "transitions": f"{summary['transitions_succeeded']}/{summary['transitions_attempted']}",
-        "max_e_pos_m": settled["max_abs_e_pos"], "max_e_slip_rad": settled["max_abs_e_slip"],
-        "max_e_dir_rad": settled["max_abs_e_dir"],
-        "growth": {k: ratio(k) for k in ("e_pos", "e_slip", "e_dir")},
+        "run": name, "bounded": m.bounded,
+        "laps": f"{m.laps_completed}/{m.laps_requested}",
+        "transitions": f"{m.transitions_settled}/{m.transitions_attempted}",
+        "max_e_pos_m": m.max_e_pos_m, "max_e_slip_rad": m.max_e_slip_rad,
+        "max_e_dir_rad": m.max_e_dir_rad,
+        "growth": {"e_pos": m.growth_e_pos, "e_slip": m.growth_e_slip, "e_dir": m.growth_e_dir},
         # last <= limit * first + slack for every error (metrics.toml [growth])
-        "growth_within": growth.get("within"),
-        "within_box": confined["within_box"],
-        "max_distance_to_circles_m": confined["max_distance_to_circles_m"],
-        "entry_s": summary["entry_time_s"], "failure": summary["failure"],
+        "growth_within": m.growth_within,
+        "within_box": m.within_box,
+        "max_distance_to_circles_m": m.max_distance_to_circles_m,
+        "entry_s": m.entry_time_s, "failure": result.failure,
+        # the sweep's judgement (mjdrift.sweep.SUCCESS_RULE) and why not
+        "success": result.success, "reason": result.reason,
     }
 
 
@@ -95,41 +84,59 @@ def markdown(rows: list[dict]) -> str:
             f"{num(r['max_e_slip_rad'], '.3f')} | {num(r['max_e_dir_rad'], '.3f')} | {g} | "
             f"{r['within_box']} | {num(r['max_distance_to_circles_m'], '.2f')} | "
             f"{num(r['entry_s'], '.1f')} |")
+    failed = [r for r in rows if r.get("failure")]
+    lines += [f"\n{r['run']}: {r['failure']}" for r in failed]
     return "\n".join(lines) + "\n"
 
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog=prog, description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("runs/robustness"), metavar="DIR",
                         help="output folder (default runs/robustness)")
-    parser.add_argument("--only", nargs="+", metavar="NAME", choices=sorted(RUNS),
+    parser.add_argument("--only", nargs="+", metavar="NAME", choices=run_names(),
                         help="run only these (default: all)")
-    parser.add_argument("--quiet", action="store_true", help="no per-run report")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="address of a running Dask scheduler instead of a LocalCluster")
+    where.add_argument("--workers", type=int, default=None, metavar="N",
+                       help="worker processes of the LocalCluster (default: one per core)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    args = build_parser(prog).parse_args(argv)
-    names = args.only or list(RUNS)
-    args.out.mkdir(parents=True, exist_ok=True)
-    rows = []
-    for i, name in enumerate(names, 1):
-        folder = args.out / name
-        summary_file = folder / "summary.json"
-        if not summary_file.is_file():
-            print(f"[{i}/{len(names)}] {name}: run {' '.join(RUNS[name])}", flush=True)
-            proc = subprocess.run(
-                [sys.executable, "-m", "mjdrift.cli.run", *run_arguments(name),
-                 "--out", str(folder), "--quiet"], capture_output=True, text=True)
-            if proc.returncode == 2 or not summary_file.is_file():
-                print(f"{prog}: {name}: the run failed: {proc.stderr.strip()}",
-                      file=sys.stderr)
-                return 2
-            if not args.quiet:
-                print(proc.stdout.rstrip(), flush=True)
-        else:
-            print(f"[{i}/{len(names)}] {name}: reusing {summary_file}", flush=True)
-        rows.append(row(name, json.loads(summary_file.read_text())))
+    try:
+        args = build_parser(prog).parse_args(argv)
+        if args.workers is not None and args.workers < 1:
+            raise UsageError(f"--workers must be >= 1, got {args.workers}")
+        if args.out.exists() and not args.out.is_dir():
+            raise UsageError(f"--out: {args.out} exists and is not a directory")
+    except UsageError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    from mjdrift.sweep import SweepError, run_sweep
+
+    config = load_config()
+    names = args.only or [case.name for case in config.cases]
+    samples = [case for name in names for case in config.cases if case.name == name]
+
+    def announce(result) -> None:
+        if not args.quiet:
+            verdict = "bounded" if result.metrics and result.metrics.bounded else "NOT bounded"
+            print(f"{result.name}: {verdict}"
+                  + (f" ({result.failure})" if result.failure else "")
+                  + f", {result.wall_time_s:.0f} s", flush=True)
+
+    try:
+        outcome = run_sweep(config, args.out, samples=samples, scheduler=args.scheduler,
+                            workers=args.workers, progress=not args.quiet, on_row=announce)
+    except SweepError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    if outcome.session.skipped:
+        print(f"reused {outcome.session.skipped} finished runs from {args.out / 'results.jsonl'}",
+              flush=True)
+    rows = [row(r.name, r) for r in outcome.rows]
     (args.out / "robustness.json").write_text(json.dumps(rows, indent=2) + "\n")
     table = markdown(rows)
     (args.out / "robustness.md").write_text(table)

@@ -1,0 +1,289 @@
+"""mjdrift sweep: sampling, the Dask execution (LocalCluster), resuming, failing samples as
+rows, the Wilson interval and config errors. Short runs only: figure8, 1 lap, from a
+settled drift (no entry), the nearest-primitive reference."""
+
+import json
+
+import psutil
+import pytest
+
+from mjdrift.sweep import (
+    RESULTS,
+    ResultsFile,
+    Row,
+    RunMetrics,
+    SweepError,
+    breakdowns,
+    judge,
+    report_markdown,
+    run_sweep,
+    wilson,
+)
+from mjdrift.sweep_config import (
+    DEFAULT_CONFIG,
+    SWEEPS_DIR,
+    SweepConfigError,
+    load_sweep_config,
+    sweep_config_from_dict,
+)
+
+
+def _config(**sections):
+    data = {
+        "schema_version": 1,
+        "sweep": {"name": "small", "runs": 4, "seed": 3, "tasks": ["figure8"], "laps": 1,
+                  "start": ["drift"]},
+        "controller": {"name": "planner", "reference": "nearest"},
+        "friction": [{"scale": [0.97, 1.03], "library": "nominal"}],
+        "delay": {"ms": [10.0, 30.0]},
+        "noise": {"probability": 0.5},
+        "report": {"goal": 0.5, "bins": 2},
+    }
+    for name, value in sections.items():
+        data[name] = value
+    return data
+
+
+SMALL = """schema_version = 1
+[sweep]
+name = "small"
+runs = 8
+seed = 3
+tasks = ["figure8"]
+laps = 1
+start = ["drift"]
+[controller]
+reference = "nearest"
+[[friction]]
+scale = [0.97, 1.03]
+[delay]
+ms = [10.0, 30.0]
+[noise]
+probability = 0.5
+[report]
+goal = 0.5
+bins = 2
+"""
+
+
+@pytest.fixture(scope="module")
+def scheduler():
+    """One LocalCluster of 2 single-threaded workers for the module's sweeps (through
+    --scheduler's path); its processes must be gone afterwards."""
+    from distributed import LocalCluster
+
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                           host="127.0.0.1", dashboard_address="127.0.0.1:0")
+    yield cluster.scheduler_address
+    cluster.close()
+    assert not _dask_processes(), "dask processes left behind"
+
+
+def _dask_processes():
+    """This process's children but Python's multiprocessing resource tracker (which lives as
+    long as the process that started it)."""
+    return [p for p in psutil.Process().children(recursive=True)
+            if "resource_tracker" not in " ".join(p.cmdline())]
+
+
+def test_sweep_of_four_runs_on_a_local_cluster(tmp_path, capsys):
+    from mjdrift.cli.sweep import main
+
+    (tmp_path / "small.toml").write_text(SMALL)
+    out = tmp_path / "out"
+    code = main(["--config", str(tmp_path / "small.toml"), "--runs", "4", "--out", str(out),
+                 "--workers", "2", "--quiet"])
+    rows = ResultsFile(out / RESULTS).read()
+    config = load_sweep_config(tmp_path / "small.toml")
+    assert sorted(rows) == [0, 1, 2, 3]
+    ok = sum(r.success for r in rows.values())
+    assert code == (0 if ok / 4 >= config.goal else 1)
+    for i, row in rows.items():
+        assert row.params == config.sample(i)
+        assert row.metrics is not None and row.metrics.laps_requested == 1
+        assert row.metrics.transitions_attempted >= 1  # one lap of figure8: both drifts
+        assert (row.success, row.reason) == judge(row.metrics, row.failure)
+        assert row.wall_time_s > 0
+    report = (out / "report.md").read_text()
+    low, high = wilson(ok, 4)
+    assert f"**Success: {ok}/4 = {100 * ok / 4:.1f} %" in report
+    assert f"{100 * low:.1f} % - {100 * high:.1f} %" in report
+    assert "### friction scale" in report and "### actuator delay (ms)" in report
+    assert (out / "success.png").stat().st_size > 0 and (out / "landing.png").is_file()
+    manifest = json.loads((out / "sweep.json").read_text())
+    assert manifest["sessions"][-1]["runs"] == 4 and manifest["sessions"][-1]["workers"] == 2
+    assert not _dask_processes(), "the LocalCluster was left running"
+
+
+def test_resumed_sweep_skips_finished_rows_and_reproduces_them(tmp_path, scheduler):
+    config = sweep_config_from_dict(_config(), base=tmp_path)
+    first = run_sweep(config.with_overrides(runs=2), tmp_path / "a", scheduler=scheduler)
+    assert (first.session.runs, first.session.skipped) == (2, 0)
+    results = tmp_path / "a" / RESULTS
+    before = results.read_text().splitlines()
+    with results.open("a") as fh:  # an interrupted write: half a line
+        fh.write('{"index": 2, "name": "s000')
+    second = run_sweep(config.with_overrides(runs=3), tmp_path / "a", scheduler=scheduler)
+    assert (second.session.runs, second.session.skipped) == (1, 2)
+    lines = results.read_text().splitlines()
+    assert lines[:2] == before and len(lines) == 3  # finished rows untouched, the cut one gone
+    assert [r.index for r in second.rows] == [0, 1, 2]
+    # All three in one go elsewhere (other workers, other order): the same rows.
+    fresh = run_sweep(config.with_overrides(runs=3), tmp_path / "b", scheduler=scheduler)
+    assert [r.without_wall_time() for r in fresh.rows] == \
+        [r.without_wall_time() for r in second.rows]
+    # Nothing left to run: no cluster needed, the rows come back as they are.
+    again = run_sweep(config.with_overrides(runs=3), tmp_path / "b", scheduler="tcp://0:1")
+    assert again.session.runs == 0 and again.rows == fresh.rows
+    # Rows of another seed in the folder are refused, not mixed in.
+    with pytest.raises(SweepError, match="another config or seed"):
+        run_sweep(config.with_overrides(runs=3, seed=4), tmp_path / "b", scheduler=scheduler)
+
+
+def test_same_seed_same_samples():
+    config = sweep_config_from_dict(_config())
+    assert config.samples(6) == sweep_config_from_dict(_config()).samples(6)
+    assert config.samples(3) == config.samples(10)[:3]  # sample i depends on (seed, i) only
+    assert config.with_overrides(seed=4).samples(3) != config.samples(3)
+    values = [(s.friction_scale, s.delay_ms) for s in config.samples(50)]
+    assert all(0.97 <= f <= 1.03 and 10.0 <= d <= 30.0 for f, d in values)
+    noisy = [s for s in config.samples(50) if s.noise]
+    assert 10 < len(noisy) < 40 and len({s.seed for s in noisy}) == len(noisy)
+    # Another delay range leaves every other parameter of every sample as it was.
+    other = sweep_config_from_dict(_config(delay={"ms": [0.0, 5.0]}))
+    for a, b in zip(config.samples(10), other.samples(10), strict=True):
+        assert (a.friction_scale, a.noise, a.seed) == (b.friction_scale, b.noise, b.seed)
+        assert a.delay_ms != b.delay_ms and 0.0 <= b.delay_ms <= 5.0
+
+
+def test_failing_samples_are_rows_with_their_reason(tmp_path, scheduler):
+    (tmp_path / "not_a_library").mkdir()
+    config = sweep_config_from_dict({
+        "schema_version": 1,
+        "sweep": {"name": "failing", "tasks": ["figure8"], "laps": 1, "start": ["drift"]},
+        "controller": {"reference": "nearest"},
+        "case": [{"name": "tiny_time", "max_time_s": 0.5},
+                 {"name": "ice", "friction_scale": 0.02},
+                 {"name": "broken_library", "library": "not_a_library"}],
+    }, base=tmp_path)
+    outcome = run_sweep(config, tmp_path / "out", scheduler=scheduler)
+    rows = {r.name: r for r in outcome.rows}
+    assert not any(r.success for r in rows.values())
+    assert "time limit" in rows["tiny_time"].failure and rows["tiny_time"].metrics is not None
+    assert rows["ice"].reason and rows["ice"].metrics is not None
+    assert rows["broken_library"].failure.startswith("error: ")
+    assert rows["broken_library"].metrics is None
+    assert len(ResultsFile(tmp_path / "out" / RESULTS).read()) == 3
+
+
+def test_wilson_interval_against_a_hand_computation():
+    # z = 1.959964 (two-sided 95 %), z^2 = 3.841459
+    # 0 of 10: [0, z^2 / (n + z^2)] = [0, 3.841459 / 13.841459]
+    assert wilson(0, 10) == pytest.approx((0.0, 0.277533), abs=1e-6)
+    # 10 of 10: [n / (n + z^2), 1] = [10 / 13.841459, 1]
+    assert wilson(10, 10) == pytest.approx((0.722467, 1.0), abs=1e-6)
+    # 8 of 10: centre (0.8 + 3.841459 / 20) / (1 + 3.841459 / 10) = 0.992073 / 1.384146
+    # = 0.716740; half width 1.959964 / 1.384146 * sqrt(0.16 / 10 + 3.841459 / 400)
+    # = 1.415991 * 0.160011 = 0.226578
+    assert wilson(8, 10) == pytest.approx((0.490162, 0.943318), abs=1e-6)
+    # 196 of 200 (the 98 % goal): centre 0.989604 / 1.019207 = 0.970954, half width
+    # 1.923027 * sqrt(0.0196 / 200 + 3.841459 / 160000) = 1.923027 * 0.011046 = 0.021241
+    assert wilson(196, 200) == pytest.approx((0.949713, 0.992196), abs=1e-6)
+    assert wilson(0, 0) == (0.0, 1.0)
+
+
+def _metrics(**changes):
+    values = dict(bounded=True, growth_within=True, transitions_attempted=10,
+                  transitions_settled=10, within_box=True, laps_completed=5, laps_requested=5,
+                  max_e_pos_m=0.1, max_e_slip_rad=0.2, max_e_dir_rad=0.05, rms_e_pos_m=0.03,
+                  growth_e_pos=1.1, growth_e_slip=0.9, growth_e_dir=None,
+                  landing_e_pos_max_m=0.3, landing_e_pos_mean_m=0.2,
+                  landing_e_slip_max_rad=0.1, max_distance_to_circles_m=0.4, entry_time_s=9.7,
+                  sim_time_s=120.0)
+    values.update(changes)
+    return RunMetrics(**values)
+
+
+def test_success_needs_every_criterion():
+    assert judge(_metrics(), None) == (True, None)
+    assert judge(_metrics(growth_within=None, laps_requested=1, laps_completed=1), None)[0]
+    assert "growth" in judge(_metrics(growth_within=False), None)[1]
+    assert "growth not judged" in judge(_metrics(growth_within=None), None)[1]
+    assert "1 of 10 transitions" in judge(_metrics(transitions_settled=9), None)[1]
+    assert "box" in judge(_metrics(within_box=False), None)[1]
+    assert "bounded" in judge(_metrics(bounded=False), None)[1]
+    assert judge(None, "error: boom") == (False, "error: boom")
+
+
+def test_report_says_which_bins_fall_short():
+    config = sweep_config_from_dict(_config(report={"goal": 0.9, "bins": 2}))
+    rows = []
+    for sample in config.samples(40):
+        failed = sample.friction_scale > 1.0 and sample.noise
+        m = _metrics(growth_within=not failed)
+        rows.append(Row(sample.index, sample.name, sample, *judge(m, None), None, m, 1.0))
+    parts = {b.parameter: b for b in breakdowns(config, rows)}
+    low_f, high_f = parts["friction_scale"].bins
+    assert low_f.successes == low_f.runs > 0 and high_f.successes < high_f.runs
+    off, on = parts["noise"].bins
+    assert off.successes == off.runs and on.successes < on.runs
+    assert sum(b.runs for b in parts["delay_ms"].bins) == 40
+    text = report_markdown(config, rows)
+    assert "Below the goal in: friction scale [1.000, 1.030] (nominal)" in text
+    assert "| on |" in text and "lap-to-lap growth beyond the limit" in text
+
+
+BAD = [
+    ({"friction": [{"scale": [1.1, 0.9]}]}, "[[friction]] 0 scale"),
+    ({"delay": {"msec": [1, 2]}}, "[delay].msec"),
+    ({"delay": {"ms": [10, 900]}}, "[delay] ms[1]"),
+    ({"noise": {"probability": 1.5}}, "[noise] probability"),
+    ({"controller": {"name": "autopilot"}}, "[controller] name"),
+    ({"sweep": {"tasks": ["figure9"], "laps": 1}}, "[sweep] tasks[0]"),
+    ({"sweep": {"tasks": ["figure8"], "start": ["flying"]}}, "[sweep] start[0]"),
+    ({"sweep": {"laps": 1}}, "[sweep] tasks"),
+    ({"schema_version": 2}, "schema_version"),
+    ({"friction": [{"scale": [0.9, 1.1], "library": "friction_9"}]}, "[[friction]] 0 library"),
+    ({"case": [{"name": "x"}]}, "friction"),  # cases sample nothing: the distributions go
+]
+
+
+@pytest.mark.parametrize(("change", "key"), BAD)
+def test_bad_config_is_a_one_line_error_naming_the_key(change, key):
+    with pytest.raises(SweepConfigError) as exc:
+        sweep_config_from_dict(_config(**change), "bad.toml")
+    message = str(exc.value)
+    assert message.startswith("bad.toml: ") and key in message and "\n" not in message
+
+
+def test_cli_bad_input_is_one_line_exit_2(tmp_path, capsys):
+    from mjdrift.cli.sweep import main
+
+    (tmp_path / "bad.toml").write_text(SMALL.replace("probability = 0.5", "probabilty = 0.5"))
+    assert main(["--config", str(tmp_path / "bad.toml"), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "[noise].probabilty: unknown key" in err
+    assert main(["--runs", "0"]) == 2
+    assert "--runs must be >= 1" in capsys.readouterr().err
+    assert main(["--config", str(tmp_path / "missing.toml")]) == 2
+    assert "sweep config not found" in capsys.readouterr().err
+
+
+def test_every_controller_and_reference_is_accepted_and_shipped_configs_load():
+    from mjdrift.controllers import CONTROLLERS
+    from mjdrift.datadriven import REFERENCE_METHODS
+
+    for name in CONTROLLERS:
+        for reference in REFERENCE_METHODS:
+            config = sweep_config_from_dict(_config(controller={"name": name,
+                                                                "reference": reference}))
+            assert (config.sample(0).controller, config.sample(0).reference) == \
+                (name, reference)
+    default = load_sweep_config(DEFAULT_CONFIG)
+    assert (default.runs, default.laps, default.tasks, default.reference) == \
+        (200, 5, ("figure8",), "online")
+    assert [(f.low, f.high, f.library) for f in default.friction] == [(0.95, 1.05, "nominal")]
+    assert (default.delay_ms.low, default.delay_ms.high, default.noise_probability) == \
+        (10.0, 40.0, 0.5)
+    assert load_sweep_config(SWEEPS_DIR / "robustness.toml").fixed
+    assert default.goal == 0.98
