@@ -6,12 +6,13 @@ status 128 + the signal (130, 143) and one line. Code that must not be cut in ha
 files that belong together, one IPOPT solve) runs in :func:`deferred`: a signal there is only
 recorded and raised when the block ends. Two facts shape this:
 
-- IPOPT inside CasADi polls Python's signal handlers during a solve; an exception raised
+- IPOPT inside CasADi polls Python's signal handlers during a solve; the exception raised
   there is swallowed (CasADi warns ``KeyboardInterruptException``, the solve returns
-  ``NonIpopt_Exception_Thrown``) and the caller goes on as if the solve had merely failed.
-  :mod:`mjdrift.primitives.trajopt` therefore solves inside :func:`deferred` (the solve runs
-  to its end, well under a second, then the interrupt is raised) and treats that return
-  status as an interrupt when no guard is installed.
+  ``NonIpopt_Exception_Thrown`` within an iteration) and the caller used to go on as if the
+  solve had merely failed. :mod:`mjdrift.primitives.trajopt` takes that return status for the
+  interrupt, drops the warning and raises :func:`interrupt`; :func:`is_interrupt` recognises
+  an interrupt that surfaced as another exception out of a C extension (a SystemError whose
+  cause is the KeyboardInterrupt).
 - Worker processes must not react to the interrupt themselves (a terminal's Ctrl-C reaches
   the whole process group): the command stops them. While the guard is active, processes
   started by ``multiprocessing`` with *spawn* inherit SIGINT ignored (their SIGTERM stays the
@@ -225,6 +226,17 @@ def is_interrupt(exc: BaseException) -> bool:
         seen.add(id(exc))
         exc = exc.__cause__ or exc.__context__
     return pending() is not None
+
+
+def interrupt(message: str = "interrupted") -> KeyboardInterrupt:
+    """The exception to raise for an interrupt detected after the fact (e.g. IPOPT's return
+    status): :class:`Interrupted` with the signal received under a command's handling, else
+    a plain KeyboardInterrupt."""
+    signum = pending()
+    if signum is not None:
+        _state.raised = True
+        return Interrupted(signum)
+    return KeyboardInterrupt(message)
 
 
 # --------------------------------------------------------------------------------------------

@@ -635,7 +635,8 @@ def _calibrate_job(job: tuple[int, Primitive, Params, CalibrationConfig, int, De
         return index, calibrate_primitive(ideal, params, config, seed, design)
     except Exception as exc:  # noqa: BLE001 - a worker must report, not die, on any failure
         if guard.is_interrupt(exc):  # e.g. a SystemError out of CasADi while interrupted:
-            raise  # not a result (a "crashed" record would be kept by a resumed run)
+            # not a result (a "crashed" record would be kept by a resumed run)
+            raise guard.interrupt(f"interrupted ({type(exc).__name__})") from None
         return index, CalibrationResult(tuple(ideal.grid_point), ideal.direction, False,
                                         f"calibration crashed: {type(exc).__name__}: {exc}",
                                         None, None, None, None, 0.0)

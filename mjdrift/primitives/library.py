@@ -166,12 +166,21 @@ class ContentLimits:
     @classmethod
     def current(cls, control_dt: float | None = None) -> ContentLimits:
         """From the config directory's params.toml (``control_dt`` replaces its period, for a
-        run with other parameters) and calibration.toml (if it loads)."""
+        run with other parameters) and calibration.toml (if it loads).  Only the three values
+        are read (a params.toml that is stale in other ways still tells them)."""
+        path = _params.CONFIG_DIR / "params.toml"
         try:
-            params = _params.load_params(_params.CONFIG_DIR / "params.toml")
-        except _params.ParameterError as exc:
-            raise LibraryError(f"cannot check the primitives against the platform: {exc}") \
-                from None
+            data = _params.read_toml(path)
+            values = [data[section][key] for section, key in (
+                ("sim", "control_dt"), ("steering", "max_angle"), ("drive", "omega_max"))]
+        except (_params.ParameterError, KeyError, TypeError) as exc:
+            raise LibraryError(f"cannot check the primitives against the platform: {path}: "
+                               f"{exc}") from None
+        if not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                   and v > 0 for v in values):
+            raise LibraryError(f"cannot check the primitives against the platform: {path}: "
+                               f"control_dt, max_angle and omega_max must be positive numbers")
+        period, max_angle, omega_max = (float(v) for v in values)
         metric = None
         try:
             from mjdrift.primitives.calibration import load_calibration_config
@@ -180,8 +189,8 @@ class ContentLimits:
             metric = (m.scale_r, m.scale_beta, m.scale_V)
         except _params.ParameterError:
             pass  # the first-sample check then compares with the recorded reached state
-        return cls(params.sim.control_dt if control_dt is None else float(control_dt),
-                   params.steering.max_angle, params.drive.omega_max, metric)
+        return cls(period if control_dt is None else float(control_dt), max_angle, omega_max,
+                   metric)
 
 
 # --------------------------------------------------------------------------------------------

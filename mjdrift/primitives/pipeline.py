@@ -8,6 +8,10 @@ and, when iterating, the design model and optimiser of the re-solves); each acce
 primitive is written atomically as soon as it arrives. An interrupted run therefore loses at
 most the primitives in flight, and ``resume`` redoes only what is missing or was calibrated
 from a different ideal primitive or with other settings (a resumed run never mixes them).
+Interrupts (:mod:`mjdrift.cli.guard`): the ideal grid is solved whole or not written (each
+IPOPT solve finishes first, so an interrupt never becomes a cold-start fallback), a real
+primitive and its state entry are saved together, workers are stopped at once; a resumed
+build therefore computes exactly what an uninterrupted one does.
 
 Calibration iterates (``calibration.toml [iteration]``, see
 :mod:`mjdrift.primitives.calibration`): the re-solved references are provenance in each real
@@ -36,7 +40,8 @@ import numpy as np
 
 from mjdrift import params as _params
 from mjdrift.bicycle import BicycleParams, load_bicycle
-from mjdrift.files import atomic_write
+from mjdrift.cli import guard
+from mjdrift.files import atomic_path, atomic_write
 from mjdrift.params import ParameterError, load_params
 from mjdrift.primitives import library as lib
 from mjdrift.primitives.calibration import (
@@ -128,8 +133,9 @@ def _ideal_set(out: Path, resume: bool, log: Callable[[str], None],
     for r in failures:
         log(f"  trajopt failed at {r.grid_point}: {r.reason}")
     # A new ideal set invalidates every real primitive recorded from the old one.
-    for old in (out / "real").glob("*.json"):
-        old.unlink()
+    with guard.deferred():
+        for old in (out / "real").glob("*.json"):
+            old.unlink()
     return lib.load_library(out, kind="ideal")
 
 
@@ -176,11 +182,12 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
         log(f"calibration: {', '.join(changed)} changed since the recorded calibrations: "
             f"redoing all {len(ideals)}")
         state = {}
-        _atomic_json(state_path, state)
-        for old in (out / "real").glob("*.json"):
-            old.unlink()
-        # Record the configs now, so a resume after an interruption keeps the new results.
-        lib.write_manifest(out, base, kinds=("ideal",))
+        with guard.deferred():  # the clear and its record in the manifest as one step
+            _atomic_json(state_path, state)
+            for old in (out / "real").glob("*.json"):
+                old.unlink()
+            # Record the configs now, so a resume after an interruption keeps the new results.
+            lib.write_manifest(out, base, kinds=("ideal",))
     design = Design(bike, trajopt_config)  # the re-solves use the ideal library's design
     settings = settings_sha256(calibration_config, design)
     iteration = {"iterations": calibration_config.iteration.count,
@@ -438,5 +445,6 @@ def plot_library(out: Path, ideal_lib: lib.Library, path: Path) -> None:
     fig.suptitle(f"ccw_to_cw primitives: ideal (bicycle model, grey) vs real (MuJoCo, red); "
                  f"{len(real_prims)} real of {len(ideal_lib)} ideal")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)

@@ -49,19 +49,24 @@ along the samples (:func:`~mjdrift.primitives.primitive.integrate_poses`, trapez
 
 Frames: the reduced state is frame-free; displacements are in the initial body frame (m, rad).
 
-Interrupts: IPOPT inside CasADi polls Python's signal handlers and swallows what they raise
-(the solve returns ``NonIpopt_Exception_Thrown`` after a CasADi warning), so a Ctrl-C would
-only look like a failed solve and the grid would go on with a cold start.  Under a command's
-signal handling (:mod:`mjdrift.cli.guard`) every solve, and every grid point, runs deferred:
-it finishes (well under a second) and the interrupt is raised after it.  Without it, that
-return status is taken as the interrupt it is (these problems hold no other code that could
-throw) and raised as KeyboardInterrupt.  Nothing of an interrupted grid is written.
+Interrupts: IPOPT inside CasADi polls Python's signal handlers and swallows what they raise:
+the solve stops within an iteration and returns ``NonIpopt_Exception_Thrown`` after a CasADi
+warning on stderr, so a Ctrl-C used to look like a failed solve and the grid went on with a
+cold start.  :meth:`InertiaDriftOcp.solve` takes that return status for the interrupt it is
+(these problems hold no other code that could throw), drops the warning and raises
+KeyboardInterrupt (:class:`mjdrift.cli.guard.Interrupted` under a command's signal handling);
+an interrupt that surfaces as another exception out of a CasADi call (a SystemError whose
+cause is the KeyboardInterrupt) is raised as the interrupt too.  Nothing of an interrupted
+grid is written.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -421,10 +426,10 @@ class InertiaDriftOcp:
         signal handling) when interrupted, never a solution of an interrupted solve."""
         if neighbour is not None and guess is not None:
             raise ValueError("pass neighbour or guess, not both")
-        with guard.deferred():  # the interrupt, if any, is raised when the solve has ended
+        with interrupts_raised():
             sol = self._solve(x0, x_des, neighbour, guess)
         if sol.status == INTERRUPTED_STATUS:
-            raise KeyboardInterrupt(f"IPOPT was interrupted ({sol.status})")
+            raise guard.interrupt(f"IPOPT was interrupted ({sol.status})")
         return sol
 
     def _solve(self, x0: Any, x_des: Any | None, neighbour: OcpSolution | None,
@@ -459,9 +464,15 @@ class InertiaDriftOcp:
                 args["x0"] = self._pack(X, U, T)
             solver = self._cold
         start = time.perf_counter()
-        out = solver(**args)
+        # CasADi writes its warnings to sys.stderr; the one an interrupt causes is dropped,
+        # any other passed on.
+        captured = io.StringIO()
+        with contextlib.redirect_stderr(captured):
+            out = solver(**args)
         elapsed = time.perf_counter() - start
         stats = solver.stats()
+        if stats.get("return_status") != INTERRUPTED_STATUS and captured.getvalue():
+            sys.stderr.write(captured.getvalue())
         z = np.asarray(out["x"], float).ravel()
         X, U, T = self._unpack(z)
         terminal = float(np.linalg.norm((X[-1] - x_des) / self._scale))
@@ -487,6 +498,21 @@ class InertiaDriftOcp:
         """The transcription's integrator: state after ``h`` s from x with inputs
         u = (delta, omega) held (numerically, through the same RK4 function)."""
         return np.asarray(self._rk4(np.asarray(x, float), np.asarray(u, float), h)).ravel()
+
+
+@contextlib.contextmanager
+def interrupts_raised():
+    """An interrupt that surfaces as another exception out of a CasADi call (a SystemError
+    whose cause is the KeyboardInterrupt raised in a signal handler) is raised as the
+    interrupt it is."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        raise
+    except Exception as exc:
+        if guard.is_interrupt(exc):
+            raise guard.interrupt(f"interrupted ({type(exc).__name__})") from None
+        raise
 
 
 def _rk4_function(bike: BicycleParams, steps: int) -> ca.Function:
@@ -679,7 +705,7 @@ def solve_grid(
 
         bar = tqdm(total=len(order), desc="inertia-drift OCP", unit="pt")
     for q in order:
-        with guard.deferred():  # one grid point at a time: never half of its attempts
+        with interrupts_raised():  # to_primitive's CasADi calls too
             _solve_point(ocp, q, axes, eps, solved, results)
         if bar is not None:
             bar.update(1)
