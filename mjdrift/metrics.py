@@ -16,6 +16,7 @@ video) come from ``config/metrics.toml``, validated like ``params.toml``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +43,7 @@ class BoundsConfig:
 
     def validate(self, where: str) -> None:
         _check(self, where, lambda v: v > 0, "must be > 0", *ERRORS)
+        _at_most(self, where, {"e_pos": 10.0, "e_slip": math.pi, "e_dir": math.pi})
 
 
 @dataclass(frozen=True)
@@ -55,6 +57,7 @@ class WindowConfig:
     def validate(self, where: str) -> None:
         _check(self, where, lambda v: v >= 0, "must be >= 0", "handover_exclusion",
                "settle_filter")
+        _at_most(self, where, {"handover_exclusion": 60.0, "settle_filter": 10.0})
 
 
 @dataclass(frozen=True)
@@ -67,6 +70,7 @@ class EpisodeConfig:
     def validate(self, where: str) -> None:
         _check(self, where, lambda v: v > 0, "must be > 0", "max_time_base",
                "max_time_per_segment")
+        _at_most(self, where, {"max_time_base": 3600.0, "max_time_per_segment": 3600.0})
 
     def max_time(self, laps: int, circles: int) -> float:
         """Time limit (s) of an episode of ``laps`` laps over ``circles`` circles."""
@@ -90,6 +94,7 @@ class VideoConfig:
                "must be a whole number from 0 to 16", "samples")
         _check(self, where, lambda v: v == int(v) and v <= 4096,
                "must be a whole number of pixels <= 4096", "width", "height")
+        _at_most(self, where, {"fps": 240.0, "trail": 60.0})
 
 
 @dataclass(frozen=True)
@@ -105,6 +110,8 @@ class GrowthConfig:
         _check(self, where, lambda v: v >= 1, "must be >= 1", "limit")
         _check(self, where, lambda v: v >= 0, "must be >= 0", "slack_e_pos", "slack_e_slip",
                "slack_e_dir")
+        _at_most(self, where, {"limit": 100.0, "slack_e_pos": 10.0, "slack_e_slip": math.pi,
+                               "slack_e_dir": math.pi})
 
     def slack(self, name: str) -> float:
         """The slack of error ``name`` (one of :data:`ERRORS`)."""
@@ -123,6 +130,7 @@ class TargetsConfig:
     def validate(self, where: str) -> None:
         _check(self, where, lambda v: v >= 0, "must be >= 0", "dwell")
         _check(self, where, lambda v: v > 0, "must be > 0", "gate")
+        _at_most(self, where, {"dwell": 100.0, "gate": 10.0})
 
 
 @dataclass(frozen=True)
@@ -136,6 +144,7 @@ class RewardConfig:
 
     def validate(self, where: str) -> None:
         _check(self, where, lambda v: v >= 0, "must be >= 0", "e_pos", "e_slip", "e_dir")
+        _at_most(self, where, {"e_pos": 1e3, "e_slip": 1e3, "e_dir": 1e3})
 
 
 @dataclass(frozen=True)
@@ -163,6 +172,15 @@ def load_metrics_config(path: str | Path | None = None) -> MetricsConfig:
     """Load and validate the run settings (default: the packaged ``metrics.toml``)."""
     path = Path(path) if path is not None else METRICS_FILE
     return MetricsConfig(**load_sections(path, _SECTIONS), source=str(path))
+
+
+def _at_most(obj: Any, where: str, limits: dict[str, float]) -> None:
+    """Plausible upper bounds (far beyond any use; below what would overflow a run)."""
+    for name, limit in limits.items():
+        value = getattr(obj, name)
+        if value > limit:
+            raise ParameterError(f"{where}.{name}: must be at most {limit:g} (a plausible "
+                                 f"bound), got {value:g}")
 
 
 def _check(obj: Any, where: str, ok, what: str, *names: str) -> None:

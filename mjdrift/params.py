@@ -3,8 +3,10 @@
 ``params.toml`` holds the hand-set platform values (physics step, tyre friction, actuator
 lags/delays/limits, estimation noise, controller gains); ``bicycle.toml`` holds the bicycle
 design model, written by ``scripts/identify.py``. Every file is validated on load: a missing
-file, a missing key, a wrong type or an out-of-range value raises :class:`ParameterError`
-naming the file, the key and what to do.
+file (or one the OS refuses, or not UTF-8 TOML), a missing key, a wrong type or an
+out-of-range value raises :class:`ParameterError` naming the file, the key and what to do.
+Every number also has a plausible upper bound (``LIMITS`` of its section: far beyond any
+1/10-scale car, below what would overflow the simulation or the controllers).
 
 ``load_params(overlay=...)`` merges an overlay ``{section: {key: value}}`` onto the file's data
 before validation (built from ``--params FILE`` / ``--set section.key=value`` by
@@ -16,11 +18,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 PARAMS_FILE = CONFIG_DIR / "params.toml"
@@ -34,6 +37,9 @@ class ParameterError(ValueError):
 
 @dataclass(frozen=True)
 class SimParams:
+    # |value| <= these (a plausible bound, checked by build_section)
+    LIMITS: ClassVar[dict[str, float]] = {"physics_dt": 0.01, "control_dt": 0.1, "gravity": 100.0}
+
     physics_dt: float  # s
     control_dt: float  # s
     gravity: float  # m/s^2
@@ -55,6 +61,9 @@ class SimParams:
 
 @dataclass(frozen=True)
 class TyreParams:
+    # |value| <= these (a plausible bound, checked by build_section)
+    LIMITS: ClassVar[dict[str, float]] = {"friction": 5.0}
+
     friction: float  # Coulomb sliding friction coefficient of the wheel contacts
 
     def validate(self, where: str) -> None:
@@ -63,6 +72,10 @@ class TyreParams:
 
 @dataclass(frozen=True)
 class SteeringParams:
+    # |value| <= these (a plausible bound, checked by build_section)
+    LIMITS: ClassVar[dict[str, float]] = {"max_angle": 1.2, "time_constant": 1.0,
+                                          "delay": 0.5, "kp": 1e4, "kv": 1e3}
+
     max_angle: float  # rad
     time_constant: float  # s
     delay: float  # s
@@ -76,6 +89,10 @@ class SteeringParams:
 
 @dataclass(frozen=True)
 class DriveParams:
+    # |value| <= these (a plausible bound, checked by build_section)
+    LIMITS: ClassVar[dict[str, float]] = {"omega_max": 2000.0, "time_constant": 1.0,
+                                          "delay": 0.5, "kv": 1e3, "max_torque": 100.0}
+
     omega_max: float  # rad/s
     time_constant: float  # s
     delay: float  # s
@@ -89,6 +106,10 @@ class DriveParams:
 
 @dataclass(frozen=True)
 class EstimationParams:
+    # |value| <= these (a plausible bound, checked by build_section)
+    LIMITS: ClassVar[dict[str, float]] = {"pos_noise_std": 1.0, "yaw_noise_std": 1.0,
+                                          "accel_psd": 1e4, "yaw_accel_psd": 1e5}
+
     pos_noise_std: float  # m
     yaw_noise_std: float  # rad
     accel_psd: float  # (m/s^2)^2 s
@@ -105,6 +126,9 @@ class EstimationParams:
 
 @dataclass(frozen=True)
 class CheckParams:
+    # |value| <= these (a plausible bound, checked by build_section)
+    LIMITS: ClassVar[dict[str, float]] = {"max_speed": 1000.0, "max_tilt": math.pi}
+
     max_speed: float  # m/s
     max_tilt: float  # rad
 
@@ -115,6 +139,14 @@ class CheckParams:
 @dataclass(frozen=True)
 class SustainedParams:
     """Gains of the sustained-drift controller (see params.toml [sustained] for units)."""
+
+    # |value| <= these (a plausible bound, checked by build_section)
+    LIMITS: ClassVar[dict[str, float]] = {
+        "steer_ff": 1.0, "beta_kp": 100.0, "beta_ki": 100.0, "beta_int_limit": math.pi / 2,
+        "yaw_kr": 100.0, "pos_kp": 100.0, "dir_kd": 100.0, "curvature_min": 100.0,
+        "curvature_max": 100.0, "alat_init": 100.0, "alat_tau": 100.0, "speed_kp": 1e4,
+        "speed_ki": 1e4, "speed_int_limit": 2000.0, "beta_omega_k": 1e4, "lock_omega_k": 1e4,
+        "slip_ratio": 20.0, "slip_ratio_slope": 20.0}
 
     steer_ff: float
     beta_kp: float
@@ -149,6 +181,12 @@ class SustainedParams:
 class EntryParams:
     """Guide manoeuvre from rest into sustained drift (params.toml [entry])."""
 
+    # |value| <= these (a plausible bound, checked by build_section)
+    LIMITS: ClassVar[dict[str, float]] = {
+        "speed": 10.0, "accel": 50.0, "heading_kp": 100.0, "lateral_kp": 100.0,
+        "kick_lead": 10.0, "kick_steer": math.pi / 2, "kick_omega": 2000.0,
+        "handover_beta": math.pi / 2, "timeout": 600.0}
+
     speed: float
     accel: float
     heading_kp: float
@@ -169,6 +207,10 @@ class EntryParams:
 class SettleParams:
     """When a sustained drift counts as settled (params.toml [settle])."""
 
+    # |value| <= these (a plausible bound, checked by build_section)
+    LIMITS: ClassVar[dict[str, float]] = {"e_pos": 10.0, "e_slip": math.pi, "e_dir": math.pi,
+                                          "hold": 600.0}
+
     e_pos: float  # m
     e_slip: float  # rad
     e_dir: float  # rad
@@ -182,6 +224,15 @@ class SettleParams:
 @dataclass(frozen=True)
 class PlannerParams:
     """Thresholds of the primitive-based planner (params.toml [planner])."""
+
+    # |value| <= these (a plausible bound, checked by build_section)
+    LIMITS: ClassVar[dict[str, float]] = {
+        "dwell": 100.0, "init_e_pos": 10.0, "init_e_slip": math.pi, "init_e_dir": math.pi,
+        "end_error": 1e3, "state_filter": 10.0, "scale_e_pos": 10.0, "scale_e_slip": math.pi,
+        "scale_e_dir": math.pi, "handover_e_slip": math.pi, "settle_timeout": 600.0,
+        "handover_min_fraction": 1.0, "fallback_margin": 10.0, "approach_offset": math.pi / 2,
+        "approach_time": 60.0, "approach_patience": 60.0, "approach_gain": 10.0,
+        "approach_max": math.pi / 2, "tracking_yaw_gain": 100.0, "tracking_rate_scale": 10.0}
 
     dwell: float  # revolutions
     init_e_pos: float  # m
@@ -269,13 +320,19 @@ T = TypeVar("T")
 def read_toml(path: str | Path) -> dict[str, Any]:
     """Read a TOML file, turning every failure into a :class:`ParameterError`."""
     path = Path(path)
-    if not path.is_file():
+    if os.path.lexists(path) and not path.exists():
+        raise ParameterError(f"{path}: cannot read (a broken symbolic link or a symlink loop)")
+    if path.is_dir():
+        raise ParameterError(f"{path}: is a directory, not a parameter file")
+    if not path.exists():
         raise ParameterError(f"parameter file not found: {path}")
     try:
         with path.open("rb") as fh:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
         raise ParameterError(f"{path}: not valid TOML ({exc}); fix the syntax") from None
+    except RecursionError:
+        raise ParameterError(f"{path}: nested too deeply to be a parameter file") from None
     except UnicodeDecodeError as exc:
         raise ParameterError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start}); "
                              "save it as UTF-8 TOML") from None
@@ -304,6 +361,10 @@ def build_section(cls: type[T], table: Any, where: str) -> T:
         if not math.isfinite(value):
             raise ParameterError(f"{where}.{name}: must be finite, got {value!r}")
         values[name] = float(value)
+    for name, limit in getattr(cls, "LIMITS", {}).items():
+        if abs(values[name]) > limit:
+            raise ParameterError(f"{where}.{name}: |value| must be at most {limit:g} (a "
+                                 f"plausible bound), got {values[name]:g}")
     obj = cls(**values)
     validate = getattr(obj, "validate", None)
     if validate is not None:

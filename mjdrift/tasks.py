@@ -2,16 +2,17 @@
 
 A task file (TOML)::
 
-    name = "figure8"            # required, non-empty string
+    name = "figure8"            # required, non-empty string (at most 100 characters, no
+                                # control characters; a run folder uses it sanitised)
     description = "..."         # optional string
-    radius = 1.0                # optional, m, > 0, the same for all circles (default 1.0)
+    radius = 1.0                # optional, m, in (0, 20], the same for all circles (default 1.0)
     beta_ref = 1.0              # optional, rad, sideslip magnitude in (0, pi/2) (default 1.0)
     [start]                     # optional: where the car starts at rest (world frame)
     x = 1.5                     # m
     y = 2.0                     # m
     psi = 3.141593              # rad, heading
-    [[circles]]                 # required, at least one
-    center = [0.0, 1.0]         # m, world frame
+    [[circles]]                 # required, at least one (at most 100)
+    center = [0.0, 1.0]         # m, world frame (|x|, |y| <= 1000, as the start)
     direction = "ccw"           # "ccw" (beta < 0) or "cw" (beta > 0)
     [[circles]]
     center = [0.0, -1.0]
@@ -29,12 +30,15 @@ on the outer side of the first circle (away from the other circles' centroid; be
 for a lone circle), turned just as far as needed to keep the run-up at least
 :data:`START_CLEARANCE` m clear of the other circles.
 
-Every problem raises :class:`TaskError` naming the file and the fault.
+Every problem raises :class:`TaskError` naming the file and the fault (also a file the OS
+refuses to read, one that is not UTF-8 TOML or nests too deeply, a directory or a symlink
+loop given as the task).
 """
 
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -51,6 +55,10 @@ DEFAULT_BETA_REF = 1.0  # rad
 TANGENCY_TOL = 0.02  # relative tolerance on the centre distance 2R of neighbours
 DEFAULT_RUNUP = 1.5  # m, straight run-up before the first circle (start ~0.8 m off a 1 m circle)
 START_CLEARANCE = 0.5  # m, wanted clearance between the run-up and the other circles
+MAX_RADIUS = 20.0  # m: twenty times the circles the primitives are calibrated for
+MAX_COORDINATE = 1000.0  # m, |x| and |y| of circle centres and the start
+MAX_CIRCLES = 100
+MAX_NAME = 100  # characters
 
 _TOP_KEYS = ("name", "description", "radius", "beta_ref", "start", "circles")
 _CIRCLE_KEYS = ("center", "direction")
@@ -90,6 +98,9 @@ class Task:
         if len(start) != 3 or not all(math.isfinite(v) for v in start):
             raise TaskError(f"{self.source}: start must be three finite numbers (x, y, psi), "
                             f"got {self.start!r}")
+        if max(abs(start[0]), abs(start[1])) > MAX_COORDINATE or abs(start[2]) > 1e3:
+            raise TaskError(f"{self.source}: start ({start[0]:g}, {start[1]:g}) m must have "
+                            f"|x| and |y| at most {MAX_COORDINATE:g} m (and |psi| <= 1000 rad)")
         # Heading stored in (-pi, pi] so rotated/mirrored copies compare cleanly.
         object.__setattr__(self, "start", (start[0], start[1], wrap_angle(start[2])))
 
@@ -160,13 +171,19 @@ class Task:
 def _check_circles(circles: tuple[Circle, ...], radius: float, where: str) -> None:
     """Chain rules: non-empty, same radius, neighbours (cyclic) touch externally and alternate."""
     if not (isinstance(radius, int | float) and not isinstance(radius, bool)
-            and math.isfinite(radius) and radius > 0):
-        raise TaskError(f"{where}: radius must be a finite number > 0 m, got {radius!r}")
+            and math.isfinite(radius) and 0 < radius <= MAX_RADIUS):
+        raise TaskError(f"{where}: radius must be a number in (0, {MAX_RADIUS:g}] m, "
+                        f"got {radius!r}")
     if not circles:
         raise TaskError(f"{where}: circles is empty; give at least one [[circles]] table")
+    if len(circles) > MAX_CIRCLES:
+        raise TaskError(f"{where}: {len(circles)} circles, at most {MAX_CIRCLES}")
     for i, c in enumerate(circles):
         if not isinstance(c, Circle):
             raise TaskError(f"{where}: circles[{i}] is not a Circle: {c!r}")
+        if not all(math.isfinite(v) and abs(v) <= MAX_COORDINATE for v in c.center):
+            raise TaskError(f"{where}: circles[{i}].center {list(c.center)} must be finite, "
+                            f"|x| and |y| at most {MAX_COORDINATE:g} m")
         if abs(c.radius - radius) > 1e-9 * radius:
             raise TaskError(f"{where}: circles[{i}] has radius {c.radius} m, the task's "
                             f"radius is {radius} m (all circles share it)")
@@ -245,9 +262,18 @@ def _segment_distance(p: tuple[float, float], q: tuple[float, float],
 
 # --- parsing ----------------------------------------------------------------------------------
 
+def _short(value: Any, limit: int = 60) -> str:
+    """``repr(value)`` cut to ``limit`` characters (a message stays one readable line)."""
+    try:
+        text = repr(value)
+    except RecursionError:
+        text = f"<a deeply nested {type(value).__name__}>"
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
 def _number(value: Any, where: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise TaskError(f"{where}: expected a number, got {value!r}")
+        raise TaskError(f"{where}: expected a number, got {_short(value)}")
     if not math.isfinite(value):
         raise TaskError(f"{where}: must be finite, got {value!r}")
     return float(value)
@@ -255,11 +281,12 @@ def _number(value: Any, where: str) -> float:
 
 def _check_keys(table: Any, allowed: Sequence[str], where: str) -> None:
     if not isinstance(table, dict):
-        raise TaskError(f"{where}: expected a table, got {table!r}")
+        raise TaskError(f"{where}: expected a table, got {_short(table)}")
     unknown = sorted(set(table) - set(allowed))
     if unknown:
-        raise TaskError(f"{where}: unknown key(s) {', '.join(unknown)} "
-                        f"(known: {', '.join(allowed)})")
+        names = ", ".join(map(str, unknown))
+        names = names if len(names) <= 60 else names[:60] + "..."
+        raise TaskError(f"{where}: unknown key(s) {names} (known: {', '.join(allowed)})")
 
 
 def task_from_dict(data: dict[str, Any], source: str = "<memory>") -> Task:
@@ -272,12 +299,16 @@ def task_from_dict(data: dict[str, Any], source: str = "<memory>") -> Task:
     name = data["name"]
     if not isinstance(name, str) or not name.strip():
         raise TaskError(f"{source}: name must be a non-empty string, got {name!r}")
+    if len(name) > MAX_NAME or not name.isprintable():
+        raise TaskError(f"{source}: name must be at most {MAX_NAME} printable characters "
+                        f"(no control characters), got {name[:MAX_NAME]!r}"
+                        + ("..." if len(name) > MAX_NAME else ""))
     description = data.get("description", "")
     if not isinstance(description, str):
-        raise TaskError(f"{source}: description must be a string, got {description!r}")
+        raise TaskError(f"{source}: description must be a string, got {_short(description)}")
     radius = _number(data.get("radius", DEFAULT_RADIUS), f"{source}: radius")
-    if radius <= 0:
-        raise TaskError(f"{source}: radius must be > 0 m, got {radius!r}")
+    if not 0 < radius <= MAX_RADIUS:
+        raise TaskError(f"{source}: radius must be in (0, {MAX_RADIUS:g}] m, got {radius!r}")
     beta_ref = _number(data.get("beta_ref", DEFAULT_BETA_REF), f"{source}: beta_ref")
     if not 0.0 < beta_ref < math.pi / 2:
         raise TaskError(f"{source}: beta_ref is the sideslip magnitude and must be in "
@@ -286,7 +317,9 @@ def task_from_dict(data: dict[str, Any], source: str = "<memory>") -> Task:
     raw = data["circles"]
     if not isinstance(raw, list):
         raise TaskError(f"{source}: circles must be an array of tables ([[circles]]), "
-                        f"got {raw!r}")
+                        f"got {_short(raw)}")
+    if len(raw) > MAX_CIRCLES:
+        raise TaskError(f"{source}: {len(raw)} circles, at most {MAX_CIRCLES}")
     circles = []
     for i, table in enumerate(raw):
         where = f"{source}: circles[{i}]"
@@ -296,11 +329,16 @@ def task_from_dict(data: dict[str, Any], source: str = "<memory>") -> Task:
                 raise TaskError(f"{where}: missing key '{key}'")
         center = table["center"]
         if not isinstance(center, list) or len(center) != 2:
-            raise TaskError(f"{where}.center: expected two numbers [x, y] in m, got {center!r}")
+            raise TaskError(f"{where}.center: expected two numbers [x, y] in m, "
+                            f"got {_short(center)}")
         cx, cy = (_number(v, f"{where}.center") for v in center)
+        if max(abs(cx), abs(cy)) > MAX_COORDINATE:
+            raise TaskError(f"{where}.center: |x| and |y| must be at most {MAX_COORDINATE:g} m, "
+                            f"got [{cx:g}, {cy:g}]")
         direction = table["direction"]
-        if direction not in DIRECTIONS:
-            raise TaskError(f"{where}.direction: expected \"ccw\" or \"cw\", got {direction!r}")
+        if not isinstance(direction, str) or direction not in DIRECTIONS:
+            raise TaskError(f"{where}.direction: expected \"ccw\" or \"cw\", "
+                            f"got {_short(direction)}")
         circles.append(Circle((cx, cy), radius, direction))
 
     start = None
@@ -331,7 +369,12 @@ def load_task(name_or_path: str | Path) -> Task:
     else:
         path = Path(name_or_path)
         source = text  # name the file the way the user wrote it
-        if not path.is_file():
+        if os.path.lexists(path) and not path.exists():
+            raise TaskError(f"{source}: cannot read task file (a broken symbolic link or a "
+                            f"symlink loop)")
+        if path.is_dir():
+            raise TaskError(f"{source}: is a directory, not a task file")
+        if not path.is_file() and not path.exists():
             looks_like_path = (isinstance(name_or_path, Path) or path.suffix == ".toml"
                                or "/" in text or "\\" in text)
             if looks_like_path:
@@ -343,9 +386,17 @@ def load_task(name_or_path: str | Path) -> Task:
             data = tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
         raise TaskError(f"{source}: not valid TOML ({exc})") from None
+    except UnicodeDecodeError as exc:
+        raise TaskError(f"{source}: not UTF-8 text ({exc.reason} at byte {exc.start}); save "
+                        f"it as UTF-8 TOML") from None
+    except RecursionError:
+        raise TaskError(f"{source}: nested too deeply to be a task file") from None
     except OSError as exc:
-        raise TaskError(f"{source}: cannot read task file ({exc.strerror})") from None
-    return task_from_dict(data, source)
+        raise TaskError(f"{source}: cannot read task file ({exc.strerror or exc})") from None
+    try:
+        return task_from_dict(data, source)
+    except RecursionError:
+        raise TaskError(f"{source}: nested too deeply to be a task file") from None
 
 
 def describe(task: Task) -> str:

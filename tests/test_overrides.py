@@ -298,13 +298,14 @@ def test_read_overlay_undecodable(tmp_path):
     assert str(path) in str(info.value)
 
 
-@pytest.mark.parametrize("make", [lambda d: d / "missing.toml", lambda d: d])
-def test_read_overlay_missing_or_not_a_file(tmp_path, make):
+@pytest.mark.parametrize("make, message", [(lambda d: d / "missing.toml", "not found"),
+                                           (lambda d: d, "is a directory")])
+def test_read_overlay_missing_or_not_a_file(tmp_path, make, message):
     path = make(tmp_path)
-    with pytest.raises(ParameterError, match="not found") as info:
+    with pytest.raises(ParameterError, match=message) as info:
         read_overlay(path)
     assert str(path) in str(info.value)
-    with pytest.raises(ParameterError, match="not found"):
+    with pytest.raises(ParameterError, match=message):
         build_overlay(path, ["planner.dwell=0.5"])
 
 

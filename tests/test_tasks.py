@@ -163,7 +163,7 @@ BAD = {
     "unknown_circle_key": ('name = "t"\n[[circles]]\ncenter = [0, 0]\ndirection = "ccw"\n'
                            'speed = 2\n', r"circles\[0\]: unknown key\(s\) speed"),
     "string_radius": ('name = "t"\nradius = "1.0"\n' + GOOD, r"radius: expected a number"),
-    "zero_radius": ('name = "t"\nradius = 0\n' + GOOD, r"radius must be > 0"),
+    "zero_radius": ('name = "t"\nradius = 0\n' + GOOD, r"radius must be in \(0, 20\] m"),
     "nan_radius": ('name = "t"\nradius = nan\n' + GOOD, r"radius: must be finite"),
     "missing_name": (GOOD, r"missing key 'name'"),
     "missing_circles": ('name = "t"\n', r"missing key 'circles'"),
