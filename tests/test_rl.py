@@ -136,7 +136,7 @@ def test_bad_policy_file_is_a_clear_error_naming_it(tmp_path, content):
 def _weights(**kw):
     base = dict(w_pos=1.0, pos_scale=0.1, w_slip=2.0, slip_scale=0.2, w_dir=0.5,
                 dir_scale=0.4, w_speed=0.25, speed_ref=2.0, w_du=3.0, lost_e_pos=0.8,
-                lost_e_slip=0.7, lost_penalty=100.0)
+                lost_e_slip=0.7, lost_grace=3.0, lost_penalty=100.0)
     base.update(kw)
     return dataclasses.replace(CONFIG.reward, **base)
 
@@ -164,6 +164,10 @@ def test_lost_drift():
     assert "e_pos" in lost((0.0, -0.81, 0.0), w)
     assert "e_slip" in lost((-0.71, 0.0, 0.0), w)
     assert lost((math.nan, 0.0, 0.0), w) == "non-finite errors"
+    # Right after the target moved to the next circle the sideslip may be far off (the flip).
+    assert lost((-2.0, 0.0, 0.0), w, since_switch=1.0) is None
+    assert "e_slip" in lost((-2.0, 0.0, 0.0), w, since_switch=3.0)
+    assert "e_pos" in lost((-2.0, 0.9, 0.0), w, since_switch=0.0)
 
 
 def test_the_shipped_config_loads_and_its_action_map_is_checked(tmp_path):

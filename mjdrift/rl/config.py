@@ -89,11 +89,12 @@ class RewardConfig:
     w_du: float
     lost_e_pos: float
     lost_e_slip: float
+    lost_grace: float
     lost_penalty: float
 
     def validate(self, where: str) -> None:
         _non_negative(self, where, "w_pos", "w_slip", "w_dir", "w_speed", "w_du",
-                      "lost_penalty")
+                      "lost_grace", "lost_penalty")
         _positive(self, where, "pos_scale", "slip_scale", "dir_scale", "speed_ref",
                   "lost_e_pos", "lost_e_slip")
 

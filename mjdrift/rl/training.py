@@ -431,7 +431,7 @@ def train(task: str, *, timesteps: int | None = None, seed: int = 0, envs: int =
             print(f"warning: {config.source} changed since the checkpoints were written",
                   file=sys.stderr)
         state.update(old)
-        state["timesteps"] = steps
+        state.update(timesteps=steps, envs=envs, seed=seed)  # this session's
         state["episodes"] = sum(1 for r in read_csv(out / "episodes.csv")
                                 if int(float(r["timesteps"])) <= steps)
         _truncate_csv(out / "episodes.csv", steps)
@@ -476,4 +476,22 @@ def train(task: str, *, timesteps: int | None = None, seed: int = 0, envs: int =
     callback._on_training_end()
     venv.close()
     plot_learning_curve(out, f"PPO on {task}")
+    _record_run(out, state)
     return dict(state, final_evaluation=row)
+
+
+def _record_run(out: Path, state: dict) -> None:
+    """Add the whole training run (steps, wall time, episodes, best) to the provenance of
+    the exported policies (each was written when it was selected, mid-run)."""
+    from mjdrift.rl.policy import load_policy
+
+    run = {k: state.get(k) for k in ("timesteps", "wall_time_s", "episodes", "envs",
+                                      "best_timesteps")}
+    for name in ("policy", "final"):
+        if not (out / f"{name}.npz").exists():
+            continue
+        policy = load_policy(out / f"{name}.npz")
+        policy.provenance["run"] = run
+        save_policy(out / f"{name}.npz", policy)
+        atomic_write(out / f"{name}.json",
+                     (json.dumps(json_ready(policy.provenance), indent=2) + "\n").encode())

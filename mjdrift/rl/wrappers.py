@@ -77,6 +77,8 @@ class DriftRLEnv(gymnasium.Wrapper):
             obs = info["observation"]
             self._command, self._action = command, a
         self._f = mirror_sign(obs)
+        self._target = int(obs["target_index"])
+        self._since_switch = float("inf")
         self._stats = {"steps": 0, "return": 0.0, "max_e_pos": 0.0, "max_e_slip": 0.0,
                        "terms": dict.fromkeys(("pos", "slip", "dir", "speed", "du"), 0.0)}
         return features(obs, self._command).astype(np.float32), info
@@ -98,7 +100,11 @@ class DriftRLEnv(gymnasium.Wrapper):
         if terminated:  # the environment failed (no laps are set: nothing else ends it)
             why = info.get("failure") or "environment ended"
         else:
-            why = lost(errors, self.config.reward)
+            target = int(obs["target_index"])
+            dt = self.drift_task.params.sim.control_dt
+            self._since_switch = 0.0 if target != self._target else self._since_switch + dt
+            self._target = target
+            why = lost(errors, self.config.reward, self._since_switch)
             if why is not None:
                 terminated = True
                 why = f"drift lost: {why}"
