@@ -92,7 +92,7 @@ def test_subcommand_help_names_the_command(capsys):
 @pytest.mark.parametrize("script, args, fragment", [
     ("run_task.py", ("circle", "--laps", "0"), "run_task.py: error: --laps must be >= 1"),
     ("compare_baselines.py", ("--laps", "0"), "compare_baselines.py: error: --laps"),
-    ("calibrate.py", ("--workers", "0"), "calibrate.py: --workers must be >= 1"),
+    ("calibrate.py", ("--workers", "0"), "calibrate.py: error: --workers must be between 1 and 64"),
 ])
 def test_old_scripts_still_work(script, args, fragment):
     _one_line_error(_run([sys.executable, ROOT / "scripts" / script, *args], timeout=120),

@@ -1,8 +1,10 @@
 """Measure platform throughput and write it to a JSON file.
 
-    mjdrift benchmark --out bench.json [--laps N] [--calibrate [--no-table]]
+    mjdrift benchmark --out bench.json [--laps N] [--calibrate [--no-table]] [--overwrite]
 
-(``python scripts/benchmark.py ...`` is the same.)
+(``python scripts/benchmark.py ...`` is the same.) An existing --out file is refused unless
+``--overwrite``; it is written atomically at the end (its folder locked meanwhile). Exit 0,
+2 for bad input (one line), 130 / 143 when SIGINT / SIGTERM stopped it (nothing written).
 
 Everything runs in one process, so the ratios (closed loop vs raw physics) are fair; absolute
 rates depend on the machine and on what else it runs. See mjdrift/benchmark.py for what each
@@ -15,16 +17,26 @@ import sys
 from pathlib import Path
 
 from mjdrift.benchmark import run_benchmarks
+from mjdrift.cli import (
+    EXIT_BAD_INPUT,
+    OneLineParser,
+    UsageError,
+    check_run_options,
+    check_workers,
+    guard,
+)
 from mjdrift.datadriven import REFERENCE_METHODS
-from mjdrift.files import json_ready
+from mjdrift.files import atomic_write, json_ready
 
 PROG = "benchmark.py"  # the name in messages when not run as `mjdrift benchmark`
 
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("benchmark.json"),
+    parser = OneLineParser(prog=prog, description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=guard.path_arg, default=Path("benchmark.json"),
                         help="JSON file to write (default: benchmark.json)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --out file")
     parser.add_argument("--laps", type=int, default=2,
                         help="laps of the figure-8 closed loop (default 2)")
     parser.add_argument("--reference", default="online",
@@ -45,21 +57,47 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    parser = build_parser(prog)
-    args = parser.parse_args(argv)
-    if args.laps < 1 or args.workers < 1:
-        parser.error("--laps and --workers must be >= 1")
+    with guard.handling_signals():
+        try:
+            return _main(argv, prog)
+        except KeyboardInterrupt as exc:
+            print(f"{prog}: interrupted by {guard.signal_name(getattr(exc, 'signum', None))}; "
+                  f"nothing written", file=sys.stderr)
+            return guard.exit_status(exc)
+
+
+def _main(argv: list[str] | None, prog: str) -> int:
+    try:
+        args = build_parser(prog).parse_args(argv)
+        check_run_options(args.laps, None, None)
+        check_workers(args.workers)
+        out = guard.OutputFile(args.out, overwrite=args.overwrite)
+        out.check()
+    except UsageError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
 
     def say(text: str) -> None:
         if not args.quiet:
             print(text, file=sys.stderr, flush=True)
 
-    results = run_benchmarks(laps=args.laps, reference=args.reference,
-                             profile=not args.no_profile, calibrate=args.calibrate,
-                             calibrate_table=not args.no_table, workers=args.workers,
-                             table_loop=not args.no_table_loop, say=say)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(json_ready(results), indent=2, allow_nan=False) + "\n")
+    try:
+        with out:
+            results = run_benchmarks(laps=args.laps, reference=args.reference,
+                                     profile=not args.no_profile, calibrate=args.calibrate,
+                                     calibrate_table=not args.no_table, workers=args.workers,
+                                     table_loop=not args.no_table_loop, say=say)
+            atomic_write(args.out, (json.dumps(json_ready(results), indent=2,
+                                               allow_nan=False) + "\n").encode())
+    except UsageError as exc:  # the folder is in use by another process
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    report(results, args.out)
+    return 0
+
+
+def report(results: dict, out: Path) -> None:
+    """The printed summary of ``results`` (written to ``out``)."""
     def show(value) -> str:
         if isinstance(value, dict):
             return ", ".join(f"{k} {show(v)}" for k, v in value.items()
@@ -84,8 +122,7 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
             paired = f" (median of the paired repeats {paired:.3f})" if paired else ""
             print(f"{'target (' + run + ')':>32}: {name} {show(check['value'])} "
                   f"{check['target']}: {'met' if check['met'] else 'NOT met'}{paired}")
-    print(f"written to {args.out}")
-    return 0
+    print(f"written to {out}")
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 Usage::
 
     mjdrift compare [--laps N] [--out DIR] [--reference METHOD] [--max-time S] [--quiet]
+                    [--overwrite]
 
 (``python scripts/compare_baselines.py ...`` is the same.)
 
@@ -19,8 +20,12 @@ through the same runner and metrics (:func:`mjdrift.runner.run_episode`), and wr
   lap, target circles grey.
 
 A method that fails (simulation blow-up, entry failure, time limit, car leaving the circles)
-is recorded as such; the script goes on with the next. Exit status: 0 when the comparison was
-written, 2 for bad input (one-line message).
+is recorded as such; the script goes on with the next. Every file is written atomically; DIR
+is checked before any work (an earlier comparison is refused unless ``--overwrite``, which
+deletes it first) and locked while written. Exit status: 0 when the comparison was written,
+2 for bad input (one-line message), 130 / 143 when SIGINT / SIGTERM stopped it (the methods
+finished are kept, the interrupted one's summary.json says ``interrupted``, no
+comparison.json).
 """
 
 from __future__ import annotations
@@ -34,9 +39,9 @@ import time
 import traceback
 from pathlib import Path
 
-from mjdrift.cli import OneLineParser, UsageError, check_run_options
+from mjdrift.cli import OneLineParser, UsageError, check_run_options, guard
 from mjdrift.datadriven import REFERENCE_METHODS
-from mjdrift.files import file_sha256, package_version
+from mjdrift.files import atomic_path, atomic_write, file_sha256, package_version
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
 METHODS = ("planner", "no_planner", "model_inversion")
@@ -48,8 +53,10 @@ PROG = "compare_baselines.py"  # the name in messages when not run as `mjdrift c
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     p = OneLineParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("--laps", type=int, default=10, help="laps of the 8-shape (default 10)")
-    p.add_argument("--out", type=Path, default=Path("runs/compare_baselines"), metavar="DIR",
-                   help="output folder (default runs/compare_baselines)")
+    p.add_argument("--out", type=guard.path_arg, default=Path("runs/compare_baselines"),
+                   metavar="DIR", help="output folder (default runs/compare_baselines)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier comparison in --out (deleted first)")
     p.add_argument("--reference", choices=REFERENCE_METHODS,
                    default="online",
                    help="how the planner averages primitives (default online; see the run command)")
@@ -128,7 +135,9 @@ def run_method(method: str, laps: int, args: argparse.Namespace, argv: list[str]
                              controller=method, reference=args.reference,
                              command_line=[*prog.split(), *argv])
     except Exception as exc:  # a controller crashing is a result of the comparison too
-        (run_dir / "error.txt").write_text(traceback.format_exc())
+        if guard.is_interrupt(exc):
+            raise guard.interrupt(f"interrupted ({type(exc).__name__})") from None
+        atomic_write(run_dir / "error.txt", traceback.format_exc().encode())
         say(f"  {method}: crashed after {time.perf_counter() - start:.0f} s: {exc}")
         return {"bounded": False, "laps_completed": 0, "laps_requested": laps,
                 "failure": f"crashed: {type(exc).__name__}: {exc}",
@@ -138,9 +147,10 @@ def run_method(method: str, laps: int, args: argparse.Namespace, argv: list[str]
     result.write_log(run_dir)  # log.csv, log.npz, log.columns.json
     from mjdrift.metrics import load_metrics_config
 
-    plot_path(task, result.log, run_dir / "path.png", title=f"{TASK}: {method}")
-    plot_errors(result.log, run_dir / "errors.png",
-                load_metrics_config().window.handover_exclusion)
+    with atomic_path(run_dir / "path.png") as tmp:
+        plot_path(task, result.log, tmp, title=f"{TASK}: {method}")
+    with atomic_path(run_dir / "errors.png") as tmp:
+        plot_errors(result.log, tmp, load_metrics_config().window.handover_exclusion)
     return method_record(result.summary, run_dir), result
 
 
@@ -218,22 +228,34 @@ def plot_comparison(results: dict, records: dict, path: Path) -> None:
     fig.suptitle(f"{TASK}: proposed planner vs baselines (colour: lap; grey: target circles)",
                  fontsize=11)
     fig.tight_layout(rect=(0.0, 0.0, 1.0, 0.95))
-    fig.savefig(path, dpi=120)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    with guard.handling_signals():
+        try:
+            return _main(argv, prog)
+        except KeyboardInterrupt as exc:
+            print(f"{prog}: interrupted by {guard.signal_name(getattr(exc, 'signum', None))}; "
+                  f"no comparison written", file=sys.stderr)
+            return guard.exit_status(exc)
+
+
+def _main(argv: list[str], prog: str) -> int:
     try:
         args = build_parser(prog).parse_args(argv)
         check_options(args)
+        folder = guard.OutputFolder("compare", args.out, overwrite=args.overwrite)
+        folder.check()
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
     from mjdrift.baselines import load_baselines_config
     from mjdrift.controllers import load_primitive_set
-    from mjdrift.files import json_ready
     from mjdrift.metrics import load_metrics_config
     from mjdrift.params import ParameterError, load_params
 
@@ -242,14 +264,20 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
         load_metrics_config()
         load_baselines_config()
         load_primitive_set(None, args.reference)
-        args.out.mkdir(parents=True, exist_ok=True)
     except (ParameterError, ValueError) as exc:  # LibraryError is a ValueError
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except OSError as exc:
-        print(f"{prog}: error: cannot create --out {args.out}: {exc.strerror}",
-              file=sys.stderr)
+    try:
+        with folder:  # created, locked, an earlier comparison deleted with --overwrite
+            return _compare(args, argv, prog)
+    except UsageError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+
+
+def _compare(args: argparse.Namespace, argv: list[str], prog: str) -> int:
+    from mjdrift.files import json_ready
+    from mjdrift.runner import RunInterrupted
 
     def say(text: str) -> None:
         if not args.quiet:
@@ -258,16 +286,28 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     records, results = {}, {}
     for i, method in enumerate(METHODS, 1):
         say(f"[{i}/{len(METHODS)}] {method}: {TASK}, {args.laps} laps ...")
-        records[method], results[method] = run_method(method, args.laps, args, argv,
-                                                      args.out, say, prog)
+        try:
+            records[method], results[method] = run_method(method, args.laps, args, argv,
+                                                          args.out, say, prog)
+        except RunInterrupted as exc:
+            with guard.stopping():
+                exc.episode.write_summary(args.out / method / "summary.json")
+                exc.episode.write_log(args.out / method)
+            done = ", ".join(records) or "none"
+            print(f"{prog}: interrupted by {guard.signal_name(exc.signum)} during {method}: "
+                  f"its summary.json (interrupted) in {args.out / method}, finished: {done}; "
+                  f"no comparison written", file=sys.stderr)
+            return guard.exit_status(exc)
         rec = records[method]
         say(describe(method, rec) + (f"  [{rec['wall_time_s']:.0f} s wall]"
                                      if "wall_time_s" in rec else ""))
     comparison = {"task": TASK, "laps_requested": args.laps, "reference": args.reference,
                   "methods": records, "provenance": provenance(argv, prog)}
     path = args.out / "comparison.json"
-    path.write_text(json.dumps(json_ready(comparison), indent=2, allow_nan=False) + "\n")
-    plot_comparison(results, records, args.out / "comparison.png")
+    with guard.deferred():
+        plot_comparison(results, records, args.out / "comparison.png")
+        atomic_write(path, (json.dumps(json_ready(comparison), indent=2, allow_nan=False)
+                            + "\n").encode())
     print("\n".join(describe(m, records[m]) for m in METHODS))
     print(f"written {path} and {args.out / 'comparison.png'}")
     return EXIT_OK

@@ -1,11 +1,14 @@
 """One inertia drift from N random sustained-drift states, for each reference method.
 
-    mjdrift evaluate [--trials N] [--seed S] [--library DIR] [--out DIR]
+    mjdrift evaluate [--trials N] [--seed S] [--library DIR] [--out DIR] [--overwrite]
 
 (``python scripts/evaluate_inertia.py ...`` is the same.)
 
 Writes DIR/inertia_report.json, DIR/average.png (two primitives and their average) and
-DIR/tracking.png (reference vs actual during one inertia drift). See mjdrift/evaluation.py.
+DIR/tracking.png (reference vs actual during one inertia drift), each atomically. See
+mjdrift/evaluation.py. DIR is checked before any work (an earlier run's outputs are refused
+unless ``--overwrite``) and locked while written. Exit 0, 2 for bad input (one line), 130 /
+143 when SIGINT / SIGTERM stopped it (nothing written then).
 """
 
 import argparse
@@ -13,26 +16,62 @@ import json
 import sys
 from pathlib import Path
 
+from mjdrift.cli import (
+    EXIT_BAD_INPUT,
+    OneLineParser,
+    UsageError,
+    check_input_dir,
+    check_seed,
+    guard,
+)
+
+MAX_TRIALS = 10_000
+
 PROG = "evaluate_inertia.py"  # the name in messages when not run as `mjdrift evaluate`
 
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog=prog, description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=40, help="trials per method (default 40)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--library", type=Path, default=None,
+    parser.add_argument("--library", type=guard.path_arg, default=None,
                         help="primitive library (default: the shipped primitives/)")
-    parser.add_argument("--out", type=Path, default=Path("runs/evaluate_inertia"),
+    parser.add_argument("--out", type=guard.path_arg, default=Path("runs/evaluate_inertia"),
                         help="output folder (default runs/evaluate_inertia)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an earlier run's outputs in --out")
     return parser
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    args = build_parser(prog).parse_args(argv)
-    if args.trials < 1:
-        print(f"{prog}: --trials must be >= 1, got {args.trials}", file=sys.stderr)
-        return 2
+    with guard.handling_signals():
+        try:
+            return _main(argv, prog)
+        except KeyboardInterrupt as exc:
+            print(f"{prog}: interrupted by {guard.signal_name(getattr(exc, 'signum', None))}; "
+                  f"no report written", file=sys.stderr)
+            return guard.exit_status(exc)
+
+
+def _error(prog: str, message: str) -> int:
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+def _main(argv: list[str] | None, prog: str) -> int:
+    try:
+        args = build_parser(prog).parse_args(argv)
+        if not 1 <= args.trials <= MAX_TRIALS:
+            raise UsageError(f"--trials must be between 1 and {MAX_TRIALS}, got {args.trials}")
+        check_seed(args.seed)
+        if args.library is not None:
+            check_input_dir(args.library, "--library")
+        folder = guard.OutputFolder("evaluate", args.out, overwrite=args.overwrite)
+        folder.check()
+    except UsageError as exc:
+        return _error(prog, str(exc))
     from mjdrift.evaluation import evaluate, plot_average_example, plot_tracking_example
+    from mjdrift.files import atomic_path, atomic_write
     from mjdrift.primitives.library import DEFAULT_DIR, LibraryError, load_library
 
     library = args.library if args.library is not None else DEFAULT_DIR
@@ -40,8 +79,7 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
         real = load_library(library, kind="real")
         ideal = load_library(library, kind="ideal")
     except LibraryError as exc:
-        print(f"{prog}: {exc}", file=sys.stderr)
-        return 2
+        return _error(prog, str(exc))
     table = None
     try:
         from mjdrift.datadriven.table import load_table
@@ -50,14 +88,21 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     except LibraryError as exc:
         print(f"{prog}: lookup table unavailable ({exc}); lut_barycenter skipped",
               file=sys.stderr)
-    report, results = evaluate(real, ideal, args.trials, args.seed, table,
-                               progress=lambda s: print(s, file=sys.stderr))
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "inertia_report.json").write_text(json.dumps(report, indent=1) + "\n")
-    plot_average_example(real, args.out / "average.png")
-    online = [r for r in results if r.method == "online_barycenter"]
-    if online:
-        plot_tracking_example(online[0], args.out / "tracking.png")
+    try:
+        with folder:
+            report, results = evaluate(real, ideal, args.trials, args.seed, table,
+                                       progress=lambda s: print(s, file=sys.stderr))
+            with guard.deferred():
+                with atomic_path(args.out / "average.png") as tmp:
+                    plot_average_example(real, tmp)
+                online = [r for r in results if r.method == "online_barycenter"]
+                if online:
+                    with atomic_path(args.out / "tracking.png") as tmp:
+                        plot_tracking_example(online[0], tmp)
+                text = json.dumps(report, indent=1) + "\n"
+                atomic_write(args.out / "inertia_report.json", text.encode())
+    except UsageError as exc:  # the folder is in use by another process
+        return _error(prog, str(exc))
     for method, row in report["methods"].items():
         if "error" in row:
             print(f"{method:>18}: {row['error']}")

@@ -7,13 +7,30 @@
 identification.png into --out (default runs/identify/). An installed copy (a wheel) does not
 write into its own package: its default ``--bicycle-out`` is ``~/.local/share/mjdrift/
 bicycle.toml`` (:func:`mjdrift.resources.user_data_dir`).
+
+Both are checked before any work: --out as every command's output folder (an earlier run's
+outputs are refused unless ``--overwrite``; locked while written), --bicycle-out a writable
+file name. The report and figure appear whole or not at all (written in a hidden staging
+folder, then moved into place); SIGINT / SIGTERM stop it (exit 130 / 143, one line).
 """
 
 import argparse
+import math
+import os
+import secrets
+import shutil
 import sys
 import time
 from pathlib import Path
 
+from mjdrift.cli import (
+    EXIT_BAD_INPUT,
+    OneLineParser,
+    UsageError,
+    check_seed,
+    check_workers,
+    guard,
+)
 from mjdrift.identification import DEFAULT_BETAS, DEFAULT_RADII, default_plan, identify, tiny_plan
 from mjdrift.params import BICYCLE_FILE
 from mjdrift.resources import is_installed_copy, user_data_dir
@@ -22,7 +39,13 @@ PROG = "identify.py"  # the name in messages when not run as `mjdrift identify`
 
 
 def _floats(text: str) -> tuple[float, ...]:
-    return tuple(float(v) for v in text.split(",") if v.strip())
+    values = tuple(float(v) for v in text.split(",") if v.strip())
+    if not values:
+        raise ValueError("empty list")
+    return values
+
+
+_floats.__name__ = "comma list of numbers"  # argparse: "invalid comma list ... value"
 
 
 def default_bicycle_out() -> Path:
@@ -32,16 +55,18 @@ def default_bicycle_out() -> Path:
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     bicycle_out = default_bicycle_out()
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("runs/identify"),
+    parser = OneLineParser(prog=prog, description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=guard.path_arg, default=Path("runs/identify"),
                         help="directory for identification.json/.png (default: runs/identify)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an earlier run's report and figure in --out")
     parser.add_argument("--workers", type=int, default=2,
                         help="processes for the MuJoCo runs and the fit starts (default: 2)")
     parser.add_argument("--dry-run", action="store_true",
                         help="do not write the bicycle model file")
-    parser.add_argument("--bicycle-out", type=Path, default=bicycle_out,
+    parser.add_argument("--bicycle-out", type=guard.path_arg, default=bicycle_out,
                         help=f"bicycle model file to write (default: {bicycle_out})")
-    parser.add_argument("--params", type=Path, default=None,
+    parser.add_argument("--params", type=guard.path_arg, default=None,
                         help="platform parameter file (default: the packaged params.toml)")
     parser.add_argument("--betas", type=_floats, default=DEFAULT_BETAS,
                         help="sideslip magnitudes of the equilibrium grid, rad (comma list)")
@@ -62,8 +87,49 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     return parser
 
 
+def check_options(args: argparse.Namespace) -> None:
+    """Reject values the identification cannot use (UsageError naming the option)."""
+    check_workers(args.workers)
+    check_seed(args.seed)
+    if not (math.isfinite(args.eq_duration) and 0 < args.eq_duration <= 600):
+        raise UsageError(f"--eq-duration must be in (0, 600] s, got {args.eq_duration}")
+    if not (math.isfinite(args.eq_window) and 0 < args.eq_window <= args.eq_duration):
+        raise UsageError(f"--eq-window must be in (0, --eq-duration] s, got {args.eq_window}")
+    if not (math.isfinite(args.steady_weight) and 0 <= args.steady_weight <= 1e6):
+        raise UsageError(f"--steady-weight must be in [0, 1e6], got {args.steady_weight}")
+    if not all(math.isfinite(b) and 0 < b < math.pi / 2 for b in args.betas):
+        raise UsageError(f"--betas must be sideslip magnitudes in (0, pi/2) rad, got "
+                         f"{list(args.betas)}")
+    if not all(math.isfinite(r) and 0.2 <= r <= 20 for r in args.radii):
+        raise UsageError(f"--radii must be circle radii in [0.2, 20] m, got {list(args.radii)}")
+
+
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    args = build_parser(prog).parse_args(argv)
+    with guard.handling_signals():
+        try:
+            return _main(argv, prog)
+        except KeyboardInterrupt as exc:
+            print(f"{prog}: interrupted by {guard.signal_name(getattr(exc, 'signum', None))}; "
+                  f"no report written (a bicycle model file is replaced whole or not at all)",
+                  file=sys.stderr)
+            return guard.exit_status(exc)
+
+
+def _main(argv: list[str] | None, prog: str) -> int:
+    from mjdrift.params import ParameterError, load_params
+
+    try:
+        args = build_parser(prog).parse_args(argv)
+        check_options(args)
+        folder = guard.OutputFolder("identify", args.out, overwrite=args.overwrite)
+        folder.check()
+        if not args.dry_run:
+            guard.OutputFile(args.bicycle_out, option="--bicycle-out",
+                             refuse_existing=False).check()
+        load_params(args.params)  # a bad parameter file fails now, not after the runs
+    except (UsageError, ParameterError) as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
 
     params_path = str(args.params) if args.params else None
     if args.tiny:
@@ -72,14 +138,38 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
         plan = default_plan(args.betas, args.radii, eq_duration=args.eq_duration,
                             eq_window=args.eq_window, seed=args.seed, params_path=params_path)
     t0 = time.perf_counter()
-    identify(plan, args.out, workers=args.workers,
-             bicycle_path=None if args.dry_run else args.bicycle_out,
-             fit_inertia=args.fit_inertia, steady_weight=args.steady_weight,
-             progress=not args.no_progress)
+    try:
+        with folder:
+            _identify(args, plan, folder.path)
+    except UsageError as exc:  # the folder is in use by another process
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     if args.dry_run:
         print("dry run: bicycle model file not written")
     print(f"identify took {time.perf_counter() - t0:.1f} s")
     return 0
+
+
+def _identify(args: argparse.Namespace, plan, out: Path) -> None:
+    """identify() into a hidden staging folder of ``out``, its files then moved into place
+    (each with os.replace), so that an interruption never leaves half a report."""
+    staging = out / f".identify.{secrets.token_hex(4)}.partial"
+    staged = str(staging)
+
+    def log(text: str) -> None:
+        print(text.replace(staged, str(out)), flush=True)
+
+    try:
+        identify(plan, staging, workers=args.workers,
+                 bicycle_path=None if args.dry_run else args.bicycle_out,
+                 fit_inertia=args.fit_inertia, steady_weight=args.steady_weight,
+                 progress=not args.no_progress and sys.stderr.isatty(), log=log)
+        with guard.deferred():
+            for name in ("identification.png", "identification.json"):  # the report last
+                if (staging / name).is_file():
+                    os.replace(staging / name, out / name)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
 
 
 if __name__ == "__main__":
