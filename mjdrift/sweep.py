@@ -331,6 +331,14 @@ def check_resumable(existing: dict[int, Row], samples: Sequence[Sample], path: P
                              f"{sample.to_dict()} now); use another --out")
 
 
+def cores() -> int:
+    """The cores this process may run on (its CPU affinity; else the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
 def _connect(scheduler: str | None, workers: int | None):
     """(client, cluster or None, worker count) for a scheduler address or a new
     LocalCluster of ``workers`` processes (default: one per core), one thread each."""
@@ -346,8 +354,8 @@ def _connect(scheduler: str | None, workers: int | None):
         except TimeoutError:
             client.close()
             raise SweepError(f"the Dask scheduler at {scheduler} has no workers") from None
-        return client, None, len(client.scheduler_info(n_workers=-1)["workers"])
-    n = workers or os.cpu_count() or 1
+        return client, None, len(client.nthreads())
+    n = workers or cores()
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                            host="127.0.0.1", dashboard_address="127.0.0.1:0",
                            silence_logs=logging.ERROR)
@@ -507,22 +515,38 @@ def breakdowns(config: SweepConfig, rows: Sequence[Row]) -> list[Breakdown]:
     if config.fixed:
         return [Breakdown("name", "run", tuple(bin_stat(r.name, [r]) for r in rows))]
     bins = config.bins
-    fbins: list[BinStat] = []
-    for fr in config.friction:
-        in_range = [r for r in rows if r.params.library == fr.library
-                    and fr.low <= r.params.friction_scale <= fr.high]
-        lib = f" ({Path(fr.library).name if Path(fr.library).is_absolute() else fr.library})"
-        if fr.high > fr.low:
-            fbins += _numeric_bins(in_range, lambda s: s.friction_scale, fr.low, fr.high, bins,
-                                   ".3f", lib)
-        else:
-            fbins.append(bin_stat(f"{fr.low:.3f}{lib}", in_range, fr.low))
-    if len(fbins) > 1:
-        out.append(Breakdown("friction_scale", "friction scale", tuple(fbins)))
+
+    def friction_bins(subset: Sequence[Row]) -> list[BinStat]:
+        fbins: list[BinStat] = []
+        for fr in config.friction:
+            in_range = [r for r in subset if r.params.library == fr.library
+                        and fr.low <= r.params.friction_scale <= fr.high]
+            lib = Path(fr.library).name if Path(fr.library).is_absolute() else fr.library
+            if fr.high > fr.low:
+                fbins += _numeric_bins(in_range, lambda s: s.friction_scale, fr.low, fr.high,
+                                       bins, ".3f", f" ({lib})")
+            else:
+                fbins.append(bin_stat(f"{fr.low:.3f} ({lib})", in_range, fr.low))
+        return fbins
+
+    def delay_bins(subset: Sequence[Row]) -> list[BinStat]:
+        return _numeric_bins(subset, lambda s: s.delay_ms, config.delay_ms.low,
+                             config.delay_ms.high, bins, ".1f")
+
+    numeric = []
+    if sum(f.high > f.low for f in config.friction) or len(config.friction) > 1:
+        numeric.append(("friction_scale", "friction scale", friction_bins))
     if config.delay_ms is not None and config.delay_ms.varies:
-        out.append(Breakdown("delay_ms", "actuator delay (ms)", tuple(_numeric_bins(
-            rows, lambda s: s.delay_ms, config.delay_ms.low, config.delay_ms.high, bins,
-            ".1f"))))
+        numeric.append(("delay_ms", "actuator delay (ms)", delay_bins))
+    for key, title, make in numeric:
+        out.append(Breakdown(key, title, tuple(make(rows))))
+    if 0.0 < config.noise_probability < 1.0:
+        # The same bins with the noise apart: what each range does without and with it.
+        for key, title, make in numeric:
+            for label, flag in (("off", False), ("on", True)):
+                subset = [r for r in rows if r.params.noise == flag]
+                out.append(Breakdown(f"{key}|noise={label}", f"{title}, pose noise {label}",
+                                     tuple(make(subset))))
     if 0.0 < config.noise_probability < 1.0:
         out.append(Breakdown("noise", "pose noise", tuple(
             bin_stat(label, [r for r in rows if r.params.noise == flag])
@@ -589,7 +613,7 @@ def _describe(config: SweepConfig) -> list[str]:
 
 def _short_bins(parts: Sequence[Breakdown], goal: float) -> list[str]:
     return [f"{b.title} {s.label}: {s.successes}/{s.runs}" for b in parts for s in b.bins
-            if s.runs and s.rate < goal]
+            if s.runs and s.rate < goal and "|" not in b.parameter]
 
 
 def report_markdown(config: SweepConfig, rows: Sequence[Row],
