@@ -86,7 +86,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    with guard.handling_signals():
+    with guard.handling_signals(prog):
         try:
             return _main(argv, prog)
         except KeyboardInterrupt as exc:  # before the build started: nothing written

@@ -235,7 +235,7 @@ def plot_comparison(results: dict, records: dict, path: Path) -> None:
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    with guard.handling_signals():
+    with guard.handling_signals(prog):
         try:
             return _main(argv, prog)
         except KeyboardInterrupt as exc:

@@ -18,7 +18,12 @@ recorded and raised when the block ends. Two facts shape this:
   started by ``multiprocessing`` with *spawn* inherit SIGINT ignored (their SIGTERM stays the
   default, which is how ``Pool.terminate`` stops them), and *forked* ones reset both on fork.
 
-A third signal while a command is already stopping ends the process at once.
+A third signal while a command is already stopping ends the process at once. And since
+Python runs signal handlers only between bytecodes, a main thread stuck in a long C call that
+never checks for signals (CasADi building a solver takes seconds) would not react at all: a
+watchdog thread, woken by the signal itself (``signal.set_wakeup_fd``), ends the process with
+the right exit status and one line if the handler has not run within :data:`GRACE_S`
+seconds (nothing is half-written then either: every result file is written atomically).
 
 Output folders. :class:`OutputFolder` and :class:`OutputFile` check an output location before
 any work (creatable, writable, not a file where a folder is wanted, no outputs of an earlier
@@ -36,7 +41,9 @@ import os
 import re
 import shutil
 import signal
+import sys
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,6 +54,7 @@ from mjdrift.files import is_partial
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 LOCK_NAME = ".mjdrift.lock"
 _FORCE_AFTER = 3  # the third signal while stopping kills the process outright
+GRACE_S = 3.0  # s the main thread has to run the handler before the watchdog ends the process
 
 
 class Interrupted(KeyboardInterrupt):
@@ -89,6 +97,9 @@ class _State:
     count: int = 0  # signals received
     depth: int = 0  # nesting of deferred()
     raised: bool = False  # the interrupt has been raised to the program once
+    prog: str = "mjdrift"  # the command as typed, for the watchdog's line
+    delivered: int = 0  # signals the watchdog was woken for
+    locks: tuple = ()  # lock files held (the watchdog removes them)
 
 
 _state = _State()
@@ -117,7 +128,36 @@ def _reset_child() -> None:
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        signal.set_wakeup_fd(-1)
     _state.active = False
+
+
+def _watchdog(read_fd: int, owner: int) -> None:
+    """Woken by each signal (the wakeup fd): if the main thread has not run the handler
+    within GRACE_S, it is stuck in C code: end the process now, as the handler would have."""
+    while True:
+        try:
+            data = os.read(read_fd, 64)
+        except OSError:
+            return
+        if not data:
+            return  # the guard closed the pipe
+        signums = [b for b in data if b in SIGNALS]
+        if not signums or os.getpid() != owner:
+            continue
+        _state.delivered += len(signums)
+        time.sleep(GRACE_S)
+        if _state.active and _state.count < _state.delivered:
+            signum = _state.received if _state.received is not None else signums[0]
+            for lock in _state.locks:
+                with contextlib.suppress(OSError):
+                    os.unlink(lock)
+            with contextlib.suppress(Exception):
+                sys.stderr.write(f"{_state.prog}: interrupted by {signal_name(signum)}; "
+                                 f"stopped at once inside a computation that does not check "
+                                 f"for interrupts (finished results are kept)\n")
+                sys.stderr.flush()
+            os._exit(128 + signum)
 
 
 def _after_fork_child() -> None:
@@ -142,15 +182,21 @@ def _spawnv_ignoring_sigint(*args, **kwargs):
 
 
 @contextlib.contextmanager
-def handling_signals() -> Iterator[None]:
+def handling_signals(prog: str = "mjdrift") -> Iterator[None]:
     """SIGINT and SIGTERM raise :class:`Interrupted` while the block runs (see the module
-    doc); the previous handlers are restored afterwards. Nested use and use outside the main
-    thread change nothing."""
+    doc; ``prog``, the command as typed, names it in the watchdog's line); the previous
+    handlers are restored afterwards. Nested use and use outside the main thread change
+    nothing."""
     if _state.active or threading.current_thread() is not threading.main_thread():
         yield
         return
     previous = {s: signal.getsignal(s) for s in SIGNALS}
-    _state.__init__(active=True, owner=os.getpid())
+    _state.__init__(active=True, owner=os.getpid(), prog=prog)
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(write_fd, False)
+    previous_wakeup = signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+    threading.Thread(target=_watchdog, args=(read_fd, os.getpid()), daemon=True,
+                     name="mjdrift-interrupt-watchdog").start()
     for s in SIGNALS:
         signal.signal(s, _handler)
     multiprocessing.util.spawnv_passfds = _spawnv_ignoring_sigint
@@ -160,7 +206,10 @@ def handling_signals() -> Iterator[None]:
         multiprocessing.util.spawnv_passfds = _spawnv_passfds
         for s, handler in previous.items():
             signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+        signal.set_wakeup_fd(previous_wakeup)
         _state.__init__()
+        os.close(write_fd)  # the watchdog reads EOF and ends
+        os.close(read_fd)
 
 
 def active() -> bool:
@@ -465,6 +514,9 @@ class OutputFile:
             if self.refuse_existing and not self.overwrite:
                 raise UsageError(f"{shown} already exists (an earlier run's); pass --overwrite "
                                  f"to replace it, or choose another name")
+        base = _nearest_existing(self.path.parent)
+        if not base.is_dir():
+            raise UsageError(f"{shown}: cannot be created: {base} is not a directory")
         _check_creatable(self.path.parent, f"{self.option} folder of")
         if _inside_package(self.path):
             raise UsageError(f"{shown}: inside the installed mjdrift package; choose a file of "
@@ -515,11 +567,14 @@ def lock_folder(folder: Path, option: str = "--out") -> int:
         if same:
             os.ftruncate(fd, 0)
             os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            _state.locks = (*_state.locks, str(path))
             return fd
         os.close(fd)  # released and unlinked by its holder in between: take the new one
 
 
 def unlock_folder(folder: Path, fd: int) -> None:
+    path = str(folder / LOCK_NAME)
+    _state.locks = tuple(lock for lock in _state.locks if lock != path)
     with contextlib.suppress(OSError):
-        os.unlink(folder / LOCK_NAME)
+        os.unlink(path)
     os.close(fd)

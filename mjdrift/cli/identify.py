@@ -105,7 +105,7 @@ def check_options(args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    with guard.handling_signals():
+    with guard.handling_signals(prog):
         try:
             return _main(argv, prog)
         except KeyboardInterrupt as exc:

@@ -165,7 +165,7 @@ def report(summary: dict, out: Path) -> str:
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    with guard.handling_signals():
+    with guard.handling_signals(prog):
         try:
             return _main(argv, prog)
         except KeyboardInterrupt as exc:  # while loading, before the run wrote anything

@@ -520,9 +520,9 @@ def _load_entries(directory: Path, manifest: dict[str, Any], kind: str,
         if not rel.startswith(f"{kind}/"):
             continue
         path = directory / rel
+        data = _read_file(path, "listed in the manifest but")
         if not path.resolve().is_relative_to(root):
             raise LibraryError(f"{path}: a link out of the library {directory}; {_FIX}")
-        data = _read_file(path, "listed in the manifest but")
         if _sha256_bytes(data) != entry["sha256"]:
             raise LibraryError(
                 f"{path}: sha256 does not match the manifest (file edited or truncated "
