@@ -26,6 +26,7 @@ transition (inertia drift) settled AND the car stayed in the task's box
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
 import json
@@ -34,7 +35,7 @@ import math
 import os
 import statistics
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,6 +45,7 @@ from mjdrift.sweep_config import NOMINAL, Sample, SweepConfig
 
 RESULTS = "results.jsonl"
 MANIFEST = "sweep.json"
+LOCK = "sweep.lock"
 REPORT = "report.md"
 Z95 = 1.959963984540054  # two-sided 95 % standard normal quantile
 SUCCESS_RULE = (
@@ -370,10 +372,38 @@ def run_sweep(config: SweepConfig, out: str | Path, *, samples: Sequence[Sample]
     no row in ``out/results.jsonl`` yet, on a Dask cluster (``scheduler`` address, else a
     LocalCluster of ``workers`` processes), appending each row as it arrives. Returns the
     rows of all the samples. Raises :class:`SweepError`."""
-    from tqdm import tqdm
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    with _exclusive(out):
+        return _run_sweep(config, out, samples, scheduler, workers, progress, on_row)
+
+
+@contextlib.contextmanager
+def _exclusive(out: Path) -> Iterator[None]:
+    """Hold ``out/sweep.lock`` for the sweep: a second sweep on the same folder (which would
+    append the same samples again) is refused while the first runs."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock
+        yield
+        return
+    with (out / LOCK).open("a") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise SweepError(f"another sweep is running on {out} (it holds {out / LOCK}); "
+                             "wait for it or use another --out") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _run_sweep(config: SweepConfig, out: Path, samples: Sequence[Sample] | None,
+               scheduler: str | None, workers: int | None, progress: bool,
+               on_row: Callable[[Row], None] | None) -> SweepOutcome:
+    from tqdm import tqdm
+
     samples = list(config.samples() if samples is None else samples)
     results = ResultsFile(out / RESULTS)
     existing = results.read()

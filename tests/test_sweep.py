@@ -287,3 +287,14 @@ def test_every_controller_and_reference_is_accepted_and_shipped_configs_load():
         (10.0, 40.0, 0.5)
     assert load_sweep_config(SWEEPS_DIR / "robustness.toml").fixed
     assert default.goal == 0.98
+
+
+def test_a_second_sweep_on_a_busy_folder_is_refused(tmp_path):
+    import fcntl
+
+    config = sweep_config_from_dict(_config(), base=tmp_path)
+    with (tmp_path / "sweep.lock").open("a") as fh:  # what a running sweep holds
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        with pytest.raises(SweepError, match="another sweep is running"):
+            run_sweep(config, tmp_path, scheduler="tcp://127.0.0.1:1")
+    assert not (tmp_path / RESULTS).exists()
