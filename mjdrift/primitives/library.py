@@ -619,28 +619,31 @@ def check_primitive(prim: Primitive, limits: ContentLimits, *, path: Path | str 
         raise bad(f"the last sample (r {r[-1]:g} rad/s, beta {beta[-1]:g} rad) is not the "
                   f"{'clockwise' if start < 0 else 'counter-clockwise'} drift {prim.direction} "
                   f"ends in")
-    span = prim.duration * 1.1 + 0.05  # trapezoid sums of the samples, with a margin
-    if math.hypot(prim.dx_b, prim.dy_b) > float(v.max()) * span + 0.05:
-        raise bad(f"displacement ({prim.dx_b:g}, {prim.dy_b:g}) m is longer than its speeds "
-                  f"allow in {prim.duration:g} s")
-    if abs(prim.dpsi) > float(np.abs(r).max()) * span + 0.05:
-        raise bad(f"yaw change {prim.dpsi:g} rad is more than its yaw rates allow in "
+    # The path is at most the plausible speed (yaw rate) times the duration long.
+    if math.hypot(prim.dx_b, prim.dy_b) > MAX_SPEED * prim.duration:
+        raise bad(f"displacement ({prim.dx_b:g}, {prim.dy_b:g}) m is longer than "
+                  f"{MAX_SPEED:g} m/s allow in {prim.duration:g} s")
+    if abs(prim.dpsi) > MAX_YAW_RATE * prim.duration:
+        raise bad(f"yaw change {prim.dpsi:g} rad is more than {MAX_YAW_RATE:g} rad/s allow in "
                   f"{prim.duration:g} s")
     _check_start(prim, limits, bad)
 
 
 def _check_start(prim: Primitive, limits: ContentLimits, bad) -> None:
-    """The first sample is the grid point (ideal, or a real one without a calibration record)
-    or within the gap its calibration recorded (``info.calibration.distance_from_grid``)."""
+    """The first sample is the grid point (ideal) or within the gap its calibration recorded
+    (``info.calibration.distance_from_grid``; a real primitive without that record: within
+    :data:`MAX_GRID_GAP`)."""
     first = prim.tau[0, :3]
     grid = np.asarray(prim.grid_point)
     record = prim.info.get("calibration") if isinstance(prim.info, dict) else None
     gap = record.get("distance_from_grid") if isinstance(record, dict) else None
-    if prim.kind == "ideal" or gap is None:
+    if prim.kind == "ideal":
         if np.max(np.abs(first - grid)) > _EXACT:
             raise bad(f"the first sample {first.tolist()} is not its grid point "
                       f"{grid.tolist()}")
         return
+    if gap is None:
+        record, gap = {}, MAX_GRID_GAP
     if isinstance(gap, bool) or not isinstance(gap, int | float) or not (
             0 <= gap <= MAX_GRID_GAP):
         raise bad(f"the recorded distance_from_grid {gap!r} is not a plausible gap "
