@@ -328,6 +328,8 @@ def _loop(env, task: DriftTask, controller, progress: bool, clock: list[float]) 
                 task.fail(f"entry failed: {exc}")
                 break
             except Exception as exc:  # a controller's fault ends the run, with its reason
+                if guard.is_interrupt(exc):  # a C extension's callback met the interrupt
+                    raise KeyboardInterrupt(str(exc)) from exc
                 task.fail(f"controller raised {type(exc).__name__}: {exc}")
                 break
             try:
@@ -336,6 +338,8 @@ def _loop(env, task: DriftTask, controller, progress: bool, clock: list[float]) 
                                 bool(getattr(controller, "busy", False)))
                 timestep = env.step(action)
             except Exception as exc:  # a bad action, or the simulation itself raised
+                if guard.is_interrupt(exc):
+                    raise KeyboardInterrupt(str(exc)) from exc
                 task.fail(f"simulation step raised {type(exc).__name__}: {exc}")
                 break
             if timestep.last():

@@ -60,7 +60,9 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     with guard.handling_signals(prog):
         try:
             return _main(argv, prog)
-        except KeyboardInterrupt as exc:
+        except BaseException as exc:  # SystemError out of a C extension too
+            if not guard.is_interrupt(exc):
+                raise
             print(f"{prog}: interrupted by {guard.signal_name(getattr(exc, 'signum', None))}; "
                   f"nothing written", file=sys.stderr)
             return guard.exit_status(exc)
