@@ -77,9 +77,11 @@ def test_bad_command_is_one_line(capsys, argv, fragments):
 
 def test_subcommand_errors_name_the_command(capsys):
     assert cli_main.main(["run", "circle", "--laps", "0"]) == 2
-    assert capsys.readouterr().err.strip() == "mjdrift run: error: --laps must be >= 1, got 0"
+    assert capsys.readouterr().err.strip() == ("mjdrift run: error: --laps must be >= 1 and at "
+                                               "most 1000, got 0")
     assert cli_main.main(["evaluate", "--trials", "0"]) == 2
-    assert capsys.readouterr().err.startswith("mjdrift evaluate: --trials must be >= 1")
+    assert capsys.readouterr().err.startswith("mjdrift evaluate: error: --trials must be "
+                                              "between 1 and")
 
 
 def test_subcommand_help_names_the_command(capsys):
