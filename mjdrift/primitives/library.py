@@ -576,8 +576,8 @@ def check_primitive(prim: Primitive, limits: ContentLimits, *, path: Path | str 
             if key in entry and entry[key] != value:
                 raise bad(f"the manifest lists {key} {entry[key]!r}, the file has {value!r}")
     if not math.isclose(prim.dt, limits.control_dt, rel_tol=1e-9, abs_tol=0.0):
-        raise bad(f"dt {prim.dt:g} s is not the control period {limits.control_dt:g} s of "
-                  f"params.toml [sim] control_dt")
+        raise bad(f"dt {prim.dt:g} s is not the control period {limits.control_dt:g} s "
+                  f"([sim] control_dt)")
     lo, hi = DURATION_RANGE
     if not lo <= prim.duration <= hi:
         raise bad(f"lasts {prim.duration:g} s ({prim.T} samples), outside the plausible "
