@@ -10,7 +10,7 @@ sample), the controller's events, the summary (:class:`Summary`, the content of
 Every failure inside the loop ends the episode with its reason in the summary's ``failure``
 (a controller or a simulation step that raises, a non-finite command, the simulation going
 bad). An interrupt (Ctrl-C, or SIGINT/SIGTERM under a command's signal handling,
-:mod:`mjdrift.cli.guard`) ends it too, and :func:`run` raises :class:`RunInterrupted`
+:mod:`mjdrift.interrupts`) ends it too, and :func:`run` raises :class:`RunInterrupted`
 carrying the episode so far (its summary's ``interrupted`` says so).
 """
 
@@ -30,7 +30,7 @@ import mujoco
 import numpy as np
 from tqdm import tqdm
 
-from mjdrift.cli import guard
+from mjdrift import interrupts
 from mjdrift.control.entry import EntryError
 from mjdrift.driver import ModeEvent
 from mjdrift.env import LOG_COLUMNS, DriftTask
@@ -105,7 +105,7 @@ class RunInterrupted(KeyboardInterrupt):
     def __init__(self, episode: Episode, signum: int | None):
         self.episode = episode
         self.signum = signum
-        super().__init__(f"run interrupted by {guard.signal_name(signum)}")
+        super().__init__(f"run interrupted by {interrupts.signal_name(signum)}")
 
 
 @dataclass
@@ -281,12 +281,12 @@ def run(env, controller, *, laps: int | None = None, max_time: float | None = No
     try:
         # Signals under a command's handling are only recorded here and end the loop between
         # two steps: the controller and the simulation are never cut in half.
-        with guard.deferred():
+        with interrupts.deferred():
             signum = _loop(env, task, controller, progress, clock)
     except KeyboardInterrupt as exc:  # without a command's handling: a plain Ctrl-C
         if not hasattr(task, "record"):
             raise  # interrupted before the episode existed: nothing to summarise
-        signum = getattr(exc, "signum", None) or guard.take()
+        signum = getattr(exc, "signum", None) or interrupts.take()
         _interrupted(task, physics, signum)
         raise RunInterrupted(_episode(env, controller, time.perf_counter() - clock[0],
                                       command_line, signum), signum) from None
@@ -299,7 +299,7 @@ def run(env, controller, *, laps: int | None = None, max_time: float | None = No
 
 def _loop(env, task: DriftTask, controller, progress: bool, clock: list[float]) -> int | None:
     """The episode's steps; returns the signal that stopped it (None: it ended)."""
-    pending = guard.pending
+    pending = interrupts.pending
     physics = env.physics
     try:
         timestep = env.reset()
@@ -310,7 +310,7 @@ def _loop(env, task: DriftTask, controller, progress: bool, clock: list[float]) 
         if not hasattr(task, "record"):
             raise  # the episode never began: no summary to write
         task.fail(f"start failed: {type(exc).__name__}: {exc}")
-        return guard.take()
+        return interrupts.take()
     # After the reset: a controller may have its mode only once reset (DriverController).
     reports = hasattr(controller, "mode") and hasattr(controller, "target_index")
     clock[0] = time.perf_counter()
@@ -321,14 +321,14 @@ def _loop(env, task: DriftTask, controller, progress: bool, clock: list[float]) 
     try:
         while True:
             if pending() is not None:
-                return guard.take()
+                return interrupts.take()
             try:
                 action = controller(timestep)
             except EntryError as exc:
                 task.fail(f"entry failed: {exc}")
                 break
             except Exception as exc:  # a controller's fault ends the run, with its reason
-                if guard.is_interrupt(exc):  # a C extension's callback met the interrupt
+                if interrupts.is_interrupt(exc):  # a C extension's callback met the interrupt
                     raise KeyboardInterrupt(str(exc)) from exc
                 task.fail(f"controller raised {type(exc).__name__}: {exc}")
                 break
@@ -338,7 +338,7 @@ def _loop(env, task: DriftTask, controller, progress: bool, clock: list[float]) 
                                 bool(getattr(controller, "busy", False)))
                 timestep = env.step(action)
             except Exception as exc:  # a bad action, or the simulation itself raised
-                if guard.is_interrupt(exc):
+                if interrupts.is_interrupt(exc):
                     raise KeyboardInterrupt(str(exc)) from exc
                 task.fail(f"simulation step raised {type(exc).__name__}: {exc}")
                 break
@@ -352,11 +352,11 @@ def _loop(env, task: DriftTask, controller, progress: bool, clock: list[float]) 
                 bar.set_postfix_str(f"{task.mode}, lap {lap}/{task.laps}" if lap else task.mode)
     finally:
         bar.close()
-    return guard.take()
+    return interrupts.take()
 
 
 def _interrupted(task: DriftTask, physics, signum: int | None) -> None:
-    task.fail(f"interrupted by {guard.signal_name(signum)} at t = "
+    task.fail(f"interrupted by {interrupts.signal_name(signum)} at t = "
               f"{physics.raw_data.time - task.t0:.2f} s (simulated)")
 
 
@@ -383,7 +383,7 @@ def _episode(env, controller, wall: float, command_line,
                       confined=confinement(task.task, log),
                       transitions=list(transitions) if transitions is not None else None,
                       interrupted=None if interrupted is False else {
-                          "signal": guard.signal_name(interrupted), "during": "the run",
+                          "signal": interrupts.signal_name(interrupted), "during": "the run",
                           "sim_time_s": summary["sim_time_s"]})
     rec = task.record
     frames = np.array(rec.frames) if rec.frames else np.zeros((0, env.physics.raw_model.nq))

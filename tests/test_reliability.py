@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mjdrift import interrupts
 from mjdrift.cli import benchmark, calibrate, compare, evaluate, guard, identify, run
 from mjdrift.files import is_partial
 
@@ -137,7 +138,7 @@ def test_calibrate_stops_inside_ipopt_and_writes_nothing(tmp_path):
     _wait_for(lambda: (out / LOCK).exists(), proc, what="calibrate to start")
     time.sleep(3.0)  # inside the grid of solves (or CasADi still building the solver)
     rc, _, err, seconds = _stop(proc, signal.SIGINT)
-    assert rc == 130 and seconds < guard.GRACE_S + 5, (rc, seconds, err)
+    assert rc == 130 and seconds < interrupts.GRACE_S + 5, (rc, seconds, err)
     assert "interrupted by SIGINT" in _one_line(err) and "resume" in err
     assert list(out.iterdir()) == []
 
@@ -165,7 +166,7 @@ def test_an_ipopt_solve_raises_the_interrupt(capfd):
 
     with pytest.raises(KeyboardInterrupt, match="IPOPT was interrupted"):
         solve_interrupted(signal.SIGINT)  # the default handler: a plain KeyboardInterrupt
-    with guard.handling_signals(), pytest.raises(guard.Interrupted) as info:
+    with interrupts.handling_signals(), pytest.raises(interrupts.Interrupted) as info:
         solve_interrupted(signal.SIGTERM)
     assert info.value.signum == signal.SIGTERM and info.value.exit_status == 143
     assert "KeyboardInterruptException" not in capfd.readouterr().err

@@ -21,7 +21,8 @@ import pytest
 from mjdrift.cli import main as cli_main
 
 ROOT = Path(__file__).resolve().parent.parent
-COMMANDS = ("run", "calibrate", "identify", "evaluate", "compare", "robustness", "benchmark")
+COMMANDS = ("run", "calibrate", "identify", "evaluate", "compare", "robustness", "benchmark",
+            "sweep")
 
 
 def _run(cmd, *, cwd=None, env=None, timeout=600):

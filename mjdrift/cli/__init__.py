@@ -1,7 +1,7 @@
 """Command-line conventions shared by the commands: bad input is reported as one line naming
 the problem (exit status 2), never as argparse's usage dump or a traceback; an interrupt
 (SIGINT, SIGTERM) stops a command with exit status 130 / 143 and one line
-(:mod:`mjdrift.cli.guard`, which also checks and locks the output folders)."""
+(:mod:`mjdrift.interrupts`); :mod:`mjdrift.cli.guard` checks and locks the output folders."""
 
 from __future__ import annotations
 

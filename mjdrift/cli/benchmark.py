@@ -16,6 +16,7 @@ import json
 import sys
 from pathlib import Path
 
+from mjdrift import interrupts
 from mjdrift.benchmark import run_benchmarks
 from mjdrift.cli import (
     EXIT_BAD_INPUT,
@@ -57,15 +58,15 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    with guard.handling_signals(prog):
+    with interrupts.handling_signals(prog):
         try:
             return _main(argv, prog)
         except BaseException as exc:  # SystemError out of a C extension too
-            if not guard.is_interrupt(exc):
+            if not interrupts.is_interrupt(exc):
                 raise
-            print(f"{prog}: interrupted by {guard.signal_name(getattr(exc, 'signum', None))}; "
+            print(f"{prog}: interrupted by {interrupts.signal_name(getattr(exc, 'signum', None))}; "
                   f"nothing written", file=sys.stderr)
-            return guard.exit_status(exc)
+            return interrupts.exit_status(exc)
 
 
 def _main(argv: list[str] | None, prog: str) -> int:

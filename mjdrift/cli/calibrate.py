@@ -33,6 +33,7 @@ import json
 import os
 import sys
 
+from mjdrift import interrupts
 from mjdrift.cli import (
     EXIT_BAD_INPUT,
     OneLineParser,
@@ -86,15 +87,15 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    with guard.handling_signals(prog):
+    with interrupts.handling_signals(prog):
         try:
             return _main(argv, prog)
         except BaseException as exc:  # SystemError out of a C extension too
-            if not guard.is_interrupt(exc):
+            if not interrupts.is_interrupt(exc):
                 raise  # not an interrupt (one before the build started: nothing written)
-            print(f"{prog}: interrupted by {guard.signal_name(getattr(exc, 'signum', None))}; "
+            print(f"{prog}: interrupted by {interrupts.signal_name(getattr(exc, 'signum', None))}; "
                   f"nothing written", file=sys.stderr)
-            return guard.exit_status(exc)
+            return interrupts.exit_status(exc)
 
 
 def _error(prog: str, message: str) -> int:
@@ -153,10 +154,10 @@ def _build(args: argparse.Namespace, prog: str) -> int:
             done = len(json.loads((args.out / STATE_FILE).read_text()))
         except (OSError, ValueError, TypeError):
             done = 0
-        print(f"{prog}: interrupted by {guard.signal_name(getattr(exc, 'signum', None))}: "
+        print(f"{prog}: interrupted by {interrupts.signal_name(getattr(exc, 'signum', None))}: "
               f"{done} calibration(s) finished and saved in {args.out}; run the same command "
               f"again to resume", file=sys.stderr)
-        return guard.exit_status(exc)
+        return interrupts.exit_status(exc)
     print(f"{report['accepted']}/{report['total']} primitives accepted in "
           f"{report['wall_time_s']:.0f} s; report {args.out / 'calibration_report.json'}")
     it, term = report["iteration"], report["terminal_error"]["median"]

@@ -39,6 +39,7 @@ import time
 import traceback
 from pathlib import Path
 
+from mjdrift import interrupts
 from mjdrift.cli import OneLineParser, UsageError, check_run_options, guard
 from mjdrift.datadriven import REFERENCE_METHODS
 from mjdrift.files import atomic_path, atomic_write, file_sha256, package_version
@@ -135,8 +136,8 @@ def run_method(method: str, laps: int, args: argparse.Namespace, argv: list[str]
                              controller=method, reference=args.reference,
                              command_line=[*prog.split(), *argv])
     except Exception as exc:  # a controller crashing is a result of the comparison too
-        if guard.is_interrupt(exc):
-            raise guard.interrupt(f"interrupted ({type(exc).__name__})") from None
+        if interrupts.is_interrupt(exc):
+            raise interrupts.interrupt(f"interrupted ({type(exc).__name__})") from None
         atomic_write(run_dir / "error.txt", traceback.format_exc().encode())
         say(f"  {method}: crashed after {time.perf_counter() - start:.0f} s: {exc}")
         return {"bounded": False, "laps_completed": 0, "laps_requested": laps,
@@ -235,15 +236,15 @@ def plot_comparison(results: dict, records: dict, path: Path) -> None:
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    with guard.handling_signals(prog):
+    with interrupts.handling_signals(prog):
         try:
             return _main(argv, prog)
         except BaseException as exc:  # SystemError out of a C extension too
-            if not guard.is_interrupt(exc):
+            if not interrupts.is_interrupt(exc):
                 raise
-            print(f"{prog}: interrupted by {guard.signal_name(getattr(exc, 'signum', None))}; "
+            print(f"{prog}: interrupted by {interrupts.signal_name(getattr(exc, 'signum', None))}; "
                   f"no comparison written", file=sys.stderr)
-            return guard.exit_status(exc)
+            return interrupts.exit_status(exc)
 
 
 def _main(argv: list[str], prog: str) -> int:
@@ -292,21 +293,21 @@ def _compare(args: argparse.Namespace, argv: list[str], prog: str) -> int:
             records[method], results[method] = run_method(method, args.laps, args, argv,
                                                           args.out, say, prog)
         except RunInterrupted as exc:
-            with guard.stopping():
+            with interrupts.stopping():
                 exc.episode.write_summary(args.out / method / "summary.json")
                 exc.episode.write_log(args.out / method)
             done = ", ".join(records) or "none"
-            print(f"{prog}: interrupted by {guard.signal_name(exc.signum)} during {method}: "
+            print(f"{prog}: interrupted by {interrupts.signal_name(exc.signum)} during {method}: "
                   f"its summary.json (interrupted) in {args.out / method}, finished: {done}; "
                   f"no comparison written", file=sys.stderr)
-            return guard.exit_status(exc)
+            return interrupts.exit_status(exc)
         rec = records[method]
         say(describe(method, rec) + (f"  [{rec['wall_time_s']:.0f} s wall]"
                                      if "wall_time_s" in rec else ""))
     comparison = {"task": TASK, "laps_requested": args.laps, "reference": args.reference,
                   "methods": records, "provenance": provenance(argv, prog)}
     path = args.out / "comparison.json"
-    with guard.deferred():
+    with interrupts.deferred():
         plot_comparison(results, records, args.out / "comparison.png")
         atomic_write(path, (json.dumps(json_ready(comparison), indent=2, allow_nan=False)
                             + "\n").encode())

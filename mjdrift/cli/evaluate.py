@@ -16,6 +16,7 @@ import json
 import sys
 from pathlib import Path
 
+from mjdrift import interrupts
 from mjdrift.cli import (
     EXIT_BAD_INPUT,
     OneLineParser,
@@ -44,15 +45,15 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    with guard.handling_signals(prog):
+    with interrupts.handling_signals(prog):
         try:
             return _main(argv, prog)
         except BaseException as exc:  # SystemError out of a C extension too
-            if not guard.is_interrupt(exc):
+            if not interrupts.is_interrupt(exc):
                 raise
-            print(f"{prog}: interrupted by {guard.signal_name(getattr(exc, 'signum', None))}; "
+            print(f"{prog}: interrupted by {interrupts.signal_name(getattr(exc, 'signum', None))}; "
                   f"no report written", file=sys.stderr)
-            return guard.exit_status(exc)
+            return interrupts.exit_status(exc)
 
 
 def _error(prog: str, message: str) -> int:
@@ -94,7 +95,7 @@ def _main(argv: list[str] | None, prog: str) -> int:
         with folder:
             report, results = evaluate(real, ideal, args.trials, args.seed, table,
                                        progress=lambda s: print(s, file=sys.stderr))
-            with guard.deferred():
+            with interrupts.deferred():
                 with atomic_path(args.out / "average.png") as tmp:
                     plot_average_example(real, tmp)
                 online = [r for r in results if r.method == "online_barycenter"]

@@ -23,6 +23,7 @@ import sys
 import time
 from pathlib import Path
 
+from mjdrift import interrupts
 from mjdrift.cli import (
     EXIT_BAD_INPUT,
     OneLineParser,
@@ -105,16 +106,16 @@ def check_options(args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    with guard.handling_signals(prog):
+    with interrupts.handling_signals(prog):
         try:
             return _main(argv, prog)
         except BaseException as exc:  # SystemError out of a C extension too
-            if not guard.is_interrupt(exc):
+            if not interrupts.is_interrupt(exc):
                 raise
-            print(f"{prog}: interrupted by {guard.signal_name(getattr(exc, 'signum', None))}; "
+            print(f"{prog}: interrupted by {interrupts.signal_name(getattr(exc, 'signum', None))}; "
                   f"no report written (a bicycle model file is replaced whole or not at all)",
                   file=sys.stderr)
-            return guard.exit_status(exc)
+            return interrupts.exit_status(exc)
 
 
 def _main(argv: list[str] | None, prog: str) -> int:
@@ -166,7 +167,7 @@ def _identify(args: argparse.Namespace, plan, out: Path) -> None:
                  bicycle_path=None if args.dry_run else args.bicycle_out,
                  fit_inertia=args.fit_inertia, steady_weight=args.steady_weight,
                  progress=not args.no_progress and sys.stderr.isatty(), log=log)
-        with guard.deferred():
+        with interrupts.deferred():
             for name in ("identification.png", "identification.json"):  # the report last
                 if (staging / name).is_file():
                     os.replace(staging / name, out / name)

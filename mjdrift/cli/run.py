@@ -37,6 +37,7 @@ import math
 import sys
 from pathlib import Path
 
+from mjdrift import interrupts
 from mjdrift.cli import (
     OneLineParser,
     UsageError,
@@ -165,15 +166,15 @@ def report(summary: dict, out: Path) -> str:
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    with guard.handling_signals(prog):
+    with interrupts.handling_signals(prog):
         try:
             return _main(argv, prog)
         except BaseException as exc:  # SystemError out of a C extension too
-            if not guard.is_interrupt(exc):
+            if not interrupts.is_interrupt(exc):
                 raise  # not an interrupt (one while loading: nothing written yet)
-            print(f"{prog}: interrupted by {guard.signal_name(getattr(exc, 'signum', None))} "
+            print(f"{prog}: interrupted by {interrupts.signal_name(getattr(exc, 'signum', None))} "
                   f"before the run started; nothing written", file=sys.stderr)
-            return guard.exit_status(exc)
+            return interrupts.exit_status(exc)
 
 
 def _main(argv: list[str], prog: str) -> int:
@@ -254,13 +255,13 @@ def _drive(args, argv, prog, task, env, controller, settings, out: Path,
                      progress=progress, record_frames=args.video,
                      command_line=[*prog.split(), *argv])
     except RunInterrupted as exc:
-        with guard.stopping():
+        with interrupts.stopping():
             exc.episode.write_summary(out / "summary.json")
             exc.episode.write_log(out)
-        print(f"{prog}: interrupted by {guard.signal_name(exc.signum)} at "
+        print(f"{prog}: interrupted by {interrupts.signal_name(exc.signum)} at "
               f"{exc.episode.summary.sim_time_s:.1f} s simulated: summary.json (interrupted) "
               f"and the log so far in {out}", file=sys.stderr)
-        return guard.exit_status(exc)
+        return interrupts.exit_status(exc)
     except Exception as exc:  # the run machinery itself failed: still a summary, exit 1
         _write_failure_summary(out, task, args, argv, prog, exc)
         print(f"{prog}: the run failed: {type(exc).__name__}: {exc}; summary.json in {out}",
@@ -281,12 +282,12 @@ def _drive(args, argv, prog, task, env, controller, settings, out: Path,
             except RenderError as exc:
                 print(f"video skipped: {exc}", file=sys.stderr)
     except KeyboardInterrupt as exc:
-        with guard.stopping():
+        with interrupts.stopping():
             _mark_interrupted(result, out, exc, step)
-        print(f"{prog}: interrupted by {guard.signal_name(getattr(exc, 'signum', None))} "
+        print(f"{prog}: interrupted by {interrupts.signal_name(getattr(exc, 'signum', None))} "
               f"while writing {step}: the run finished, summary.json (interrupted) in {out}"
               + ("; no video.mp4" if args.video else ""), file=sys.stderr)
-        return guard.exit_status(exc)
+        return interrupts.exit_status(exc)
     print(report(result.summary, out))
     return EXIT_BOUNDED if result.summary["bounded"] else EXIT_DIVERGED
 
@@ -297,14 +298,14 @@ def _mark_interrupted(result, out: Path, exc: BaseException, step: str) -> None:
     half-written (it is rendered to a temporary)."""
     import dataclasses
 
-    signum = getattr(exc, "signum", None) or guard.pending()
+    signum = getattr(exc, "signum", None) or interrupts.pending()
     if not (out / "log.csv").is_file():
         result.write_log(out)  # cheap, and the run it records did finish
     missing = [n for n in OUTPUTS if not (out / n).is_file()
                and not (n == "inertia.png" and not result.references)
                and not (n == "video.mp4" and not len(result.frames))]
     result.summary = dataclasses.replace(result.summary, interrupted={
-        "signal": guard.signal_name(signum), "during": f"writing {step}", "missing": missing})
+        "signal": interrupts.signal_name(signum), "during": f"writing {step}", "missing": missing})
     result.write_summary(out / "summary.json")
 
 

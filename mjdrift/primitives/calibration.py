@@ -55,7 +55,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from mjdrift.cli import guard
+from mjdrift import interrupts
 from mjdrift.control.sustained import SustainedDriftController
 from mjdrift.control.tracking import (
     CALIBRATION_FILE,
@@ -634,9 +634,9 @@ def _calibrate_job(job: tuple[int, Primitive, Params, CalibrationConfig, int, De
     try:
         return index, calibrate_primitive(ideal, params, config, seed, design)
     except Exception as exc:  # noqa: BLE001 - a worker must report, not die, on any failure
-        if guard.is_interrupt(exc):  # e.g. a SystemError out of CasADi while interrupted:
+        if interrupts.is_interrupt(exc):  # e.g. a SystemError out of CasADi while interrupted:
             # not a result (a "crashed" record would be kept by a resumed run)
-            raise guard.interrupt(f"interrupted ({type(exc).__name__})") from None
+            raise interrupts.interrupt(f"interrupted ({type(exc).__name__})") from None
         return index, CalibrationResult(tuple(ideal.grid_point), ideal.direction, False,
                                         f"calibration crashed: {type(exc).__name__}: {exc}",
                                         None, None, None, None, 0.0)
@@ -679,7 +679,7 @@ def calibrate_many(ideals: Iterable[Primitive], workers: int = 2,
         index, res = item
         results[index] = res
         if on_result is not None:
-            with guard.deferred():  # what the caller saves of one result is saved whole
+            with interrupts.deferred():  # what the caller saves of one result is saved whole
                 on_result(res)
         if bar is not None:
             bar.update(1)

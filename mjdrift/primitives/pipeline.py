@@ -8,7 +8,7 @@ and, when iterating, the design model and optimiser of the re-solves); each acce
 primitive is written atomically as soon as it arrives. An interrupted run therefore loses at
 most the primitives in flight, and ``resume`` redoes only what is missing or was calibrated
 from a different ideal primitive or with other settings (a resumed run never mixes them).
-Interrupts (:mod:`mjdrift.cli.guard`): the ideal grid is solved whole or not written (each
+Interrupts (:mod:`mjdrift.interrupts`): the ideal grid is solved whole or not written (each
 IPOPT solve finishes first, so an interrupt never becomes a cold-start fallback), a real
 primitive and its state entry are saved together, workers are stopped at once; a resumed
 build therefore computes exactly what an uninterrupted one does.
@@ -38,9 +38,9 @@ from typing import Any
 
 import numpy as np
 
+from mjdrift import interrupts
 from mjdrift import params as _params
 from mjdrift.bicycle import BicycleParams, load_bicycle
-from mjdrift.cli import guard
 from mjdrift.files import atomic_path, atomic_write
 from mjdrift.params import ParameterError, load_params
 from mjdrift.primitives import library as lib
@@ -133,7 +133,7 @@ def _ideal_set(out: Path, resume: bool, log: Callable[[str], None],
     for r in failures:
         log(f"  trajopt failed at {r.grid_point}: {r.reason}")
     # A new ideal set invalidates every real primitive recorded from the old one.
-    with guard.deferred():
+    with interrupts.deferred():
         for old in (out / "real").glob("*.json"):
             old.unlink()
     return lib.load_library(out, kind="ideal")
@@ -182,7 +182,7 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
         log(f"calibration: {', '.join(changed)} changed since the recorded calibrations: "
             f"redoing all {len(ideals)}")
         state = {}
-        with guard.deferred():  # the clear and its record in the manifest as one step
+        with interrupts.deferred():  # the clear and its record in the manifest as one step
             _atomic_json(state_path, state)
             for old in (out / "real").glob("*.json"):
                 old.unlink()

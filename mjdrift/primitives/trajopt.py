@@ -54,7 +54,7 @@ the solve stops within an iteration and returns ``NonIpopt_Exception_Thrown`` af
 warning on stderr, so a Ctrl-C used to look like a failed solve and the grid went on with a
 cold start.  :meth:`InertiaDriftOcp.solve` takes that return status for the interrupt it is
 (these problems hold no other code that could throw), drops the warning and raises
-KeyboardInterrupt (:class:`mjdrift.cli.guard.Interrupted` under a command's signal handling);
+KeyboardInterrupt (:class:`mjdrift.interrupts.Interrupted` under a command's signal handling);
 an interrupt that surfaces as another exception out of a CasADi call (a SystemError whose
 cause is the KeyboardInterrupt) is raised as the interrupt too.  Nothing of an interrupted
 grid is written.
@@ -76,9 +76,9 @@ import casadi as ca
 import numpy as np
 
 from mjdrift import bicycle as _bicycle
+from mjdrift import interrupts
 from mjdrift import params as _params
 from mjdrift.bicycle import BicycleParams
-from mjdrift.cli import guard
 from mjdrift.params import ParameterError
 from mjdrift.primitives.primitive import Primitive, displacement_from_poses, integrate_poses
 
@@ -422,14 +422,14 @@ class InertiaDriftOcp:
         from that primal point instead of :meth:`cold_guess` (e.g. a stored primitive's knots,
         whose multipliers are not stored).
 
-        Raises KeyboardInterrupt (:class:`mjdrift.cli.guard.Interrupted` under a command's
+        Raises KeyboardInterrupt (:class:`mjdrift.interrupts.Interrupted` under a command's
         signal handling) when interrupted, never a solution of an interrupted solve."""
         if neighbour is not None and guess is not None:
             raise ValueError("pass neighbour or guess, not both")
         with interrupts_raised():
             sol = self._solve(x0, x_des, neighbour, guess)
         if sol.status == INTERRUPTED_STATUS:
-            raise guard.interrupt(f"IPOPT was interrupted ({sol.status})")
+            raise interrupts.interrupt(f"IPOPT was interrupted ({sol.status})")
         return sol
 
     def _solve(self, x0: Any, x_des: Any | None, neighbour: OcpSolution | None,
@@ -510,8 +510,8 @@ def interrupts_raised():
     except KeyboardInterrupt:
         raise
     except Exception as exc:
-        if guard.is_interrupt(exc):
-            raise guard.interrupt(f"interrupted ({type(exc).__name__})") from None
+        if interrupts.is_interrupt(exc):
+            raise interrupts.interrupt(f"interrupted ({type(exc).__name__})") from None
         raise
 
 
@@ -796,7 +796,7 @@ def build_ideal_library(
     bike = bike if bike is not None else _bicycle.load_bicycle()
     config = config if config is not None else load_trajopt_config()
     results = solve_grid(bike, config, progress=progress)
-    with guard.deferred():  # the files and their manifest as one step
+    with interrupts.deferred():  # the files and their manifest as one step
         return _write_ideal(out_dir, results, bike, config)
 
 
