@@ -127,3 +127,15 @@ def test_tiny_video(tmp_path):
     frames, seconds = imageio_ffmpeg.count_frames_and_secs(str(video))
     assert 29 <= frames <= 32
     assert seconds == pytest.approx(frames / 30.0, abs=0.05)
+
+
+def test_rl_controller_from_the_drift_start(tmp_path):
+    out = tmp_path / "rl"
+    proc = run_cli("circle", "--controller", "rl", "--start", "drift", "--laps", "1",
+                   "--out", out, "--quiet")
+    assert proc.returncode == 0, (proc.stdout, proc.stderr)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["config"]["controller"] == "rl" and summary["config"]["start"] == "drift"
+    assert summary["bounded"] and summary["laps_completed"] == 1
+    assert_bad_input(run_cli("circle", "--policy", tmp_path / "p.npz"), "--policy",
+                     "--controller rl")

@@ -51,7 +51,7 @@ from mjdrift.datadriven import REFERENCE_METHODS
 
 # The names of the controllers and the starts (kept here: importing mjdrift.controllers or
 # mjdrift.env would load MuJoCo before the GL backend is chosen); test_run_task checks them.
-CONTROLLERS = ("planner", "sustained", "no_planner", "model_inversion")
+CONTROLLERS = ("planner", "sustained", "no_planner", "model_inversion", "rl")
 START_MODES = ("rest", "drift")
 
 EXIT_BOUNDED, EXIT_DIVERGED, EXIT_BAD_INPUT = 0, 1, 2
@@ -81,7 +81,12 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
                    help="what drives the circles: the primitive planner (default), "
                         "sustained drift on the first circle only (sustained), the "
                         "sustained-drift controller with the target switched at the crossing "
-                        "points (no_planner), or bicycle-model inversion (model_inversion)")
+                        "points (no_planner), bicycle-model inversion (model_inversion), or the "
+                        "deep-RL baseline (rl: a PPO policy, --policy; use it with --start "
+                        "drift, it was trained from a settled drift)")
+    p.add_argument("--policy", type=guard.path_arg, default=None, metavar="FILE",
+                   help="the rl controller's policy (.npz; default: the shipped "
+                        "mjdrift/policies/rl_circle.npz)")
     p.add_argument("--start", choices=START_MODES, default="rest",
                    help="rest: at the task's start pose at rest, with the entry manoeuvre "
                         "(default); drift: already in a settled sustained drift on the first "
@@ -206,9 +211,14 @@ def _main(argv: list[str], prog: str) -> int:
         folder = guard.OutputFolder("run", out, overwrite=args.overwrite)
         folder.check()  # before any work
         # fails now, not after the entry, on a bad baselines.toml or an unusable library
-        controller = controllers.make(args.controller, library=args.library,
-                                      reference=args.reference,
-                                      preload=len(task.circles) > 1)
+        if args.policy is not None and args.controller != "rl":
+            raise UsageError("--policy is for --controller rl")
+        if args.controller == "rl":
+            controller = controllers.make("rl", policy=args.policy)
+        else:
+            controller = controllers.make(args.controller, library=args.library,
+                                          reference=args.reference,
+                                          preload=len(task.circles) > 1)
         params = load_params(overlay=build_overlay(args.params, args.assignments))
         _check_library_period(args, task, params)
         settings = load_metrics_config()
