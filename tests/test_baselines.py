@@ -337,7 +337,9 @@ def test_compare_baselines_one_lap(tmp_path):
     assert proc.returncode == 0, (proc.stdout, proc.stderr)
     comparison = json.loads((out / "comparison.json").read_text())
     methods = comparison["methods"]
-    assert set(methods) == {"planner", "no_planner", "model_inversion"}
+    assert set(methods) == {"planner", "no_planner", "model_inversion", "rl"}
+    rl = json.loads((out / "rl" / "summary.json").read_text())
+    assert rl["config"]["start"] == "drift"  # the RL policy has no entry manoeuvre
     for name, rec in methods.items():
         for key in ("bounded", "laps_completed", "settled_max", "transitions_attempted",
                     "transitions_succeeded"):

@@ -1,16 +1,20 @@
-"""Compare the primitive planner with the two baselines on the 8-shape (issue 7, paper Fig. 8).
+"""Compare the primitive planner with the baselines on the 8-shape (issue 7, paper Fig. 8) or
+another built-in task.
 
 Usage::
 
-    mjdrift compare [--laps N] [--out DIR] [--reference METHOD] [--max-time S] [--quiet]
-                    [--overwrite]
+    mjdrift compare [--task TASK] [--laps N] [--out DIR] [--reference METHOD] [--max-time S]
+                    [--quiet] [--overwrite]
 
 (``python scripts/compare_baselines.py ...`` is the same.)
 
 Runs the built-in ``figure8`` task with each controller - ``planner`` (the proposed method),
 ``no_planner`` (sustained-drift controller, target switched at the crossing point) and
-``model_inversion`` (bicycle-model inversion, sideslip reference flipped at the crossing) -
-through the same runner and metrics (:func:`mjdrift.runner.run_episode`), and writes:
+``model_inversion`` (bicycle-model inversion, sideslip reference flipped at the crossing) and
+``rl`` (the deep-RL baseline: the shipped PPO policy, mjdrift/rl/; it was trained from a
+settled drift and has no entry manoeuvre, so it starts from the environment's ``start="drift"``
+on the first circle, recorded in its summary) - through the same runner and metrics
+(:func:`mjdrift.runner.run_episode`), and writes:
 
 - ``DIR/comparison.json``: per method bounded, laps completed, settled error maxima,
   transitions attempted / succeeded, lap-to-lap growth, confinement, failure; provenance
@@ -43,17 +47,21 @@ from mjdrift import interrupts
 from mjdrift.cli import OneLineParser, UsageError, check_run_options, guard
 from mjdrift.datadriven import REFERENCE_METHODS
 from mjdrift.files import atomic_path, atomic_write, file_sha256, package_version
+from mjdrift.tasks import builtin_names
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
-METHODS = ("planner", "no_planner", "model_inversion")
-TASK = "figure8"
+METHODS = ("planner", "no_planner", "model_inversion", "rl")
+STARTS = {"rl": "drift"}  # methods that cannot enter a drift from rest
+TASK = "figure8"  # the default task
 FRAME_MARGIN = 1.5  # m, the figure shows the task's bounding box grown by this much
 PROG = "compare_baselines.py"  # the name in messages when not run as `mjdrift compare`
 
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     p = OneLineParser(prog=prog, description=__doc__.split("\n\n")[0])
-    p.add_argument("--laps", type=int, default=10, help="laps of the 8-shape (default 10)")
+    p.add_argument("--task", choices=builtin_names(), default=TASK,
+                   help=f"built-in task to compare on (default {TASK})")
+    p.add_argument("--laps", type=int, default=10, help="laps of the task (default 10)")
     p.add_argument("--out", type=guard.path_arg, default=Path("runs/compare_baselines"),
                    metavar="DIR", help="output folder (default runs/compare_baselines)")
     p.add_argument("--overwrite", action="store_true",
@@ -126,7 +134,7 @@ def run_method(method: str, laps: int, args: argparse.Namespace, argv: list[str]
     from mjdrift.runner import run_episode
     from mjdrift.tasks import load_task
 
-    task = load_task(TASK)
+    task = load_task(args.task)
     run_dir = out / method
     run_dir.mkdir(parents=True, exist_ok=True)
     progress = not args.quiet and sys.stderr.isatty()
@@ -134,6 +142,7 @@ def run_method(method: str, laps: int, args: argparse.Namespace, argv: list[str]
     try:
         result = run_episode(task, laps, progress=progress, max_time=args.max_time,
                              controller=method, reference=args.reference,
+                             start=STARTS.get(method, "rest"),
                              command_line=[*prog.split(), *argv])
     except Exception as exc:  # a controller crashing is a result of the comparison too
         if interrupts.is_interrupt(exc):
@@ -149,7 +158,7 @@ def run_method(method: str, laps: int, args: argparse.Namespace, argv: list[str]
     from mjdrift.metrics import load_metrics_config
 
     with atomic_path(run_dir / "path.png") as tmp:
-        plot_path(task, result.log, tmp, title=f"{TASK}: {method}")
+        plot_path(task, result.log, tmp, title=f"{args.task}: {method}")
     with atomic_path(run_dir / "errors.png") as tmp:
         plot_errors(result.log, tmp, load_metrics_config().window.handover_exclusion)
     return method_record(result.summary, run_dir), result
@@ -172,7 +181,7 @@ def describe(method: str, rec: dict) -> str:
     return line
 
 
-def plot_comparison(results: dict, records: dict, path: Path) -> None:
+def plot_comparison(results: dict, records: dict, path: Path, task_name: str = TASK) -> None:
     """comparison.png: one panel per method, CoM path coloured by lap (entry and laps not
     counted yet dark grey), target circles grey, the same axes everywhere (the task's box
     grown by FRAME_MARGIN m); a path leaving the frame is noted in the panel."""
@@ -184,7 +193,7 @@ def plot_comparison(results: dict, records: dict, path: Path) -> None:
 
     from mjdrift.tasks import load_task
 
-    task = load_task(TASK)
+    task = load_task(task_name)
     xmin, ymin, xmax, ymax = task.bounding_box(FRAME_MARGIN)
     fig, axes = plt.subplots(1, len(METHODS), figsize=(5.0 * len(METHODS), 6.6))
     theta = np.linspace(0.0, 2.0 * np.pi, 361)
@@ -226,7 +235,7 @@ def plot_comparison(results: dict, records: dict, path: Path) -> None:
         ax.set_xlabel("x [m]")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("y [m]")
-    fig.suptitle(f"{TASK}: proposed planner vs baselines (colour: lap; grey: target circles)",
+    fig.suptitle(f"{task_name}: proposed planner vs baselines (colour: lap; grey: target circles)",
                  fontsize=11)
     fig.tight_layout(rect=(0.0, 0.0, 1.0, 0.95))
     with atomic_path(path) as tmp:
@@ -288,7 +297,7 @@ def _compare(args: argparse.Namespace, argv: list[str], prog: str) -> int:
 
     records, results = {}, {}
     for i, method in enumerate(METHODS, 1):
-        say(f"[{i}/{len(METHODS)}] {method}: {TASK}, {args.laps} laps ...")
+        say(f"[{i}/{len(METHODS)}] {method}: {args.task}, {args.laps} laps ...")
         try:
             records[method], results[method] = run_method(method, args.laps, args, argv,
                                                           args.out, say, prog)
@@ -304,11 +313,11 @@ def _compare(args: argparse.Namespace, argv: list[str], prog: str) -> int:
         rec = records[method]
         say(describe(method, rec) + (f"  [{rec['wall_time_s']:.0f} s wall]"
                                      if "wall_time_s" in rec else ""))
-    comparison = {"task": TASK, "laps_requested": args.laps, "reference": args.reference,
+    comparison = {"task": args.task, "laps_requested": args.laps, "reference": args.reference,
                   "methods": records, "provenance": provenance(argv, prog)}
     path = args.out / "comparison.json"
     with interrupts.deferred():
-        plot_comparison(results, records, args.out / "comparison.png")
+        plot_comparison(results, records, args.out / "comparison.png", args.task)
         atomic_write(path, (json.dumps(json_ready(comparison), indent=2, allow_nan=False)
                             + "\n").encode())
     print("\n".join(describe(m, records[m]) for m in METHODS))
