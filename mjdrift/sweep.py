@@ -699,7 +699,7 @@ def report_markdown(config: SweepConfig, rows: Sequence[Row],
         lines.append(f"Wall time per run: median {statistics.median(walls):.1f} s, "
                      f"max {max(walls):.1f} s (in the worker; a worker's first run also loads its "
                      "library and compiles the kernels).")
-    for s in sessions:
+    for s in (s for s in sessions if s.get("runs")):  # the sessions that ran something
         rpm = s.get("runs_per_minute")
         lines.append(f"- {s['started']}: {s['runs']} runs ({s['skipped']} already there) on "
                      f"{s['workers']} workers ({s['scheduler']}) in {s['wall_time_s']:.0f} s"
