@@ -13,8 +13,9 @@ compilation and the library load.
 Each run becomes one :class:`Row` (sample index and parameters, :class:`RunMetrics` from its
 summary, the success judgement and why not, wall time) appended as one JSON line to
 ``DIR/results.jsonl`` as soon as it is done. A sweep started again on the same ``DIR``
-skips the samples that already have a row (so an interrupted sweep resumes where it stopped),
-and refuses rows drawn from another config or seed. :func:`write_report` writes
+skips the samples that already have a row (so an interrupted sweep resumes where it stopped;
+a run that raised before it had a summary is tried again), and refuses rows drawn from
+another config or seed. :func:`write_report` writes
 ``report.md`` (success rate with its Wilson 95 % interval overall and per parameter bin, the
 failures) and the figures ``success.png`` and ``landing.png``.
 
@@ -408,10 +409,13 @@ def _run_sweep(config: SweepConfig, out: Path, samples: Sequence[Sample] | None,
     results = ResultsFile(out / RESULTS)
     existing = results.read()
     check_resumable(existing, samples, results.path)
-    pending = [s for s in samples if s.index not in existing]
+    # A run that raised before it had a summary (a missing lookup table, a lost worker) is
+    # tried again: its row says nothing about the car.
+    pending = [s for s in samples if s.index not in existing or existing[s.index].metrics is None]
     started = datetime.datetime.now().isoformat(timespec="seconds")
     t0 = time.perf_counter()
-    rows = {s.index: existing[s.index] for s in samples if s.index in existing}
+    rows = {s.index: existing[s.index] for s in samples
+            if s.index in existing and existing[s.index].metrics is not None}
     n_workers, where = 0, scheduler or "LocalCluster"
     if pending:
         from distributed import as_completed

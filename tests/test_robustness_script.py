@@ -71,15 +71,21 @@ def test_reuses_rows_and_tabulates(tmp_path, capsys):
     assert "reused 1 finished runs" in capsys.readouterr().out
 
 
-def test_a_run_that_raised_is_a_row_not_bounded(tmp_path, capsys):
-    sample = _case("table")
-    ResultsFile(tmp_path / RESULTS).append(
-        error_row(sample, "error: LibraryError: no lookup table", 1.0))
-    assert _script().main(["--out", str(tmp_path), "--only", "table", "--quiet"]) == 1
+def test_a_failed_run_is_a_row_not_bounded(tmp_path, capsys):
+    failed = {**SUMMARY, "bounded": False, "laps_completed": 3,
+              "failure": "time limit 170 s reached after 3 of 5 laps"}
+    metrics = RunMetrics.from_summary(failed)
+    sample = _case("noise_s1")
+    ResultsFile(tmp_path / RESULTS).append(Row(
+        sample.index, sample.name, sample, *judge(metrics, failed["failure"]),
+        failed["failure"], metrics, 50.0))
+    assert _script().main(["--out", str(tmp_path), "--only", "noise_s1", "--quiet"]) == 1
     rows = json.loads((tmp_path / "robustness.json").read_text())
-    assert rows[0]["bounded"] is False and "no lookup table" in rows[0]["failure"]
+    assert rows[0]["bounded"] is False and rows[0]["laps"] == "3/5"
+    assert not rows[0]["success"] and "time limit" in rows[0]["reason"]
     table = (tmp_path / "robustness.md").read_text()
-    assert "| table | NO | - | - |" in table and "table: error: LibraryError" in table
+    assert "| noise_s1 | NO | 3/5 | 10/10 |" in table
+    assert "noise_s1: time limit 170 s reached after 3 of 5 laps" in table
 
 
 def test_rows_of_other_runs_are_refused(tmp_path, capsys):

@@ -174,6 +174,11 @@ def test_failing_samples_are_rows_with_their_reason(tmp_path, scheduler):
     assert rows["broken_library"].failure.startswith("error: ")
     assert rows["broken_library"].metrics is None
     assert len(ResultsFile(tmp_path / "out" / RESULTS).read()) == 3
+    # Again: the runs that have a summary are kept, the one that raised is tried again.
+    again = run_sweep(config, tmp_path / "out", scheduler=scheduler)
+    assert (again.session.runs, again.session.skipped) == (1, 2)
+    assert [r.without_wall_time() for r in again.rows] == \
+        [r.without_wall_time() for r in outcome.rows]
 
 
 def test_wilson_interval_against_a_hand_computation():

@@ -11,8 +11,9 @@ the matching library, 40 ms delay, noise with three seeds), run on the sweep mac
 ``--scheduler``). Each run's row goes to ``DIR/results.jsonl`` and its folder (summary.json,
 log, figures) to ``DIR/<name>/`` (default ``DIR``: ``runs/robustness`` in the current
 directory); runs that already have a row are reused (delete the row, or the file, to redo
-them). The table, one row per run (bounded, laps, transitions, settled error maxima,
-last/first-lap growth, confined space, entry time), goes to ``DIR/robustness.json`` and
+them), a run that raised before it had a summary (e.g. no lookup table) is tried again. The
+table, one row per run (bounded, laps, transitions, settled error maxima, last/first-lap
+growth, confined space, entry time), goes to ``DIR/robustness.json`` and
 ``DIR/robustness.md``. Exit status 0 when every run was bounded, 1 otherwise, 2 for bad input
 (one line).
 """
