@@ -164,8 +164,14 @@ def test_an_ipopt_solve_raises_the_interrupt(capfd):
             timer.join()
         return time.monotonic() - t0
 
-    with pytest.raises(KeyboardInterrupt, match="IPOPT was interrupted"):
-        solve_interrupted(signal.SIGINT)  # the default handler: a plain KeyboardInterrupt
+    # Python's own SIGINT handler (a plain KeyboardInterrupt), installed explicitly: a
+    # process started in the background by a non-interactive shell inherits SIGINT ignored.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt, match="IPOPT was interrupted"):
+            solve_interrupted(signal.SIGINT)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     with interrupts.handling_signals(), pytest.raises(interrupts.Interrupted) as info:
         solve_interrupted(signal.SIGTERM)
     assert info.value.signum == signal.SIGTERM and info.value.exit_status == 143
