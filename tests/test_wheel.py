@@ -22,7 +22,7 @@ from mjdrift.cli import main as cli_main
 
 ROOT = Path(__file__).resolve().parent.parent
 COMMANDS = ("run", "calibrate", "identify", "evaluate", "compare", "robustness", "benchmark",
-            "sweep")
+            "sweep", "train_rl")
 
 
 def _run(cmd, *, cwd=None, env=None, timeout=600):
