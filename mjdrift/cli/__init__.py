@@ -68,3 +68,22 @@ def check_input_dir(path: Path, option: str) -> None:
         raise UsageError(f"{option}: {path} is not a directory")
     if not os.access(path, os.R_OK | os.X_OK):
         raise UsageError(f"{option}: {path} is not readable (permission denied)")
+
+
+def main_guarded(body, argv, prog: str, kept: str) -> int:
+    """Run a command's ``body(argv, prog)`` under :func:`mjdrift.interrupts.handling_signals`:
+    an interrupt (also one that surfaced out of a C extension) ends it with its exit status
+    (130 / 143) and one line saying what was ``kept`` (e.g. "nothing written")."""
+    import sys
+
+    from mjdrift import interrupts
+
+    with interrupts.handling_signals(prog):
+        try:
+            return body(argv, prog)
+        except BaseException as exc:  # SystemError out of a C extension too
+            if not interrupts.is_interrupt(exc):
+                raise
+            name = interrupts.signal_name(getattr(exc, "signum", None))
+            print(f"{prog}: interrupted by {name}{kept}", file=sys.stderr)
+            return interrupts.exit_status(exc)

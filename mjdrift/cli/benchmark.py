@@ -16,7 +16,6 @@ import json
 import sys
 from pathlib import Path
 
-from mjdrift import interrupts
 from mjdrift.benchmark import run_benchmarks
 from mjdrift.cli import (
     EXIT_BAD_INPUT,
@@ -25,6 +24,7 @@ from mjdrift.cli import (
     check_run_options,
     check_workers,
     guard,
+    main_guarded,
 )
 from mjdrift.datadriven import REFERENCE_METHODS
 from mjdrift.files import atomic_write, json_ready
@@ -58,15 +58,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    with interrupts.handling_signals(prog):
-        try:
-            return _main(argv, prog)
-        except BaseException as exc:  # SystemError out of a C extension too
-            if not interrupts.is_interrupt(exc):
-                raise
-            print(f"{prog}: interrupted by {interrupts.signal_name(getattr(exc, 'signum', None))}; "
-                  f"nothing written", file=sys.stderr)
-            return interrupts.exit_status(exc)
+    return main_guarded(_main, argv, prog, '; nothing written')
 
 
 def _main(argv: list[str] | None, prog: str) -> int:

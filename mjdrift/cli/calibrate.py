@@ -41,6 +41,7 @@ from mjdrift.cli import (
     check_friction_scale,
     check_workers,
     guard,
+    main_guarded,
 )
 from mjdrift.primitives.library import (
     DEFAULT_DIR,
@@ -87,15 +88,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    with interrupts.handling_signals(prog):
-        try:
-            return _main(argv, prog)
-        except BaseException as exc:  # SystemError out of a C extension too
-            if not interrupts.is_interrupt(exc):
-                raise  # not an interrupt (one before the build started: nothing written)
-            print(f"{prog}: interrupted by {interrupts.signal_name(getattr(exc, 'signum', None))}; "
-                  f"nothing written", file=sys.stderr)
-            return interrupts.exit_status(exc)
+    return main_guarded(_main, argv, prog, '; nothing written')
 
 
 def _error(prog: str, message: str) -> int:

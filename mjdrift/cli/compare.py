@@ -44,7 +44,7 @@ import traceback
 from pathlib import Path
 
 from mjdrift import interrupts
-from mjdrift.cli import OneLineParser, UsageError, check_run_options, guard
+from mjdrift.cli import OneLineParser, UsageError, check_run_options, guard, main_guarded
 from mjdrift.datadriven import REFERENCE_METHODS
 from mjdrift.files import atomic_path, atomic_write, file_sha256, package_version
 from mjdrift.tasks import builtin_names
@@ -245,15 +245,7 @@ def plot_comparison(results: dict, records: dict, path: Path, task_name: str = T
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    with interrupts.handling_signals(prog):
-        try:
-            return _main(argv, prog)
-        except BaseException as exc:  # SystemError out of a C extension too
-            if not interrupts.is_interrupt(exc):
-                raise
-            print(f"{prog}: interrupted by {interrupts.signal_name(getattr(exc, 'signum', None))}; "
-                  f"no comparison written", file=sys.stderr)
-            return interrupts.exit_status(exc)
+    return main_guarded(_main, argv, prog, '; no comparison written')
 
 
 def _main(argv: list[str], prog: str) -> int:

@@ -24,6 +24,7 @@ from mjdrift.cli import (
     check_input_dir,
     check_seed,
     guard,
+    main_guarded,
 )
 
 MAX_TRIALS = 10_000
@@ -45,15 +46,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    with interrupts.handling_signals(prog):
-        try:
-            return _main(argv, prog)
-        except BaseException as exc:  # SystemError out of a C extension too
-            if not interrupts.is_interrupt(exc):
-                raise
-            print(f"{prog}: interrupted by {interrupts.signal_name(getattr(exc, 'signum', None))}; "
-                  f"no report written", file=sys.stderr)
-            return interrupts.exit_status(exc)
+    return main_guarded(_main, argv, prog, '; no report written')
 
 
 def _error(prog: str, message: str) -> int:

@@ -31,6 +31,7 @@ from mjdrift.cli import (
     check_seed,
     check_workers,
     guard,
+    main_guarded,
 )
 from mjdrift.identification import DEFAULT_BETAS, DEFAULT_RADII, default_plan, identify, tiny_plan
 from mjdrift.params import BICYCLE_FILE
@@ -106,16 +107,8 @@ def check_options(args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    with interrupts.handling_signals(prog):
-        try:
-            return _main(argv, prog)
-        except BaseException as exc:  # SystemError out of a C extension too
-            if not interrupts.is_interrupt(exc):
-                raise
-            print(f"{prog}: interrupted by {interrupts.signal_name(getattr(exc, 'signum', None))}; "
-                  f"no report written (a bicycle model file is replaced whole or not at all)",
-                  file=sys.stderr)
-            return interrupts.exit_status(exc)
+    return main_guarded(_main, argv, prog, "; no report written (a bicycle model file is "
+                        "replaced whole or not at all)")
 
 
 def _main(argv: list[str] | None, prog: str) -> int:

@@ -46,6 +46,7 @@ from mjdrift.cli import (
     check_run_options,
     check_seed,
     guard,
+    main_guarded,
 )
 from mjdrift.datadriven import REFERENCE_METHODS
 
@@ -171,15 +172,7 @@ def report(summary: dict, out: Path) -> str:
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    with interrupts.handling_signals(prog):
-        try:
-            return _main(argv, prog)
-        except BaseException as exc:  # SystemError out of a C extension too
-            if not interrupts.is_interrupt(exc):
-                raise  # not an interrupt (one while loading: nothing written yet)
-            print(f"{prog}: interrupted by {interrupts.signal_name(getattr(exc, 'signum', None))} "
-                  f"before the run started; nothing written", file=sys.stderr)
-            return interrupts.exit_status(exc)
+    return main_guarded(_main, argv, prog, ' before the run started; nothing written')
 
 
 def _main(argv: list[str], prog: str) -> int:
