@@ -46,7 +46,7 @@ from mjdrift import bicycle as bk
 from mjdrift.control.sustained import SustainedDriftController
 from mjdrift.files import json_ready
 from mjdrift.geometry import Circle
-from mjdrift.params import PARAMS_FILE, load_params
+from mjdrift.params import PARAMS_FILE, Params, load_params
 from mjdrift.sim import CAR_FILE, CHASSIS, SCENE_FILE, SimulationError, Simulator
 
 __all__ = [
@@ -60,6 +60,7 @@ __all__ = [
     "Plan",
     "default_plan",
     "tiny_plan",
+    "scaled_friction",
     "run_experiment",
     "collect",
     "SteadyPoint",
@@ -286,22 +287,38 @@ class TransientSpec:
 
 @dataclass(frozen=True)
 class Plan:
-    """Everything that is run in MuJoCo; ``params_path`` None means the packaged params.toml."""
+    """Everything that is run in MuJoCo; ``params_path`` None means the packaged params.toml.
+    ``friction_scale`` multiplies its tyre friction (a car whose grip differs from the file's,
+    e.g. ``mjdrift identify --friction-scale 0.8``)."""
 
     equilibria: tuple[EquilibriumSpec, ...]
     transients: tuple[TransientSpec, ...]
     params_path: str | None = None
+    friction_scale: float = 1.0
 
     @property
     def specs(self) -> list[EquilibriumSpec | TransientSpec]:
         return [*self.equilibria, *self.transients]
+
+    def params(self) -> Params:
+        """The platform the plan runs on: the parameter file, tyre friction scaled."""
+        return scaled_friction(load_params(self.params_path), self.friction_scale)
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "equilibria": [dataclasses.asdict(s) for s in self.equilibria],
             "transients": [dataclasses.asdict(s) for s in self.transients],
             "params_path": self.params_path,
+            "friction_scale": self.friction_scale,
         }
+
+
+def scaled_friction(params: Params, friction_scale: float) -> Params:
+    """``params`` with the tyre friction of the MuJoCo car multiplied by ``friction_scale``."""
+    if friction_scale == 1.0:
+        return params
+    return params.replace(tyre=dataclasses.replace(
+        params.tyre, friction=params.tyre.friction * friction_scale))
 
 
 DEFAULT_BETAS = (0.7, 1.0, 1.3)
@@ -320,6 +337,7 @@ def default_plan(
     n_flip: int = 8,
     seed: int = 0,
     params_path: str | None = None,
+    friction_scale: float = 1.0,
 ) -> Plan:
     """The full identification plan: the equilibrium grid and a spread of transients.
 
@@ -346,29 +364,31 @@ def default_plan(
         b, r = float(rng.choice([0.7, 1.0, 1.3])), float(rng.choice([1.0, 1.25, 1.5]))
         trans.append(TransientSpec("flip", b, r, directions[k % len(directions)],
                                    seed=seed + 100 + k, settle=3.0, duration=3.5))
-    return Plan(eqs, tuple(trans), params_path)
+    return Plan(eqs, tuple(trans), params_path, friction_scale)
 
 
-def tiny_plan(params_path: str | None = None) -> Plan:
+def tiny_plan(params_path: str | None = None, friction_scale: float = 1.0) -> Plan:
     """A few-second plan for tests: two short equilibria and one short step transient."""
     eqs = (EquilibriumSpec(1.0, 1.0, "ccw", 7.0, 2.0), EquilibriumSpec(1.0, 1.25, "cw", 7.0, 2.0))
     trans = (TransientSpec("step", 1.0, 1.0, "ccw", channel="omega", size=25.0, settle=2.0,
                            duration=1.5),)
-    return Plan(eqs, trans, params_path)
+    return Plan(eqs, trans, params_path, friction_scale)
 
 
 # --------------------------------------------------------------------------------------------
 # Running experiments (in worker processes)
 # --------------------------------------------------------------------------------------------
 
-_SIMS: dict[str | None, Simulator] = {}  # one simulator per process and parameter file
+# One simulator per process, parameter file and friction scale.
+_SIMS: dict[tuple[str | None, float], Simulator] = {}
 
 
-def _simulator(params_path: str | None) -> Simulator:
-    sim = _SIMS.get(params_path)
+def _simulator(params_path: str | None, friction_scale: float = 1.0) -> Simulator:
+    key = (params_path, friction_scale)
+    sim = _SIMS.get(key)
     if sim is None:
-        sim = Simulator(load_params(params_path))
-        _SIMS[params_path] = sim
+        sim = Simulator(scaled_friction(load_params(params_path), friction_scale))
+        _SIMS[key] = sim
     return sim
 
 
@@ -410,12 +430,12 @@ class _Logger:
                 "errors": a[:, 8:11]}
 
 
-def run_experiment(spec: EquilibriumSpec | TransientSpec, params_path: str | None = None
-                   ) -> dict[str, Any]:  # fmt: skip
-    """Run one experiment in this process's simulator; returns a picklable result dict with
-    ``name``, ``spec``, ``kind``, the log arrays (see :class:`_Logger`) and ``stopped`` (why a
-    run ended early, or None)."""
-    sim = _simulator(params_path)
+def run_experiment(spec: EquilibriumSpec | TransientSpec, params_path: str | None = None,
+                   friction_scale: float = 1.0) -> dict[str, Any]:
+    """Run one experiment in this process's simulator (``params_path``, tyre friction times
+    ``friction_scale``); returns a picklable result dict with ``name``, ``spec``, ``kind``, the
+    log arrays (see :class:`_Logger`) and ``stopped`` (why a run ended early, or None)."""
+    sim = _simulator(params_path, friction_scale)
     if isinstance(spec, EquilibriumSpec):
         out = _run_equilibrium(sim, spec)
     else:
@@ -557,13 +577,14 @@ def collect(plan: Plan, workers: int = 2, progress: bool = True) -> list[dict[st
     try:
         if workers <= 1:
             for i in order:
-                results[i] = run_experiment(specs[i], plan.params_path)
+                results[i] = run_experiment(specs[i], plan.params_path, plan.friction_scale)
                 bar.update()
         else:
             # spawn: a fresh interpreter per worker, no forked MuJoCo/CasADi state.
             ctx = multiprocessing.get_context("spawn")
             with ctx.Pool(workers) as pool:
-                jobs = [(i, specs[i], plan.params_path) for i in order]
+                jobs = [(i, specs[i], plan.params_path, plan.friction_scale)
+                        for i in order]
                 for i, res in pool.imap_unordered(_run_indexed, jobs):
                     results[i] = res
                     bar.update()
@@ -572,9 +593,9 @@ def collect(plan: Plan, workers: int = 2, progress: bool = True) -> list[dict[st
     return [r for r in results if r is not None]
 
 
-def _run_indexed(job: tuple[int, Any, str | None]) -> tuple[int, dict[str, Any]]:
-    i, spec, path = job
-    return i, run_experiment(spec, path)
+def _run_indexed(job: tuple[int, Any, str | None, float]) -> tuple[int, dict[str, Any]]:
+    i, spec, path, friction_scale = job
+    return i, run_experiment(spec, path, friction_scale)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1124,7 +1145,7 @@ def identify(
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    params = load_params(plan.params_path)
+    params = plan.params()
     sim = Simulator(params)
     vc = vehicle_constants(sim)
     dt = params.sim.control_dt
@@ -1325,6 +1346,7 @@ def _provenance(plan: Plan, vc: VehicleConstants, points: Sequence[SteadyPoint],
         "model_rc_car_sha256": _sha256(CAR_FILE),
         "model_scene_sha256": _sha256(SCENE_FILE),
         "params_toml_sha256": _sha256(params_file),
+        "friction_scale": plan.friction_scale,
         "version_mjdrift": _version("mjdrift"),
         "version_mujoco": mujoco.__version__,
         "version_numpy": np.__version__,

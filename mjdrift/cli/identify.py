@@ -2,6 +2,8 @@
 
     mjdrift identify                          # full run, writes mjdrift/config/bicycle.toml
     mjdrift identify --dry-run --out /tmp/id  # everything except bicycle.toml
+    mjdrift identify --friction-scale 0.8 --bicycle-out runs/id_0.8/bicycle.toml
+
 
 (``python scripts/identify.py ...`` is the same.) Writes identification.json and
 identification.png into --out (default runs/identify/). An installed copy (a wheel) does not
@@ -12,6 +14,12 @@ Both are checked before any work: --out as every command's output folder (an ear
 outputs are refused unless ``--overwrite``; locked while written), --bicycle-out a writable
 file name. The report and figure appear whole or not at all (written in a hidden staging
 folder, then moved into place); SIGINT / SIGTERM stop it (exit 130 / 143, one line).
+
+``--friction-scale F`` identifies a car whose tyre friction is F times params.toml's (only the
+MuJoCo car changes; the fit is not told F); F is recorded in the report (``plan``) and in the
+bicycle file's ``[provenance]``. Such a model is not the nominal car's, so it needs its own
+``--bicycle-out`` (or ``--dry-run``); ``mjdrift calibrate --friction-scale F --bicycle FILE``
+designs a library with it.
 """
 
 import argparse
@@ -28,6 +36,7 @@ from mjdrift.cli import (
     EXIT_BAD_INPUT,
     OneLineParser,
     UsageError,
+    check_friction_scale,
     check_seed,
     check_workers,
     guard,
@@ -70,6 +79,9 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
                         help=f"bicycle model file to write (default: {bicycle_out})")
     parser.add_argument("--params", type=guard.path_arg, default=None,
                         help="platform parameter file (default: the packaged params.toml)")
+    parser.add_argument("--friction-scale", type=float, default=1.0, metavar="F",
+                        help="identify a car with F times the tyre friction of the parameter "
+                             "file, in [0.2, 5] (default 1; needs its own --bicycle-out)")
     parser.add_argument("--betas", type=_floats, default=DEFAULT_BETAS,
                         help="sideslip magnitudes of the equilibrium grid, rad (comma list)")
     parser.add_argument("--radii", type=_floats, default=DEFAULT_RADII,
@@ -93,6 +105,11 @@ def check_options(args: argparse.Namespace) -> None:
     """Reject values the identification cannot use (UsageError naming the option)."""
     check_workers(args.workers)
     check_seed(args.seed)
+    check_friction_scale(args.friction_scale)
+    if (args.friction_scale != 1.0 and not args.dry_run
+            and args.bicycle_out.resolve() == default_bicycle_out().resolve()):
+        raise UsageError(f"--friction-scale needs its own --bicycle-out FILE (the default "
+                         f"{default_bicycle_out()} is the nominal car's design model)")
     if not (math.isfinite(args.eq_duration) and 0 < args.eq_duration <= 600):
         raise UsageError(f"--eq-duration must be in (0, 600] s, got {args.eq_duration}")
     if not (math.isfinite(args.eq_window) and 0 < args.eq_window <= args.eq_duration):
@@ -129,10 +146,11 @@ def _main(argv: list[str] | None, prog: str) -> int:
 
     params_path = str(args.params) if args.params else None
     if args.tiny:
-        plan = tiny_plan(params_path)
+        plan = tiny_plan(params_path, friction_scale=args.friction_scale)
     else:
         plan = default_plan(args.betas, args.radii, eq_duration=args.eq_duration,
-                            eq_window=args.eq_window, seed=args.seed, params_path=params_path)
+                            eq_window=args.eq_window, seed=args.seed, params_path=params_path,
+                            friction_scale=args.friction_scale)
     t0 = time.perf_counter()
     try:
         with folder:
