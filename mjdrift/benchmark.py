@@ -616,7 +616,7 @@ def calibration_timing(workers: int = 2, table: bool = True, progress: bool = Tr
     without the table, then of :func:`build_table` on the result (when ``table``).
     ``configs``: ``trajopt_config``, ``calibration_config`` of calibrate_library (tests)."""
     from mjdrift.datadriven.table import build_table
-    from mjdrift.primitives.pipeline import calibrate_library
+    from mjdrift.primitives.build import calibrate_library
 
     with tempfile.TemporaryDirectory(prefix="mjdrift-bench-calib-") as tmp:
         start = time.perf_counter()

@@ -183,7 +183,7 @@ def test_calibration_timing_plumbing(monkeypatch, tmp_path):
     """The pipeline itself is tested elsewhere (and takes minutes): here only that both parts
     are timed and reported."""
     import mjdrift.datadriven.table as table_mod
-    import mjdrift.primitives.pipeline as pipeline
+    import mjdrift.primitives.build as build
 
     calls = {}
 
@@ -195,7 +195,7 @@ def test_calibration_timing_plumbing(monkeypatch, tmp_path):
         calls["table"] = kwargs
         return Path(library_dir) / "table"
 
-    monkeypatch.setattr(pipeline, "calibrate_library", fake_calibrate)
+    monkeypatch.setattr(build, "calibrate_library", fake_calibrate)
     monkeypatch.setattr(table_mod, "build_table", fake_build)
     out = bench.calibration_timing(workers=1, table=True, progress=False)
     assert calls["calibrate"]["table"] is False and calls["calibrate"]["resume"] is False

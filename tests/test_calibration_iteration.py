@@ -15,13 +15,13 @@ import pytest
 from mjdrift.bicycle import load_bicycle
 from mjdrift.params import ParameterError
 from mjdrift.primitives import calibration as cal
+from mjdrift.primitives.build import REPORT_FILE, STATE_FILE, calibrate_library
 from mjdrift.primitives.calibration import (
     Design,
     calibrate_primitive,
     load_calibration_config,
     target_state,
 )
-from mjdrift.primitives.pipeline import REPORT_FILE, STATE_FILE, calibrate_library
 from mjdrift.primitives.trajopt import InertiaDriftOcp, load_trajopt_config, to_primitive
 
 CENTRE = (1.9, -1.0, 1.9)

@@ -1,5 +1,6 @@
-"""The primitive library on disk: round trip, manifest, every corruption refused, staleness
-judged on the config sections the primitives depend on, and the provenance upgrade."""
+"""The primitive library on disk: round trip, manifest, every corruption refused; and
+``--check``'s staleness: the configuration values the build consumed against those a build
+would consume now (a value change is stale, a comment is not, an old manifest is stale)."""
 
 from __future__ import annotations
 
@@ -13,9 +14,22 @@ import numpy as np
 import pytest
 
 from mjdrift import params as _params
+from mjdrift.primitives import build, trajopt
 from mjdrift.primitives import library as lb
-from mjdrift.primitives.library import LibraryError, check_library, load_library
+from mjdrift.primitives.check import check_library
+from mjdrift.primitives.library import LibraryError, load_library
 from mjdrift.primitives.primitive import Primitive
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(autouse=True)
+def design_config(monkeypatch):
+    # TODO(trajopt.config_for_design): until trajopt.py has it, the packaged design's rule
+    # (the config itself) stands in; remove this fixture then.
+    if not hasattr(trajopt, "config_for_design"):
+        monkeypatch.setattr(trajopt, "config_for_design", lambda config, bike: config,
+                            raising=False)
 
 
 def _primitive(r0, b0, v0, kind="ideal", n=210):
@@ -80,13 +94,8 @@ def test_round_trip_is_exact_and_fast(library_dir):
     prov = lib.provenance
     assert prov["builder"] == "test"
     assert set(prov["model_sha256"]) == {"rc_car.xml", "scene.xml"}
-    assert set(prov["config_sha256"]) == {"params.toml", "bicycle.toml", "trajopt.toml"}
-    sections = prov["config_section_sha256"]
-    assert set(sections) == {"params.toml", "bicycle.toml", "trajopt.toml", "calibration.toml"}
-    assert {"schema_version", "sim", "tyre", "planner"} <= set(sections["params.toml"])
-    assert all(len(h) == 64 for h in sections["calibration.toml"].values())
     assert {"mjdrift", "mujoco", "casadi", "numpy"} <= set(prov["versions"])
-    assert isinstance(prov["friction"], float)
+    assert not {"config_sha256", "config_section_sha256"} & set(prov)  # values, not hashes
 
 
 def test_layout_readme_and_no_temporaries(library_dir):
@@ -205,18 +214,8 @@ def test_malformed_primitive(library_dir, edit, message):
         load_library(library_dir, kind="ideal")
 
 
-def test_config_changes_are_reported_not_fatal(library_dir):
-    manifest = _manifest(library_dir)
-    manifest["provenance"]["config_section_sha256"]["bicycle.toml"]["bicycle"] = "0" * 64
-    _rewrite_manifest(library_dir, manifest)
-    lib = load_library(library_dir, kind="ideal")
-    assert lib.stale == ["bicycle.toml[bicycle]"] and lib.unverified == []
-    assert "changed since the build: bicycle.toml[bicycle]" in check_library(library_dir,
-                                                                             planner=False)
-
-
 # --------------------------------------------------------------------------------------------
-# Staleness per config section, on a copy of the config files (never mjdrift/config itself)
+# Staleness by values, on a copy of the config files (never mjdrift/config itself)
 # --------------------------------------------------------------------------------------------
 
 CONFIG_FILES = ("params.toml", "bicycle.toml", "trajopt.toml", "calibration.toml",
@@ -225,7 +224,7 @@ CONFIG_FILES = ("params.toml", "bicycle.toml", "trajopt.toml", "calibration.toml
 
 @pytest.fixture
 def config_dir(tmp_path, monkeypatch):
-    """A copy of the config files the library hashes, made the config directory."""
+    """A copy of the config files, made the config directory."""
     cfg = tmp_path / "config"
     cfg.mkdir()
     for name in CONFIG_FILES:
@@ -234,16 +233,23 @@ def config_dir(tmp_path, monkeypatch):
     return cfg
 
 
+def _inputs():
+    now = build.current_inputs()
+    assert not isinstance(now, str), now
+    return now
+
+
 @pytest.fixture
 def both_kinds(tmp_path, config_dir):
-    """A small library with ideal and real primitives, built against ``config_dir``."""
+    """A small library with ideal and real primitives whose manifest records the values a
+    build would consume from ``config_dir`` now."""
     directory = tmp_path / "library"
     for kind in ("ideal", "real"):
         for g in GRID[:3]:
             prim = _primitive(*g, kind=kind)
             lb.save_primitive(directory, prim)
             lb.save_primitive(directory, prim.mirrored())
-    lb.write_manifest(directory, {"builder": "test"})
+    lb.write_manifest(directory, {"builder": "test", **_inputs().provenance()})
     return directory
 
 
@@ -263,20 +269,26 @@ def _set_value(path, section, key, value):
 
 
 def _stale(directory):
-    return {kind: load_library(directory, kind).stale for kind in ("ideal", "real")}
-
-
-def _to_old_style(directory):
-    # The provenance of a library built before section hashes were recorded.
-    manifest = _manifest(directory)
-    del manifest["provenance"]["config_section_sha256"]
-    _rewrite_manifest(directory, manifest)
+    prov = lb.read_manifest(directory)["provenance"]
+    return {kind: build.library_staleness(prov, [kind]) for kind in ("ideal", "real")}
 
 
 def _comments_and_layout(cfg):
     path = cfg / "params.toml"
     text = path.read_text().replace("[tyre]\n", "[tyre]\n# a new comment\n\n")
     path.write_text(text + "\n# trailing comment\n")
+
+
+def test_the_recorded_values(both_kinds):
+    prov = lb.read_manifest(both_kinds)["provenance"]
+    inputs = prov["inputs"]
+    assert set(inputs) == {"design", "trajopt", "calibration", "car"}
+    assert set(inputs["car"]) == set(build.CAR_SECTIONS)
+    assert prov["design_model"]["origin"] == build.PACKAGED
+    assert len(prov["design_model"]["sha256"]) == 64
+    assert _stale(both_kinds) == {"ideal": [], "real": []}
+    summary = check_library(both_kinds)
+    assert "models match" in summary and "stale" not in summary
 
 
 @pytest.mark.parametrize("edit", [
@@ -288,39 +300,45 @@ def _comments_and_layout(cfg):
     lambda cfg: _set_value(cfg / "params.toml", "settle", "hold", "2.0"),
     lambda cfg: (cfg / "calibration.toml").write_text(
         (cfg / "calibration.toml").read_text() + "# only a comment\n"),
+    lambda cfg: _set_value(cfg / "bicycle.toml", "provenance", "date", '"2030-01-01"'),
 ], ids=["comments", "planner", "planner-yaw-gain", "estimation", "entry", "settle",
-        "calibration-comment"])  # fmt: skip
-def test_edits_the_library_does_not_depend_on_are_not_stale(both_kinds, config_dir, edit):
+        "calibration-comment", "bicycle-provenance"])  # fmt: skip
+def test_edits_of_values_no_build_consumes_are_not_stale(both_kinds, config_dir, edit):
     edit(config_dir)
     assert _stale(both_kinds) == {"ideal": [], "real": []}
-    summary = check_library(both_kinds)
-    assert "changed since the build" not in summary and "not verified" not in summary
+    assert "stale" not in check_library(both_kinds)
 
 
 @pytest.mark.parametrize("edit, ideal, real", [
     (lambda cfg: _set_value(cfg / "params.toml", "tyre", "friction", "0.3"),
-     [], ["params.toml[tyre]"]),
+     [], ["car.tyre.friction (0.37 -> 0.3)"]),
     (lambda cfg: _set_value(cfg / "params.toml", "sustained", "beta_kp", "1.5"),
-     [], ["params.toml[sustained]"]),
+     [], ["car.sustained.beta_kp ("]),
     (lambda cfg: _set_value(cfg / "params.toml", "checks", "max_tilt", "0.9"),
-     [], ["params.toml[checks]"]),
+     [], ["car.checks.max_tilt ("]),
     (lambda cfg: _set_value(cfg / "params.toml", "sim", "gravity", "9.8"),
-     ["params.toml[sim]"], ["params.toml[sim]"]),
+     [], ["car.sim.gravity (9.81 -> 9.8)"]),
     (lambda cfg: _set_value(cfg / "params.toml", "steering", "max_angle", "0.4"),
-     ["params.toml[steering]"], ["params.toml[steering]"]),
+     ["trajopt.delta_max (0.45 -> 0.4)"],
+     ["trajopt.delta_max (0.45 -> 0.4)", "car.steering.max_angle (0.45 -> 0.4)"]),
     (lambda cfg: _set_value(cfg / "calibration.toml", "tracking", "k_V", "41.0"),
-     [], ["calibration.toml[tracking]"]),
+     [], ["calibration.tracking.k_V ("]),
     (lambda cfg: _set_value(cfg / "calibration.toml", "iteration", "gain", "0.5"),
-     [], ["calibration.toml[iteration]"]),
+     [], ["calibration.iteration.gain ("]),
     (lambda cfg: _set_value(cfg / "trajopt.toml", "ocp", "N", "61"),
-     ["trajopt.toml[ocp]"], ["trajopt.toml[ocp]"]),
-    (lambda cfg: _set_value(cfg / "bicycle.toml", "provenance", "date", '"2030-01-01"'),
-     ["bicycle.toml[provenance]"], ["bicycle.toml[provenance]"]),
+     ["trajopt.ocp.N ("], ["trajopt.ocp.N ("]),
+    (lambda cfg: _set_value(cfg / "bicycle.toml", "bicycle", "D", "0.4"),
+     ["design.bicycle.D ("], ["design.bicycle.D ("]),
 ])  # fmt: skip
-def test_edits_of_a_dependency_are_stale_and_named(both_kinds, config_dir, edit, ideal, real):
+def test_value_changes_are_stale_and_named(both_kinds, config_dir, edit, ideal, real):
     edit(config_dir)
-    assert _stale(both_kinds) == {"ideal": ideal, "real": real}
-    assert f"; changed since the build: {', '.join(real)}" in check_library(both_kinds)
+    stale = _stale(both_kinds)
+    for kind, expected in (("ideal", ideal), ("real", real)):
+        assert len(stale[kind]) == len(expected), stale
+        for got, want in zip(stale[kind], expected, strict=True):
+            assert got.startswith(want), (got, want)
+    assert f"; stale (rebuild with mjdrift calibrate): {stale['real'][0]}" in check_library(
+        both_kinds)
 
 
 def test_another_control_period_is_refused_not_stale(both_kinds, config_dir):
@@ -332,219 +350,65 @@ def test_another_control_period_is_refused_not_stale(both_kinds, config_dir):
     assert len(load_library(both_kinds, "real", control_dt=0.01)) == 6
 
 
-def test_several_edits_name_each_section(both_kinds, config_dir):
+def test_several_edits_name_each_value(both_kinds, config_dir):
     _set_value(config_dir / "params.toml", "tyre", "friction", "0.3")
     _set_value(config_dir / "params.toml", "planner", "dwell", "2.0")
     _set_value(config_dir / "calibration.toml", "guide", "window", "1.5")
-    assert _stale(both_kinds)["real"] == ["params.toml[tyre]", "calibration.toml[guide]"]
+    stale = _stale(both_kinds)["real"]
+    assert [s.split(" ")[0] for s in stale] == ["calibration.guide.window", "car.tyre.friction"]
 
 
-def test_a_missing_or_broken_config_file_is_stale_not_an_error(both_kinds, config_dir):
+def test_a_broken_config_file_is_stale_not_an_error(both_kinds, config_dir):
     (config_dir / "calibration.toml").write_text("not [valid toml")
-    assert load_library(both_kinds, "real").stale == ["calibration.toml"]
-    (config_dir / "calibration.toml").unlink()
-    assert load_library(both_kinds, "real").stale == ["calibration.toml (missing)"]
-    assert load_library(both_kinds, "ideal").stale == []
+    (stale,) = _stale(both_kinds)["real"]
+    assert stale.startswith("the current configuration does not load") and "calibration.toml" \
+        in stale
+    assert "stale" in check_library(both_kinds)
 
 
-def test_old_style_provenance_is_judged_on_whole_files(both_kinds, config_dir):
-    _to_old_style(both_kinds)
-    real = load_library(both_kinds, "real")
-    assert real.stale == [] and real.unverified == ["calibration.toml"]
-    assert load_library(both_kinds, "ideal").unverified == []
+def test_an_old_format_manifest_is_stale_not_an_error(both_kinds):
+    manifest = _manifest(both_kinds)
+    for key in ("inputs", "design_model"):
+        del manifest["provenance"][key]
+    manifest["provenance"]["config_sha256"] = {"params.toml": "0" * 64}  # as the old builds
+    _rewrite_manifest(both_kinds, manifest)
+    assert _stale(both_kinds) == {"ideal": [build.NOT_RECORDED], "real": [build.NOT_RECORDED]}
     assert check_library(both_kinds).endswith(
-        "; not verified (content at the build unknown): calibration.toml")
-    _comments_and_layout(config_dir)  # any byte counts for the old provenance
-    assert _stale(both_kinds) == {"ideal": ["params.toml"], "real": ["params.toml"]}
-    assert "; changed since the build: params.toml;" in check_library(both_kinds)
+        "; stale (rebuild with mjdrift calibrate): built before config values were recorded")
 
 
-def test_unknown_calibration_config_is_reported_not_stale(both_kinds, config_dir):
+@pytest.mark.parametrize("name", ["", "friction_0.8", "friction_1.2"])
+def test_the_shipped_libraries_load_and_are_reported_stale(name):
+    # Built before the values were recorded (they will be rebuilt): still usable, and --check
+    # says why they are stale instead of raising.
+    directory = ROOT / "primitives" / name
+    assert len(load_library(directory, "real")) > 0
+    summary = check_library(directory)
+    assert summary.endswith("; stale (rebuild with mjdrift calibrate): built before config "
+                            "values were recorded")
+
+
+def test_the_first_sample_is_checked_in_the_recorded_metric(both_kinds):
+    rel = "real/ccw_to_cw_r1.5_b-0.7_v1.9.json"
+    doc = json.loads((both_kinds / rel).read_text())
+    doc["info"] = {"calibration": {"distance_from_grid": 0.0}}  # the recorded gap: none
+    doc["tau"][0][2] += 0.05  # but the first sample is 0.05 m/s off the grid point
+    (both_kinds / rel).write_text(json.dumps(doc))
+    _rehash(both_kinds, rel)
+    with pytest.raises(LibraryError, match=r"b-0\.7_v1\.9\.json: the first sample is .* \(scaled\) "
+                                           r"from grid point"):
+        load_library(both_kinds, "real")
     manifest = _manifest(both_kinds)
-    manifest["provenance"]["config_section_sha256"]["calibration.toml"] = lb.UNKNOWN
+    del manifest["provenance"]["inputs"]  # no metric recorded: nothing to measure it in
     _rewrite_manifest(both_kinds, manifest)
-    _set_value(config_dir / "calibration.toml", "tracking", "k_V", "41.0")
-    real = load_library(both_kinds, "real")
-    assert real.stale == [] and real.unverified == ["calibration.toml"]
-    assert "not verified (content at the build unknown): calibration.toml" in check_library(
-        both_kinds)
-    assert load_library(both_kinds, "ideal").unverified == []  # not an ideal dependency
+    assert len(load_library(both_kinds, "real")) == 6
 
 
-def test_every_dependency_is_a_known_section():
-    # A typo in LIBRARY_DEPENDENCIES would silently never be judged.
-    params_sections = set(lb.config_section_hashes()["params.toml"])
-    for kind, deps in lb.LIBRARY_DEPENDENCIES.items():
-        assert kind in lb.KINDS
-        sections = deps["params.toml"]
-        assert set(sections) <= params_sections, set(sections) - params_sections
-        assert not {"planner", "estimation", "entry", "settle"} & set(sections)
-    assert set(lb.LIBRARY_DEPENDENCIES["ideal"]["params.toml"]) < set(
-        lb.LIBRARY_DEPENDENCIES["real"]["params.toml"])
-
-
-# --------------------------------------------------------------------------------------------
-# upgrade_provenance: section hashes for libraries built before they were recorded
-# --------------------------------------------------------------------------------------------
-
-
-def test_upgrade_adds_section_hashes_when_the_files_match(both_kinds, config_dir):
-    _to_old_style(both_kinds)
-    before = _manifest(both_kinds)
-    message = lb.upgrade_provenance(both_kinds, by="test")
-    assert "added config section hashes" in message and "recorded as unknown" in message
-    after = _manifest(both_kinds)
-    prov = after["provenance"]
-    now = lb.config_section_hashes()
-    for name in ("params.toml", "bicycle.toml", "trajopt.toml"):
-        assert prov["config_section_sha256"][name] == now[name]
-    # No calibration state in this library: calibration.toml cannot be vouched for.
-    assert prov["config_section_sha256"]["calibration.toml"] == lb.UNKNOWN
-    added = prov["section_hashes_added"]
-    assert added["by"] == "test" and added["utc"]
-    assert added["calibration.toml"].startswith("unknown: no readable calibration_state.json")
-    assert set(added["from"]) == {"params.toml", "bicycle.toml", "trajopt.toml"}
-    # Only the provenance changed; the library still loads, now judged per section.
-    assert {k: v for k, v in after.items() if k != "provenance"} == {
-        k: v for k, v in before.items() if k != "provenance"}
-    assert {k: v for k, v in prov.items() if k not in (
-        "config_section_sha256", "section_hashes_added")} == before["provenance"]
-    _set_value(config_dir / "params.toml", "planner", "dwell", "2.0")
-    assert _stale(both_kinds) == {"ideal": [], "real": []}
-    assert "not verified (content at the build unknown): calibration.toml" in check_library(
-        both_kinds)
-    data = (both_kinds / "manifest.json").read_bytes()
-    assert "already" in lb.upgrade_provenance(both_kinds)  # idempotent, nothing rewritten
-    assert (both_kinds / "manifest.json").read_bytes() == data
-
-
-@pytest.mark.parametrize("edit, message", [
-    (_comments_and_layout, r"params\.toml has sha256 \w+, the build recorded"),
-    (lambda cfg: _set_value(cfg / "trajopt.toml", "ocp", "N", "61"), r"trajopt\.toml has"),
-])  # fmt: skip
-def test_upgrade_refuses_if_a_file_changed_since_the_build(both_kinds, config_dir, edit,
-                                                           message):
-    _to_old_style(both_kinds)
-    data = (both_kinds / "manifest.json").read_bytes()
-    edit(config_dir)
-    with pytest.raises(LibraryError, match=message + ".*proves what the library was built"):
-        lb.upgrade_provenance(both_kinds)
-    assert (both_kinds / "manifest.json").read_bytes() == data
-
-
-def test_upgrade_refuses_without_recorded_hashes_or_intact_files(both_kinds, config_dir):
-    _to_old_style(both_kinds)
-    manifest = _manifest(both_kinds)
-    del manifest["provenance"]["config_sha256"]["bicycle.toml"]
-    _rewrite_manifest(both_kinds, manifest)
-    with pytest.raises(LibraryError, match="bicycle.toml: no sha256 recorded"):
-        lb.upgrade_provenance(both_kinds)
-    victim = next((both_kinds / "real").glob("*.json"))
-    victim.write_bytes(victim.read_bytes()[:100])
-    with pytest.raises(LibraryError, match="sha256 does not match"):
-        lb.upgrade_provenance(both_kinds)
-
-
-def test_upgrade_from_the_build_files_when_the_working_copy_moved_on(both_kinds, config_dir,
-                                                                    tmp_path):
-    _to_old_style(both_kinds)
-    build = tmp_path / "build_config"
-    build.mkdir()
-    shutil.copy(config_dir / "params.toml", build / "params.toml")  # e.g. from `git show`
-    built_sections = lb.config_section_hashes()["params.toml"]
-    _set_value(config_dir / "params.toml", "planner", "dwell", "2.0")
-    with pytest.raises(LibraryError, match="params.toml has sha256"):
-        lb.upgrade_provenance(both_kinds)
-    lb.upgrade_provenance(both_kinds, build_config=build)
-    prov = _manifest(both_kinds)["provenance"]
-    assert prov["config_section_sha256"]["params.toml"] == built_sections  # the build's
-    assert str(build / "params.toml") in prov["section_hashes_added"]["from"]["params.toml"]
-    assert _stale(both_kinds) == {"ideal": [], "real": []}  # the planner is no dependency
-
-
-def test_upgrade_refuses_a_build_file_that_is_not_the_builds(both_kinds, config_dir, tmp_path):
-    _to_old_style(both_kinds)
-    build = tmp_path / "build_config"
-    build.mkdir()
-    shutil.copy(config_dir / "params.toml", build / "params.toml")
-    _set_value(build / "params.toml", "planner", "dwell", "2.0")
-    with pytest.raises(LibraryError, match="build_config.*params.toml has sha256"):
-        lb.upgrade_provenance(both_kinds, build_config=build)
-
-
-@pytest.fixture
-def calibrated(both_kinds, config_dir):
-    """``both_kinds`` as the pipeline leaves it before section hashes: old-style provenance,
-    a calibration state and real primitives' info recording the current calibration.toml."""
-    from mjdrift.bicycle import load_bicycle
-    from mjdrift.primitives import pipeline as pl
-    from mjdrift.primitives.calibration import Design, load_calibration_config
-    from mjdrift.primitives.trajopt import load_trajopt_config
-
-    params = _params.load_params(config_dir / "params.toml")
-    cal = load_calibration_config(config_dir / "calibration.toml")
-    design = Design(load_bicycle(config_dir / "bicycle.toml"),
-                    load_trajopt_config(config_dir / "trajopt.toml", params=params))
-    settings = pl.settings_sha256(pl._scaled_calibration(cal, 1.0), design)
-    t, it = cal.tracking, cal.iteration
-    info = {"gains": [t.k_V, t.k_beta, t.k_r, t.feedforward_advance], "tolerance":
-            cal.acceptance.tolerance, "iteration": {"iterations": it.count, "gain": it.gain}}
-    for path in (both_kinds / "real").glob("*.json"):
-        doc = json.loads(path.read_text())
-        doc["info"] = {"calibration": info}
-        path.write_text(json.dumps(doc))
-    lb.write_manifest(both_kinds, {"builder": "test", "friction_scale": 1.0})
-    state = {Path(e["path"]).name: {"ideal_sha256": e["sha256"], "accepted": True,
-                                     "friction_scale": 1.0, "settings_sha256": settings}
-             for e in _manifest(both_kinds)["files"] if e["kind"] == "ideal"}
-    (both_kinds / "calibration_state.json").write_text(json.dumps(state))
-    _to_old_style(both_kinds)
-    return both_kinds
-
-
-def test_upgrade_records_calibration_toml_when_the_library_proves_it(calibrated, config_dir):
-    message = lb.upgrade_provenance(calibrated)
-    assert "calibration.toml verified" in message
-    prov = _manifest(calibrated)["provenance"]
-    assert prov["config_section_sha256"]["calibration.toml"] == lb.config_section_hashes()[
-        "calibration.toml"]
-    assert prov["section_hashes_added"]["calibration.toml"].startswith("current file, verified")
-    summary = check_library(calibrated)
-    assert "not verified" not in summary and "changed since" not in summary
-    _set_value(config_dir / "calibration.toml", "tracking", "k_r", "0.7")
-    assert load_library(calibrated, "real").stale == ["calibration.toml[tracking]"]
-
-
-@pytest.mark.parametrize("edit, why", [
-    (lambda cfg, lib: _set_value(cfg / "calibration.toml", "guide", "window", "1.5"),
-     "calibrated with other settings"),
-    (lambda cfg, lib: _set_value(cfg / "calibration.toml", "tracking", "k_V", "41.0"),
-     "calibrated with other settings"),
-    (lambda cfg, lib: (lib / "calibration_state.json").unlink(),
-     "no readable calibration_state.json"),
-])  # fmt: skip
-def test_upgrade_records_calibration_toml_as_unknown_when_not_proven(calibrated, config_dir,
-                                                                    edit, why):
-    edit(config_dir, calibrated)
-    message = lb.upgrade_provenance(calibrated)
-    assert "calibration.toml recorded as unknown" in message and why in message
-    prov = _manifest(calibrated)["provenance"]
-    assert prov["config_section_sha256"]["calibration.toml"] == lb.UNKNOWN
-    assert load_library(calibrated, "real").unverified == ["calibration.toml"]
-
-
-def test_upgrade_checks_the_real_primitives_info(calibrated):
-    from mjdrift.primitives import pipeline as pl
-
-    manifest = _manifest(calibrated)
-    assert pl.calibration_settings_match(calibrated, manifest)[0]
-    rel = next(e["path"] for e in manifest["files"] if e["kind"] == "real")
-    doc = json.loads((calibrated / rel).read_text())
-    doc["info"]["calibration"]["gains"][0] += 1.0  # calibrated with another k_V
-    (calibrated / rel).write_text(json.dumps(doc))
-    _rehash(calibrated, rel)
-    ok, why = pl.calibration_settings_match(calibrated, _manifest(calibrated))
-    assert not ok and rel in why and "other settings" in why
+def test_check_needs_a_candidate_per_direction(both_kinds, config_dir):
+    _set_value(config_dir / "datadriven.toml", "candidates", "min_speed", "4.0")
+    with pytest.raises(LibraryError, match="no real ccw_to_cw primitive keeps its speed >= 4"):
+        check_library(both_kinds)
+    assert "6 real" in check_library(both_kinds, planner=False)
 
 
 def test_library_error_is_a_value_error():

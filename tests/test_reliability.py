@@ -181,11 +181,11 @@ def test_an_ipopt_solve_raises_the_interrupt(capfd):
 
 
 SMALL_CALIBRATE = textwrap.dedent("""\
-    # calibrate on a one-point grid (as tests/test_pipeline.py), through the command itself
+    # calibrate on a one-point grid (as tests/test_build.py), through the command itself
     import dataclasses, sys
-    from mjdrift.primitives import pipeline, trajopt
+    from mjdrift.primitives import build, trajopt
     _load = trajopt.load_trajopt_config
-    pipeline.load_trajopt_config = lambda *a, **k: dataclasses.replace(
+    build.load_trajopt_config = lambda *a, **k: dataclasses.replace(
         _load(*a, **k), grid=((1.9,), (-1.0,), (1.9,)))
     if __name__ == "__main__":
         from mjdrift.cli import calibrate

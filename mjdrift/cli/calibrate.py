@@ -2,9 +2,8 @@
 bicycle model, calibration on the MuJoCo car, library on disk.
 
     mjdrift calibrate [--out DIR] [--workers N] [--no-resume] [--overwrite] [--no-table]
-                      [--friction-scale F]
+                      [--friction-scale F] [--bicycle FILE]
     mjdrift calibrate --check [DIR]
-    mjdrift calibrate --upgrade-provenance DIR [--build-config CONFIG_DIR]
 
 (``python scripts/calibrate.py ...`` is the same.) The default ``--out`` is the shipped library
 in a checkout (``primitives/``) and ``~/.local/share/mjdrift/primitives`` for an installed copy
@@ -14,18 +13,21 @@ written.
 Each primitive is calibrated iteratively (mjdrift/config/calibration.toml [iteration]): the
 optimiser's target is moved against the car's terminal miss and the rollout nearest the target
 is kept (see mjdrift/primitives/calibration.py). Resumable: finished primitives are kept (see
-mjdrift/primitives/pipeline.py; a change of the calibration settings redoes them), so an
+mjdrift/primitives/build.py; a change of a value they were built from redoes them), so an
 interrupted run (Ctrl-C or SIGTERM: exit 130 / 143, one line) continues where it stopped and
 builds the same library. ``--out`` is checked before any work (a folder holding another
 command's outputs is refused; ``--overwrite`` deletes a library there first instead of
-resuming it) and locked while the build writes. ``--check`` validates a library without
-changing it (every file's hash and content, and what the planner needs): exit 0 with a
-one-line summary, or exit 2 naming the file and the problem.
-``--upgrade-provenance`` adds per-section config hashes to the manifest of a library built
-before they were recorded, so that it is judged stale only by the config sections it depends on
-(mjdrift.primitives.library.upgrade_provenance): only if each recorded whole-file sha256 equals
-that of the current config file, or of the file of that name in ``--build-config`` (the build's
-files, e.g. from ``git show <commit>:mjdrift/config/params.toml``); exit 2 otherwise.
+resuming it) and locked while the build writes.
+
+``--friction-scale F`` calibrates on a car with F times the tyre friction (only the MuJoCo car
+changes) into its own ``--out``. Its design model is ``--bicycle FILE`` (a bicycle.toml written
+by ``mjdrift identify --friction-scale F``) or, without it, identified on that car inside the
+build (about a minute on 2 cores, kept in ``<out>/identification/``). ``--bicycle FILE`` also
+works at F = 1 (default: the packaged bicycle.toml).
+
+``--check`` validates a library without changing it (every file's hash and content, and what
+the planner needs): exit 0 with a one-line summary that names the configuration values changed
+since the build (stale), or exit 2 naming the file and the problem.
 """
 
 import argparse
@@ -43,17 +45,11 @@ from mjdrift.cli import (
     guard,
     main_guarded,
 )
-from mjdrift.primitives.library import (
-    DEFAULT_DIR,
-    LibraryError,
-    check_library,
-    upgrade_provenance,
-)
+from mjdrift.params import ParameterError
+from mjdrift.primitives.library import DEFAULT_DIR, LibraryError
 from mjdrift.resources import default_calibration_out
 
 PROG = "calibrate.py"  # the name in messages when not run as `mjdrift calibrate`
-# What the provenance of an upgraded library names as its author, per prog.
-_BY = {PROG: "scripts/calibrate.py"}
 
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
@@ -74,16 +70,12 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     parser.add_argument("--friction-scale", type=float, default=1.0, metavar="F",
                         help="calibrate on a car with F times the tyre friction of params.toml, "
                              "in [0.2, 5] (default 1; use a separate --out)")
+    parser.add_argument("--bicycle", type=guard.path_arg, metavar="FILE",
+                        help="design model (a bicycle.toml written by mjdrift identify) instead "
+                             "of the packaged one, or of identifying the car of --friction-scale")
     parser.add_argument("--check", nargs="?", const=DEFAULT_DIR, type=guard.path_arg,
                         metavar="DIR",
                         help="validate the library in DIR (default %(const)s) and exit")
-    parser.add_argument("--upgrade-provenance", type=guard.path_arg, metavar="DIR",
-                        help="add per-section config hashes to the manifest of the library in "
-                             "DIR (built before they were recorded) and exit")
-    parser.add_argument("--build-config", type=guard.path_arg, metavar="CONFIG_DIR",
-                        help="with --upgrade-provenance: config files the library was built "
-                             "from, used instead of mjdrift/config/ where present (each must "
-                             "have the sha256 the manifest recorded)")
     return parser
 
 
@@ -101,19 +93,9 @@ def _main(argv: list[str] | None, prog: str) -> int:
         args = build_parser(prog).parse_args(argv)
     except UsageError as exc:
         return _error(prog, str(exc))
-    if args.build_config is not None and args.upgrade_provenance is None:
-        return _error(prog, "--build-config needs --upgrade-provenance")
-    if args.upgrade_provenance is not None:
-        if args.build_config is not None and not args.build_config.is_dir():
-            return _error(prog, f"--build-config {args.build_config} is not a directory")
-        try:
-            print(upgrade_provenance(args.upgrade_provenance, build_config=args.build_config,
-                                     by=f"{_BY.get(prog, prog)} --upgrade-provenance"))
-            print(check_library(args.upgrade_provenance, planner=False))
-        except LibraryError as exc:
-            return _error(prog, f"--upgrade-provenance: {exc}")
-        return 0
     if args.check is not None:
+        from mjdrift.primitives.check import check_library
+
         try:
             print(check_library(args.check))
         except LibraryError as exc:
@@ -126,6 +108,8 @@ def _main(argv: list[str] | None, prog: str) -> int:
         if args.friction_scale != 1.0 and args.out.resolve() in nominal:
             raise UsageError("--friction-scale needs its own --out DIR (the default library "
                              "is the nominal car's)")
+        if args.bicycle is not None:
+            _check_bicycle(args.bicycle)
         folder = guard.OutputFolder("calibrate", args.out, overwrite=args.overwrite)
         folder.check()
         with folder:  # created, locked; with --overwrite the old library deleted
@@ -134,14 +118,25 @@ def _main(argv: list[str] | None, prog: str) -> int:
         return _error(prog, str(exc))
 
 
+def _check_bicycle(path) -> None:
+    """A --bicycle file must be a bicycle model file that loads (UsageError otherwise)."""
+    from mjdrift.bicycle import load_bicycle
+
+    try:
+        load_bicycle(path)
+    except ParameterError as exc:
+        raise UsageError(f"--bicycle: {exc} (write one with mjdrift identify --bicycle-out "
+                         f"FILE)") from None
+
+
 def _build(args: argparse.Namespace, prog: str) -> int:
-    from mjdrift.primitives.pipeline import STATE_FILE, calibrate_library
+    from mjdrift.primitives.build import STATE_FILE, BuildError, calibrate_library
 
     progress = sys.stderr.isatty()
     try:
         report = calibrate_library(args.out, workers=args.workers, resume=not args.no_resume,
                                    table=not args.no_table, progress=progress,
-                                   friction_scale=args.friction_scale)
+                                   friction_scale=args.friction_scale, bicycle=args.bicycle)
     except KeyboardInterrupt as exc:
         try:
             done = len(json.loads((args.out / STATE_FILE).read_text()))
@@ -151,6 +146,9 @@ def _build(args: argparse.Namespace, prog: str) -> int:
               f"{done} calibration(s) finished and saved in {args.out}; run the same command "
               f"again to resume", file=sys.stderr)
         return interrupts.exit_status(exc)
+    except BuildError as exc:
+        print(f"{prog}: build failed: {exc}", file=sys.stderr)
+        return 1
     print(f"{report['accepted']}/{report['total']} primitives accepted in "
           f"{report['wall_time_s']:.0f} s; report {args.out / 'calibration_report.json'}")
     it, term = report["iteration"], report["terminal_error"]["median"]
