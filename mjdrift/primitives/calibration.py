@@ -43,6 +43,7 @@ initial body frame.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import multiprocessing as mp
@@ -74,6 +75,7 @@ from mjdrift.params import (
     read_toml,
 )
 from mjdrift.primitives.primitive import Primitive, displacement_from_poses
+from mjdrift.primitives.target import scaled_distance, target_for
 from mjdrift.sim import SimulationError, Simulator, reduced_from_full
 
 if TYPE_CHECKING:  # trajopt (CasADi) is imported only when a re-solve needs it
@@ -82,7 +84,6 @@ if TYPE_CHECKING:  # trajopt (CasADi) is imported only when a re-solve needs it
 
 __all__ = [
     "GuideConfig",
-    "MetricConfig",
     "AcceptanceConfig",
     "IterationConfig",
     "CalibrationConfig",
@@ -109,7 +110,6 @@ __all__ = [
 class GuideConfig:
     """The guide into the initial state (``calibration.toml`` [guide]; SI units)."""
 
-    alat: float  # m/s^2, r V of a sustained drift
     radius_min: float  # m
     radius_max: float  # m
     low_beta: float  # rad
@@ -120,9 +120,15 @@ class GuideConfig:
     settle_hold: float  # s
     window: float  # s
     timeout: float  # s (simulated time)
+    approach_iterations: float  # approach solves (a whole number; 0: no approach)
+    approach_gain: float  # fraction of the approach's miss moved off its target per solve
+    approach_intervals: float  # shooting intervals of the approach OCP
+    approach_T_min: float  # s, shortest approach
+    approach_T_max: float  # s, longest approach
+    approach_skip: float  # scaled distance below which the drift's own state is kept
 
     def validate(self, where: str) -> None:
-        for name in ("alat", "radius_min", "radius_max", "low_beta_radius_min", "settle_e_slip",
+        for name in ("radius_min", "radius_max", "low_beta_radius_min", "settle_e_slip",
                      "settle_e_pos", "settle_e_dir", "window", "timeout"):
             if getattr(self, name) <= 0:
                 raise ParameterError(f"{where}.{name}: must be > 0, got {getattr(self, name)}")
@@ -132,40 +138,35 @@ class GuideConfig:
             raise ParameterError(f"{where}: settle_hold and low_beta must be >= 0")
         if self.settle_hold + self.window >= self.timeout:
             raise ParameterError(f"{where}: timeout must exceed settle_hold + window")
-
-
-@dataclass(frozen=True)
-class MetricConfig:
-    """Scales of the reduced-state metric (``calibration.toml`` [metric])."""
-
-    scale_r: float  # rad/s
-    scale_beta: float  # rad
-    scale_V: float  # m/s
-
-    def validate(self, where: str) -> None:
-        for name in ("scale_r", "scale_beta", "scale_V"):
-            if getattr(self, name) <= 0:
-                raise ParameterError(f"{where}.{name}: must be > 0, got {getattr(self, name)}")
-
-    @property
-    def scale(self) -> np.ndarray:
-        return np.array([self.scale_r, self.scale_beta, self.scale_V])
+        n = self.approach_iterations
+        if n != int(n) or not 0 <= n <= 5:
+            raise ParameterError(f"{where}.approach_iterations: must be a whole number in "
+                                 f"[0, 5], got {n}")
+        if self.approach_intervals != int(self.approach_intervals) or self.approach_intervals < 2:
+            raise ParameterError(f"{where}.approach_intervals: must be a whole number >= 2")
+        if not 0 < self.approach_gain <= 2:
+            raise ParameterError(f"{where}.approach_gain: must be in (0, 2]")
+        if not 0 < self.approach_T_min < self.approach_T_max <= 3 or self.approach_skip < 0:
+            raise ParameterError(f"{where}: need 0 < approach_T_min < approach_T_max <= 3 s "
+                                 f"and approach_skip >= 0")
 
 
 @dataclass(frozen=True)
 class AcceptanceConfig:
     """Acceptance test on the terminal reduced state (``calibration.toml`` [acceptance])."""
 
-    tolerance: float  # scaled metric
-    target_r: float  # rad/s, ccw_to_cw target
-    target_beta: float  # rad
-    target_V: float  # m/s
+    tolerance: float  # scaled distance (primitive.toml [scale]) from the target
+    settle_tail: float  # s, the reference's last sample held this long before judging
+    min_speed: float  # m/s, the car must keep at least this speed throughout
 
     def validate(self, where: str) -> None:
         if self.tolerance <= 0:
             raise ParameterError(f"{where}.tolerance: must be > 0, got {self.tolerance}")
-        if self.target_r >= 0 or self.target_beta <= 0 or self.target_V <= 0:
-            raise ParameterError(f"{where}: the ccw_to_cw target needs r < 0, beta > 0, V > 0")
+        if self.min_speed < 0:
+            raise ParameterError(f"{where}.min_speed: must be >= 0, got {self.min_speed}")
+        if not 0 <= self.settle_tail <= 2:
+            raise ParameterError(f"{where}.settle_tail: must be in [0, 2] s, got "
+                                 f"{self.settle_tail}")
 
 
 @dataclass(frozen=True)
@@ -196,7 +197,6 @@ class CalibrationConfig:
 
     tracking: TrackingGains
     guide: GuideConfig
-    metric: MetricConfig
     acceptance: AcceptanceConfig
     iteration: IterationConfig
     source: str = "<memory>"
@@ -205,7 +205,6 @@ class CalibrationConfig:
 _CAL_SECTIONS = {
     "tracking": TrackingGains,
     "guide": GuideConfig,
-    "metric": MetricConfig,
     "acceptance": AcceptanceConfig,
     "iteration": IterationConfig,
 }
@@ -258,19 +257,12 @@ def load_calibration_config(path: str | Path | None = None) -> CalibrationConfig
 # --------------------------------------------------------------------------------------------
 
 
-def scaled_distance(x: Any, x_ref: Any, metric: MetricConfig) -> float:
-    """|(x - x_ref) / scale| for reduced states (r, beta, V) (dimensionless)."""
-    d = (np.asarray(x, float)[:3] - np.asarray(x_ref, float)[:3]) / metric.scale
-    return float(np.linalg.norm(d))
+def target_state(direction: str, design: Design) -> np.ndarray:
+    """Terminal target (r, beta, V) of a ``direction`` primitive on ``design``."""
+    return target_for(direction, design.trajopt.target)
 
 
-def target_state(direction: str, acceptance: AcceptanceConfig) -> np.ndarray:
-    """Terminal target (r, beta, V) of a primitive: the config's, mirrored for cw_to_ccw."""
-    target = np.array([acceptance.target_r, acceptance.target_beta, acceptance.target_V])
-    return target if direction == "ccw_to_cw" else target * np.array([-1.0, -1.0, 1.0])
-
-
-def guide_radius(grid_point: Any, guide: GuideConfig, metric: MetricConfig) -> float:
+def guide_radius(grid_point: Any, guide: GuideConfig, design: Design) -> float:
     """Radius (m) of the sustained drift whose (r, V) is nearest the grid point.
 
     On a sustained drift r V = a_lat, r = sqrt(a / R), V = sqrt(a R); the radius is searched
@@ -283,10 +275,18 @@ def guide_radius(grid_point: Any, guide: GuideConfig, metric: MetricConfig) -> f
         r_min = max(r_min, guide.low_beta_radius_min)
     r_min = min(r_min, guide.radius_max)
     radii = np.linspace(r_min, guide.radius_max, 401)
-    a = guide.alat
-    d = (((np.sqrt(a / radii) - abs(r0)) / metric.scale_r) ** 2
-         + ((np.sqrt(a * radii) - v0) / metric.scale_V) ** 2)
+    a = drift_acceleration(design)
+    scale_r, _, scale_v = design.trajopt.scale
+    d = (((np.sqrt(a / radii) - abs(r0)) / scale_r) ** 2
+         + ((np.sqrt(a * radii) - v0) / scale_v) ** 2)
     return float(radii[int(np.argmin(d))])
+
+
+def drift_acceleration(design: Design) -> float:
+    """|r V| (m/s^2) of the design's target drift: the lateral acceleration of a sustained drift
+    of this car, which places the guide's circle."""
+    r, _, v = design.trajopt.target
+    return abs(r * v)
 
 
 @dataclass
@@ -331,39 +331,54 @@ def _drift_reset(sim: Simulator, controller: SustainedDriftController, circle: C
 
 
 def _run_guide(params: Params, seed: int, circle: Circle, beta_mag: float,
-               grid_point: np.ndarray, config: CalibrationConfig,
-               stop_at: int | None = None) -> tuple[Simulator, int, float]:
-    """Run the guide from its reset. Without ``stop_at``: return (sim, best step, distance)
-    of the window search. With ``stop_at``: stop after that many control steps."""
-    g, metric = config.guide, config.metric
+               grid_point: np.ndarray, config: CalibrationConfig, design: Design, *,
+               approach: Primitive | None = None, start: int = 0,
+               stop_at: int | None = None) -> tuple[Simulator, int, float, np.ndarray]:
+    """Run the guide from its reset: the sustained drift, and with ``approach`` that reference
+    tracked from control step ``start`` on. Returns (sim, step, distance, reduced state) of the
+    step nearest the grid point: within the window after the drift settled (no approach), or
+    during the approach. With ``stop_at``: stop after that many control steps instead."""
+    g, scale = config.guide, design.trajopt.scale
     sim = Simulator(params, seed=seed)
     ctl = SustainedDriftController(params, circle, beta_mag, sim.wheel_radius)
-    _drift_reset(sim, ctl, circle, beta_mag, math.sqrt(g.alat * circle.radius))
+    _drift_reset(sim, ctl, circle, beta_mag,
+                 math.sqrt(drift_acceleration(design) * circle.radius))
     dt = sim.control_dt
     hold_steps = int(round(g.settle_hold / dt))
     window_steps = max(1, int(round(g.window / dt)))
-    max_steps = int(round(g.timeout / dt))
+    tracker = None if approach is None else PrimitiveTracker(params, config.tracking, approach)
+    max_steps = int(round(g.timeout / dt)) if tracker is None else start + tracker.steps
     inside, window_start = 0, None
-    best_k, best_d = 0, math.inf
+    best_k, best_d, best_x = 0, math.inf, np.full(3, np.nan)
     for k in range(max_steps + 1):
+        x = sim.measured_reduced_state()
+        d = scaled_distance(x, grid_point, scale)
         if stop_at is not None and k == stop_at:
-            return sim, k, scaled_distance(sim.measured_reduced_state(), grid_point, metric)
-        delta, omega = ctl(sim.measured)
-        st = ctl.status
-        if stop_at is None:
-            if window_start is None:
-                ok = (abs(st.e_slip) < g.settle_e_slip and abs(st.e_pos) < g.settle_e_pos
-                      and abs(st.e_dir) < g.settle_e_dir)
-                inside = inside + 1 if ok else 0
-                if inside > hold_steps:
-                    window_start = k
-            if window_start is not None:
-                d = scaled_distance(sim.measured_reduced_state(), grid_point, metric)
-                if d < best_d:
-                    best_k, best_d = k, d
-                if k - window_start >= window_steps:
-                    return sim, best_k, best_d
+            return sim, k, d, x
+        if tracker is not None and k >= start:
+            if stop_at is None and d < best_d:
+                best_k, best_d, best_x = k, d, x
+            if k == max_steps:
+                break
+            delta, omega = tracker(sim.measured, k - start)
+        else:
+            delta, omega = ctl(sim.measured)
+            st = ctl.status
+            if stop_at is None and tracker is None:
+                if window_start is None:
+                    ok = (abs(st.e_slip) < g.settle_e_slip and abs(st.e_pos) < g.settle_e_pos
+                          and abs(st.e_dir) < g.settle_e_dir)
+                    inside = inside + 1 if ok else 0
+                    if inside > hold_steps:
+                        window_start = k
+                if window_start is not None:
+                    if d < best_d:
+                        best_k, best_d, best_x = k, d, x
+                    if k - window_start >= window_steps:
+                        return sim, best_k, best_d, best_x
         sim.step(delta, omega)
+    if tracker is not None and stop_at is None:
+        return sim, best_k, best_d, best_x
     raise GuideTimeout(f"guide timeout: no settled drift on R = {circle.radius:.2f} m at "
                        f"|beta| {beta_mag:.2f} rad within {g.timeout:g} s")
 
@@ -373,7 +388,9 @@ class GuideOutcome:
     """The car at the switch: ``sim`` is ready to be stepped from ``switch_step``.
 
     ``reached_state`` (r, beta, V) is the state the controller sees at the switch,
-    ``distance`` its scaled distance from the grid point, ``radius`` (m) the guide circle.
+    ``distance`` its scaled distance from the grid point, ``radius`` (m) the guide circle;
+    ``drift_state`` / ``drift_distance`` the nearest state of the sustained drift alone, and
+    ``approach`` the approach reference tracked from it (None if the drift's state was kept).
     """
 
     sim: Simulator
@@ -382,26 +399,95 @@ class GuideOutcome:
     distance: float
     radius: float
     circle: Circle
+    drift_state: np.ndarray | None = None
+    drift_distance: float | None = None
+    approach: Primitive | None = None
+    approach_history: list[dict] = field(default_factory=list)
+    replay: Callable[[], Simulator] | None = field(default=None, repr=False)
+    _used: bool = field(default=False, repr=False)
+
+    def fresh_sim(self) -> Simulator:
+        """The car at the switch: ``sim`` the first time, then the deterministic guide run
+        again (each rollout starts from the same switch state)."""
+        if not self._used:
+            self._used = True
+            return self.sim
+        assert self.replay is not None
+        return self.replay()
 
 
 def run_guide(grid_point: Any, direction: str, params: Params | None = None,
-              config: CalibrationConfig | None = None, seed: int = 0) -> GuideOutcome:
-    """Guide the car into (nearly) ``grid_point`` for a primitive of ``direction``.
+              config: CalibrationConfig | None = None, seed: int = 0,
+              design: Design | None = None) -> GuideOutcome:
+    """Guide the car into ``grid_point`` for a primitive of ``direction`` (module doc, step 1).
+
+    The sustained drift nearest the grid point is held until settled; from its nearest state,
+    an *approach* (eq. opt on the design model from that state to the grid point, without the
+    steady arrival, tracked like a primitive) carries the car through the grid point, which
+    need not be a steady drift of this car. The approach's target is moved against its miss
+    (``approach_iterations`` solves, as the calibration iteration); the switch is the step
+    nearest the grid point over all of them. Without ``design`` the drift's state is kept.
 
     Raises :class:`GuideTimeout` if the drift does not settle and
     :class:`~mjdrift.sim.SimulationError` if the simulation fails. Deterministic for a seed.
     """
     params = params if params is not None else load_params()
     config = config if config is not None else load_calibration_config()
+    g = config.guide
+    design = design if design is not None else Design.packaged(params)
     grid = np.asarray(grid_point, float)
     # The grid point's sign says which way the car circles before the flip.
     circle_dir = "ccw" if direction == "ccw_to_cw" else "cw"
-    radius = guide_radius(grid, config.guide, config.metric)
+    radius = guide_radius(grid, g, design)
     circle = Circle((0.0, 0.0), radius, circle_dir)
     beta_mag = abs(float(grid[1]))
-    _, switch_k, _ = _run_guide(params, seed, circle, beta_mag, grid, config)
-    sim, _, dist = _run_guide(params, seed, circle, beta_mag, grid, config, stop_at=switch_k)
-    return GuideOutcome(sim, switch_k, sim.measured_reduced_state(), dist, radius, circle)
+    run = functools.partial(_run_guide, params, seed, circle, beta_mag, grid, config, design)
+    _, drift_k, drift_d, drift_x = run()
+    best: tuple[Primitive | None, int, float] = (None, drift_k, drift_d)
+    history: list[dict] = []
+    if g.approach_iterations and drift_d > g.approach_skip:
+        target, previous = grid.copy(), None
+        for i in range(int(g.approach_iterations)):
+            approach, why = _approach(drift_x, target, design, g, previous)
+            entry: dict[str, Any] = {"solve": i, "target": target.tolist(), "trajopt": why}
+            history.append(entry)
+            if approach is None:
+                break
+            try:
+                _, k, d, x = run(approach=approach, start=drift_k)
+            except SimulationError as exc:
+                entry["failed"] = f"SimulationError ({exc.kind}): {exc}"
+                break
+            entry.update(reached=x.tolist(), distance=d, step=k)
+            if d < best[2]:
+                best = (approach, k, d)
+            target = target - g.approach_gain * (x - grid)
+            previous = approach
+    replay = functools.partial(run, approach=best[0], start=drift_k, stop_at=best[1])
+    sim, _, dist, _ = replay()
+    return GuideOutcome(sim, best[1], sim.measured_reduced_state(), dist, radius, circle,
+                        drift_x, drift_d, best[0], history, lambda: replay()[0])
+
+
+def _approach(start: np.ndarray, target: np.ndarray, design: Design, guide: GuideConfig,
+              previous: Primitive | None) -> tuple[Primitive | None, str]:
+    """Eq. opt on the design model from ``start`` to ``target`` with no steady arrival and
+    room for the grid's speeds: the approach reference (None and why when it fails)."""
+    from mjdrift.primitives.trajopt import to_primitive
+
+    o = design.trajopt.ocp
+    ocp_params = dataclasses.replace(
+        o, N=guide.approach_intervals, arrival_intervals=0, T_min=guide.approach_T_min,
+        T_max=guide.approach_T_max,
+        T_guess=(guide.approach_T_min + guide.approach_T_max) / 2,
+        V_max=max(o.V_max, float(max(design.trajopt.grid[2])) + 0.5))
+    approach_design = Design(design.bike, dataclasses.replace(design.trajopt, ocp=ocp_params))
+    ocp = _ocp_for(approach_design)
+    sol = ocp.solve(start, target, guess=None if previous is None else _knots(previous, ocp))
+    if not sol.success or sol.terminal_error > 1.01 * o.eps:
+        return None, f"failed: {sol.status}, terminal error {sol.terminal_error:.3g}"
+    return to_primitive(ocp, sol, start, info={"resolved_for": "guide approach"}), (
+        f"ok: T {sol.T:.2f} s, {sol.iterations} it")
 
 
 class _TrackingFailed(RuntimeError):
@@ -431,16 +517,26 @@ class _Rollout:
     def terminal(self) -> np.ndarray:
         return self.tau[-1, :3].copy()
 
+    @property
+    def min_speed(self) -> float:
+        """m/s, the slowest the car went."""
+        return float(self.tau[:, 2].min())
 
-def _rollout(reference: Primitive, grid: np.ndarray, direction: str, params: Params,
-             config: CalibrationConfig, seed: int) -> _Rollout:
-    """Guide the car to ``grid`` and track ``reference`` once (module doc steps 1-3).
 
-    Raises :class:`GuideTimeout` or :class:`~mjdrift.sim.SimulationError` from the guide and
-    :class:`_TrackingFailed` from the tracking."""
-    guide = run_guide(grid, direction, params, config, seed)
-    sim = guide.sim
-    tracker = PrimitiveTracker(params, config.tracking, reference)
+def _rank(rollout: _Rollout, acc: AcceptanceConfig) -> tuple[bool, float]:
+    """Order of the rollouts an iteration may keep: one that keeps its speed, then the
+    smallest terminal error."""
+    return (rollout.min_speed < acc.min_speed, rollout.terminal_error)
+
+
+def _rollout(reference: Primitive, guide: GuideOutcome, direction: str, params: Params,
+             config: CalibrationConfig, design: Design) -> _Rollout:
+    """Track ``reference`` once from the guide's switch state (module doc steps 2-3).
+
+    Raises :class:`_TrackingFailed` from the tracking."""
+    sim = guide.fresh_sim()
+    tail = int(round(config.acceptance.settle_tail / reference.dt))
+    tracker = PrimitiveTracker(params, config.tracking, _with_tail(reference, tail))
     states = [sim.measured.copy()]
     commands: list[tuple[float, float]] = []
     statuses: list[TrackingStatus] = []
@@ -462,9 +558,18 @@ def _rollout(reference: Primitive, grid: np.ndarray, direction: str, params: Par
     tau = np.column_stack([reduced, cmd[:, 1], cmd[:, 0]])  # r, beta, V, omega, delta
     poses = full[:, :3].copy()
     poses[:, 2] = np.unwrap(poses[:, 2])
-    term = scaled_distance(reduced[-1], target_state(direction, config.acceptance),
-                           config.metric)
+    term = scaled_distance(reduced[-1], target_state(direction, design),
+                           design.trajopt.scale)
     return _Rollout(reference, guide, tau, displacement_from_poses(poses), statuses, term)
+
+
+def _with_tail(reference: Primitive, steps: int) -> Primitive:
+    """``reference`` with its last sample (the target drift and its inputs) repeated ``steps``
+    more times: what the tracker holds while the car settles before it is judged."""
+    if steps <= 0:
+        return reference
+    tau = np.vstack([reference.tau, np.repeat(reference.tau[-1:], steps, axis=0)])
+    return dataclasses.replace(reference, tau=tau)
 
 
 _OCP_CACHE: dict[str, InertiaDriftOcp] = {}  # per process: a build costs seconds
@@ -475,7 +580,8 @@ def _ocp_for(design: Design) -> InertiaDriftOcp:
 
     key = design.key()
     if key not in _OCP_CACHE:
-        _OCP_CACHE.clear()  # one design per run; do not keep old solvers alive
+        if len(_OCP_CACHE) >= 2:  # the primitives' and the approach's of one design
+            _OCP_CACHE.clear()  # do not keep an old design's solvers alive
         _OCP_CACHE[key] = InertiaDriftOcp(design.bike, design.trajopt)
     return _OCP_CACHE[key]
 
@@ -491,8 +597,11 @@ def _knots(prim: Primitive, ocp: InertiaDriftOcp) -> tuple[Any, Any, float] | No
     return (X, U, T) if X.shape == (ocp.N + 1, 3) and U.shape == (ocp.N, 2) else None
 
 
-def _resolve(ideal: Primitive, target: np.ndarray, design: Design,
-             previous: Primitive) -> tuple[Primitive | None, OcpSolution, str]:
+BACKTRACKS = 2  # halvings of an infeasible target shift before the iteration stops
+
+
+def _resolve(ideal: Primitive, target: np.ndarray, design: Design, previous: Primitive,
+             start: np.ndarray | None = None) -> tuple[Primitive | None, OcpSolution, str]:
     """Eq. opt from the ideal's grid point to the shifted ``target`` (in the ideal's own
     direction: the problem is mirror-symmetric), started from ``previous``'s knots (the last
     reference, so the re-solve stays on the same local optimum), else from a cold guess.
@@ -500,7 +609,8 @@ def _resolve(ideal: Primitive, target: np.ndarray, design: Design,
     from mjdrift.primitives.trajopt import to_primitive
 
     ocp = _ocp_for(design)
-    sol = ocp.solve(ideal.grid_point, target, guess=_knots(previous, ocp))
+    x0 = ideal.grid_point if start is None else start
+    sol = ocp.solve(x0, target, guess=_knots(previous, ocp))
     eps = design.trajopt.ocp.eps
     # As trajopt's grid solves: IPOPT's flag alone can leave the terminal constraint violated.
     if not sol.success:
@@ -523,10 +633,13 @@ def calibrate_primitive(ideal: Primitive, params: Params | None = None,
     t_start = time.perf_counter()
     params = params if params is not None else load_params()
     config = config if config is not None else load_calibration_config()
-    metric, acc, it_cfg = config.metric, config.acceptance, config.iteration
+    acc, it_cfg = config.acceptance, config.iteration
+    if design is None:
+        design = Design.packaged(params)
+    scale = design.trajopt.scale
     grid = np.asarray(ideal.grid_point, float)
     direction = ideal.direction
-    target = target_state(direction, acc)
+    target = target_state(direction, design)
     info: dict[str, Any] = {"seed": seed, "guide": "sustained-drift controller"}
 
     def result(accepted: bool, reason: str, real: Primitive | None = None,
@@ -536,48 +649,56 @@ def calibrate_primitive(ideal: Primitive, params: Params | None = None,
                                  real, reached, dist, term, time.perf_counter() - t_start, info)
 
     try:
-        first = _rollout(ideal, grid, direction, params, config, seed)
+        guide = run_guide(grid, direction, params, config, seed, design)
+        first = _rollout(ideal, guide, direction, params, config, design)
     except GuideTimeout as exc:
         return result(False, str(exc))
     except SimulationError as exc:
         return result(False, f"SimulationError during the guide ({exc.kind}): {exc}")
     except _TrackingFailed as exc:
         return result(False, str(exc), None, exc.reached,
-                      scaled_distance(exc.reached, grid, metric))
+                      scaled_distance(exc.reached, grid, scale))
 
     history: list[dict[str, Any]] = [{"iteration": 0, "reference_target": target.tolist(),
                                       "terminal_state": first.terminal.tolist(),
                                       "terminal_error": first.terminal_error}]
     best, best_k, last = first, 0, first
     reference_target = target.copy()
-    if it_cfg.count and design is None:
-        design = Design.packaged(params)
     for k in range(1, it_cfg.count + 1):
         # Move the optimiser's target against the miss of the last rollout (a fixed-point
         # iteration on the terminal state; the guide is deterministic, so every rollout
         # starts from the same switch state and only the reference differs).
-        reference_target = reference_target - it_cfg.gain * (last.terminal - target)
-        entry: dict[str, Any] = {"iteration": k, "reference_target": reference_target.tolist()}
-        history.append(entry)
         assert design is not None
-        reference, sol, why = _resolve(ideal, reference_target, design, last.reference)
+        # A shifted target the model cannot reach in steady drift makes the re-solve
+        # infeasible: halve the step until it is feasible (BACKTRACKS times at most).
+        shift = it_cfg.gain * (last.terminal - target)
+        for _ in range(BACKTRACKS + 1):
+            candidate = reference_target - shift
+            reference, sol, why = _resolve(ideal, candidate, design, last.reference,
+                                           start=last.reached)
+            if reference is not None:
+                break
+            shift = shift / 2
+        entry: dict[str, Any] = {"iteration": k, "reference_target": candidate.tolist()}
+        history.append(entry)
         entry["trajopt"] = {"status": sol.status, "T_opt": sol.T, "cost": sol.cost,
                             "iterations": sol.iterations, "solve_time_s": sol.solve_time_s}
         if reference is None:
             entry["failed"] = f"trajopt: {why}"
             break
+        reference_target = candidate
         try:
-            last = _rollout(reference, grid, direction, params, config, seed)
+            last = _rollout(reference, guide, direction, params, config, design)
         except (GuideTimeout, SimulationError, _TrackingFailed) as exc:
             entry["failed"] = f"rollout: {exc}"
             break
         entry.update(terminal_state=last.terminal.tolist(), terminal_error=last.terminal_error)
-        if last.terminal_error < best.terminal_error:
+        if _rank(last, acc) < _rank(best, acc):
             best, best_k = last, k
 
     guide, statuses, tau = best.guide, best.statuses, best.tau
     reached = best.reached
-    dist0 = scaled_distance(reached, grid, metric)
+    dist0 = scaled_distance(reached, grid, scale)
     term = best.terminal_error
     err = np.array([(s.e_r, s.e_beta, s.e_V) for s in statuses])
     if best_k == 0:
@@ -591,6 +712,13 @@ def calibrate_primitive(ideal: Primitive, params: Params | None = None,
     info.update(
         guide_radius=guide.radius,
         guide_beta=abs(float(grid[1])),
+        drift_state=None if guide.drift_state is None else guide.drift_state.tolist(),
+        drift_distance=guide.drift_distance,
+        approach=None if guide.approach is None else {
+            "T_opt": guide.approach.info.get("T_opt"), "knots_X": guide.approach.info.get(
+                "knots_X"), "knots_U": guide.approach.info.get("knots_U")},
+        approach_history=guide.approach_history,
+        reached_gap=(reached - grid).tolist(),
         switch_time_s=guide.switch_step * guide.sim.control_dt,
         reached_state=reached.tolist(),
         distance_from_grid=dist0,
@@ -608,13 +736,20 @@ def calibrate_primitive(ideal: Primitive, params: Params | None = None,
                    "first_terminal_error": first.terminal_error, "history": history},
         reference=reference_info,
     )
-    accepted = term <= acc.tolerance
+    slowest = best.min_speed
+    accepted = term <= acc.tolerance and slowest >= acc.min_speed
     chosen = (f" (rollout {best_k} of {len(history) - 1} re-solves; first rollout "
               f"{first.terminal_error:.3f})" if it_cfg.count else "")
-    reason = (f"accepted: terminal error {term:.3f} <= {acc.tolerance:g}{chosen}" if accepted
-              else f"terminal error {term:.3f} > tolerance {acc.tolerance:g}{chosen} "
-                   f"(terminal state {np.round(best.terminal, 3).tolist()}, "
-                   f"target {target.tolist()})")
+    if accepted:
+        reason = f"accepted: terminal error {term:.3f} <= {acc.tolerance:g}{chosen}"
+    elif term > acc.tolerance:
+        reason = (f"terminal error {term:.3f} > tolerance {acc.tolerance:g}{chosen} "
+                  f"(terminal state {np.round(best.terminal, 3).tolist()}, "
+                  f"target {target.tolist()})")
+    else:
+        reason = (f"speed fell to {slowest:.2f} m/s < min_speed {acc.min_speed:g}{chosen} "
+                  f"(terminal error {term:.3f})")
+    info["min_speed"] = slowest
     info["reason"] = reason
     dx_b, dy_b, dpsi = best.displacement
     real = Primitive(direction=direction, kind="real", dt=ideal.dt, tau=tau, dx_b=dx_b,
@@ -665,7 +800,7 @@ def calibrate_many(ideals: Iterable[Primitive], workers: int = 2,
     ideals = list(ideals)
     params = params if params is not None else load_params()
     config = config if config is not None else load_calibration_config()
-    if config.iteration.count and design is None:
+    if design is None:
         design = Design.packaged(params)  # read once here, not per worker
     jobs = [(i, p, params, config, seed, design) for i, p in enumerate(ideals)]
     results: list[CalibrationResult | None] = [None] * len(jobs)

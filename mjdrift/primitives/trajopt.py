@@ -81,12 +81,14 @@ from mjdrift import params as _params
 from mjdrift.bicycle import BicycleParams
 from mjdrift.params import ParameterError
 from mjdrift.primitives.primitive import Primitive, displacement_from_poses, integrate_poses
+from mjdrift.primitives.target import PrimitiveTarget, load_primitive_target
 
 __all__ = [
     "TRAJOPT_FILE",
     "OcpParams",
     "TrajoptConfig",
     "load_trajopt_config",
+    "config_for_design",
     "OcpSolution",
     "InertiaDriftOcp",
     "IdealResult",
@@ -128,6 +130,7 @@ class OcpParams:
     omega_min: float  # rad/s, lower bound of the wheel speed during the manoeuvre
     V_max: float  # m/s, speed ceiling
     r_rate: float  # weight of the squared input change per interval (normalised inputs)
+    r_time: float = 0.0  # 1/s, weight of the final time T in the cost
 
     def validate(self, where: str) -> None:
         for name in ("N", "substeps"):
@@ -159,19 +162,12 @@ class OcpParams:
 
 
 @dataclass(frozen=True)
-class _Triple:
-    r: float
-    beta: float
-    V: float
-
-
-@dataclass(frozen=True)
 class TrajoptConfig:
     """Everything the optimiser needs besides the bicycle model."""
 
     ocp: OcpParams
     target: tuple[float, float, float]  # (r [rad/s], beta [rad], V [m/s]) of ccw_to_cw
-    scale: tuple[float, float, float]  # terminal error scales, same units
+    scale: tuple[float, float, float]  # distance scales, same units (primitive.toml)
     grid: tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]  # r0, beta0, V0
     ipopt: dict[str, Any]
     ipopt_warm: dict[str, Any]
@@ -182,15 +178,17 @@ class TrajoptConfig:
 
 
 def load_trajopt_config(
-    path: str | Path | None = None, params: _params.Params | None = None
+    path: str | Path | None = None, params: _params.Params | None = None,
+    primitive: PrimitiveTarget | None = None,
 ) -> TrajoptConfig:
-    """Load ``trajopt.toml`` (default: the packaged one) and the platform values it needs from
-    ``params`` (default: the packaged ``params.toml``).  Raises :class:`ParameterError`."""
+    """Load ``trajopt.toml`` (default: the packaged one), the target and scales from
+    ``primitive`` (default: the packaged ``primitive.toml``) and the platform values it needs
+    from ``params`` (default: the packaged ``params.toml``).  Raises :class:`ParameterError`."""
     path = Path(path) if path is not None else TRAJOPT_FILE
     params = params if params is not None else _params.load_params()
     data = _params.read_toml(path)
     _params.check_schema(data, path)
-    known = {"schema_version", "ocp", "target", "scale", "grid", "ipopt", "ipopt_warm"}
+    known = {"schema_version", "ocp", "grid", "ipopt", "ipopt_warm"}
     unknown = sorted(set(data) - known)
     if unknown:
         raise ParameterError(f"{path}: unknown section(s) {', '.join(unknown)}")
@@ -198,23 +196,18 @@ def load_trajopt_config(
         if name not in data:
             raise ParameterError(f"{path}: missing section [{name}]")
     ocp = _params.build_section(OcpParams, data["ocp"], f"{path}[ocp]")
-    target = _params.build_section(_Triple, data["target"], f"{path}[target]")
-    scale = _params.build_section(_Triple, data["scale"], f"{path}[scale]")
-    if min(scale.r, scale.beta, scale.V) <= 0:
-        raise ParameterError(f"{path}[scale]: every scale must be > 0")
-    if not (target.r < 0 < target.beta and target.V > ocp.V_floor):
-        raise ParameterError(
-            f"{path}[target]: a ccw_to_cw target is a clockwise drift (r < 0 < beta) with "
-            f"V above V_floor, got {target}"
-        )
+    primitive = primitive if primitive is not None else load_primitive_target()
+    if primitive.target[2] <= ocp.V_floor:
+        raise ParameterError(f"{primitive.source}[target]: V must exceed {path}[ocp] V_floor "
+                             f"{ocp.V_floor:g}, got {primitive.target[2]:g}")
     grid = _read_grid(data["grid"], f"{path}[grid]")
     for name in ("ipopt", "ipopt_warm"):
         if not isinstance(data[name], dict):
             raise ParameterError(f"{path}[{name}]: expected a table")
     return TrajoptConfig(
         ocp=ocp,
-        target=(target.r, target.beta, target.V),
-        scale=(scale.r, scale.beta, scale.V),
+        target=primitive.target,
+        scale=primitive.scale,
         grid=grid,
         ipopt=dict(data["ipopt"]),
         ipopt_warm=dict(data["ipopt_warm"]),
@@ -223,6 +216,32 @@ def load_trajopt_config(
         omega_max=params.drive.omega_max,
         source=str(path),
     )
+
+
+def config_for_design(config: TrajoptConfig, bike: BicycleParams,
+                      reference: BicycleParams | None = None) -> TrajoptConfig:
+    """``config`` moved to a design model ``bike`` of another grip than the one it was written
+    for (``reference``, default the packaged ``bicycle.toml``; ``config`` itself when equal).
+
+    The target is a drift on a circle (radius |V / r|) at a sideslip; on a car with other
+    grip the same circle and sideslip are driven at another speed.  With s = V_bike / V_ref of
+    the two models' steady drifts on that circle at that sideslip
+    (:func:`mjdrift.bicycle.drift_equilibrium`), the target's r and V, the grid's r0 and V0
+    and the speed bounds are multiplied by s; sideslip angles stay.  Nothing but the two
+    models decides s (no friction factor is assumed)."""
+    reference = reference if reference is not None else _bicycle.load_bicycle()
+    if bike == reference:
+        return config
+    r, beta, v = config.target
+    radius = abs(v / r)
+    s = (_bicycle.drift_equilibrium(bike, beta, R=radius).V
+         / _bicycle.drift_equilibrium(reference, beta, R=radius).V)
+    r0, beta0, v0 = config.grid
+    ocp = dataclasses.replace(config.ocp, V_floor=config.ocp.V_floor * s,
+                              V_max=config.ocp.V_max * s)
+    return dataclasses.replace(
+        config, ocp=ocp, target=(r * s, beta, v * s),
+        grid=(tuple(x * s for x in r0), beta0, tuple(x * s for x in v0)))
 
 
 def _read_grid(table: Any, where: str) -> tuple[tuple[float, ...], ...]:
@@ -311,7 +330,7 @@ class InertiaDriftOcp:
         U = ca.vertcat(self.delta_max * Un[0, :], self.omega_max * Un[1, :])
         step = self._rk4.map(N)
         defects = X[:, 1:] - step(X[:, :-1], U, ca.repmat(h, 1, N))
-        err = (X[:, N] - p[3:]) / self._scale
+        err = (X[:, N] - p[3:6]) / self._scale
         # Arrive *in* the drift, not through it: over the last intervals the state must be
         # (nearly) steady under the inputs applied, so the sustained-drift controller can take
         # over with the inputs the primitive ends on (without this the optimum coasts through
@@ -325,6 +344,7 @@ class InertiaDriftOcp:
         # Input changes: the car's actuators lag and delay, so bang-bang references that the
         # bicycle model likes are not what a real car can follow.
         cost += o.r_rate * ca.sumsqr(ca.diff(Un, 1, 1))
+        cost += o.r_time * T
         z = ca.vertcat(T, ca.vec(X), ca.vec(Un))
         nlp = {"x": z, "p": p, "f": cost, "g": g}
 
@@ -436,13 +456,20 @@ class InertiaDriftOcp:
                guess: tuple[Any, Any, float] | None) -> OcpSolution:
         x0 = np.asarray(x0, dtype=float).reshape(3)
         x_des = np.asarray(self.config.target if x_des is None else x_des, float).reshape(3)
-        # The speed ceiling never excludes the start itself (grid speeds may exceed it).
+        # The speed ceiling never excludes the start itself (grid speeds may exceed it): above
+        # V_max it falls linearly from V0 at the start to V_max at mid-manoeuvre, so a fast
+        # entry sheds its excess before the turn-in instead of re-accelerating beyond V_max
+        # (which the car follows with too little sideslip and too much speed at the end).
         ubx = self._ubx.copy()
         v_idx = slice(3, 1 + 3 * (self.N + 1), 3)  # V of every knot in z = (T, X, U)
-        ubx[v_idx] = np.maximum(ubx[v_idx], x0[2] + 1e-6)
+        fall = np.clip(1.0 - np.arange(self.N + 1) / (self.N / 2), 0.0, 1.0)
+        excess = max(x0[2] + 1e-6 - self.config.ocp.V_max, 0.0)
+        ubx[v_idx] = np.maximum(ubx[v_idx], self.config.ocp.V_max + excess * fall)
+        lbx = self._lbx.copy()  # nor does the floor (a calibration re-solve from a slow start)
+        lbx[v_idx] = np.minimum(lbx[v_idx], x0[2] - 1e-6)
         args = {
             "p": np.concatenate([x0, x_des]),
-            "lbx": self._lbx,
+            "lbx": lbx,
             "ubx": ubx,
             "lbg": self._lbg,
             "ubg": self._ubg,
