@@ -30,14 +30,16 @@ from mjdrift.datadriven.reference import PrimitiveSet
 from mjdrift.params import Params, load_params
 from mjdrift.primitives.calibration import (
     CalibrationConfig,
+    Design,
+    GuideOutcome,
     GuideTimeout,
     load_calibration_config,
     run_guide,
-    scaled_distance,
     target_state,
 )
 from mjdrift.primitives.library import Library
 from mjdrift.primitives.primitive import DIRECTIONS, Primitive
+from mjdrift.primitives.target import scaled_distance
 from mjdrift.sim import SimulationError
 
 METHODS = ("lut_barycenter", "online_barycenter", "nearest_primitive", "ideal_primitive")
@@ -74,18 +76,16 @@ def _draw_trials(n: int, seed: int, boxes: dict[str, np.ndarray]) -> list[tuple[
 
 
 def _nearest_ideal(ideal: Library, direction: str, state: np.ndarray,
-                   config: CalibrationConfig) -> Primitive:
+                   design: Design) -> Primitive:
     prims = ideal.primitives(direction)
-    d = [scaled_distance(np.asarray(p.grid_point), state, config.metric) for p in prims]
+    d = [scaled_distance(np.asarray(p.grid_point), state, design.trajopt.scale) for p in prims]
     return prims[int(np.argmin(d))]
 
 
-def _track(params: Params, config: CalibrationConfig, trial: int, direction: str,
-           target_point: np.ndarray, method: str,
-           reference_of: Callable[[np.ndarray], Primitive], seed: int,
-           eps_slip: float) -> TrialResult:
-    guide = run_guide(target_point, direction, params, config, seed=seed + trial)
-    sim, start = guide.sim, guide.reached_state.copy()
+def _track(params: Params, config: CalibrationConfig, design: Design, trial: int,
+           direction: str, guide: GuideOutcome, method: str,
+           reference_of: Callable[[np.ndarray], Primitive], eps_slip: float) -> TrialResult:
+    sim, start = guide.fresh_sim(), guide.reached_state.copy()
     reference = reference_of(start)
     tracker = PrimitiveTracker(params, config.tracking, reference)
     actual = [start]
@@ -93,10 +93,10 @@ def _track(params: Params, config: CalibrationConfig, trial: int, direction: str
         sim.step(*tracker(sim.measured, k))
         actual.append(sim.measured_reduced_state())
     actual = np.array(actual)
-    target = target_state(direction, config.acceptance)
+    target = target_state(direction, design)
     terminal = actual[-1]
-    term = scaled_distance(terminal, target, config.metric)
-    scales = np.array([config.metric.scale_r, config.metric.scale_beta, config.metric.scale_V])
+    scales = np.asarray(design.trajopt.scale)
+    term = scaled_distance(terminal, target, scales)
     n = min(len(actual), reference.T)
     rmse = float(np.sqrt(np.mean(np.sum(((actual[:n] - reference.tau[:n, :3]) / scales) ** 2,
                                         axis=1))))
@@ -107,12 +107,18 @@ def _track(params: Params, config: CalibrationConfig, trial: int, direction: str
 
 def evaluate(real: Library, ideal: Library, trials: int = 40, seed: int = 0, table=None,
              params: Params | None = None, progress: Callable[[str], None] | None = None,
+             design: Design | None = None, noise: bool = False,
              ) -> tuple[dict, list[TrialResult]]:
     """Run ``trials`` inertia drifts per method; returns the report and every trial's result.
 
-    Without ``table`` the lut method is reported as unavailable (never silently skipped)."""
+    ``design`` is the library's design model (default the packaged one: its target and
+    scales judge the terminal state; the guide's approach uses it). ``noise``: the guide and
+    the tracker see a Kalman estimate from noisy poses (seeded per trial), not the true
+    state the library was built with. Without ``table`` the lut method is reported as
+    unavailable (never silently skipped)."""
     params = params if params is not None else load_params()
     config = load_calibration_config()
+    design = design if design is not None else Design.packaged(params)
     sets = {"online_barycenter": PrimitiveSet.from_library(real, "online"),
             "nearest_primitive": PrimitiveSet.from_library(real, "nearest")}
     if table is not None:
@@ -126,23 +132,38 @@ def evaluate(real: Library, ideal: Library, trials: int = 40, seed: int = 0, tab
     report: dict = {"trials": trials, "seed": seed, "methods": {},
                     "state_box": {d: boxes[d].tolist() for d in DIRECTIONS},
                     # How the real primitives were calibrated (accepted count, iteration).
-                    "library_calibration": real.provenance.get("calibration")}
+                    "library_calibration": real.provenance.get("calibration"),
+                    "noise": noise}
     start_time = time.perf_counter()
+    # One guide per trial, replayed for every method (deterministic): all start alike.
+    guides: dict[int, GuideOutcome | str] = {}
+    for i, (direction, point) in enumerate(draws):
+        try:
+            guides[i] = run_guide(point, direction, params, config, seed=seed + i,
+                                  design=design, noise=noise)
+        except (SimulationError, GuideTimeout) as exc:
+            guides[i] = f"guide: {exc}"
+        if progress is not None:
+            progress(f"guide {i + 1}/{trials}")
     for method in METHODS:
         if method == "lut_barycenter" and table is None:
             report["methods"][method] = {
                 "error": "no lookup table: build it with `python scripts/calibrate.py`"}
             continue
         rows = []
-        for i, (direction, point) in enumerate(draws):
+        for i, (direction, _point) in enumerate(draws):
             if method == "ideal_primitive":
                 def ref(s, d=direction):
-                    return _nearest_ideal(ideal, d, s, config)
+                    return _nearest_ideal(ideal, d, s, design)
             else:
                 def ref(s, d=direction, m=method):
                     return sets[m].reference(d, s)
+            guide = guides[i]
+            if isinstance(guide, str):
+                rows.append({"trial": i, "error": guide})  # reported, not dropped
+                continue
             try:
-                res = _track(params, config, i, direction, point, method, ref, seed,
+                res = _track(params, config, design, i, direction, guide, method, ref,
                              params.planner.handover_e_slip)
             except (SimulationError, GuideTimeout) as exc:
                 rows.append({"trial": i, "error": str(exc)})  # reported, not dropped

@@ -13,15 +13,16 @@ from mjdrift.params import ParameterError
 from mjdrift.primitives import calibration as cal
 from mjdrift.primitives.calibration import (
     CalibrationResult,
+    Design,
     calibrate_many,
     calibrate_primitive,
     guide_radius,
     load_calibration_config,
     run_guide,
-    scaled_distance,
     target_state,
 )
 from mjdrift.primitives.primitive import Primitive, displacement_from_poses, integrate_poses
+from mjdrift.primitives.target import scaled_distance
 from mjdrift.sim import SimulationError, reduced_from_full
 
 GRID_POINT = (1.9, -1.0, 1.9)  # a sustained-drift-compatible grid point (R = 1 m)
@@ -32,10 +33,17 @@ def config():
     # No feedforward advance: the synthetic reference holds the commands actually applied.
     # One rollout: these tests are about steps 1-3 and 5 (the iteration has its own tests in
     # test_calibration_iteration.py; the synthetic primitive has no optimiser to re-solve).
+    # No settling tail: the recorded manoeuvre is replayed sample for sample.
     base = load_calibration_config()
     return dataclasses.replace(
         base, tracking=dataclasses.replace(base.tracking, feedforward_advance=0.0),
-        iteration=dataclasses.replace(base.iteration, iterations=0.0))
+        iteration=dataclasses.replace(base.iteration, iterations=0.0),
+        acceptance=dataclasses.replace(base.acceptance, settle_tail=0.0))
+
+
+@pytest.fixture(scope="module")
+def design(params):
+    return Design.packaged(params)
 
 
 def _flick_commands() -> list[tuple[float, float]]:
@@ -45,9 +53,9 @@ def _flick_commands() -> list[tuple[float, float]]:
 
 
 @pytest.fixture(scope="module")
-def synthetic(params, config):
+def synthetic(params, config, design):
     """The recorded manoeuvre as an ideal ccw_to_cw primitive at GRID_POINT."""
-    guide = run_guide(GRID_POINT, "ccw_to_cw", params, config)
+    guide = run_guide(GRID_POINT, "ccw_to_cw", params, config, design=design)
     sim = guide.sim
     rows, poses = [], [sim.measured[:3].copy()]
     for delta, omega in _flick_commands():
@@ -64,12 +72,11 @@ def synthetic(params, config):
                      {"source": "recorded open-loop flick"})
 
 
-def _accepting(config, prim, tolerance=0.3):
-    """Config whose target is the synthetic primitive's own terminal state."""
-    r, beta, v = prim.terminal_state
-    acc = dataclasses.replace(config.acceptance, target_r=r, target_beta=beta, target_V=v,
-                              tolerance=tolerance)
-    return dataclasses.replace(config, acceptance=acc)
+def _accepting(config, design, prim, tolerance=0.3):
+    """(config, design) whose target is the synthetic primitive's own terminal state."""
+    acc = dataclasses.replace(config.acceptance, tolerance=tolerance)
+    trajopt = dataclasses.replace(design.trajopt, target=tuple(prim.terminal_state))
+    return dataclasses.replace(config, acceptance=acc), Design(design.bike, trajopt)
 
 
 # --- configuration and helpers ------------------------------------------------------------
@@ -77,22 +84,22 @@ def _accepting(config, prim, tolerance=0.3):
 def test_config_loads_and_is_validated(tmp_path):
     cfg = load_calibration_config()
     assert cfg.acceptance.tolerance > 0 and cfg.guide.timeout > cfg.guide.window
-    text = cal.CALIBRATION_FILE.read_text().replace("scale_beta = 0.3", "scale_beta = -0.3")
+    text = cal.CALIBRATION_FILE.read_text().replace("min_speed = 0.8", "min_speed = -0.8")
     bad = tmp_path / "calibration.toml"
     bad.write_text(text)
-    with pytest.raises(ParameterError, match="scale_beta"):
+    with pytest.raises(ParameterError, match="min_speed"):
         load_calibration_config(bad)
 
 
-def test_target_is_mirrored_for_cw_to_ccw(config):
-    a = target_state("ccw_to_cw", config.acceptance)
-    b = target_state("cw_to_ccw", config.acceptance)
+def test_target_is_mirrored_for_cw_to_ccw(design):
+    a = target_state("ccw_to_cw", design)
+    b = target_state("cw_to_ccw", design)
     np.testing.assert_allclose(a, [-1.9, 1.0, 1.9])
     np.testing.assert_allclose(b, [1.9, -1.0, 1.9])
 
 
-def test_guide_radius_follows_the_drift_manifold(config):
-    g, m = config.guide, config.metric
+def test_guide_radius_follows_the_drift_manifold(config, design):
+    g, m = config.guide, design
     assert guide_radius((1.9, -1.0, 1.9), g, m) == pytest.approx(1.0, abs=0.03)
     assert guide_radius((1.5, -1.0, 2.3), g, m) == pytest.approx(g.radius_max)
     assert guide_radius((2.3, -1.0, 1.5), g, m) < 0.75
@@ -100,19 +107,36 @@ def test_guide_radius_follows_the_drift_manifold(config):
     assert guide_radius((2.3, -0.7, 1.5), g, m) == pytest.approx(g.low_beta_radius_min)
 
 
-def test_guide_reaches_a_sustained_compatible_grid_point(params, config):
-    guide = run_guide(GRID_POINT, "ccw_to_cw", params, config)
+def test_guide_reaches_a_sustained_compatible_grid_point(params, config, design):
+    guide = run_guide(GRID_POINT, "ccw_to_cw", params, config, design=design)
     assert guide.distance < 0.2
+    assert guide.approach is None  # the drift itself is near enough (approach_skip)
     assert guide.distance == pytest.approx(
-        scaled_distance(guide.reached_state, GRID_POINT, config.metric))
-    mirrored = run_guide((-1.9, 1.0, 1.9), "cw_to_ccw", params, config)
+        scaled_distance(guide.reached_state, GRID_POINT, design.trajopt.scale))
+    mirrored = run_guide((-1.9, 1.0, 1.9), "cw_to_ccw", params, config, design=design)
     assert mirrored.circle.direction == "cw" and mirrored.distance < 0.2
+
+
+def test_guide_approach_reaches_a_grid_point_that_is_no_steady_drift(params, config, design):
+    """(2.3, -1.0, 2.3) has r V = 5.3 m/s^2, far above the car's grip: the sustained drift
+    stops about 1 scaled unit short; the approach carries the car through the point."""
+    point = np.array([2.3, -1.0, 2.3])
+    guide = run_guide(point, "ccw_to_cw", params, config, design=design)
+    assert guide.drift_distance > 0.5 and guide.approach is not None
+    assert guide.distance < 0.25 * guide.drift_distance
+    assert np.all(np.abs(guide.reached_state - point) <= [0.08, 0.05, 0.08])
+    assert guide.approach_history and all("trajopt" in h for h in guide.approach_history)
+    # Every rollout starts from the same switch state (the guide is replayed).
+    again = guide.fresh_sim(), guide.fresh_sim()
+    np.testing.assert_array_equal(again[0].measured, again[1].measured)
+    np.testing.assert_allclose(again[1].measured_reduced_state(), guide.reached_state)
 
 
 # --- end to end -----------------------------------------------------------------------------
 
-def test_end_to_end_reproduces_a_feasible_reference(params, config, synthetic):
-    res = calibrate_primitive(synthetic, params, _accepting(config, synthetic))
+def test_end_to_end_reproduces_a_feasible_reference(params, config, design, synthetic):
+    cfg, des = _accepting(config, design, synthetic)
+    res = calibrate_primitive(synthetic, params, cfg, design=des)
     assert isinstance(res, CalibrationResult) and res.accepted, res.reason
     real = res.real
     assert real.kind == "real" and real.direction == "ccw_to_cw" and real.T == synthetic.T
@@ -121,7 +145,7 @@ def test_end_to_end_reproduces_a_feasible_reference(params, config, synthetic):
     np.testing.assert_array_equal(real.initial_state, res.reached_state)
     np.testing.assert_allclose(real.initial_state, synthetic.initial_state, atol=1e-12)
     assert res.distance_from_grid == pytest.approx(
-        scaled_distance(res.reached_state, GRID_POINT, config.metric))
+        scaled_distance(res.reached_state, GRID_POINT, design.trajopt.scale))
     # Tracking a feasible reference from its own start: the car does it again.
     np.testing.assert_allclose(real.tau, synthetic.tau, atol=1e-6)
     assert res.terminal_error < 1e-6
@@ -148,17 +172,34 @@ def test_real_displacement_matches_the_recorded_poses(params, config, synthetic)
     np.testing.assert_allclose(real.displacement, integrated, atol=0.05)
 
 
-def test_impossible_tolerance_is_rejected_with_a_reason(params, config, synthetic):
+def test_impossible_tolerance_is_rejected_with_a_reason(params, config, design, synthetic):
     strict = dataclasses.replace(config, acceptance=dataclasses.replace(config.acceptance,
                                                                        tolerance=1e-6))
     res = calibrate_primitive(synthetic, params, strict)
     assert not res.accepted
     assert res.reason.startswith("terminal error") and "tolerance 1e-06" in res.reason
     assert res.real is not None and res.terminal_error > 1e-6
-    expected = scaled_distance(res.real.terminal_state, target_state("ccw_to_cw",
-                                                                     config.acceptance),
-                               config.metric)
+    expected = scaled_distance(res.real.terminal_state, target_state("ccw_to_cw", design),
+                               design.trajopt.scale)
     assert res.terminal_error == pytest.approx(expected)
+
+
+def test_a_rollout_that_loses_its_speed_is_rejected(params, config, design, synthetic):
+    cfg, des = _accepting(config, design, synthetic)
+    slowest = float(synthetic.tau[:, 2].min())
+    cfg = dataclasses.replace(cfg, acceptance=dataclasses.replace(cfg.acceptance,
+                                                                 min_speed=slowest + 0.5))
+    res = calibrate_primitive(synthetic, params, cfg, design=des)
+    assert not res.accepted and res.reason.startswith("speed fell to")
+    assert res.real is not None and res.real.info["calibration"]["min_speed"] < slowest + 0.5
+
+
+def test_the_settling_tail_extends_the_real_primitive(params, config, design, synthetic):
+    cfg, des = _accepting(config, design, synthetic)
+    cfg = dataclasses.replace(cfg, acceptance=dataclasses.replace(cfg.acceptance,
+                                                                 settle_tail=0.3))
+    res = calibrate_primitive(synthetic, params, cfg, design=des)
+    assert res.real.T == synthetic.T + 30  # 0.3 s of the final sample held, recorded
 
 
 def test_guide_timeout_is_a_rejection(params, config, synthetic):

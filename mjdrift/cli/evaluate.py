@@ -1,6 +1,6 @@
 """One inertia drift from N random sustained-drift states, for each reference method.
 
-    mjdrift evaluate [--trials N] [--seed S] [--library DIR] [--out DIR] [--overwrite]
+    mjdrift evaluate [--trials N] [--seed S] [--library DIR] [--noise] [--out DIR] [--overwrite]
 
 (``python scripts/evaluate_inertia.py ...`` is the same.)
 
@@ -38,6 +38,9 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--library", type=guard.path_arg, default=None,
                         help="primitive library (default: the shipped primitives/)")
+    parser.add_argument("--noise", action="store_true",
+                        help="the guide and the tracker see a Kalman estimate from noisy poses "
+                             "(seeded per trial), not the true state")
     parser.add_argument("--out", type=guard.path_arg, default=Path("runs/evaluate_inertia"),
                         help="output folder (default runs/evaluate_inertia)")
     parser.add_argument("--overwrite", action="store_true",
@@ -68,6 +71,7 @@ def _main(argv: list[str] | None, prog: str) -> int:
         return _error(prog, str(exc))
     from mjdrift.evaluation import evaluate, plot_average_example, plot_tracking_example
     from mjdrift.files import atomic_path, atomic_write
+    from mjdrift.primitives.calibration import Design
     from mjdrift.primitives.library import DEFAULT_DIR, LibraryError, load_library
 
     library = args.library if args.library is not None else DEFAULT_DIR
@@ -87,7 +91,9 @@ def _main(argv: list[str] | None, prog: str) -> int:
     try:
         with folder:
             report, results = evaluate(real, ideal, args.trials, args.seed, table,
-                                       progress=lambda s: print(s, file=sys.stderr))
+                                       progress=lambda s: print(s, file=sys.stderr),
+                                       design=Design.of_library(real.provenance),
+                                       noise=args.noise)
             with interrupts.deferred():
                 with atomic_path(args.out / "average.png") as tmp:
                     plot_average_example(real, tmp)

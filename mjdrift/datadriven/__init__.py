@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from mjdrift.params import CONFIG_DIR, ParameterError, load_sections
+from mjdrift.primitives.target import load_primitive_target
 
 # How the planner turns the primitives into a reference (mjdrift.datadriven.reference); here,
 # light to import, for the command lines' choices.
@@ -158,14 +159,16 @@ class DataDrivenConfig:
     source: str = "<memory>"
 
 
-_SECTIONS = {"metric": MetricScales, "weights": WeightParams, "barycenter": BarycenterParams,
+_SECTIONS = {"weights": WeightParams, "barycenter": BarycenterParams,
              "candidates": CandidateParams}
 
 
 def load_datadriven_config(path: str | Path | None = None) -> DataDrivenConfig:
-    """Load and validate ``datadriven.toml`` (default: the packaged file)."""
+    """Load and validate ``datadriven.toml`` (default: the packaged file); the metric scales
+    are the primitives' (``primitive.toml [scale]``)."""
     path = Path(path) if path is not None else DATADRIVEN_FILE
-    return DataDrivenConfig(**load_sections(path, _SECTIONS), source=str(path))
+    metric = MetricScales(*load_primitive_target().scale)
+    return DataDrivenConfig(metric=metric, **load_sections(path, _SECTIONS), source=str(path))
 
 
 _LAZY = {

@@ -226,6 +226,26 @@ class Design:
 
         return cls(load_bicycle(), load_trajopt_config(params=params))
 
+    @classmethod
+    def of_library(cls, provenance: dict[str, Any]) -> Design | None:
+        """The design a library was built with, from its manifest provenance (``inputs``:
+        ``design`` the bicycle values, ``trajopt`` the effective optimiser settings); None
+        for a library that did not record them."""
+        from mjdrift.bicycle import BicycleParams
+        from mjdrift.primitives.trajopt import OcpParams, TrajoptConfig
+
+        inputs = provenance.get("inputs") if isinstance(provenance, dict) else None
+        try:
+            bike = BicycleParams(**inputs["design"])
+            t = dict(inputs["trajopt"])
+            t["ocp"] = OcpParams(**t["ocp"])
+            for name in ("target", "scale"):
+                t[name] = tuple(float(v) for v in t[name])
+            t["grid"] = tuple(tuple(float(v) for v in axis) for axis in t["grid"])
+            return cls(bike, TrajoptConfig(**t, source="library provenance"))
+        except (KeyError, TypeError, ValueError):
+            return None
+
     def key(self) -> str:
         """A canonical JSON text of both (for caches and the pipeline's state file)."""
         return json.dumps(json_ready({"bicycle": dataclasses.asdict(self.bike),
@@ -275,18 +295,21 @@ def guide_radius(grid_point: Any, guide: GuideConfig, design: Design) -> float:
         r_min = max(r_min, guide.low_beta_radius_min)
     r_min = min(r_min, guide.radius_max)
     radii = np.linspace(r_min, guide.radius_max, 401)
-    a = drift_acceleration(design)
+    a = drift_acceleration(design, beta0)
     scale_r, _, scale_v = design.trajopt.scale
     d = (((np.sqrt(a / radii) - abs(r0)) / scale_r) ** 2
          + ((np.sqrt(a * radii) - v0) / scale_v) ** 2)
     return float(radii[int(np.argmin(d))])
 
 
-def drift_acceleration(design: Design) -> float:
-    """|r V| (m/s^2) of the design's target drift: the lateral acceleration of a sustained drift
-    of this car, which places the guide's circle."""
-    r, _, v = design.trajopt.target
-    return abs(r * v)
+def drift_acceleration(design: Design, beta: float) -> float:
+    """|r V| (m/s^2) of the design model's steady drift at sideslip ``beta`` (rad) on a 1 m
+    circle: the lateral acceleration of a sustained drift of this car (nearly independent of
+    the radius), which places the guide's circle."""
+    from mjdrift.bicycle import drift_equilibrium
+
+    eq = drift_equilibrium(design.bike, abs(beta), R=1.0)
+    return abs(eq.r * eq.V)
 
 
 @dataclass
@@ -331,18 +354,19 @@ def _drift_reset(sim: Simulator, controller: SustainedDriftController, circle: C
 
 
 def _run_guide(params: Params, seed: int, circle: Circle, beta_mag: float,
-               grid_point: np.ndarray, config: CalibrationConfig, design: Design, *,
-               approach: Primitive | None = None, start: int = 0,
+               grid_point: np.ndarray, config: CalibrationConfig, design: Design,
+               noise: bool = False, *, approach: Primitive | None = None, start: int = 0,
                stop_at: int | None = None) -> tuple[Simulator, int, float, np.ndarray]:
     """Run the guide from its reset: the sustained drift, and with ``approach`` that reference
     tracked from control step ``start`` on. Returns (sim, step, distance, reduced state) of the
     step nearest the grid point: within the window after the drift settled (no approach), or
-    during the approach. With ``stop_at``: stop after that many control steps instead."""
+    during the approach. With ``stop_at``: stop after that many control steps instead.
+    ``noise``: the controllers see the Kalman estimate from noisy poses (seeded)."""
     g, scale = config.guide, design.trajopt.scale
-    sim = Simulator(params, seed=seed)
+    sim = Simulator(params, seed=seed, noise=noise)
     ctl = SustainedDriftController(params, circle, beta_mag, sim.wheel_radius)
     _drift_reset(sim, ctl, circle, beta_mag,
-                 math.sqrt(drift_acceleration(design) * circle.radius))
+                 math.sqrt(drift_acceleration(design, beta_mag) * circle.radius))
     dt = sim.control_dt
     hold_steps = int(round(g.settle_hold / dt))
     window_steps = max(1, int(round(g.window / dt)))
@@ -418,7 +442,7 @@ class GuideOutcome:
 
 def run_guide(grid_point: Any, direction: str, params: Params | None = None,
               config: CalibrationConfig | None = None, seed: int = 0,
-              design: Design | None = None) -> GuideOutcome:
+              design: Design | None = None, noise: bool = False) -> GuideOutcome:
     """Guide the car into ``grid_point`` for a primitive of ``direction`` (module doc, step 1).
 
     The sustained drift nearest the grid point is held until settled; from its nearest state,
@@ -426,7 +450,8 @@ def run_guide(grid_point: Any, direction: str, params: Params | None = None,
     steady arrival, tracked like a primitive) carries the car through the grid point, which
     need not be a steady drift of this car. The approach's target is moved against its miss
     (``approach_iterations`` solves, as the calibration iteration); the switch is the step
-    nearest the grid point over all of them. Without ``design`` the drift's state is kept.
+    nearest the grid point over all of them. ``design`` defaults to the packaged one;
+    ``noise`` makes every controller see a Kalman estimate from noisy poses (seeded).
 
     Raises :class:`GuideTimeout` if the drift does not settle and
     :class:`~mjdrift.sim.SimulationError` if the simulation fails. Deterministic for a seed.
@@ -441,7 +466,8 @@ def run_guide(grid_point: Any, direction: str, params: Params | None = None,
     radius = guide_radius(grid, g, design)
     circle = Circle((0.0, 0.0), radius, circle_dir)
     beta_mag = abs(float(grid[1]))
-    run = functools.partial(_run_guide, params, seed, circle, beta_mag, grid, config, design)
+    run = functools.partial(_run_guide, params, seed, circle, beta_mag, grid, config, design,
+                            noise)
     _, drift_k, drift_d, drift_x = run()
     best: tuple[Primitive | None, int, float] = (None, drift_k, drift_d)
     history: list[dict] = []

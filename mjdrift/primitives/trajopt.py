@@ -97,7 +97,6 @@ __all__ = [
     "to_primitive",
     "ideal_primitives",
     "simulate_inputs",
-    "build_ideal_library",
 ]
 
 TRAJOPT_FILE = _params.CONFIG_DIR / "trajopt.toml"
@@ -795,56 +794,3 @@ def _mirrored(prim: Primitive) -> Primitive:
     if "target" in info:
         info["target"] = [-info["target"][0], -info["target"][1], info["target"][2]]
     return dataclasses.replace(m, info=info)
-
-
-# --------------------------------------------------------------------------------------------
-# The ideal library
-# --------------------------------------------------------------------------------------------
-
-
-def build_ideal_library(
-    out_dir: str | Path | None = None,
-    *,
-    bike: BicycleParams | None = None,
-    config: TrajoptConfig | None = None,
-    progress: bool = False,
-) -> tuple[list[IdealResult], Path]:
-    """Solve the grid and write the ideal primitives (both directions) plus a manifest into
-    ``out_dir`` (default :data:`mjdrift.primitives.library.DEFAULT_DIR`).
-
-    Sequential on purpose: continuation needs each point's neighbour solved first, and the
-    whole grid takes seconds.  Ideal files of grid points not produced now are removed, and the
-    manifest lists only ideal primitives (real ones recorded from an older ideal set are no
-    longer valid).  Failures are kept in the manifest's provenance (``trajopt_failures``).
-    Returns the grid results and the manifest path."""
-    from mjdrift.primitives import library as _library
-
-    out_dir = Path(out_dir) if out_dir is not None else _library.DEFAULT_DIR
-    bike = bike if bike is not None else _bicycle.load_bicycle()
-    config = config if config is not None else load_trajopt_config()
-    results = solve_grid(bike, config, progress=progress)
-    with interrupts.deferred():  # the files and their manifest as one step
-        return _write_ideal(out_dir, results, bike, config)
-
-
-def _write_ideal(out_dir: Path, results: list[IdealResult], bike: BicycleParams,
-                 config: TrajoptConfig) -> tuple[list[IdealResult], Path]:
-    from mjdrift.primitives import library as _library
-
-    written = {_library.save_primitive(out_dir, prim).name for prim in ideal_primitives(results)}
-    for old in (out_dir / "ideal").glob("*.json"):
-        if old.name not in written:
-            old.unlink()
-    ok = [r for r in results if r.success]
-    provenance = {
-        "builder": "mjdrift.primitives.trajopt.build_ideal_library",
-        "trajopt_converged": f"{len(ok)}/{len(results)}",
-        "trajopt_failures": [
-            {"grid_point": list(r.grid_point), "reason": r.reason} for r in results if not r.success
-        ],
-        "target": list(config.target),
-        "eps": config.ocp.eps,
-        "bicycle": dataclasses.asdict(bike),  # the design model actually used
-    }
-    manifest = _library.write_manifest(out_dir, provenance, kinds=("ideal",))
-    return results, manifest
