@@ -311,7 +311,9 @@ def test_identification_inside_the_build(tmp_path, quick, other_bicycle, monkeyp
         shutil.copy(other_bicycle, bicycle_path)
         return {}
 
-    monkeypatch.setattr(build, "identify", fake_identify)
+    from mjdrift import identification
+
+    monkeypatch.setattr(identification, "identify", fake_identify)
     report, log = _rerun(tmp_path, quick, friction_scale=1.2)
     assert len(calls) == 1 and calls[0].friction_scale == 1.2
     assert calls[0].params().tyre.friction == pytest.approx(

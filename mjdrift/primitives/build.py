@@ -40,7 +40,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -49,7 +49,6 @@ from mjdrift import params as _params
 from mjdrift.bicycle import BicycleParams, load_bicycle
 from mjdrift.datadriven.table import build_table
 from mjdrift.files import atomic_path, atomic_write, file_sha256, json_ready
-from mjdrift.identification import Plan, default_plan, identify, scaled_friction
 from mjdrift.params import ParameterError, Params, load_params
 from mjdrift.primitives import library as lib
 from mjdrift.primitives import trajopt
@@ -62,6 +61,9 @@ from mjdrift.primitives.calibration import (
 )
 from mjdrift.primitives.primitive import DIRECTIONS, integrate_poses
 from mjdrift.primitives.trajopt import TrajoptConfig, grid_points, load_trajopt_config
+
+if TYPE_CHECKING:  # identification (scipy) is imported only when a build identifies the car
+    from mjdrift.identification import Plan
 
 __all__ = [
     "STATE_FILE",
@@ -193,7 +195,20 @@ def settings_sha256(values: dict[str, Any]) -> str:
 
 def identification_plan(params_path: str, friction_scale: float) -> Plan:
     """The plan of an identification inside a build: ``mjdrift identify``'s default."""
+    from mjdrift.identification import default_plan
+
     return default_plan(params_path=params_path, friction_scale=friction_scale)
+
+
+def _car(friction_scale: float) -> Params:
+    """The MuJoCo car of a build: the config directory's params.toml, tyre friction times
+    ``friction_scale`` (nothing else is scaled)."""
+    params = load_params(_params.CONFIG_DIR / "params.toml")
+    if friction_scale == 1.0:
+        return params
+    from mjdrift.identification import scaled_friction
+
+    return scaled_friction(params, friction_scale)
 
 
 def _identified_on(plan: Plan, params: Params) -> dict[str, Any]:
@@ -218,7 +233,7 @@ def current_inputs(provenance: dict[str, Any] | None = None, *,
     origin = (provenance.get("design_model") or {}).get("origin")
     recorded = (provenance.get(lib.INPUTS) or {}).get("design") or {}
     try:
-        params = scaled_friction(load_params(cfg / "params.toml"), scale)
+        params = _car(scale)
         if bicycle is not None:
             design = design_from_file(bicycle)
         elif origin == FILE:
@@ -359,8 +374,10 @@ def _identified_design(out: Path, friction_scale: float, params: Params, resume:
     log(f"design model: identifying the car with {friction_scale:g} x the tyre friction "
         f"(mjdrift identify's plan; about a minute on 2 cores) into {where}")
     record_path.unlink(missing_ok=True)
-    identify(plan, where, workers=workers, bicycle_path=bicycle_path, progress=progress,
-             log=lambda text: log("  " + text))
+    from mjdrift import identification
+
+    identification.identify(plan, where, workers=workers, bicycle_path=bicycle_path,
+                            progress=progress, log=lambda text: log("  " + text))
     sha = file_sha256(bicycle_path)
     _atomic_json(record_path, {"identified_on": identified_on, "bicycle_sha256": sha})
     return DesignModel(load_bicycle(bicycle_path), IDENTIFIED, str(bicycle_path), sha,
@@ -443,7 +460,7 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     cfg = _params.CONFIG_DIR
-    params = scaled_friction(load_params(cfg / "params.toml"), friction_scale)
+    params = _car(friction_scale)
     design = _design_model(out, bicycle, friction_scale, params, resume, workers, progress, log)
     base_trajopt = (trajopt_config if trajopt_config is not None
                     else load_trajopt_config(cfg / "trajopt.toml", params=params))
