@@ -1,40 +1,51 @@
 """Calibration of ideal inertia-drift primitives on the MuJoCo car (paper sections IV-A and V).
 
-For one ideal primitive (bicycle-model optimum from grid point (r0, beta0, V0)):
+For one ideal primitive (bicycle-model optimum from grid point (r0, beta0, V0)) on a design
+model (:class:`Design`: the bicycle model and the optimiser settings, whose target drift and
+scales, ``primitive.toml``, judge every distance here):
 
-1. **Guide** (our choice: the sustained-drift controller, not the paper's LQR). The car is
-   reset onto a drift of radius R on a circle centred at the world origin, in the grid point's
-   direction and at its |beta0|, and held there by
+1. **Guide** into the grid point (the paper guides with an LQR from rest; ours has two
+   phases). (a) The car is reset onto a drift of radius R on a circle centred at the world
+   origin, in the grid point's direction and at its |beta0|, and held there by
    :class:`~mjdrift.control.sustained.SustainedDriftController`. A sustained drift lives on
-   r V ~ a_lat (about mu g), so R is the radius whose drift (r, V) = (sqrt(a/R), sqrt(a R)) is
-   nearest the grid point in the scaled metric, clipped to the radii the controller holds.
-   Grid points far from r0 V0 = a_lat are transients: the switch then happens at the nearest
-   state the drift reaches, and that distance is reported, not used to discard the primitive.
-   Once the drift has settled (errors within the guide bounds for ``settle_hold``), the state
-   is watched for ``window`` seconds; the switch is the step nearest the grid point. The run
-   is deterministic, so it is replayed from the same reset up to that step (the alternative,
-   restoring an mjData snapshot, would also have to restore the controller and filters).
-2. **Track** the ideal primitive with :class:`~mjdrift.control.tracking.PrimitiveTracker` for
-   its length (T - 1 control steps), recording the state the controller sees every step.
+   r V = a (the design model's steady drift at beta0, :func:`drift_acceleration`), so R is the
+   radius whose drift (r, V) = (sqrt(a/R), sqrt(a R)) is nearest the grid point, clipped to
+   the radii the controller holds. Once the drift has settled (errors within the guide bounds
+   for ``settle_hold``), the state nearest the grid point within ``window`` seconds is taken.
+   (b) Most grid points are no steady drift of the car (r0 V0 from 2.3 to 5.3 m/s^2 against
+   a of about 3.5): from that state an *approach*, eq. opt on the design model to the grid
+   point without the steady arrival, is tracked, and the switch is its step nearest the grid
+   point; its target is moved against its miss and solved again (``approach_*``), the nearest
+   pass over all solves kept. The reached state and its gap from the grid point are recorded
+   (``reached_state``, ``reached_gap``). Every run is deterministic, so later rollouts replay
+   the guide to the same switch step (restoring an mjData snapshot would also have to restore
+   the controllers and filters).
+2. **Track** the reference with :class:`~mjdrift.control.tracking.PrimitiveTracker` for its
+   length plus a settling tail (``acceptance.settle_tail``: the final sample, the target drift
+   and its inputs, held), recording the state the controller sees every step. The tail is
+   short (0.5 s) against the manoeuvre (about 1.9 s), and it is there because the car ends the
+   flip still converging: judged at the flip's last sample, the median terminal error of the
+   first rollout was 1.24 scaled against 0.51 after the tail, and the iteration below did not
+   recover the difference (11 of 27 accepted without the tail, 22 with it, same settings).
 3. **Real primitive**: tau from what the car did: (r, beta, V) measured at each sample and
    (omega, delta) the command actually applied from that sample (after the actuator clip; the
-   last row holds the command the tracker computes at the final state, which the
-   primitive itself never applies). Its first row is the state at the switch; (dx_b, dy_b,
-   dpsi) come from the recorded CoM poses (initial body frame, unwrapped yaw).
-4. **Iterate** (``[iteration]``, our addition): the rollout misses the target by the
-   tracking and model error (median about 0.38 scaled with one rollout), and a real primitive
-   that misses it passes the miss on to every later use. So the trajectory optimisation is
-   solved again from the grid point with its terminal target moved against the miss,
-   target_{k+1} = target_k - gain (terminal_k - target) per (r, beta, V) (target_0 the true
-   target), started from the previous reference's knots; that reference is tracked from the
-   same switch state (the guide is deterministic), up to ``iterations`` times. The rollout with
-   the smallest terminal error becomes the real primitive; every iteration is recorded in its
-   info (``calibration.iteration``), the re-solved reference it tracked only as provenance
-   (``calibration.reference``: target and knots; the library's ``ideal/`` keeps the original
-   optimum). A re-solve that fails (infeasible shifted target) ends the iteration.
-5. **Accept** if the terminal reduced state is within ``acceptance.tolerance`` (scaled
-   metric) of the target (-1.9, 1.0, 1.9), mirrored for cw_to_ccw; otherwise reject with the
-   reason (terminal error, SimulationError, guide timeout).
+   last row holds the command the tracker computes at the final state, which the primitive
+   itself never applies). Its first row is the state at the switch; (dx_b, dy_b, dpsi) come
+   from the recorded CoM poses (initial body frame, unwrapped yaw).
+4. **Iterate** (``[iteration]``, our addition): the rollout misses the target by the tracking
+   and model error, and a real primitive that misses it passes the miss on to every later
+   use. So the trajectory optimisation is solved again from the state the guide actually
+   reached, its terminal target moved against the miss, target_{k+1} = target_k - gain
+   (terminal_k - target) per (r, beta, V) (target_0 the true target; the step halved up to
+   :data:`BACKTRACKS` times when the shifted target is infeasible), started from the previous
+   reference's knots; that reference is tracked from the same switch state, up to
+   ``iterations`` times. The rollout kept is one that keeps ``min_speed`` if any, then the one
+   with the smallest terminal error; every iteration is recorded in its info
+   (``calibration.iteration``), the re-solved reference it tracked as provenance
+   (``calibration.reference``; the library's ``ideal/`` keeps the original optimum).
+5. **Accept** if the terminal reduced state is within ``acceptance.tolerance`` (scaled) of the
+   target (mirrored for cw_to_ccw) and the car kept ``acceptance.min_speed`` throughout;
+   otherwise reject with the reason (terminal error, speed, SimulationError, guide timeout).
 
 Units: SI throughout (rad/s, rad, m/s, m, s); poses in the world frame, displacements in the
 initial body frame.

@@ -1,23 +1,30 @@
 """Ideal inertia-drift primitives by trajectory optimisation (paper section IV-A, eq. opt).
 
-For an initial reduced state x0 = (r0, beta0, V0) and a target x_des (default the clockwise
-drift (-1.9, 1.0, 1.9)) the optimal control problem is
+For an initial reduced state x0 = (r0, beta0, V0) and a target x_des (``primitive.toml``: the
+clockwise drift (-1.9, 1.0, 1.9)) the optimal control problem is
 
-    min_{T, x(.), u(.)}  int_0^T  r_omega (omega / omega_max)^2 + r_delta (delta / delta_max)^2  dt
+    min_{T, x(.), u(.)}  r_time T + int_0^T  r_omega (omega / omega_max)^2
+                                              + r_delta (delta / delta_max)^2  dt
                          + r_rate sum_k |u_n,k+1 - u_n,k|^2
     s.t.  x' = rbV(x, u)  (mjdrift.bicycle.reduced_dynamics, evaluated symbolically),
           x(0) = x0,  |(x(T) - x_des) / scale| <= eps,
           |rbV(x_k, u_k) / scale| <= eps_dot over the last ``arrival_intervals`` intervals,
           omega_min <= omega <= omega_max,  |delta| <= delta_max,
-          V_floor <= V <= max(V_max, V0),  T_min <= T <= T_max.
+          min(V_floor, V0) <= V <= ceiling_k,  T_min <= T <= T_max,
 
-The last three lines go beyond eq. opt, for the MuJoCo car: without them the optimum coasts
-*through* the target with the wheels nearly locked (final omega about 4 rad/s where the
-target drift needs about 80) and flips with bang-bang inputs at up to 3.3 m/s, which the car
-(actuator lag and delay, Coulomb-like tyres) cannot follow: calibration then accepted 0 of 54.
-Arriving in steady drift (the last half of the manoeuvre), a speed ceiling and a penalty on
-input changes give primitives the car can track (51 of 54 accepted). With them T rests on
-T_max at most grid points: that bound is a design choice too.
+with the speed ceiling max(V_max, V0) at the start falling linearly to V_max at the middle knot.
+
+The manoeuvre is the flip itself, in minimal time: ``r_time`` prices the final time against
+the input effort, so T* lies strictly inside its bounds (1.45-2.2 s over the packaged grid,
+median 1.86 s; the sideslip is within 0.1 rad of the target after a median 1.56 s), and it
+arrives *in* the target drift over only the last ``arrival_intervals`` intervals (about 0.1 s).
+The terms beyond eq. opt are for the MuJoCo car: without a steady arrival the optimum coasts
+*through* the target with the wheels nearly locked (final omega about 4 rad/s where the target
+drift needs about 70); without the input-change penalty it flips with bang-bang inputs that the
+car (actuator lag and delay) cannot follow; without the speed floor it nearly stops and pivots
+(the cost rewards slow, low-throttle manoeuvres; the floor is active at every grid point); a
+fast entry that re-accelerates above V_max leaves the car too fast with too little sideslip at
+the end. Scales: ``primitive.toml [scale]``.
 
 Transcription: direct multiple shooting over N intervals of length h = T / N (T is a decision
 variable), inputs constant on each interval, RK4 integration (``substeps`` steps per interval).
@@ -32,10 +39,8 @@ has several local optima and the planner wants displacements that vary smoothly 
 start (:meth:`InertiaDriftOcp.cold_guess`) interpolates the states linearly from x0 to x_des,
 with inputs blended between the least-squares drift equilibria of the two ends.
 
-On the packaged model the optimum brakes, straightens the car (beta and r through zero),
-turns in, and settles into the clockwise drift for the second half.  The speed floor is
-active for a moment at most grid points (the cost rewards slow, low-throttle manoeuvres), so
-V_floor is a design choice that shapes the primitives.
+On the packaged model the optimum brakes to the speed floor, straightens the car (beta and r
+through zero), turns in with a burst of wheel speed and arrives in the clockwise drift.
 
 Resampling (:func:`to_primitive`): the primitive stores samples every ``control_dt`` seconds
 at t_j = j dt, j = 0 .. round(T / dt).  The inputs are piecewise constant per control period:
