@@ -21,17 +21,6 @@ from mjdrift.primitives.trajopt import load_trajopt_config
 ROOT = Path(__file__).resolve().parent.parent
 
 
-@pytest.fixture(scope="module", autouse=True)
-def design_config():
-    # TODO(trajopt.config_for_design): until trajopt.py has it, the packaged design's rule
-    # (the config itself) stands in; remove this fixture then.
-    with pytest.MonkeyPatch.context() as mp:
-        if not hasattr(trajopt, "config_for_design"):
-            mp.setattr(trajopt, "config_for_design", lambda config, bike: config,
-                       raising=False)
-        yield
-
-
 def _script():
     from mjdrift.cli import calibrate
 
@@ -126,8 +115,9 @@ def test_resume_does_only_what_is_missing(built, configs):
     assert resumed["resumed"] == 1 and resumed["accepted"] == 2
 
 
-CONFIG_FILES = ("params.toml", "bicycle.toml", "trajopt.toml", "calibration.toml",
-                "datadriven.toml")  # datadriven: the planner's candidates (--check)
+# datadriven: the planner's candidates (--check)
+CONFIG_FILES = ("params.toml", "bicycle.toml", "trajopt.toml", "primitive.toml",
+                "calibration.toml", "datadriven.toml")
 
 
 @pytest.fixture

@@ -14,22 +14,13 @@ import numpy as np
 import pytest
 
 from mjdrift import params as _params
-from mjdrift.primitives import build, trajopt
+from mjdrift.primitives import build
 from mjdrift.primitives import library as lb
 from mjdrift.primitives.check import check_library
 from mjdrift.primitives.library import LibraryError, load_library
 from mjdrift.primitives.primitive import Primitive
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-@pytest.fixture(autouse=True)
-def design_config(monkeypatch):
-    # TODO(trajopt.config_for_design): until trajopt.py has it, the packaged design's rule
-    # (the config itself) stands in; remove this fixture then.
-    if not hasattr(trajopt, "config_for_design"):
-        monkeypatch.setattr(trajopt, "config_for_design", lambda config, bike: config,
-                            raising=False)
 
 
 def _primitive(r0, b0, v0, kind="ideal", n=210):
@@ -218,8 +209,9 @@ def test_malformed_primitive(library_dir, edit, message):
 # Staleness by values, on a copy of the config files (never mjdrift/config itself)
 # --------------------------------------------------------------------------------------------
 
-CONFIG_FILES = ("params.toml", "bicycle.toml", "trajopt.toml", "calibration.toml",
-                "datadriven.toml")  # datadriven: the planner's candidates (check_library)
+# datadriven: the planner's candidates (check_library)
+CONFIG_FILES = ("params.toml", "bicycle.toml", "trajopt.toml", "primitive.toml",
+                "calibration.toml", "datadriven.toml")
 
 
 @pytest.fixture

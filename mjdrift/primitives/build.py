@@ -11,7 +11,8 @@ multiplies the design model or the calibration settings by it.
 **Provenance by values.** The manifest records the configuration values the build consumed
 (``provenance["inputs"]``, :class:`BuildInputs`): ``design`` (the bicycle model's values; for
 an identified one also the car and plan it was identified on), ``trajopt`` (the effective
-optimiser settings, :func:`mjdrift.primitives.trajopt.config_for_design` applied), ``calibration``
+optimiser settings with primitive.toml's target and scales,
+:func:`mjdrift.primitives.trajopt.config_for_design` applied), ``calibration``
 (the calibration settings) and ``car`` (the params.toml sections :data:`CAR_SECTIONS` the MuJoCo
 car, the guide and the tracker read, tyre friction scaled), with ``design_model`` saying where
 the design model came from (file and sha256, or identified here). A library is *stale* when
@@ -60,6 +61,7 @@ from mjdrift.primitives.calibration import (
     load_calibration_config,
 )
 from mjdrift.primitives.primitive import DIRECTIONS, integrate_poses
+from mjdrift.primitives.target import load_primitive_target
 from mjdrift.primitives.trajopt import TrajoptConfig, grid_points, load_trajopt_config
 
 if TYPE_CHECKING:  # identification (scipy) is imported only when a build identifies the car
@@ -200,6 +202,19 @@ def identification_plan(params_path: str, friction_scale: float) -> Plan:
     return default_plan(params_path=params_path, friction_scale=friction_scale)
 
 
+def _trajopt_config(params: Params) -> TrajoptConfig:
+    """The config directory's trajopt.toml and primitive.toml (before config_for_design)."""
+    cfg = _params.CONFIG_DIR
+    return load_trajopt_config(cfg / "trajopt.toml", params=params,
+                               primitive=load_primitive_target(cfg / "primitive.toml"))
+
+
+def _written_for() -> BicycleParams:
+    """The design model trajopt.toml and primitive.toml were written for: the config
+    directory's bicycle.toml (config_for_design's reference)."""
+    return load_bicycle(_params.CONFIG_DIR / "bicycle.toml")
+
+
 def _car(friction_scale: float) -> Params:
     """The MuJoCo car of a build: the config directory's params.toml, tyre friction times
     ``friction_scale`` (nothing else is scaled)."""
@@ -244,8 +259,8 @@ def current_inputs(provenance: dict[str, Any] | None = None, *,
             design = DesignModel(bike, IDENTIFIED, identified_on=_identified_on(plan, params))
         else:
             design = design_from_file(cfg / "bicycle.toml", PACKAGED)
-        config = trajopt.config_for_design(
-            load_trajopt_config(cfg / "trajopt.toml", params=params), design.bike)
+        config = trajopt.config_for_design(_trajopt_config(params), design.bike,
+                                           _written_for())
         calibration = load_calibration_config(cfg / "calibration.toml")
     except (ParameterError, KeyError, TypeError) as exc:
         return f"the current configuration does not load ({exc})"
@@ -462,10 +477,9 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
     cfg = _params.CONFIG_DIR
     params = _car(friction_scale)
     design = _design_model(out, bicycle, friction_scale, params, resume, workers, progress, log)
-    base_trajopt = (trajopt_config if trajopt_config is not None
-                    else load_trajopt_config(cfg / "trajopt.toml", params=params))
+    base_trajopt = trajopt_config if trajopt_config is not None else _trajopt_config(params)
     inputs = BuildInputs(
-        design, trajopt.config_for_design(base_trajopt, design.bike),
+        design, trajopt.config_for_design(base_trajopt, design.bike, _written_for()),
         calibration_config if calibration_config is not None
         else load_calibration_config(cfg / "calibration.toml"),
         params, friction_scale)

@@ -90,8 +90,8 @@ MANIFEST = "manifest.json"
 MODEL_FILES = (CAR_FILE, SCENE_FILE)
 FIX = "re-run `python scripts/calibrate.py`"
 # Provenance key of the configuration values a build consumed (written by
-# mjdrift.primitives.build); this module reads only the metric scales of the calibration
-# there, to check a real primitive's recorded grid gap in the metric it was measured in.
+# mjdrift.primitives.build); this module reads only the distance scales there, to check a
+# real primitive's recorded grid gap in the metric it was measured in.
 INPUTS = "inputs"
 
 
@@ -115,7 +115,8 @@ _PATH = re.compile(r"(ideal|real)/[A-Za-z0-9_.+-]+\.json")
 class ContentLimits:
     """What a primitive's content is checked against (:func:`check_primitive`): the control
     period (s), the steering limit (rad) and the wheel-speed limit (rad/s) of the platform,
-    and the scales (r, beta, V) of calibration.toml's metric (None: unknown)."""
+    and the scales (r, beta, V) of the reduced-state distance (primitive.toml [scale], as
+    the build recorded them; None: unknown)."""
 
     control_dt: float
     max_angle: float
@@ -147,15 +148,17 @@ class ContentLimits:
 
 
 def recorded_metric(provenance: dict[str, Any]) -> tuple[float, float, float] | None:
-    """The calibration metric scales (r, beta, V) the build recorded in ``provenance``
-    (``inputs.calibration.metric``), or None (an ideal-only build, or a library built before
-    the values were recorded: the first-sample check then uses the recorded reached state)."""
+    """The scales (r, beta, V) of the reduced-state distance the build recorded in
+    ``provenance`` (``inputs.trajopt.scale``, primitive.toml [scale]: the calibration measures
+    grid gaps in them), or None (a library built before the values were recorded: the
+    first-sample check then uses the recorded reached state)."""
     try:
-        m = provenance[INPUTS]["calibration"]["metric"]
-        scales = tuple(float(m[k]) for k in ("scale_r", "scale_beta", "scale_V"))
+        scales = tuple(float(v) for v in provenance[INPUTS]["trajopt"]["scale"])
     except (KeyError, TypeError, ValueError):
         return None
-    return scales if all(math.isfinite(v) and v > 0 for v in scales) else None
+    if len(scales) != 3 or not all(math.isfinite(v) and v > 0 for v in scales):
+        return None
+    return scales[0], scales[1], scales[2]
 
 
 # --------------------------------------------------------------------------------------------
