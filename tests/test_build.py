@@ -115,7 +115,6 @@ def test_resume_does_only_what_is_missing(built, configs):
     assert resumed["resumed"] == 1 and resumed["accepted"] == 2
 
 
-# datadriven: the planner's candidates (--check)
 CONFIG_FILES = ("params.toml", "bicycle.toml", "trajopt.toml", "primitive.toml",
                 "calibration.toml", "datadriven.toml")
 

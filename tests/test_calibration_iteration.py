@@ -86,35 +86,41 @@ def test_packaged_settings_iterate(config):
 
 # --- the iteration logic, with scripted rollouts (no MuJoCo, no optimiser) ------------------
 
-def _fake_rollout(terminals):
-    """A stand-in for cal._rollout whose k-th call ends at terminals[k]; records references."""
+_FAKE_GUIDE = SimpleNamespace(radius=1.0, switch_step=100, sim=SimpleNamespace(control_dt=0.01),
+                              drift_state=None, drift_distance=None, approach=None,
+                              approach_history=[])
+
+
+def _fake_rollout(terminals, monkeypatch):
+    """A stand-in for cal._rollout whose k-th call ends at terminals[k] (and for the guide);
+    records references."""
     calls = []
 
-    def rollout(reference, grid, direction, params, config, seed):
+    def rollout(reference, guide, direction, params, config, design):
         k = len(calls)
         calls.append(reference)
         if isinstance(terminals[k], Exception):
             raise terminals[k]
-        target = target_state(direction, config.acceptance)
+        target = target_state(direction, design)
         tau = np.tile([*CENTRE, 80.0, 0.1], (5, 1))
         tau[-1, :3] = terminals[k]
-        guide = SimpleNamespace(radius=1.0, switch_step=100, sim=SimpleNamespace(
-            control_dt=0.01))
         status = cal.TrackingStatus()
-        err = cal.scaled_distance(terminals[k], target, config.metric)
+        err = cal.scaled_distance(terminals[k], target, design.trajopt.scale)
         return cal._Rollout(reference, guide, tau, (1.0, 2.0, 3.0), [status] * 4, err)
 
+    monkeypatch.setattr(cal, "run_guide", lambda *args, **kwargs: _FAKE_GUIDE)
+    monkeypatch.setattr(cal, "_rollout", rollout)
     return rollout, calls
 
 
-def _fake_resolve(fail_at=None):
+def _fake_resolve(fail_at=()):
     targets = []
 
-    def resolve(ideal, target, design, previous):
+    def resolve(ideal, target, design, previous, start=None):
         targets.append(np.array(target))
         sol = SimpleNamespace(status="Solve_Succeeded", T=3.0, cost=1.0, iterations=30,
                               solve_time_s=0.1)
-        if len(targets) == fail_at:
+        if len(targets) in fail_at:
             return None, sol, "IPOPT: Infeasible_Problem_Detected"
         info = {"T_opt": 3.0, "cost": 1.0, "status": "ok", "N": 60, "knots_X": [[0.0]],
                 "knots_U": [[0.0]], "input_hold": "zoh_period_mean",
@@ -125,16 +131,15 @@ def _fake_resolve(fail_at=None):
 
 
 def test_target_moves_against_the_last_miss_and_the_best_rollout_is_kept(
-        params, config, ideal, monkeypatch):
-    target = target_state("ccw_to_cw", config.acceptance)
+        params, config, ideal, design, monkeypatch):
+    target = target_state("ccw_to_cw", design)
     miss = np.array([0.1, -0.06, 0.12])
     terminals = [target + miss, target + 0.2 * miss, target - 0.5 * miss, target + 0.4 * miss]
-    rollout, calls = _fake_rollout(terminals)
+    _rollout, calls = _fake_rollout(terminals, monkeypatch)
     resolve, targets = _fake_resolve()
-    monkeypatch.setattr(cal, "_rollout", rollout)
     monkeypatch.setattr(cal, "_resolve", resolve)
     cfg = _with_iteration(config, 3, gain=0.5)
-    res = calibrate_primitive(ideal, params, cfg, design=Design(None, None))
+    res = calibrate_primitive(ideal, params, cfg, design=design)
     # target_k+1 = target_k - gain (terminal_k - target), accumulated over the iterations.
     expected, t = [], target.copy()
     for term in terminals[:3]:
@@ -154,31 +159,43 @@ def test_target_moves_against_the_last_miss_and_the_best_rollout_is_kept(
     assert "rollout 1 of 3 re-solves" in res.reason
 
 
-def test_a_failed_re_solve_ends_the_iteration_and_keeps_the_first_rollout(
-        params, config, ideal, monkeypatch):
-    target = target_state("ccw_to_cw", config.acceptance)
-    rollout, calls = _fake_rollout([target + 0.05, target])
-    resolve, targets = _fake_resolve(fail_at=1)
-    monkeypatch.setattr(cal, "_rollout", rollout)
+def test_an_infeasible_shift_is_halved(params, config, ideal, design, monkeypatch):
+    target = target_state("ccw_to_cw", design)
+    _rollout, calls = _fake_rollout([target + 0.05, target], monkeypatch)
+    resolve, targets = _fake_resolve(fail_at=(1,))
     monkeypatch.setattr(cal, "_resolve", resolve)
-    res = calibrate_primitive(ideal, params, _with_iteration(config, 3),
-                              design=Design(None, None))
-    assert len(calls) == 1 and len(targets) == 1
+    res = calibrate_primitive(ideal, params, _with_iteration(config, 1, gain=0.5),
+                              design=design)
+    shift = 0.5 * 0.05
+    np.testing.assert_allclose(targets, [target - shift, target - shift / 2])
+    it = res.real.info["calibration"]["iteration"]
+    assert len(calls) == 2 and it["history"][1]["reference_target"] == pytest.approx(
+        (target - shift / 2).tolist())
+
+
+def test_a_failed_re_solve_ends_the_iteration_and_keeps_the_first_rollout(
+        params, config, ideal, design, monkeypatch):
+    target = target_state("ccw_to_cw", design)
+    _rollout, calls = _fake_rollout([target + 0.05, target], monkeypatch)
+    attempts = cal.BACKTRACKS + 1
+    resolve, targets = _fake_resolve(fail_at=range(1, attempts + 1))
+    monkeypatch.setattr(cal, "_resolve", resolve)
+    res = calibrate_primitive(ideal, params, _with_iteration(config, 3), design=design)
+    assert len(calls) == 1 and len(targets) == attempts
     it = res.real.info["calibration"]["iteration"]
     assert it["chosen"] == 0 and "Infeasible" in it["history"][1]["failed"]
     assert res.real.info["calibration"]["reference"] == {"kind": "ideal"}
 
 
-def test_a_failed_re_solved_rollout_is_recorded_not_fatal(params, config, ideal, monkeypatch):
-    target = target_state("ccw_to_cw", config.acceptance)
+def test_a_failed_re_solved_rollout_is_recorded_not_fatal(params, config, ideal, design,
+                                                          monkeypatch):
+    target = target_state("ccw_to_cw", design)
     blow_up = cal._TrackingFailed("SimulationError while tracking at step 7 (blowup): x",
                                   np.array(CENTRE))
-    rollout, calls = _fake_rollout([target + 0.05, target + 0.01, blow_up])
+    _rollout, calls = _fake_rollout([target + 0.05, target + 0.01, blow_up], monkeypatch)
     resolve, _ = _fake_resolve()
-    monkeypatch.setattr(cal, "_rollout", rollout)
     monkeypatch.setattr(cal, "_resolve", resolve)
-    res = calibrate_primitive(ideal, params, _with_iteration(config, 3),
-                              design=Design(None, None))
+    res = calibrate_primitive(ideal, params, _with_iteration(config, 3), design=design)
     it = res.real.info["calibration"]["iteration"]
     assert len(calls) == 3 and len(it["history"]) == 3
     assert it["chosen"] == 1 and "step 7" in it["history"][2]["failed"]
@@ -198,23 +215,25 @@ def test_iteration_on_the_car_moves_the_terminal_state_to_the_target(params, con
     assert len(history) == 3 and all("failed" not in h for h in history)
     # The first rollout is exactly the single-rollout calibration ...
     assert it["first_terminal_error"] == one.terminal_error
-    np.testing.assert_allclose(history[1]["reference_target"],
-                               np.array(history[0]["reference_target"])
-                               - config.iteration.gain * (np.array(one.real.terminal_state)
-                                                          - one.real.info["calibration"]
-                                                          ["target"]))
+    # (the shift against the first miss, halved if that was infeasible)
+    shift = config.iteration.gain * (np.array(one.real.terminal_state)
+                                     - one.real.info["calibration"]["target"])
+    moved = np.array(history[0]["reference_target"]) - np.array(history[1]["reference_target"])
+    assert any(np.allclose(moved, shift / 2 ** j) for j in range(cal.BACKTRACKS + 1))
     # ... every rollout starts from the same switch state (deterministic guide) ...
     np.testing.assert_array_equal(res.real.initial_state, one.real.initial_state)
     # ... and on this grid point the re-solved reference ends much nearer the target
-    # (measured: 0.37 -> 0.07).
+    # (measured: 0.49 -> 0.13).
     assert res.terminal_error == min(h["terminal_error"] for h in history)
     assert res.terminal_error < 0.5 * one.terminal_error
     ref = res.real.info["calibration"]["reference"]
     assert ref["kind"] == "re-solved" and len(ref["knots_X"]) == ref["N"] + 1
     # The re-solve is recorded as provenance and reproduces the reference that was tracked.
+    # It starts from the state the guide reached, not from the grid point.
     ocp = cal._ocp_for(design)
-    sol = ocp.solve(CENTRE, ref["target"], guess=(ref["knots_X"], ref["knots_U"],
-                                                  ref["T_opt"]))
+    assert ref["knots_X"][0] == pytest.approx(res.real.initial_state.tolist(), abs=1e-6)
+    sol = ocp.solve(res.real.initial_state, ref["target"],
+                    guess=(ref["knots_X"], ref["knots_U"], ref["T_opt"]))
     assert sol.success and sol.T == pytest.approx(ref["T_opt"], abs=1e-3)
 
 

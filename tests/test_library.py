@@ -209,7 +209,6 @@ def test_malformed_primitive(library_dir, edit, message):
 # Staleness by values, on a copy of the config files (never mjdrift/config itself)
 # --------------------------------------------------------------------------------------------
 
-# datadriven: the planner's candidates (check_library)
 CONFIG_FILES = ("params.toml", "bicycle.toml", "trajopt.toml", "primitive.toml",
                 "calibration.toml", "datadriven.toml")
 
@@ -370,14 +369,12 @@ def test_an_old_format_manifest_is_stale_not_an_error(both_kinds):
 
 
 @pytest.mark.parametrize("name", ["", "friction_0.8", "friction_1.2"])
-def test_the_shipped_libraries_load_and_are_reported_stale(name):
-    # Built before the values were recorded (they will be rebuilt): still usable, and --check
-    # says why they are stale instead of raising.
+def test_the_shipped_libraries_are_current(name):
+    # Rebuilt by `mjdrift calibrate` from the configuration values a build consumes now.
     directory = ROOT / "primitives" / name
-    assert len(load_library(directory, "real")) > 0
+    assert len(load_library(directory, "real")) >= 50
     summary = check_library(directory)
-    assert summary.endswith("; stale (rebuild with mjdrift calibrate): built before config "
-                            "values were recorded")
+    assert "stale" not in summary, summary
 
 
 def test_the_first_sample_is_checked_in_the_recorded_metric(both_kinds):
@@ -394,13 +391,6 @@ def test_the_first_sample_is_checked_in_the_recorded_metric(both_kinds):
     del manifest["provenance"]["inputs"]  # no metric recorded: nothing to measure it in
     _rewrite_manifest(both_kinds, manifest)
     assert len(load_library(both_kinds, "real")) == 6
-
-
-def test_check_needs_a_candidate_per_direction(both_kinds, config_dir):
-    _set_value(config_dir / "datadriven.toml", "candidates", "min_speed", "4.0")
-    with pytest.raises(LibraryError, match="no real ccw_to_cw primitive keeps its speed >= 4"):
-        check_library(both_kinds)
-    assert "6 real" in check_library(both_kinds, planner=False)
 
 
 def test_library_error_is_a_value_error():

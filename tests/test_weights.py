@@ -228,6 +228,9 @@ def test_packaged_config_loads_and_bad_values_are_refused(tmp_path):
     bad.write_text(text.replace("max_iter = 300", "max_iter = 2.5"))
     with pytest.raises(ParameterError, match="max_iter"):
         load_datadriven_config(bad)
-    bad.write_text(text.replace("beta = 0.3 ", "beta = -0.3 "))
-    with pytest.raises(ParameterError, match="beta"):
-        load_datadriven_config(bad)
+    # The scales are the primitives' (primitive.toml [scale]), checked where they are read.
+    from mjdrift.primitives.target import PRIMITIVE_FILE, load_primitive_target
+
+    bad.write_text(PRIMITIVE_FILE.read_text().replace("beta = 0.3 ", "beta = -0.3 "))
+    with pytest.raises(ParameterError, match=r"\[scale\]: every scale must be > 0"):
+        load_primitive_target(bad)

@@ -1,7 +1,5 @@
 """Data-driven control (paper section IV-B): min-norm convex weights and weighted averages.
 
-- candidates (``[candidates]``): the real primitives that may enter an average at all; those
-  that pass through near standstill are left out (:class:`CandidateParams`).
 - :mod:`.weights`: lambda = argmin ||lambda||^2 s.t. sum lambda_i p_i = p, sum lambda = 1,
   lambda >= 0 (eqs. interp_obj-interp_norm), with projection onto the hull when p is outside.
 - :mod:`.barycenter`: the weighted average of primitives (Definition 2): soft-DTW barycenter of
@@ -121,46 +119,16 @@ class BarycenterParams:
 
 
 @dataclass(frozen=True)
-class CandidateParams:
-    """Which real primitives may enter a weighted average (``[candidates]``)."""
-
-    min_speed: float  # m/s: a primitive whose speed drops below this anywhere is left out
-
-    def validate(self, where: str) -> None:
-        if not 0 <= self.min_speed < 5:
-            raise ParameterError(f"{where}.min_speed: must be in [0, 5) m/s, "
-                                 f"got {self.min_speed}")
-
-    def admits(self, primitive: Any) -> bool:
-        """True if ``primitive`` (a :class:`~mjdrift.primitives.primitive.Primitive`) keeps
-        its speed at or above ``min_speed`` over its whole trajectory."""
-        return float(primitive.tau[:, 2].min()) >= self.min_speed
-
-    def select(self, primitives: list, direction: str) -> list:
-        """The admitted primitives of one direction, in order; ValueError if none is."""
-        kept = [p for p in primitives if self.admits(p)]
-        if primitives and not kept:
-            raise ValueError(
-                f"no {direction} primitive keeps its speed >= {self.min_speed:g} m/s "
-                f"([candidates] min_speed in datadriven.toml): lower it, or recalibrate")
-        return kept
-
-
-@dataclass(frozen=True)
 class DataDrivenConfig:
     """Everything in ``datadriven.toml``."""
 
     metric: MetricScales
     weights: WeightParams
     barycenter: BarycenterParams
-    # Default: every primitive is a candidate (code that builds a config without it keeps
-    # its meaning); the packaged file sets it.
-    candidates: CandidateParams = CandidateParams(min_speed=0.0)
     source: str = "<memory>"
 
 
-_SECTIONS = {"weights": WeightParams, "barycenter": BarycenterParams,
-             "candidates": CandidateParams}
+_SECTIONS = {"weights": WeightParams, "barycenter": BarycenterParams}
 
 
 def load_datadriven_config(path: str | Path | None = None) -> DataDrivenConfig:
@@ -183,7 +151,7 @@ _LAZY = {
 }
 
 __all__ = [
-    "DATADRIVEN_FILE", "BarycenterParams", "CandidateParams", "DataDrivenConfig", "MetricScales",
+    "DATADRIVEN_FILE", "BarycenterParams", "DataDrivenConfig", "MetricScales",
     "WeightParams",
     "load_datadriven_config", *_LAZY,
 ]

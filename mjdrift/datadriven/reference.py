@@ -43,10 +43,7 @@ class Prediction:
 
 
 class PrimitiveSet:
-    """The primitives of both directions, ready for weights, predictions and references.
-
-    Only the candidates of ``config`` (``[candidates]`` of datadriven.toml) are kept;
-    ``excluded`` counts the others per direction."""
+    """The primitives of both directions, ready for weights, predictions and references."""
 
     def __init__(self, primitives: dict[str, list[Primitive]], method: str = "online",
                  config: DataDrivenConfig | None = None, table=None):
@@ -61,13 +58,11 @@ class PrimitiveSet:
         self._solvers = {}
         self._initial = {}
         self._linear = {}
-        self.excluded: dict[str, int] = {}  # per direction: primitives left out ([candidates])
         for direction in DIRECTIONS:
             given = list(primitives.get(direction, []))
             if not given:
                 raise ValueError(f"no primitives for direction {direction!r}")
-            prims = self.config.candidates.select(given, direction)
-            self.excluded[direction] = len(given) - len(prims)
+            prims = given
             self.primitives[direction] = prims
             P = np.array([p.initial_state for p in prims])
             self._initial[direction] = P

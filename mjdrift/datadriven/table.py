@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from mjdrift.datadriven import CandidateParams, DataDrivenConfig, load_datadriven_config
+from mjdrift.datadriven import DataDrivenConfig, load_datadriven_config
 from mjdrift.files import atomic_write as _atomic_write
 from mjdrift.params import CONFIG_DIR, ParameterError, build_section, check_schema, read_toml
 from mjdrift.primitives.library import LibraryError, load_library
@@ -130,7 +130,7 @@ def load_table_config(path: str | Path | None = None) -> TableConfig:
 def _config_doc(dd: DataDrivenConfig, tc: TableConfig) -> dict[str, Any]:
     """The settings that determine the entries (not workers/chunk, which do not)."""
     return {"metric": asdict(dd.metric), "weights": asdict(dd.weights),
-            "barycenter": asdict(dd.barycenter), "candidates": asdict(dd.candidates),
+            "barycenter": asdict(dd.barycenter),
             "table": {"points": int(tc.table.points), "margin": tc.table.margin}}
 
 
@@ -329,8 +329,7 @@ def build_table(library_dir: str | Path, kind: str = "real", out_dir: str | Path
         raise ValueError(f"workers and chunk must be >= 1, got {workers}, {chunk}")
     out = Path(out_dir) if out_dir is not None else library_dir / "table"
     lib = load_library(library_dir, kind)
-    # The candidates of datadriven.toml [candidates] only, as PrimitiveSet averages them.
-    prims = {d: dd.candidates.select(lib.primitives(d), d) for d in DIRECTIONS}
+    prims = {d: lib.primitives(d) for d in DIRECTIONS}
     scale = np.array(dd.metric.as_tuple())
     grids = {d: _grid(np.array([p.initial_state for p in prims[d]]), scale,
                       int(tc.table.points), tc.table.margin)
@@ -690,13 +689,6 @@ def load_table(directory: str | Path, library_dir: str | Path | None = None, *,
     except LibraryError as exc:
         raise TableError(f"{path}: its library does not load: {exc}") from None
 
-    # The primitives the entries average: the candidates recorded at the build (a table
-    # built before [candidates] existed averaged every primitive).
-    try:
-        built_with = CandidateParams(float(manifest["config"].get("candidates", {}).get(
-            "min_speed", 0.0)))
-    except (TypeError, ValueError, AttributeError) as exc:
-        raise TableError(f"{path}: malformed config.candidates ({exc!r}); {_FIX}") from None
     arrays = {}
     for d in DIRECTIONS:
         fpath = directory / files[d]["file"]
@@ -709,10 +701,7 @@ def load_table(directory: str | Path, library_dir: str | Path | None = None, *,
         a = _read_npz(fpath, data, (*_ENTRY_KEYS, *(f"axis_{x}" for x in AXES),
                                     "library_states"))
         n = [int(v) for v in grids[d]["n"]]
-        try:
-            n_prims = len(built_with.select(lib.primitives(d), d))
-        except ValueError as exc:
-            raise TableError(f"{path}: {exc}; {_FIX}") from None
+        n_prims = len(lib.primitives(d))
         if files[d]["primitives"] != n_prims:
             raise TableError(f"{fpath}: built on {files[d]['primitives']} primitives, the "
                              f"library has {n_prims}; {_FIX}")

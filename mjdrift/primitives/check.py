@@ -3,29 +3,25 @@ built from the configuration values a build would consume now?
 
 Sits above :mod:`mjdrift.primitives.library` (file and content validation) and
 :mod:`mjdrift.primitives.build` (what a build consumes now, :func:`~mjdrift.primitives.build.
-library_staleness`); the planner's requirement on the candidates is
-:func:`check_candidates`.
+library_staleness`).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from mjdrift import params as _params
-from mjdrift.datadriven import load_datadriven_config
 from mjdrift.primitives import library as lib
 from mjdrift.primitives.build import library_staleness
 from mjdrift.primitives.primitive import DIRECTIONS
 
-__all__ = ["check_library", "check_candidates"]
+__all__ = ["check_library"]
 
 
 def check_library(directory: str | Path | None = None, *, planner: bool = True) -> str:
     """Validate every kind listed in the manifest (every file, as
     :func:`~mjdrift.primitives.library.load_library`); a one-line summary naming what changed
     since the build (stale is reported, not an error), or LibraryError. With ``planner`` the
-    library must also hold what the planner needs: real primitives in both directions, each
-    direction with at least one candidate (:func:`check_candidates`)."""
+    library must also hold what the planner needs: real primitives in both directions."""
     directory = Path(directory) if directory is not None else lib.DEFAULT_DIR
     manifest, libraries = lib.load_all(directory)
     if planner and "real" not in libraries:
@@ -34,7 +30,10 @@ def check_library(directory: str | Path | None = None, *, planner: bool = True) 
     parts = []
     for kind, library in libraries.items():
         if planner and kind == "real":
-            check_candidates(directory, library)
+            for direction in DIRECTIONS:
+                if not library.primitives(direction):
+                    raise lib.LibraryError(f"{directory / lib.MANIFEST}: no real {direction} "
+                                           f"primitive, which the planner needs; {lib.FIX}")
         counts = "/".join(str(len(library.primitives(d))) for d in DIRECTIONS)
         durations = [p.duration for d in DIRECTIONS for p in library.primitives(d)]
         parts.append(f"{len(library)} {kind} ({counts} {'/'.join(DIRECTIONS)}, "
@@ -45,18 +44,3 @@ def check_library(directory: str | Path | None = None, *, planner: bool = True) 
     if stale:
         summary += f"; stale (rebuild with mjdrift calibrate): {', '.join(stale)}"
     return summary
-
-
-def check_candidates(directory: Path, real: lib.Library) -> None:
-    """Each direction has a real primitive the planner may average (datadriven.toml
-    [candidates]); LibraryError otherwise."""
-    try:
-        candidates = load_datadriven_config(_params.CONFIG_DIR / "datadriven.toml").candidates
-    except _params.ParameterError as exc:
-        raise lib.LibraryError(f"cannot judge the planner's candidates: {exc}") from None
-    for direction in DIRECTIONS:
-        if not any(candidates.admits(p) for p in real.primitives(direction)):
-            raise lib.LibraryError(
-                f"{directory / lib.MANIFEST}: no real {direction} primitive keeps its speed >= "
-                f"{candidates.min_speed:g} m/s (datadriven.toml [candidates]): the planner has "
-                f"nothing to average; {lib.FIX}")

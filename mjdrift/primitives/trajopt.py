@@ -584,7 +584,11 @@ def to_primitive(
     for j in range(n + 1):
         tau = t[j] - k[j] * h
         states[j] = sol.X[k[j]] if tau == 0.0 else ocp.step(sol.X[k[j]], sol.U[k[j]], tau)
+    # IPOPT meets the input bounds to its bound tolerance (1e-8 relative): the stored
+    # commands are the ones the car accepts.
     inputs = _period_means(sol.U, h, t, dt)
+    inputs[:, 0] = np.clip(inputs[:, 0], -ocp.delta_max, ocp.delta_max)
+    inputs[:, 1] = np.clip(inputs[:, 1], 0.0, ocp.omega_max)
     tau_arr = np.column_stack([states, inputs[:, 1], inputs[:, 0]])  # r, beta, V, omega, delta
     dx_b, dy_b, dpsi = displacement_from_poses(integrate_poses(tau_arr, dt))
     meta = {
