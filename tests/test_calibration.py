@@ -202,12 +202,19 @@ def test_the_settling_tail_extends_the_real_primitive(params, config, design, sy
     assert res.real.T == synthetic.T + 30  # 0.3 s of the final sample held, recorded
 
 
-def test_guide_timeout_is_a_rejection(params, config, synthetic):
+def test_a_drift_that_never_settles_hands_its_nearest_late_state_to_the_approach(
+        params, config, design):
     never = dataclasses.replace(config, guide=dataclasses.replace(config.guide,
                                                                  settle_e_slip=1e-9))
-    res = calibrate_primitive(synthetic, params, never)
-    assert not res.accepted and res.reason.startswith("guide timeout")
-    assert res.real is None and res.reached_state is None
+    guide = run_guide(GRID_POINT, "ccw_to_cw", params, never, design=design)
+    assert not guide.drift_settled
+    # The state nearest the grid point within the last window before the timeout.
+    window = int(round(never.guide.window / params.sim.control_dt))
+    timeout = int(round(never.guide.timeout / params.sim.control_dt))
+    start = guide.switch_step if guide.approach is None else None
+    if start is not None:
+        assert timeout - window <= start <= timeout
+    assert guide.distance < 0.3
 
 
 def test_simulation_error_while_tracking_is_a_rejection(params, config, synthetic, monkeypatch):
@@ -240,3 +247,15 @@ def test_calibrate_many_in_two_processes(params, config, synthetic):
     assert all(r.real is not None and r.real.direction == r.direction for r in results)
     single = calibrate_primitive(synthetic, params, config)
     np.testing.assert_array_equal(results[0].real.tau, single.real.tau)
+
+
+def test_the_design_of_a_library_is_read_from_its_provenance(params, design):
+    import json
+
+    from mjdrift.primitives.library import DEFAULT_DIR
+
+    manifest = json.loads((DEFAULT_DIR / "manifest.json").read_text())
+    recorded = Design.of_library(manifest["provenance"])
+    assert recorded is not None and recorded.bike == design.bike
+    assert recorded.trajopt == dataclasses.replace(design.trajopt, source=recorded.trajopt.source)
+    assert Design.of_library({}) is None and Design.of_library({"inputs": {"design": 1}}) is None

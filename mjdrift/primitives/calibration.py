@@ -240,14 +240,14 @@ class Design:
     @classmethod
     def of_library(cls, provenance: dict[str, Any]) -> Design | None:
         """The design a library was built with, from its manifest provenance (``inputs``:
-        ``design`` the bicycle values, ``trajopt`` the effective optimiser settings); None
-        for a library that did not record them."""
+        ``design.bicycle`` the bicycle values, ``trajopt`` the effective optimiser settings;
+        see :mod:`mjdrift.primitives.build`); None for a library that did not record them."""
         from mjdrift.bicycle import BicycleParams
         from mjdrift.primitives.trajopt import OcpParams, TrajoptConfig
 
         inputs = provenance.get("inputs") if isinstance(provenance, dict) else None
         try:
-            bike = BicycleParams(**inputs["design"])
+            bike = BicycleParams(**inputs["design"]["bicycle"])
             t = dict(inputs["trajopt"])
             t["ocp"] = OcpParams(**t["ocp"])
             for name in ("target", "scale"):
@@ -367,11 +367,13 @@ def _drift_reset(sim: Simulator, controller: SustainedDriftController, circle: C
 def _run_guide(params: Params, seed: int, circle: Circle, beta_mag: float,
                grid_point: np.ndarray, config: CalibrationConfig, design: Design,
                noise: bool = False, *, approach: Primitive | None = None, start: int = 0,
-               stop_at: int | None = None) -> tuple[Simulator, int, float, np.ndarray]:
+               stop_at: int | None = None) -> tuple[Simulator, int, float, np.ndarray, bool]:
     """Run the guide from its reset: the sustained drift, and with ``approach`` that reference
-    tracked from control step ``start`` on. Returns (sim, step, distance, reduced state) of the
-    step nearest the grid point: within the window after the drift settled (no approach), or
-    during the approach. With ``stop_at``: stop after that many control steps instead.
+    tracked from control step ``start`` on. Returns (sim, step, distance, reduced state,
+    settled) of the step nearest the grid point: within the window after the drift settled
+    (no approach; a drift that never settles within ``timeout``: within the last window before
+    it, ``settled`` False), or during the approach. With ``stop_at``: stop after that many
+    control steps instead.
     ``noise``: the controllers see the Kalman estimate from noisy poses (seeded)."""
     g, scale = config.guide, design.trajopt.scale
     sim = Simulator(params, seed=seed, noise=noise)
@@ -385,11 +387,12 @@ def _run_guide(params: Params, seed: int, circle: Circle, beta_mag: float,
     max_steps = int(round(g.timeout / dt)) if tracker is None else start + tracker.steps
     inside, window_start = 0, None
     best_k, best_d, best_x = 0, math.inf, np.full(3, np.nan)
+    late: tuple[int, np.ndarray | None, float] = (0, None, math.inf)  # unsettled fallback
     for k in range(max_steps + 1):
         x = sim.measured_reduced_state()
         d = scaled_distance(x, grid_point, scale)
         if stop_at is not None and k == stop_at:
-            return sim, k, d, x
+            return sim, k, d, x, True
         if tracker is not None and k >= start:
             if stop_at is None and d < best_d:
                 best_k, best_d, best_x = k, d, x
@@ -410,10 +413,15 @@ def _run_guide(params: Params, seed: int, circle: Circle, beta_mag: float,
                     if d < best_d:
                         best_k, best_d, best_x = k, d, x
                     if k - window_start >= window_steps:
-                        return sim, best_k, best_d, best_x
+                        return sim, best_k, best_d, best_x, True
+                elif k >= max_steps - window_steps and d < late[2]:
+                    late = (k, x, d)
         sim.step(delta, omega)
     if tracker is not None and stop_at is None:
-        return sim, best_k, best_d, best_x
+        return sim, best_k, best_d, best_x, True
+    if stop_at is None and late[1] is not None:
+        # The approach's start need not be a settled drift, only a state it can leave from.
+        return sim, late[0], late[2], late[1], False
     raise GuideTimeout(f"guide timeout: no settled drift on R = {circle.radius:.2f} m at "
                        f"|beta| {beta_mag:.2f} rad within {g.timeout:g} s")
 
@@ -425,7 +433,9 @@ class GuideOutcome:
     ``reached_state`` (r, beta, V) is the state the controller sees at the switch,
     ``distance`` its scaled distance from the grid point, ``radius`` (m) the guide circle;
     ``drift_state`` / ``drift_distance`` the nearest state of the sustained drift alone, and
-    ``approach`` the approach reference tracked from it (None if the drift's state was kept).
+    ``approach`` the approach reference tracked from it (None if the drift's state was kept);
+    ``drift_settled`` False when the drift never settled and its state nearest the grid point
+    in the last window before the timeout was taken instead.
     """
 
     sim: Simulator
@@ -438,6 +448,7 @@ class GuideOutcome:
     drift_distance: float | None = None
     approach: Primitive | None = None
     approach_history: list[dict] = field(default_factory=list)
+    drift_settled: bool = True
     replay: Callable[[], Simulator] | None = field(default=None, repr=False)
     _used: bool = field(default=False, repr=False)
 
@@ -479,7 +490,7 @@ def run_guide(grid_point: Any, direction: str, params: Params | None = None,
     beta_mag = abs(float(grid[1]))
     run = functools.partial(_run_guide, params, seed, circle, beta_mag, grid, config, design,
                             noise)
-    _, drift_k, drift_d, drift_x = run()
+    _, drift_k, drift_d, drift_x, settled = run()
     best: tuple[Primitive | None, int, float] = (None, drift_k, drift_d)
     history: list[dict] = []
     if g.approach_iterations and drift_d > g.approach_skip:
@@ -491,7 +502,7 @@ def run_guide(grid_point: Any, direction: str, params: Params | None = None,
             if approach is None:
                 break
             try:
-                _, k, d, x = run(approach=approach, start=drift_k)
+                _, k, d, x, _ = run(approach=approach, start=drift_k)
             except SimulationError as exc:
                 entry["failed"] = f"SimulationError ({exc.kind}): {exc}"
                 break
@@ -501,9 +512,9 @@ def run_guide(grid_point: Any, direction: str, params: Params | None = None,
             target = target - g.approach_gain * (x - grid)
             previous = approach
     replay = functools.partial(run, approach=best[0], start=drift_k, stop_at=best[1])
-    sim, _, dist, _ = replay()
+    sim, _, dist, _, _ = replay()
     return GuideOutcome(sim, best[1], sim.measured_reduced_state(), dist, radius, circle,
-                        drift_x, drift_d, best[0], history, lambda: replay()[0])
+                        drift_x, drift_d, best[0], history, settled, lambda: replay()[0])
 
 
 def _approach(start: np.ndarray, target: np.ndarray, design: Design, guide: GuideConfig,
@@ -751,6 +762,7 @@ def calibrate_primitive(ideal: Primitive, params: Params | None = None,
         guide_beta=abs(float(grid[1])),
         drift_state=None if guide.drift_state is None else guide.drift_state.tolist(),
         drift_distance=guide.drift_distance,
+        drift_settled=guide.drift_settled,
         approach=None if guide.approach is None else {
             "T_opt": guide.approach.info.get("T_opt"), "knots_X": guide.approach.info.get(
                 "knots_X"), "knots_U": guide.approach.info.get("knots_U")},
