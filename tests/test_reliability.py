@@ -466,7 +466,7 @@ def test_fuzz_gross_damage_is_always_refused(library, capsys):
         if rng.random() < 0.7:
             column, row = rng.randrange(5), rng.randrange(250)
             def edit(d, c=column, r=row, v=value):
-                d["tau"][r][c] = v
+                d["tau"][r % len(d["tau"])][c] = v  # primitives are 1.9-3.3 s long
         else:
             key = rng.choice(["dt", "dx_b", "dy_b", "dpsi"])
             def edit(d, k=key, v=value):
