@@ -27,9 +27,10 @@ from mjdrift.primitives.trajopt import InertiaDriftOcp, load_trajopt_config, to_
 CENTRE = (1.9, -1.0, 1.9)
 
 
-def _with_iteration(config, iterations, gain=None):
+def _with_iteration(config, iterations, gain=None, good_enough=0.0):
     it = dataclasses.replace(config.iteration, iterations=float(iterations),
-                             gain=config.iteration.gain if gain is None else gain)
+                             gain=config.iteration.gain if gain is None else gain,
+                             good_enough=good_enough)
     return dataclasses.replace(config, iteration=it)
 
 
@@ -81,13 +82,15 @@ def test_missing_iteration_section_is_named(tmp_path):
 
 
 def test_packaged_settings_iterate(config):
-    assert 1 <= config.iteration.count <= 3 and 0 < config.iteration.gain <= 1
+    assert 1 <= config.iteration.count <= 5 and 0 < config.iteration.gain <= 1
+    assert 0 < config.iteration.good_enough < config.acceptance.tolerance
 
 
 # --- the iteration logic, with scripted rollouts (no MuJoCo, no optimiser) ------------------
 
 _FAKE_GUIDE = SimpleNamespace(radius=1.0, switch_step=100, sim=SimpleNamespace(control_dt=0.01),
                               drift_state=None, drift_distance=None, approach=None,
+                              drift_settled=True,
                               approach_history=[])
 
 
@@ -157,6 +160,18 @@ def test_target_moves_against_the_last_miss_and_the_best_rollout_is_kept(
     assert ref["kind"] == "re-solved" and ref["iteration"] == 1
     assert ref["target"] == pytest.approx(expected[0].tolist())
     assert "rollout 1 of 3 re-solves" in res.reason
+
+
+def test_a_rollout_near_enough_ends_the_iteration(params, config, ideal, design, monkeypatch):
+    target = target_state("ccw_to_cw", design)
+    near = target + np.array([0.02, 0.0, 0.0])  # 0.05 scaled
+    _rollout, calls = _fake_rollout([target + 0.2, near, target, target], monkeypatch)
+    resolve, targets = _fake_resolve()
+    monkeypatch.setattr(cal, "_resolve", resolve)
+    res = calibrate_primitive(ideal, params, _with_iteration(config, 3, good_enough=0.1),
+                              design=design)
+    assert len(calls) == 2 and len(targets) == 1
+    assert res.real.info["calibration"]["iteration"]["chosen"] == 1
 
 
 def test_an_infeasible_shift_is_halved(params, config, ideal, design, monkeypatch):

@@ -186,6 +186,7 @@ class IterationConfig:
 
     iterations: float  # re-solves after the first rollout (a whole number; 0: one rollout)
     gain: float  # fraction of the terminal miss moved off the optimiser's target per re-solve
+    good_enough: float  # scaled terminal error of a speed-keeping rollout that ends it early
 
     MAX_ITERATIONS = 5  # each costs a trajectory optimisation (seconds) per primitive
 
@@ -196,6 +197,8 @@ class IterationConfig:
                                  f"[0, {self.MAX_ITERATIONS}], got {n}")
         if not 0 < self.gain <= 2:
             raise ParameterError(f"{where}.gain: must be in (0, 2], got {self.gain}")
+        if self.good_enough < 0:
+            raise ParameterError(f"{where}.good_enough: must be >= 0, got {self.good_enough}")
 
     @property
     def count(self) -> int:
@@ -713,6 +716,8 @@ def calibrate_primitive(ideal: Primitive, params: Params | None = None,
     best, best_k, last = first, 0, first
     reference_target = target.copy()
     for k in range(1, it_cfg.count + 1):
+        if _rank(best, acc) <= (False, it_cfg.good_enough):
+            break  # near enough: another re-solve costs more than it can gain
         # Move the optimiser's target against the miss of the last rollout (a fixed-point
         # iteration on the terminal state; the guide is deterministic, so every rollout
         # starts from the same switch state and only the reference differs).
