@@ -227,7 +227,8 @@ _CAL_SECTIONS = {
 @dataclass(frozen=True)
 class Design:
     """The design model and optimiser settings of the ideal primitives, for the re-solves of
-    the iteration (the pipeline passes the ones it built the ideal library with)."""
+    the iteration and the guide's approach (the build passes the ones it built the ideal
+    library with)."""
 
     bike: BicycleParams
     trajopt: TrajoptConfig
@@ -261,7 +262,7 @@ class Design:
             return None
 
     def key(self) -> str:
-        """A canonical JSON text of both (for caches and the pipeline's state file)."""
+        """A canonical JSON text of both (the key of the per-process optimiser cache)."""
         return json.dumps(json_ready({"bicycle": dataclasses.asdict(self.bike),
                                       "trajopt": {k: v for k, v in dataclasses.asdict(
                                           self.trajopt).items() if k != "source"}}),
