@@ -44,8 +44,9 @@ scales, ``primitive.toml``, judge every distance here):
    (``calibration.iteration``), the re-solved reference it tracked as provenance
    (``calibration.reference``; the library's ``ideal/`` keeps the original optimum).
 5. **Accept** if the terminal reduced state is within ``acceptance.tolerance`` (scaled) of the
-   target (mirrored for cw_to_ccw) and the car kept ``acceptance.min_speed`` throughout;
-   otherwise reject with the reason (terminal error, speed, SimulationError, guide timeout).
+   target (mirrored for cw_to_ccw), the car kept ``acceptance.min_speed`` throughout and the
+   switch state is within the library's ``MAX_GRID_GAP`` of the grid point; otherwise reject
+   with the reason (terminal error, speed, start, SimulationError, guide timeout).
 
 Units: SI throughout (rad/s, rad, m/s, m, s); poses in the world frame, displacements in the
 initial body frame.
@@ -85,6 +86,7 @@ from mjdrift.params import (
     load_params,
     read_toml,
 )
+from mjdrift.primitives.library import MAX_GRID_GAP
 from mjdrift.primitives.primitive import Primitive, displacement_from_poses
 from mjdrift.primitives.target import scaled_distance, target_for
 from mjdrift.sim import SimulationError, Simulator, reduced_from_full
@@ -792,10 +794,17 @@ def calibrate_primitive(ideal: Primitive, params: Params | None = None,
         reference=reference_info,
     )
     slowest = best.min_speed
-    accepted = term <= acc.tolerance and slowest >= acc.min_speed
+    # A start this far from its grid point is another grid point's primitive: the library
+    # refuses it (its MAX_GRID_GAP), so calibration does not accept it.
+    far = dist0 > MAX_GRID_GAP
+    accepted = term <= acc.tolerance and slowest >= acc.min_speed and not far
     chosen = (f" (rollout {best_k} of {len(history) - 1} re-solves; first rollout "
               f"{first.terminal_error:.3f})" if it_cfg.count else "")
-    if accepted:
+    if far:
+        reason = (f"the guide reached a state {dist0:.2f} (scaled) from the grid point, more "
+                  f"than a primitive may start from it ({MAX_GRID_GAP:g}; reached "
+                  f"{np.round(reached, 3).tolist()})")
+    elif accepted:
         reason = f"accepted: terminal error {term:.3f} <= {acc.tolerance:g}{chosen}"
     elif term > acc.tolerance:
         reason = (f"terminal error {term:.3f} > tolerance {acc.tolerance:g}{chosen} "
