@@ -94,7 +94,7 @@ _FAKE_GUIDE = SimpleNamespace(radius=1.0, switch_step=100, sim=SimpleNamespace(c
                               approach_history=[])
 
 
-def _fake_rollout(terminals, monkeypatch):
+def _fake_rollout(terminals, monkeypatch, start=CENTRE):
     """A stand-in for cal._rollout whose k-th call ends at terminals[k] (and for the guide);
     records references."""
     calls = []
@@ -105,7 +105,7 @@ def _fake_rollout(terminals, monkeypatch):
         if isinstance(terminals[k], Exception):
             raise terminals[k]
         target = target_state(direction, design)
-        tau = np.tile([*CENTRE, 80.0, 0.1], (5, 1))
+        tau = np.tile([*start, 80.0, 0.1], (5, 1))
         tau[-1, :3] = terminals[k]
         status = cal.TrackingStatus()
         err = cal.scaled_distance(terminals[k], target, design.trajopt.scale)
@@ -172,6 +172,16 @@ def test_a_rollout_near_enough_ends_the_iteration(params, config, ideal, design,
                               design=design)
     assert len(calls) == 2 and len(targets) == 1
     assert res.real.info["calibration"]["iteration"]["chosen"] == 1
+
+
+def test_a_start_too_far_from_the_grid_point_is_rejected(params, config, ideal, design,
+                                                         monkeypatch):
+    target = target_state("ccw_to_cw", design)
+    far = np.array(CENTRE) + [1.5, 0.0, 0.0]  # 3.75 grid steps of r away
+    _fake_rollout([target, target], monkeypatch, start=far)
+    res = calibrate_primitive(ideal, params, _with_iteration(config, 0), design=design)
+    assert not res.accepted and res.reason.startswith("the guide reached a state 3.75")
+    assert res.real is not None  # kept for inspection, not saved by the build
 
 
 def test_an_infeasible_shift_is_halved(params, config, ideal, design, monkeypatch):
