@@ -353,7 +353,8 @@ class CalibrationResult:
 
 
 class GuideTimeout(RuntimeError):
-    """The guide did not settle into the drift in time."""
+    """The guide found no state to switch from in time (a drift that never settles still
+    yields its nearest late state; this is left for a run with no usable state at all)."""
 
 
 def _drift_reset(sim: Simulator, controller: SustainedDriftController, circle: Circle,
@@ -481,7 +482,7 @@ def run_guide(grid_point: Any, direction: str, params: Params | None = None,
     nearest the grid point over all of them. ``design`` defaults to the packaged one;
     ``noise`` makes every controller see a Kalman estimate from noisy poses (seeded).
 
-    Raises :class:`GuideTimeout` if the drift does not settle and
+    Raises :class:`GuideTimeout` if no state to switch from was found and
     :class:`~mjdrift.sim.SimulationError` if the simulation fails. Deterministic for a seed.
     """
     params = params if params is not None else load_params()
