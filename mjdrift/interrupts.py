@@ -42,6 +42,9 @@ from dataclasses import dataclass
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 _FORCE_AFTER = 3  # the third signal while stopping kills the process outright
 GRACE_S = 3.0  # s the main thread has to run the handler before the watchdog ends the process
+# s a raised interrupt has to end the command: C code that calls back into Python (CasADi
+# building a solver) may print and drop the exception, and the work would go on unstopped
+SWALLOWED_S = 3.0
 
 
 class Interrupted(KeyboardInterrupt):
@@ -84,6 +87,7 @@ class _State:
     count: int = 0  # signals received
     depth: int = 0  # nesting of deferred()
     raised: bool = False  # the interrupt has been raised to the program once
+    taken: bool = False  # the program took it to stop by itself (take())
     prog: str = "mjdrift"  # the command as typed, for the watchdog's line
     delivered: int = 0  # signals the watchdog was woken for
     locks: tuple = ()  # lock files held (the watchdog removes them)
@@ -135,16 +139,24 @@ def _watchdog(read_fd: int, owner: int) -> None:
         _state.delivered += len(signums)
         time.sleep(GRACE_S)
         if _state.active and _state.count < _state.delivered:
-            signum = _state.received if _state.received is not None else signums[0]
-            for lock in _state.locks:
-                with contextlib.suppress(OSError):
-                    os.unlink(lock)
-            with contextlib.suppress(Exception):
-                sys.stderr.write(f"{_state.prog}: interrupted by {signal_name(signum)}; "
-                                 f"stopped at once inside a computation that does not check "
-                                 f"for interrupts (finished results are kept)\n")
-                sys.stderr.flush()
-            os._exit(128 + signum)
+            _exit_now(signums[0], "inside a computation that does not check for interrupts")
+        if _state.active and _state.raised and not _state.taken:
+            time.sleep(SWALLOWED_S)
+            if _state.active and _state.depth == 0 and not _state.taken:
+                _exit_now(signums[0], "after a computation dropped the interrupt")
+
+
+def _exit_now(fallback: int, where: str) -> None:
+    """End the process as the handler would have: locks removed, one line, 128 + signal."""
+    signum = _state.received if _state.received is not None else fallback
+    for lock in _state.locks:
+        with contextlib.suppress(OSError):
+            os.unlink(lock)
+    with contextlib.suppress(Exception):
+        sys.stderr.write(f"{_state.prog}: interrupted by {signal_name(signum)}; stopped at "
+                         f"once {where} (finished results are kept)\n")
+        sys.stderr.flush()
+    os._exit(128 + signum)
 
 
 def _after_fork_child() -> None:
@@ -215,6 +227,7 @@ def take() -> int | None:
     signum = pending()
     if signum is not None:
         _state.raised = True
+        _state.taken = True
     return signum
 
 

@@ -702,3 +702,26 @@ def test_every_command_reports_bad_input_in_one_line(capsys, command, argv, frag
     assert module.main(argv, prog=f"mjdrift {command}") == 2
     line = _one_line(capsys.readouterr().err)
     assert line.startswith(f"mjdrift {command}: error: ") and fragment in line, line
+
+
+def test_an_interrupt_that_c_code_drops_still_ends_the_command():
+    """C code that calls back into Python (CasADi building a solver) may print and drop the
+    Interrupted its handler raised; the watchdog then ends the command with 128 + signal."""
+    code = textwrap.dedent("""
+        import sys, time
+        from mjdrift import interrupts
+        with interrupts.handling_signals("dropper"):
+            print("ready", flush=True)
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 60:
+                try:
+                    time.sleep(0.05)
+                except interrupts.Interrupted:
+                    pass  # dropped, as a C callback layer would
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    rc, _, err, seconds = _stop(proc, signal.SIGINT)
+    assert rc == 130 and seconds < interrupts.GRACE_S + interrupts.SWALLOWED_S + 3, (rc, err)
+    assert "dropper: interrupted by SIGINT" in err and "dropped the interrupt" in err
