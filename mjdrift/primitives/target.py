@@ -30,7 +30,7 @@ class ReducedTriple:
     V: float
 
     def validate(self, where: str) -> None:
-        pass
+        pass  # a target and a scale have different rules: PrimitiveTarget checks both
 
     def as_tuple(self) -> tuple[float, float, float]:
         return (self.r, self.beta, self.V)

@@ -134,7 +134,7 @@ class OcpParams:
     omega_min: float  # rad/s, lower bound of the wheel speed during the manoeuvre
     V_max: float  # m/s, speed ceiling
     r_rate: float  # weight of the squared input change per interval (normalised inputs)
-    r_time: float = 0.0  # 1/s, weight of the final time T in the cost
+    r_time: float  # 1/s, weight of the final time T in the cost
 
     def validate(self, where: str) -> None:
         for name in ("N", "substeps"):
