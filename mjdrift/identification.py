@@ -70,6 +70,7 @@ __all__ = [
     "FitResult",
     "fit_tyre",
     "default_starts",
+    "measured_grip",
     "validation_runs",
     "evaluate_equilibria",
     "r2_per_channel",
@@ -115,8 +116,9 @@ class VehicleConstants:
     the CoM to the front / rear wheel centres along the chassis x axis; ``cg_height`` (m) the
     CoM height above the floor (not in the bicycle model: it sets the load transfer the model
     ignores); ``track`` (m) the lateral wheel spacing; ``wheel_radius`` (m) the tyre size;
-    ``max_steer`` (rad), ``omega_max`` (rad/s), ``gravity`` (m/s^2) and ``friction`` (-) from
-    ``params.toml``.
+    ``max_steer`` (rad), ``omega_max`` (rad/s) and ``gravity`` (m/s^2) from ``params.toml``.
+    The grip is not a constant read off anything: the experiments measure it
+    (:func:`measured_grip`).
     """
 
     mass: float
@@ -129,7 +131,6 @@ class VehicleConstants:
     max_steer: float
     omega_max: float
     gravity: float
-    friction: float
 
     @property
     def wheelbase(self) -> float:
@@ -181,7 +182,6 @@ def vehicle_constants(sim: Simulator | None = None) -> VehicleConstants:
         max_steer=p.steering.max_angle,
         omega_max=p.drive.omega_max,
         gravity=p.sim.gravity,
-        friction=p.tyre.friction * sim.perturbation.friction_scale,
     )
 
 
@@ -289,7 +289,9 @@ class TransientSpec:
 class Plan:
     """Everything that is run in MuJoCo; ``params_path`` None means the packaged params.toml.
     ``friction_scale`` multiplies its tyre friction (a car whose grip differs from the file's,
-    e.g. ``mjdrift identify --friction-scale 0.8``)."""
+    e.g. ``mjdrift identify --friction-scale 0.8``).  No experiment reads that product: the
+    equilibria start from :attr:`prior_grip` and the transients from the grip the equilibria
+    measured, as on a car whose grip nobody told us."""
 
     equilibria: tuple[EquilibriumSpec, ...]
     transients: tuple[TransientSpec, ...]
@@ -303,6 +305,12 @@ class Plan:
     def params(self) -> Params:
         """The platform the plan runs on: the parameter file, tyre friction scaled."""
         return scaled_friction(load_params(self.params_path), self.friction_scale)
+
+    @property
+    def prior_grip(self) -> float:
+        """Lateral acceleration / g the equilibria start from: the parameter file's tyre
+        friction, what the user believes of the car (not the scaled one the car has)."""
+        return load_params(self.params_path).tyre.friction
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -392,16 +400,17 @@ def _simulator(params_path: str | None, friction_scale: float = 1.0) -> Simulato
     return sim
 
 
-def _start_drift(sim: Simulator, beta: float, radius: float, direction: str
+def _start_drift(sim: Simulator, beta: float, radius: float, direction: str, grip: float
                  ) -> SustainedDriftController:  # fmt: skip
     """Reset ``sim`` straight into a drift on a circle centred at the origin; return the
-    controller that holds it.  Speed from the point-mass rule V^2 / R = mu g."""
+    controller that holds it.  Speed from the point-mass rule V^2 / R = grip g, ``grip`` the
+    lateral acceleration / g the caller believes the car has (the controller adapts it)."""
     p = sim.params
     circle = Circle((0.0, 0.0), radius, direction)
     ctl = SustainedDriftController(p, circle, beta, sim.wheel_radius)
     s = circle.beta_sign
     beta0 = circle.beta_ref(beta)
-    mu = p.tyre.friction * sim.perturbation.friction_scale
+    mu = grip
     v = math.sqrt(mu * p.sim.gravity * radius)
     chi = -s * math.pi / 2  # velocity direction at (R, 0): tangent in the circle's sense
     w = ctl.feedforward_omega(v)
@@ -431,15 +440,19 @@ class _Logger:
 
 
 def run_experiment(spec: EquilibriumSpec | TransientSpec, params_path: str | None = None,
-                   friction_scale: float = 1.0) -> dict[str, Any]:
+                   friction_scale: float = 1.0, grip: float | None = None) -> dict[str, Any]:
     """Run one experiment in this process's simulator (``params_path``, tyre friction times
-    ``friction_scale``); returns a picklable result dict with ``name``, ``spec``, ``kind``, the
-    log arrays (see :class:`_Logger`) and ``stopped`` (why a run ended early, or None)."""
+    ``friction_scale``), its drifts started at lateral acceleration ``grip`` g (None: the
+    parameter file's friction); returns a picklable result dict with ``name``, ``spec``,
+    ``kind``, the log arrays (see :class:`_Logger`) and ``stopped`` (why a run ended early,
+    or None)."""
     sim = _simulator(params_path, friction_scale)
+    if grip is None:
+        grip = load_params(params_path).tyre.friction
     if isinstance(spec, EquilibriumSpec):
-        out = _run_equilibrium(sim, spec)
+        out = _run_equilibrium(sim, spec, grip)
     else:
-        out = _run_transient(sim, spec)
+        out = _run_transient(sim, spec, grip)
     out.update(name=spec.name, spec=dataclasses.asdict(spec),
                kind="equilibrium" if isinstance(spec, EquilibriumSpec) else spec.kind)
     return out
@@ -450,8 +463,8 @@ def _errors(ctl: SustainedDriftController) -> tuple[float, float, float]:
     return (st.e_slip, st.e_pos, st.e_dir)
 
 
-def _run_equilibrium(sim: Simulator, spec: EquilibriumSpec) -> dict[str, Any]:
-    ctl = _start_drift(sim, spec.beta, spec.radius, spec.direction)
+def _run_equilibrium(sim: Simulator, spec: EquilibriumSpec, grip: float) -> dict[str, Any]:
+    ctl = _start_drift(sim, spec.beta, spec.radius, spec.direction, grip)
     log = _Logger(sim)
     stopped = None
     try:
@@ -470,9 +483,9 @@ def _ou_step(x: float, tau: float, sd: float, dt: float, rng: np.random.Generato
     return a * x + sd * math.sqrt(1.0 - a * a) * rng.standard_normal()
 
 
-def _run_transient(sim: Simulator, spec: TransientSpec) -> dict[str, Any]:
+def _run_transient(sim: Simulator, spec: TransientSpec, grip: float) -> dict[str, Any]:
     dt = sim.control_dt
-    ctl = _start_drift(sim, spec.beta, spec.radius, spec.direction)
+    ctl = _start_drift(sim, spec.beta, spec.radius, spec.direction, grip)
     rng = np.random.default_rng(spec.seed)
     log = _Logger(sim)
     n_settle = int(round(spec.settle / dt))
@@ -520,15 +533,15 @@ def _run_transient(sim: Simulator, spec: TransientSpec) -> dict[str, Any]:
                     stopped = "left the drift region"
                     break
         else:  # flip
-            stopped = _run_flip(sim, spec, ctl, rng, advance)
+            stopped = _run_flip(sim, spec, ctl, rng, advance, grip)
     except SimulationError as exc:
         stopped = f"simulation failed: {exc}"
     return {**log.arrays(), "stopped": stopped}
 
 
 def _run_flip(sim: Simulator, spec: TransientSpec, ctl: SustainedDriftController,
-              rng: np.random.Generator, advance: Callable[[tuple[float, float], bool], bool]
-              ) -> str | None:  # fmt: skip
+              rng: np.random.Generator, advance: Callable[[tuple[float, float], bool], bool],
+              grip: float) -> str | None:  # fmt: skip
     """Inertia-drift-like manoeuvre (the shape of the paper's optimal primitives): near-lock
     braking while the yaw rate reverses, a throttle burst with steering towards the new turn,
     then the sustained controller on a circle of the other direction through the car."""
@@ -552,7 +565,7 @@ def _run_flip(sim: Simulator, spec: TransientSpec, ctl: SustainedDriftController
     new_dir = "cw" if spec.direction == "ccw" else "ccw"
     x, y, psi, xd, yd, _ = sim.full_state()
     v = math.hypot(xd, yd)
-    radius = float(np.clip(v * v / (sim.params.tyre.friction * sim.params.sim.gravity), 0.6, 1.5))
+    radius = float(np.clip(v * v / (grip * sim.params.sim.gravity), 0.6, 1.5))
     chi = math.atan2(yd, xd)
     side = 1.0 if new_dir == "ccw" else -1.0  # ccw circle centre lies left of the velocity
     centre = (x - side * radius * math.sin(chi), y + side * radius * math.cos(chi))
@@ -567,35 +580,56 @@ def _run_flip(sim: Simulator, spec: TransientSpec, ctl: SustainedDriftController
 
 def collect(plan: Plan, workers: int = 2, progress: bool = True) -> list[dict[str, Any]]:
     """Run every experiment of ``plan`` (longest first, over ``workers`` processes) and return
-    the results in plan order.  ``workers`` <= 1 runs in this process."""
+    the results in plan order.  ``workers`` <= 1 runs in this process.
+
+    The equilibria run first, started at the plan's :attr:`Plan.prior_grip`; the transients
+    then start at the grip those equilibria measured (:func:`measured_grip`), so a car with
+    less or more grip than its parameter file says is driven at its own speeds."""
     from tqdm import tqdm
 
-    specs = plan.specs
-    order = sorted(range(len(specs)), key=lambda i: -specs[i].sim_seconds)
-    results: list[dict[str, Any] | None] = [None] * len(specs)
-    bar = tqdm(total=len(specs), desc="MuJoCo experiments", unit="run", disable=not progress)
+    params = plan.params()
+    results: dict[int, dict[str, Any]] = {}
+    n_eq = len(plan.equilibria)
+    bar = tqdm(total=len(plan.specs), desc="MuJoCo experiments", unit="run",
+               disable=not progress)
+    pool = None
     try:
-        if workers <= 1:
-            for i in order:
-                results[i] = run_experiment(specs[i], plan.params_path, plan.friction_scale)
-                bar.update()
-        else:
+        if workers > 1:
             # spawn: a fresh interpreter per worker, no forked MuJoCo/CasADi state.
-            ctx = multiprocessing.get_context("spawn")
-            with ctx.Pool(workers) as pool:
-                jobs = [(i, specs[i], plan.params_path, plan.friction_scale)
-                        for i in order]
-                for i, res in pool.imap_unordered(_run_indexed, jobs):
-                    results[i] = res
-                    bar.update()
+            pool = multiprocessing.get_context("spawn").Pool(workers)
+        stages = ((0, plan.equilibria), (n_eq, plan.transients))
+        grip = plan.prior_grip
+        for offset, specs in stages:
+            if offset:  # the transients: at the grip the equilibria measured
+                points = [steady_point(results[i], params.steering.max_angle,
+                                       params.sim.control_dt) for i in range(n_eq)]
+                grip = measured_grip(points, params.sim.gravity) or plan.prior_grip
+            order = sorted(range(len(specs)), key=lambda k: -specs[k].sim_seconds)
+            jobs = [(offset + k, specs[k], plan.params_path, plan.friction_scale, grip)
+                    for k in order]
+            done = map(_run_indexed, jobs) if pool is None else pool.imap_unordered(
+                _run_indexed, jobs)
+            for i, res in done:
+                results[i] = res
+                bar.update()
     finally:
+        if pool is not None:
+            pool.terminate()
         bar.close()
-    return [r for r in results if r is not None]
+    return [results[i] for i in sorted(results)]
 
 
-def _run_indexed(job: tuple[int, Any, str | None, float]) -> tuple[int, dict[str, Any]]:
-    i, spec, path, friction_scale = job
-    return i, run_experiment(spec, path, friction_scale)
+def _run_indexed(job: tuple[int, Any, str | None, float, float]) -> tuple[int, dict[str, Any]]:
+    i, spec, path, friction_scale, grip = job
+    return i, run_experiment(spec, path, friction_scale, grip)
+
+
+def measured_grip(points: Sequence[SteadyPoint], gravity: float) -> float | None:
+    """The car's grip as lateral acceleration / g: the median of V |r| / g over the held
+    steady drifts (a drift saturates both axles, so this is about the tyre-floor friction);
+    None when no drift was held."""
+    held = [s.V * abs(s.r) / gravity for s in points if s.ok]
+    return float(np.median(held)) if held else None
 
 
 # --------------------------------------------------------------------------------------------
@@ -833,7 +867,8 @@ FRICTION_LIMIT_MIN = 0.9
 
 def default_starts(friction: float) -> list[dict[str, float]]:
     """Starting points of the multi-start fit: soft to stiff tyres, sharp to slow saturation;
-    the peak friction starts at the contact's Coulomb coefficient ``friction``."""
+    the peak friction starts at ``friction``, the grip the experiments measured (lateral
+    acceleration / g of the held drifts)."""
     return [{"B": b, "C": 1.1, "D": friction, "E": e}
             for b in (2.0, 8.0, 30.0) for e in (-1.0, 0.8)]  # fmt: skip
 
@@ -970,7 +1005,12 @@ def fit_tyre(
     # Search in log B (scale-free) and in the others directly.
     lo = np.array([math.log(bounds["B"][0])] + [bounds[n][0] for n in names[1:]])
     hi = np.array([math.log(bounds["B"][1])] + [bounds[n][1] for n in names[1:]])
-    starts = list(starts) if starts is not None else default_starts(vc.friction)
+    if starts is None:
+        # The peak friction starts at the grip the data show: steady drifts if any, else the
+        # transients' V |r| (a drift runs near the friction limit).
+        x = xs if len(xs) else data.state
+        starts = default_starts(float(np.median(x[:, 2] * np.abs(x[:, 0]))) / vc.gravity)
+    starts = list(starts)
     jobs = [(problem, st, lo, hi, max_nfev) for st in starts]
     if workers > 1 and len(jobs) > 1:
         ctx = multiprocessing.get_context("spawn")
@@ -1150,8 +1190,7 @@ def identify(
     vc = vehicle_constants(sim)
     dt = params.sim.control_dt
     log(f"vehicle: m={vc.mass:.3f} kg, Iz={vc.yaw_inertia:.5f} kg m^2, lf={vc.lf:.4f} m, "
-        f"lr={vc.lr:.4f} m, r_w={vc.wheel_radius:.3f} m, h_cg={vc.cg_height:.3f} m, "
-        f"mu={vc.friction:g}")
+        f"lr={vc.lr:.4f} m, r_w={vc.wheel_radius:.3f} m, h_cg={vc.cg_height:.3f} m")
 
     if results is None:
         t_sim = time.perf_counter()
@@ -1163,6 +1202,13 @@ def identify(
     for s in points:
         if not s.ok:
             log(f"  {s.name}: not reachable ({s.reason})")
+    grip = measured_grip(points, vc.gravity)
+    if grip is None:
+        grip = plan.prior_grip
+        log(f"grip: no drift held; the fit starts from the parameter file's {grip:g}")
+    else:
+        log(f"grip: the held drifts measure V|r|/g = {grip:.3f} (the parameter file says "
+            f"{plan.prior_grip:g}); the transients ran and the fit starts at it")
     data = transient_data(results, dt)
     train, val = _split(data)
     log(f"data: {sum(s.ok for s in points)}/{len(points)} equilibria held, "
@@ -1170,11 +1216,12 @@ def identify(
         f"{val.n_valid} validation samples")
 
     t_fit = time.perf_counter()
-    n_starts = len(starts) if starts is not None else len(default_starts(vc.friction))
+    n_starts = len(starts) if starts is not None else len(default_starts(grip))
     log(f"fitting the tyre from {n_starts} starting points"
         + (" (with a yaw-inertia scale)" if fit_inertia else "") + " ...")
     fit = fit_tyre(vc, train, points, fit_inertia=fit_inertia, steady_weight=steady_weight,
-                   starts=starts, workers=workers)
+                   starts=starts if starts is not None else default_starts(grip),
+                   workers=workers)
     p = fit.params
     # The other choice about the yaw inertia, refined from the winner: how much would (not)
     # correcting the model's composite inertia change the fit?
@@ -1206,6 +1253,7 @@ def identify(
         )
     report: dict[str, Any] = {
         "vehicle": dataclasses.asdict(vc),
+        "grip": {"prior": plan.prior_grip, "measured": grip},  # lateral acceleration / g
         "params": dataclasses.asdict(p),
         "fit": {
             "values": fit.values, "cost": fit.cost, "cost_transient": fit.cost_transient,
@@ -1263,7 +1311,7 @@ def identify(
             " rad/s")
     log("remaining gap: " + gap["summary"])
 
-    provenance = _provenance(plan, vc, points, train, val, rms, r2, fit)
+    provenance = _provenance(plan, vc, points, train, val, rms, r2, fit, grip)
     report["provenance"] = provenance
     if bicycle_path is not None:
         bk.save_bicycle(p, bicycle_path, provenance)
@@ -1303,7 +1351,8 @@ def _table(rows: list[dict[str, Any]]) -> str:
 def _gap(p: bk.BicycleParams, rows: list[dict[str, Any]], vc: VehicleConstants
          ) -> dict[str, Any]:  # fmt: skip
     """What the model class cannot reproduce: lateral acceleration V |r| over the drift map
-    (MuJoCo: Coulomb contact, about mu g at any slip) vs the model's, and the input errors."""
+    (MuJoCo: Coulomb contact, about the same at any slip) vs the model's, and the input
+    errors."""
     ok = [r for r in rows if r["delta_pred"] is not None]
     out: dict[str, Any] = {"points": len(ok)}
     if not ok:
@@ -1324,7 +1373,7 @@ def _gap(p: bk.BicycleParams, rows: list[dict[str, Any]], vc: VehicleConstants
     )
     out["summary"] = (
         f"MuJoCo drifts at V|r|/g = {a_meas.min():.3f}-{a_meas.max():.3f} (Coulomb contact: "
-        f"about mu = {vc.friction:g} whatever the slip), the fitted model at "
+        "about the same friction whatever the slip), the fitted model at "
         f"{a_pred.min():.3f}-{a_pred.max():.3f}; equilibrium inputs are off by up to "
         f"{np.abs(d_err).max():.3f} rad steering and {np.abs(w_err).max():.1f} rad/s wheel "
         f"speed (mean bias {d_err.mean():+.3f} rad, {w_err.mean():+.1f} rad/s). The bicycle "
@@ -1337,7 +1386,7 @@ def _gap(p: bk.BicycleParams, rows: list[dict[str, Any]], vc: VehicleConstants
 
 def _provenance(plan: Plan, vc: VehicleConstants, points: Sequence[SteadyPoint],
                 train: TransientData, val: TransientData, rms: dict[str, float | None],
-                r2: dict[str, dict[str, float | None]], fit: FitResult
+                r2: dict[str, dict[str, float | None]], fit: FitResult, grip: float
                 ) -> dict[str, Any]:  # fmt: skip
     params_file = Path(plan.params_path) if plan.params_path else PARAMS_FILE
     prov: dict[str, Any] = {
@@ -1351,7 +1400,9 @@ def _provenance(plan: Plan, vc: VehicleConstants, points: Sequence[SteadyPoint],
         "version_mujoco": mujoco.__version__,
         "version_numpy": np.__version__,
         "version_scipy": _version("scipy"),
-        "friction": vc.friction,
+        # What the experiments started from (the file's friction) and what they measured.
+        "grip_prior": plan.prior_grip,
+        "grip_measured": grip,
         "n_equilibria": sum(s.ok for s in points),
         "n_equilibria_not_reachable": sum(not s.ok for s in points),
         "n_transient_samples": train.n_valid,

@@ -41,7 +41,11 @@ def test_tiny_identification_of_a_perturbed_car(tmp_path):
     report = json.loads((tmp_path / "run" / "identification.json").read_text())
     nominal = load_params().tyre.friction
     assert report["plan"]["friction_scale"] == 0.8
-    assert report["vehicle"]["friction"] == pytest.approx(0.8 * nominal)
+    assert "friction" not in report["vehicle"]  # nobody tells the identification the grip
+    # The experiments start from the file's friction and measure the car's own grip.
+    grip = report["grip"]
+    assert grip["prior"] == nominal
+    assert abs(grip["measured"] - 0.8 * nominal) < abs(grip["measured"] - nominal)
     assert report["provenance"]["friction_scale"] == 0.8
     _, prov = bk.load_bicycle_file(out_file)
-    assert prov["friction_scale"] == 0.8 and prov["friction"] == pytest.approx(0.8 * nominal)
+    assert prov["friction_scale"] == 0.8 and prov["grip_measured"] == grip["measured"]

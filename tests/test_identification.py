@@ -122,7 +122,7 @@ def test_tiny_identification_run(tmp_path):
     assert params.B == pytest.approx(report["params"]["B"])
     assert prov["source"] == "scripts/identify.py"
     for key in ("date", "model_rc_car_sha256", "model_scene_sha256", "params_toml_sha256",
-                "version_mujoco", "version_numpy", "version_scipy", "friction",
+                "version_mujoco", "version_numpy", "version_scipy", "grip_measured",
                 "n_equilibria", "n_transient_samples", "rms_delta", "rms_omega"):
         assert key in prov
     assert _sha(BICYCLE_FILE) == shipped
