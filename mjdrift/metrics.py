@@ -1,4 +1,6 @@
-"""Episode metrics: the settled window, error maxima (overall and per lap), boundedness.
+"""Episode metrics: the settled window, error maxima (overall and per lap), boundedness, and
+what the settled window leaves out: the landings after each transition and the path's distance
+from the task's circles.
 
 Input is an episode log: a mapping of equal-length 1-d arrays (one row per control step)
 with at least
@@ -328,6 +330,66 @@ def growth(laps: list[dict[str, Any]], config: GrowthConfig | None = None
     return out
 
 
+# --- what the settled window does not see: the landings and the whole path ----------------
+
+def landings(log: Mapping[str, np.ndarray], window: float) -> dict[str, Any]:
+    """The errors of every landing on a new circle (JSON-ready), from the log alone.
+
+    A *transition* is a change of the ``target`` column; its *landing* is the first sample
+    at or after the change that is not in an inertia drift (the hand-over of a planner, the
+    switch itself for a controller without inertia drifts). Per landing: |e_pos| (m),
+    |e_slip| and |e_dir| (rad) at that sample (against the new circle) and their maxima over
+    the following ``window`` s (ended early by the next transition). ``mean``/``max`` over
+    the run; a transition the run ended before landing is only counted (``unlanded``).
+    """
+    t = np.asarray(log["t"], dtype=float)
+    mode = np.asarray(log["mode"])
+    target = np.asarray(log["target"]).astype(int)
+    errors = {name: np.abs(np.asarray(log[name], dtype=float)) for name in ERRORS}
+    changes = np.flatnonzero(target[1:] != target[:-1]) + 1
+    bounds = [*changes.tolist(), t.size]
+    records, unlanded = [], 0
+    for k, i in enumerate(changes.tolist()):
+        after = np.flatnonzero(mode[i:bounds[k + 1]] != "inertia")
+        if not after.size:
+            unlanded += 1
+            continue
+        h = i + int(after[0])
+        near = slice(h, h + int(np.searchsorted(t[h:bounds[k + 1]], t[h] + window)))
+        rec: dict[str, Any] = {"t_switch_s": float(t[i]), "t_landing_s": float(t[h]),
+                               "to": int(target[i])}
+        for name, e in errors.items():
+            rec[name] = float(e[h])
+            rec[f"max_{name}"] = float(e[near].max())
+        records.append(rec)
+    out: dict[str, Any] = {"count": len(records), "unlanded": unlanded, "window_s": window}
+    for key in (*ERRORS, *(f"max_{n}" for n in ERRORS)):
+        values = np.array([rec[key] for rec in records])
+        out[f"mean_{key}"] = float(values.mean()) if values.size else None
+        out[f"worst_{key}"] = float(values.max()) if values.size else None
+    out["per_transition"] = records
+    out["rule"] = ("at the first sample on the new target circle outside an inertia drift, "
+                   f"and the maxima over the {window:g} s after it")
+    return out
+
+
+def off_circle(log: Mapping[str, np.ndarray], centres: np.ndarray, radius: float
+               ) -> dict[str, Any]:  # fmt: skip
+    """Distance (m) of the path to the nearest of the task's circles (``centres`` (n, 2) m,
+    ``radius`` m) over every sample after the entry: p99, max and mean; None before."""
+    after = np.asarray(log["mode"]) != "entry"
+    out: dict[str, Any] = {"samples": int(after.sum()), "rule": "every sample after the entry"}
+    if not after.any():
+        return {**out, "p99_m": None, "max_m": None, "mean_m": None}
+    x = np.asarray(log["x"], dtype=float)[after]
+    y = np.asarray(log["y"], dtype=float)[after]
+    c = np.asarray(centres, dtype=float).reshape(-1, 2)
+    d = np.min(np.abs(np.hypot(x[:, None] - c[None, :, 0], y[:, None] - c[None, :, 1])
+                      - radius), axis=1)
+    return {**out, "p99_m": float(np.percentile(d, 99)), "max_m": float(d.max()),
+            "mean_m": float(d.mean())}
+
+
 def transitions(mode: np.ndarray) -> tuple[int, int]:
     """(attempted, succeeded) inertia drifts from the mode column: every switch into
     "inertia" is an attempt; one that hands over to "sustained" succeeded."""
@@ -370,6 +432,7 @@ def summarize(log: Mapping[str, np.ndarray], *, task: str, laps_requested: int,
         "settled": settled,
         "per_lap": laps,
         "growth": growth(laps, settings.growth),
+        "landing": landings(log, settings.window.handover_exclusion),
         "bounds": {name: getattr(settings.bounds, name) for name in ERRORS},
         "bounded": bool(bounded),
         "failure": failure,

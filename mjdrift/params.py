@@ -254,6 +254,10 @@ class PlannerParams:
     approach_max: float  # rad
     tracking_yaw_gain: float  # rad of steering per rad of yaw lag behind the primitive
     tracking_rate_scale: float  # fraction of calibration.toml k_r the planner's tracker uses
+    # Switches of the additions to the paper's state machine (mjdrift.planner_variants).
+    wait_for_settled: bool  # leave a circle only once the last hand-over's drift has settled
+    switch_at_minimum: bool  # switch at the first local minimum of e_hat below eps_end
+    fallback: bool  # after a revolution with no e_hat below eps_end, lower the bar
 
     def validate(self, where: str) -> None:
         _positive(self, where, "init_e_pos", "init_e_slip", "init_e_dir", "end_error",
@@ -341,7 +345,8 @@ def read_toml(path: str | Path) -> dict[str, Any]:
 
 
 def build_section(cls: type[T], table: Any, where: str) -> T:
-    """Build dataclass ``cls`` from a TOML table, checking keys and numeric types."""
+    """Build dataclass ``cls`` from a TOML table, checking keys and types: a number for every
+    field but those annotated ``bool``, which take a TOML boolean."""
     if not isinstance(table, dict):
         raise ParameterError(f"{where}: expected a table, got {type(table).__name__}")
     names = [f.name for f in fields(cls) if f.name != "source"]
@@ -353,9 +358,15 @@ def build_section(cls: type[T], table: Any, where: str) -> T:
         raise ParameterError(
             f"{where}: unknown key(s) {', '.join(unknown)} (known: {', '.join(names)})"
         )
-    values = {}
+    values: dict[str, Any] = {}
+    switches = {f.name for f in fields(cls) if f.type in ("bool", bool)}
     for name in names:
         value = table[name]
+        if name in switches:
+            if not isinstance(value, bool):
+                raise ParameterError(f"{where}.{name}: expected true or false, got {value!r}")
+            values[name] = value
+            continue
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ParameterError(f"{where}.{name}: expected a number, got {value!r}")
         if not math.isfinite(value):

@@ -188,8 +188,9 @@ class PlannerDriver:
         calm = (abs(st.e_pos) <= self.p.init_e_pos and abs(st.e_slip) <= self.p.init_e_slip
                 and abs(st.e_dir) <= self.p.init_e_dir)
         # Leave only a drift that has settled: the last hand-over is judged first.
+        waiting = self.p.wait_for_settled and self._pending is not None
         if self._approach_since is None and (self._revolutions < self.p.dwell or not calm
-                                             or self._pending is not None):
+                                             or waiting):
             self._armed, self._e_prev, self._reduced_mean = False, math.inf, None
             return command
         if self._approach_since is None:
@@ -205,9 +206,14 @@ class PlannerDriver:
             # A revolution watched: its best becomes the bar of the next one.
             self._armed_at += 1.0
             self._best_last, self._best_seen = self._best_seen, math.inf
-        if self._armed and self._e_prev <= self._threshold() and e_hat > self._e_prev:
-            # The previous step was the minimum; switch now with what was predicted there.
-            self._switch(state, t, self._e_prev, *self._prev_prediction)
+        if self.p.switch_at_minimum:
+            if self._armed and self._e_prev <= self._threshold() and e_hat > self._e_prev:
+                # The previous step was the minimum; switch now with what was predicted there.
+                self._switch(state, t, self._e_prev, *self._prev_prediction)
+                return self._inertia(state, t)
+        elif e_hat <= self._threshold():
+            # The paper's rule: switch at the first prediction within eps_end.
+            self._switch(state, t, e_hat, errors, pred)
             return self._inertia(state, t)
         self._best_seen = min(self._best_seen, e_hat)
         self._armed, self._e_prev = True, e_hat
@@ -223,7 +229,7 @@ class PlannerDriver:
         one within ``fallback_margin`` of the previous revolution's best rather than drift on
         the circle for ever (the previous revolution's, so that one jittery prediction
         cannot set the bar for good)."""
-        if not math.isfinite(self._best_last):
+        if not self.p.fallback or not math.isfinite(self._best_last):
             return self.p.end_error
         return max(self.p.end_error, (1.0 + self.p.fallback_margin) * self._best_last)
 

@@ -35,7 +35,7 @@ from mjdrift.control.entry import EntryError
 from mjdrift.driver import ModeEvent
 from mjdrift.env import LOG_COLUMNS, DriftTask
 from mjdrift.files import atomic_path, atomic_write, file_sha256, json_ready, package_version
-from mjdrift.metrics import summarize
+from mjdrift.metrics import off_circle, summarize
 from mjdrift.tasks import Task
 
 LOG_FORMAT_VERSION = 1
@@ -56,12 +56,14 @@ class Summary:
     settled: dict  # maxima and rms of the errors in the settled window, and the window
     per_lap: list  # per lap: maxima and whether within the bounds
     growth: dict | None  # last complete lap against the first comparable one
+    landing: dict  # per transition: errors at the landing and their maxima just after it
     bounds: dict  # the divergence bounds (metrics.toml [bounds])
     bounded: bool  # no failure, settled errors and every lap within the bounds
     failure: str | None  # why the run stopped early, or None
     config: dict  # everything needed to reproduce the run
     events: list  # the controller's switches (ModeEvent as dicts)
     confined: dict  # does the path stay in the task's space
+    off_circle: dict  # distance of the path after the entry to the nearest circle: p99, max
     transitions: list | None = None  # the controller's transition records, if it has them
     # Only for an interrupted command: the signal, what it interrupted ("the run", "the
     # outputs") and what of the outputs is missing.
@@ -239,12 +241,7 @@ def confinement(task: Task, log: dict[str, np.ndarray], box_margin: float = 0.5)
     xmin, ymin, xmax, ymax = task.bounding_box(box_margin)
     in_box = (x >= xmin) & (x <= xmax) & (y >= ymin) & (y <= ymax)
     after = np.asarray(log["mode"]) != "entry"
-    centres = np.array([c.center for c in task.circles])
-    if after.any():
-        d = np.hypot(x[after, None] - centres[None, :, 0], y[after, None] - centres[None, :, 1])
-        far = float(np.max(np.min(np.abs(d - task.radius), axis=1)))
-    else:
-        far = None
+    far = off_circle(log, np.array([c.center for c in task.circles]), task.radius)["max_m"]
     return {"box_margin_m": box_margin, "within_box": bool(np.all(in_box)),
             "within_box_after_entry": bool(np.all(in_box[after])),
             "max_distance_to_circles_m": far}
@@ -381,6 +378,8 @@ def _episode(env, controller, wall: float, command_line,
         summary["transitions_succeeded"] = sum(1 for tr in transitions if tr.get("settled"))
     summary = Summary(**summary, events=[dataclasses.asdict(e) for e in events],
                       confined=confinement(task.task, log),
+                      off_circle=off_circle(log, np.array([c.center for c in task.task.circles]),
+                                            task.task.radius),
                       transitions=list(transitions) if transitions is not None else None,
                       interrupted=None if interrupted is False else {
                           "signal": interrupts.signal_name(interrupted), "during": "the run",

@@ -84,12 +84,13 @@ class RunMetrics:
     growth_e_pos: float | None  # last / first comparable lap maxima
     growth_e_slip: float | None
     growth_e_dir: float | None
-    landing_e_pos_max_m: float | None  # |e_pos| at the hand-over after each inertia drift
+    landing_e_pos_max_m: float | None  # |e_pos| at each landing (summary "landing")
     landing_e_pos_mean_m: float | None
     landing_e_slip_max_rad: float | None
     max_distance_to_circles_m: float | None
     entry_time_s: float | None
     sim_time_s: float
+    off_circle_p99_m: float | None = None  # the path after the entry (summary "off_circle")
 
     @classmethod
     def from_summary(cls, summary) -> RunMetrics:
@@ -101,10 +102,7 @@ class RunMetrics:
             g = growth.get(name)
             return _finite(g.get("ratio")) if isinstance(g, dict) else None
 
-        landings = [tr["actual"] for tr in (summary.get("transitions") or [])
-                    if isinstance(tr.get("actual"), dict)]
-        e_pos = [abs(a["e_pos"]) for a in landings if _finite(a.get("e_pos")) is not None]
-        e_slip = [abs(a["e_slip"]) for a in landings if _finite(a.get("e_slip")) is not None]
+        landing = summary.get("landing") or {}
         within = growth.get("within") if growth else None
         return cls(
             bounded=bool(summary["bounded"]),
@@ -120,10 +118,11 @@ class RunMetrics:
             rms_e_pos_m=_finite(settled.get("rms_e_pos")),
             growth_e_pos=ratio("e_pos"), growth_e_slip=ratio("e_slip"),
             growth_e_dir=ratio("e_dir"),
-            landing_e_pos_max_m=max(e_pos) if e_pos else None,
-            landing_e_pos_mean_m=sum(e_pos) / len(e_pos) if e_pos else None,
-            landing_e_slip_max_rad=max(e_slip) if e_slip else None,
+            landing_e_pos_max_m=_finite(landing.get("worst_e_pos")),
+            landing_e_pos_mean_m=_finite(landing.get("mean_e_pos")),
+            landing_e_slip_max_rad=_finite(landing.get("worst_e_slip")),
             max_distance_to_circles_m=_finite(confined.get("max_distance_to_circles_m")),
+            off_circle_p99_m=_finite((summary.get("off_circle") or {}).get("p99_m")),
             entry_time_s=_finite(summary.get("entry_time_s")),
             sim_time_s=float(summary["sim_time_s"]))
 
@@ -269,6 +268,7 @@ def run_sample(sample: Sample, save_dir: str | None = None) -> Row:
         from mjdrift.metrics import load_metrics_config
         from mjdrift.params import load_params
         from mjdrift.physics import Perturbation
+        from mjdrift.planner_variants import variant_overlay
         from mjdrift.runner import run
         from mjdrift.tasks import load_task
 
@@ -280,7 +280,8 @@ def run_sample(sample: Sample, save_dir: str | None = None) -> Row:
             ("controller", sample.controller, sample.library, sample.reference),
             lambda: controllers.make(sample.controller, library=library,
                                      reference=sample.reference, preload=True))
-        params = _cached(("params",), load_params)
+        params = _cached(("params", sample.planner), lambda: load_params(
+            overlay=variant_overlay(sample.planner)))
         settings = _cached(("metrics",), load_metrics_config)
         delay = None if sample.delay_ms is None else sample.delay_ms / 1000.0
         env = make_environment(task, Perturbation(sample.friction_scale, delay),

@@ -128,6 +128,7 @@ class Sample:
     rotation_deg: float = 0.0
     translation_m: tuple[float, float] = (0.0, 0.0)
     max_time_s: float | None = None  # None: metrics.toml's time limit
+    planner: str = "tuned"  # the planner variant (mjdrift.planner_variants.variant_overlay)
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)

@@ -9,7 +9,9 @@ import pytest
 from mjdrift.metrics import (
     BoundsConfig,
     MetricsConfig,
+    landings,
     load_metrics_config,
+    off_circle,
     settled_window,
     summarize,
     transitions,
@@ -29,8 +31,10 @@ def make_log(segments, lap_times=()):
     for lt in lap_times:
         lap = lap + (t > lt + 1e-9)
     zeros = np.zeros(t.size)
+    # The target circle changes at every switch into an inertia drift, as the planner's does.
+    switches = np.r_[False, (modes[1:] == "inertia") & (modes[:-1] != "inertia")]
     return {"t": t, "mode": modes, "lap": lap.astype(int), "e_pos": zeros.copy(),
-            "e_slip": zeros.copy(), "e_dir": zeros.copy()}
+            "e_slip": zeros.copy(), "e_dir": zeros.copy(), "target": np.cumsum(switches) % 2}
 
 
 def poke(log, name, t, value):
@@ -228,3 +232,54 @@ def test_growth_slack_is_the_resolution_of_a_lap_maximum():
         GrowthConfig(0.9, 0.0, 0.0, 0.0).validate("[growth]")
     with pytest.raises(ParameterError, match="slack_e_dir"):
         GrowthConfig(1.2, 0.0, 0.0, -0.01).validate("[growth]")
+
+
+def test_landings_are_judged_at_the_handover_and_over_the_window_after_it(settings):
+    log = make_log([("entry", 2.0), ("sustained", 3.0), ("inertia", 1.0), ("sustained", 4.0),
+                    ("inertia", 1.0), ("sustained", 1.0)])
+    poke(log, "e_pos", 5.5, 9.0)  # inside the inertia drift: not a landing error
+    poke(log, "e_pos", 6.0, -0.20)  # the first hand-over
+    poke(log, "e_pos", 6.5, 0.30)  # within 1.5 s after it
+    poke(log, "e_pos", 7.6, 5.0)  # after the window
+    poke(log, "e_dir", 11.0, 0.10)  # the second hand-over
+    out = landings(log, settings.window.handover_exclusion)
+    assert out["count"] == 2 and out["unlanded"] == 0
+    first, second = out["per_transition"]
+    assert first["t_switch_s"] == pytest.approx(5.0) and first["t_landing_s"] == pytest.approx(6.0)
+    assert first["e_pos"] == pytest.approx(0.20) and first["max_e_pos"] == pytest.approx(0.30)
+    assert second["e_dir"] == pytest.approx(0.10) and second["max_e_pos"] == 0.0
+    assert out["mean_e_pos"] == pytest.approx(0.10)
+    assert out["worst_max_e_pos"] == pytest.approx(0.30)
+    # The summary carries them; the settled window sees only what comes after the window.
+    s = summary_of(log, settings, laps_completed=1)
+    assert s["landing"]["count"] == 2
+    assert s["settled"]["max_abs_e_pos"] == pytest.approx(5.0)
+
+
+def test_a_switch_the_run_ended_in_is_not_a_landing(settings):
+    log = make_log([("entry", 1.0), ("sustained", 2.0), ("inertia", 1.0)])
+    out = landings(log, 1.5)
+    assert out["count"] == 0 and out["unlanded"] == 1 and out["mean_e_pos"] is None
+
+
+def test_a_controller_without_inertia_drifts_lands_at_the_target_change():
+    log = make_log([("entry", 1.0), ("sustained", 4.0)])
+    log["target"][int(round(3.0 / DT)):] = 1
+    poke(log, "e_slip", 3.0, -0.4)
+    out = landings(log, 1.5)
+    assert out["count"] == 1 and out["per_transition"][0]["t_landing_s"] == pytest.approx(3.0)
+    assert out["per_transition"][0]["e_slip"] == pytest.approx(0.4)
+
+
+def test_off_circle_distance_after_the_entry():
+    n = 200
+    theta = np.linspace(0, 2 * np.pi, n)
+    radius = 1.0 + np.r_[np.zeros(n - 2), 0.3, 0.0]  # one sample 0.3 m outside
+    log = {"x": 2.0 + radius * np.cos(theta), "y": radius * np.sin(theta),
+           "mode": np.array(["entry"] * 10 + ["sustained"] * (n - 10))}
+    log["x"][:10] += 5.0  # the entry is far away: not counted
+    out = off_circle(log, np.array([[-2.0, 0.0], [2.0, 0.0]]), 1.0)
+    assert out["samples"] == n - 10
+    assert out["max_m"] == pytest.approx(0.3) and out["p99_m"] < 0.3
+    only_entry = {**log, "mode": np.array(["entry"] * n)}
+    assert off_circle(only_entry, np.zeros((1, 2)), 1.0)["max_m"] is None

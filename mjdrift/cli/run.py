@@ -49,6 +49,7 @@ from mjdrift.cli import (
     main_guarded,
 )
 from mjdrift.datadriven import REFERENCE_METHODS
+from mjdrift.planner_variants import PLANNERS
 
 # The names of the controllers and the starts (kept here: importing mjdrift.controllers or
 # mjdrift.env would load MuJoCo before the GL backend is chosen); test_run_task checks them.
@@ -85,6 +86,10 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
                         "points (no_planner), bicycle-model inversion (model_inversion), or the "
                         "deep-RL baseline (rl: a PPO policy, --policy; use it with --start "
                         "drift, it was trained from a settled drift)")
+    p.add_argument("--planner", choices=PLANNERS, default="tuned",
+                   help="the planner's state machine: tuned (default: the paper's with the "
+                        "project's additions, config/planner_variants.toml) or paper (every "
+                        "addition off); --set still overrides single values")
     p.add_argument("--policy", type=guard.path_arg, default=None, metavar="FILE",
                    help="the rl controller's policy (.npz; default: the shipped "
                         "mjdrift/policies/rl_circle.npz)")
@@ -159,6 +164,17 @@ def report(summary: dict, out: Path) -> str:
         judged = "" if within is None else (
             "; within the growth limit" if within else "; GROWS beyond the growth limit")
         lines.append(f"last/first lap max: {ratios}{judged}")
+    land = summary["landing"]
+    if land["count"]:
+        lines.append(
+            f"landing ({land['count']}): |e_pos| mean {_fmt(land['mean_e_pos'], 'm')} "
+            f"max {_fmt(land['worst_e_pos'], 'm')}, |e_slip| mean "
+            f"{_fmt(land['mean_e_slip'], 'rad')}, |e_dir| mean {_fmt(land['mean_e_dir'], 'rad')}; "
+            f"worst within {land['window_s']:g} s after: {_fmt(land['worst_max_e_pos'], 'm')}, "
+            f"{_fmt(land['worst_max_e_slip'], 'rad')}, {_fmt(land['worst_max_e_dir'], 'rad')}")
+    oc = summary["off_circle"]
+    lines.append(f"path after the entry, distance to the nearest circle: p99 "
+                 f"{_fmt(oc['p99_m'], 'm')}, max {_fmt(oc['max_m'], 'm')}")
     if summary.get("transitions") is not None:
         lines.append(f"{summary['config'].get('controller', 'planner')}: "
                      f"{summary['transitions_succeeded']}/{summary['transitions_attempted']} "
@@ -193,9 +209,10 @@ def _main(argv: list[str], prog: str) -> int:
     from mjdrift import controllers
     from mjdrift.env import make_environment
     from mjdrift.metrics import load_metrics_config
-    from mjdrift.overrides import build_overlay
+    from mjdrift.overrides import build_overlay, merge_overlays
     from mjdrift.params import ParameterError, load_params
     from mjdrift.physics import Perturbation
+    from mjdrift.planner_variants import planner_overlay
     from mjdrift.tasks import TaskError, load_task
 
     try:
@@ -212,7 +229,9 @@ def _main(argv: list[str], prog: str) -> int:
             controller = controllers.make(args.controller, library=args.library,
                                           reference=args.reference,
                                           preload=len(task.circles) > 1)
-        params = load_params(overlay=build_overlay(args.params, args.assignments))
+        # The variant first, so that --params and --set override its values.
+        params = load_params(overlay=merge_overlays(
+            planner_overlay(args.planner), build_overlay(args.params, args.assignments)))
         _check_library_period(args, task, params)
         settings = load_metrics_config()
         delay = None if args.delay_ms is None else args.delay_ms / 1000.0

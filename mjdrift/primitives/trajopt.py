@@ -744,6 +744,13 @@ def solve_grid(
             _solve_point(ocp, q, axes, eps, solved, results)
         if bar is not None:
             bar.update(1)
+    # A point that failed before its neighbours were solved (the centre, solved first and
+    # cold) gets one more try, warm from its nearest solved neighbour now.
+    for q in [q for q in order if not results[q].success]:
+        earlier = results[q].attempts
+        with interrupts_raised():
+            _solve_point(ocp, q, axes, eps, solved, results)
+        results[q].attempts[:0] = earlier
     if bar is not None:
         bar.close()
     flat = [(i, j, k) for i in range(shape[0]) for j in range(shape[1]) for k in range(shape[2])]
