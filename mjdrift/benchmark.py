@@ -520,7 +520,7 @@ def weights_timing(primitive_set, queries: dict[str, np.ndarray] | None = None,
     order (as the planner asks them)."""
     queries = queries if queries is not None and sum(map(len, queries.values())) \
         else _fallback_queries()
-    solvers = primitive_set._solvers
+    solvers = primitive_set.solvers
     w = _time_calls(lambda d, p: solvers[d].solve(p), queries, repeats)
     pr = _time_calls(primitive_set.predict, queries, repeats)
     projected = sum(int(solvers[d].solve(p).projected) for d, s in queries.items() for p in s)

@@ -1,23 +1,31 @@
 """Near-feasible inertia-drift references for the state the car is actually in.
 
-:class:`PrimitiveSet` holds, per direction, the library's primitives and a weight solver over
-their initial reduced states. ``predict`` is cheap (weights plus linear averages of T, the
-body-frame displacement and the terminal state: what the planner evaluates every control
-step); ``reference`` builds the averaged primitive the tracker follows (Definition 2), by one
-of the methods below.
+:class:`PrimitiveSet` holds, per direction, the library's primitives, a weight solver over
+their initial reduced states, the columns averaged linearly and the soft-DTW channel scaler,
+and hands the planner's two calls to one :class:`ReferenceMethod`:
 
-Methods: ``"table"`` (the pre-computed soft-DTW average of the nearest grid point of the
-lookup table: microseconds, the real-time path), ``"online"`` (weighted soft-DTW barycenter
-for the exact state; 1-2 s per switch at the packaged full resolution, ~0.17 s with
-``time_step = 3`` in datadriven.toml: it pauses the simulation at the switch and is not a
-real-time path), ``"linear"`` (the
-same weights, linear time warp), ``"nearest"`` (the single primitive whose initial state is
-nearest in the scaled metric).
+- ``predict(direction, state)`` is cheap (what the planner evaluates every control step): the
+  weights and what the tracked reference would do (T, body-frame displacement, terminal state);
+- ``reference(direction, state, prediction)`` is the averaged primitive the tracker follows
+  (Definition 2), once per switch.
+
+Methods (:data:`~mjdrift.datadriven.REFERENCE_METHODS`):
+
+- ``"table"`` (:class:`TableReference`): the pre-computed soft-DTW average of the nearest grid
+  point of the lookup table (:mod:`mjdrift.datadriven.table`): microseconds, the real-time path;
+- ``"online"`` (:class:`OnlineReference`): the weighted soft-DTW barycenter for the exact
+  state; 1-2 s per switch at the packaged full resolution, ~0.17 s with ``time_step = 3`` in
+  datadriven.toml: it pauses the simulation at the switch and is not a real-time path;
+- ``"linear"`` (:class:`LinearReference`): the same weights, linear time warp;
+- ``"nearest"`` (:class:`NearestReference`): the single primitive whose initial state is
+  nearest in the scaled metric.
 """
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -42,37 +50,162 @@ class Prediction:
     entry: Primitive | None = None  # the primitive predicted from (table and nearest methods)
 
 
+class ReferenceMethod(ABC):
+    """How the planner turns reduced states (r rad/s, beta rad, V m/s) into a prediction and
+    the primitive to track, on the per-direction data of a :class:`PrimitiveSet`."""
+
+    name: ClassVar[str]
+
+    def __init__(self, data: PrimitiveSet):
+        self.data = data
+
+    @abstractmethod
+    def predict(self, direction: str, state) -> Prediction:
+        """The weights for ``state`` and the outcome of the reference it would give."""
+
+    @abstractmethod
+    def reference(self, direction: str, state, prediction: Prediction | None = None
+                  ) -> Primitive:
+        """The primitive to track from ``state``; with ``prediction`` (what the planner
+        switched on), the one that prediction describes, so plan and manoeuvre agree even
+        when ``state`` has moved since."""
+
+
+class _AveragedReference(ReferenceMethod):
+    """Averages of the library by the min-norm weights; the prediction averages T, the
+    displacement and the terminal state linearly."""
+
+    def predict(self, direction: str, state) -> Prediction:
+        d = self.data
+        result = d.solvers[direction].solve(np.asarray(state, dtype=float))
+        T, dx_b, dy_b, dpsi, r, beta, v = (result.weights @ d.linear[direction]).tolist()
+        return Prediction(result.weights, result.projected, result.distance, int(round(T)),
+                          (dx_b, dy_b, dpsi), np.array((r, beta, v)))
+
+    def reference(self, direction: str, state, prediction: Prediction | None = None
+                  ) -> Primitive:
+        if prediction is None:
+            prediction = self.predict(direction, state)
+        grid_point = tuple(float(v) for v in state)
+        return self._average(direction, prediction.weights, grid_point)
+
+    @abstractmethod
+    def _average(self, direction: str, weights: np.ndarray,
+                 grid_point: tuple[float, float, float]) -> Primitive: ...
+
+
+class OnlineReference(_AveragedReference):
+    """The weighted soft-DTW barycenter for the exact state (seconds per switch)."""
+
+    name = "online"
+
+    def _average(self, direction, weights, grid_point):
+        d = self.data
+        return softdtw_average(d.primitives[direction], weights, d.scalers[direction],
+                               d.config.barycenter, grid_point=grid_point)
+
+
+class LinearReference(_AveragedReference):
+    """The same weights, trajectories averaged after a linear time warp (milliseconds)."""
+
+    name = "linear"
+
+    def _average(self, direction, weights, grid_point):
+        return linear_average(self.data.primitives[direction], weights, grid_point=grid_point)
+
+
+class _EntryReference(ReferenceMethod):
+    """One stored primitive per state; the prediction is that primitive's own T, displacement
+    and terminal state, and the reference of a prediction is its entry."""
+
+    def reference(self, direction: str, state, prediction: Prediction | None = None
+                  ) -> Primitive:
+        if prediction is not None and prediction.entry is not None:
+            return prediction.entry
+        return self._entry(direction, state)
+
+    @abstractmethod
+    def _entry(self, direction: str, state) -> Primitive: ...
+
+
+class NearestReference(_EntryReference):
+    """The library primitive whose initial state is nearest in the scaled metric."""
+
+    name = "nearest"
+
+    def predict(self, direction: str, state) -> Prediction:
+        d = self.data
+        index = d.nearest_index(direction, state)
+        prim = d.primitives[direction][index]
+        weights = np.zeros(len(d.primitives[direction]))
+        weights[index] = 1.0
+        # The hull distance still comes from the weights' solve (the planner reports it).
+        result = d.solvers[direction].solve(np.asarray(state, dtype=float))
+        return Prediction(weights, result.projected, result.distance, prim.T,
+                          prim.displacement, prim.terminal_state, prim)
+
+    def _entry(self, direction: str, state) -> Primitive:
+        return self.data.nearest(direction, state)
+
+
+class TableReference(_EntryReference):
+    """The lookup table's soft-DTW average at the nearest grid point (microseconds)."""
+
+    name = "table"
+
+    def __init__(self, data: PrimitiveSet):
+        if data.table is None:
+            raise ValueError("reference method 'table' needs a lookup table")
+        super().__init__(data)
+        self.table = data.table
+
+    def predict(self, direction: str, state) -> Prediction:
+        prim, info = self.table.query(direction, state)
+        return Prediction(self.table.weights(direction, info["index"]), info["projected"],
+                          info["hull_distance"], prim.T, prim.displacement,
+                          prim.terminal_state, prim)
+
+    def _entry(self, direction: str, state) -> Primitive:
+        return self.table.query(direction, state)[0]
+
+
+# name -> class, in the order of REFERENCE_METHODS
+METHOD_CLASSES: dict[str, type[ReferenceMethod]] = {
+    cls.name: cls for cls in (OnlineReference, TableReference, LinearReference,
+                              NearestReference)}
+
+
 class PrimitiveSet:
-    """The primitives of both directions, ready for weights, predictions and references."""
+    """The primitives of both directions, ready for weights, predictions and references by
+    the reference method ``method`` (one of :data:`METHODS`; ``"table"`` needs ``table``, a
+    :class:`~mjdrift.datadriven.table.LookupTable` of the same library)."""
 
     def __init__(self, primitives: dict[str, list[Primitive]], method: str = "online",
                  config: DataDrivenConfig | None = None, table=None):
         if method not in METHODS:
             raise ValueError(f"reference method must be one of {METHODS}, got {method!r}")
-        if method == "table" and table is None:
-            raise ValueError("reference method 'table' needs a lookup table")
         self.method = method
         self.table = table
         self.config = config if config is not None else load_datadriven_config()
-        self.primitives = {}
-        self._solvers = {}
-        self._initial = {}
-        self._linear = {}
+        self.primitives: dict[str, list[Primitive]] = {}
+        self.solvers: dict[str, WeightSolver] = {}
+        self.initial: dict[str, np.ndarray] = {}  # (n, 3) initial reduced states
+        self.linear: dict[str, np.ndarray] = {}
         for direction in DIRECTIONS:
-            given = list(primitives.get(direction, []))
-            if not given:
+            prims = list(primitives.get(direction, []))
+            if not prims:
                 raise ValueError(f"no primitives for direction {direction!r}")
-            prims = given
             self.primitives[direction] = prims
             P = np.array([p.initial_state for p in prims])
-            self._initial[direction] = P
-            self._solvers[direction] = WeightSolver.from_config(P, self.config)
+            self.initial[direction] = P
+            self.solvers[direction] = WeightSolver.from_config(P, self.config)
             # Columns: T, dx_b, dy_b, dpsi, terminal r, beta, V (averaged linearly).
-            self._linear[direction] = np.array(
+            self.linear[direction] = np.array(
                 [[p.T, p.dx_b, p.dy_b, p.dpsi, *p.terminal_state] for p in prims])
         # Per direction: mirrored r, beta and delta would blur one shared standardisation.
         self.scalers = {d: ChannelScaler.fit(self.primitives[d]) for d in DIRECTIONS}
-        self._scales = np.array(self.config.metric.as_tuple())
+        self.scales = np.array(self.config.metric.as_tuple())
+        self.reference_method: ReferenceMethod = METHOD_CLASSES[method](self)
 
     @classmethod
     def from_library(cls, library, method: str = "online",
@@ -80,37 +213,12 @@ class PrimitiveSet:
         return cls({d: library.primitives(d) for d in DIRECTIONS}, method, config, table)
 
     def predict(self, direction: str, state) -> Prediction:
-        """Weights for reduced ``state`` (r, beta, V) and the averaged primitive's outcome.
+        """Weights for reduced ``state`` (r, beta, V) and the tracked reference's outcome.
 
         With the table or the nearest primitive, the prediction is the one of the primitive
         that would be tracked (its own T, displacement and terminal state), so plan and
         reference agree."""
-        if self.method == "nearest":
-            index = self._nearest_index(direction, state)
-            prim = self.primitives[direction][index]
-            weights = np.zeros(len(self.primitives[direction]))
-            weights[index] = 1.0
-            result = self._solvers[direction].solve(np.asarray(state, dtype=float))
-            return Prediction(weights, result.projected, result.distance, prim.T,
-                              prim.displacement, prim.terminal_state, prim)
-        if self.method == "table":
-            prim, info = self.table.query(direction, state)
-            return Prediction(self.table.weights(direction, info["index"]), info["projected"],
-                              info["hull_distance"], prim.T, prim.displacement,
-                              prim.terminal_state, prim)
-        result = self._solvers[direction].solve(np.asarray(state, dtype=float))
-        T, dx_b, dy_b, dpsi, r, beta, v = (result.weights @ self._linear[direction]).tolist()
-        return Prediction(result.weights, result.projected, result.distance, int(round(T)),
-                          (dx_b, dy_b, dpsi), np.array((r, beta, v)))
-
-    def _nearest_index(self, direction: str, state) -> int:
-        d = np.linalg.norm((self._initial[direction] - np.asarray(state, dtype=float))
-                           / self._scales, axis=1)
-        return int(np.argmin(d))
-
-    def nearest(self, direction: str, state) -> Primitive:
-        """The primitive whose initial state is nearest to ``state`` (scaled metric)."""
-        return self.primitives[direction][self._nearest_index(direction, state)]
+        return self.reference_method.predict(direction, state)
 
     def reference(self, direction: str, state, prediction: Prediction | None = None) -> Primitive:
         """The averaged primitive to track from reduced ``state``, by :attr:`method`.
@@ -119,18 +227,14 @@ class PrimitiveSet:
         prediction describes: its table entry or nearest primitive, or the average with its
         weights, so the plan and the tracked manoeuvre agree even when ``state`` has moved
         since."""
-        if self.method in ("nearest", "table") and prediction is not None \
-                and prediction.entry is not None:
-            return prediction.entry
-        if self.method == "nearest":
-            return self.nearest(direction, state)
-        if self.method == "table":
-            return self.table.query(direction, state)[0]
-        if prediction is None:
-            prediction = self.predict(direction, state)
-        prims = self.primitives[direction]
-        grid_point = tuple(float(v) for v in state)
-        if self.method == "linear":
-            return linear_average(prims, prediction.weights, grid_point=grid_point)
-        return softdtw_average(prims, prediction.weights, self.scalers[direction],
-                               self.config.barycenter, grid_point=grid_point)
+        return self.reference_method.reference(direction, state, prediction)
+
+    def nearest_index(self, direction: str, state) -> int:
+        """Index of the primitive whose initial state is nearest to ``state`` (scaled)."""
+        d = np.linalg.norm((self.initial[direction] - np.asarray(state, dtype=float))
+                           / self.scales, axis=1)
+        return int(np.argmin(d))
+
+    def nearest(self, direction: str, state) -> Primitive:
+        """The primitive whose initial state is nearest to ``state`` (scaled metric)."""
+        return self.primitives[direction][self.nearest_index(direction, state)]
