@@ -94,17 +94,21 @@ class DriverController:
 
 def load_primitive_set(library: Path | None = None, reference: str = "online"):
     """The calibrated (real) primitives of ``library`` (default: the shipped ``primitives/``)
-    for the planner; raises :class:`~mjdrift.primitives.library.LibraryError` naming the fix."""
+    for the planner, averaged by ``reference``; for ``"table"`` the library's lookup table,
+    else its cached one, built at first use (minutes, announced:
+    :func:`~mjdrift.datadriven.table_cache.table_for`). Raises
+    :class:`~mjdrift.primitives.library.LibraryError` naming the fix."""
     from mjdrift.datadriven.reference import PrimitiveSet
     from mjdrift.primitives.library import DEFAULT_DIR, load_library
 
     library = Path(library) if library is not None else DEFAULT_DIR
+    primitives = load_library(library, kind="real")  # a bad library: its own error first
     table = None
     if reference == "table":
-        from mjdrift.datadriven.table import load_table
+        from mjdrift.datadriven.table_cache import table_for
 
-        table = load_table(library / "table", library)
-    return PrimitiveSet.from_library(load_library(library, kind="real"), reference, table=table)
+        table = table_for(library)
+    return PrimitiveSet.from_library(primitives, reference, table=table)
 
 
 def make_driver(task: Task, params: Params, wheel_radius: float,

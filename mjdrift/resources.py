@@ -54,6 +54,16 @@ def user_data_dir() -> Path:
     return Path(base) / "mjdrift"
 
 
+def user_cache_dir() -> Path:
+    """Where mjdrift keeps what it can rebuild (lookup tables built at first use):
+    ``$MJDRIFT_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/mjdrift`` (``~/.cache/mjdrift``)."""
+    own = os.environ.get("MJDRIFT_CACHE_DIR")
+    if own:
+        return Path(own)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "mjdrift"
+
+
 def default_calibration_out() -> Path:
     """``calibrate``'s default ``--out``: the checkout's ``primitives/`` (it rebuilds the shipped
     library), or for an installed copy ``user_data_dir()/primitives``, never site-packages."""

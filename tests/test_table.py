@@ -279,10 +279,11 @@ def test_table_config_is_validated(tmp_path):
     assert tb.load_table_config().table.points >= 9
     path = tmp_path / "table.toml"
     path.write_text("schema_version = 1\n[table]\npoints = 2.5\nmargin = 0\nworkers = 2\n"
-                    "chunk = 8\n")
+                    "chunk = 8\nentry_seconds = 0.5\n")
     with pytest.raises(ParameterError, match="points"):
         tb.load_table_config(path)
-    path.write_text("schema_version = 1\n[table]\npoints = 9\nmargin = 0\nworkers = 2\n")
+    path.write_text("schema_version = 1\n[table]\npoints = 9\nmargin = 0\nworkers = 2\n"
+                    "entry_seconds = 0.5\n")
     with pytest.raises(ParameterError, match="chunk"):
         tb.load_table_config(path)
 

@@ -81,12 +81,14 @@ class TableError(LibraryError):
 @dataclass(frozen=True)
 class TableParams:
     """``[table]`` of table.toml: grid points per axis, box margin (metric-scale units), build
-    workers and entries per chunk file."""
+    workers, entries per chunk file, and the worker-seconds an entry takes (only for the
+    duration a build announces)."""
 
     points: float
     margin: float
     workers: float
     chunk: float
+    entry_seconds: float
 
     def validate(self, where: str) -> None:
         for name, low in (("points", 2), ("workers", 1), ("chunk", 1)):
@@ -96,6 +98,9 @@ class TableParams:
                                      f"got {value}")
         if not 0 <= self.margin <= 3:
             raise ParameterError(f"{where}.margin: must be in [0, 3], got {self.margin}")
+        if not 0 < self.entry_seconds <= 600:
+            raise ParameterError(f"{where}.entry_seconds: must be in (0, 600], "
+                                 f"got {self.entry_seconds}")
 
 
 @dataclass(frozen=True)
@@ -107,9 +112,10 @@ class TableConfig:
 
     @classmethod
     def make(cls, points: int = 9, margin: float = 0.0, workers: int = 2,
-             chunk: int = 32) -> TableConfig:
+             chunk: int = 32, entry_seconds: float = 0.5) -> TableConfig:
         """A validated config without a file (tests, scripts)."""
-        params = TableParams(float(points), float(margin), float(workers), float(chunk))
+        params = TableParams(float(points), float(margin), float(workers), float(chunk),
+                             float(entry_seconds))
         params.validate("TableConfig.make")
         return cls(params)
 
@@ -257,20 +263,22 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     return buf.getvalue()
 
 
-def _read_npz(path: Path, data: bytes, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+def _read_npz(path: Path, data: bytes, keys: tuple[str, ...],
+              fix: str = _FIX) -> dict[str, np.ndarray]:
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as npz:
             missing = [k for k in keys if k not in npz.files]
             if missing:
-                raise TableError(f"{path}: missing array(s) {', '.join(missing)}; {_FIX}")
+                raise TableError(f"{path}: missing array(s) {', '.join(missing)}; {fix}")
             return {k: npz[k] for k in keys}
     except TableError:
         raise
     except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
-        raise TableError(f"{path}: corrupt or truncated ({exc}); {_FIX}") from None
+        raise TableError(f"{path}: corrupt or truncated ({exc}); {fix}") from None
 
 
-def _check_arrays(path: Path, a: dict[str, np.ndarray], n_entries: int, n_prims: int) -> None:
+def _check_arrays(path: Path, a: dict[str, np.ndarray], n_entries: int, n_prims: int,
+                  fix: str = _FIX) -> None:
     """Shapes, offsets and finiteness of one direction's (or chunk's) arrays."""
     shapes = {"points": (n_entries, 3), "query_used": (n_entries, 3),
               "weights": (n_entries, n_prims), "projected": (n_entries,),
@@ -278,15 +286,15 @@ def _check_arrays(path: Path, a: dict[str, np.ndarray], n_entries: int, n_prims:
               "dy_b": (n_entries,), "dpsi": (n_entries,), "offsets": (n_entries + 1,)}
     for key, shape in shapes.items():
         if a[key].shape != shape:
-            raise TableError(f"{path}: {key} has shape {a[key].shape}, expected {shape}; {_FIX}")
+            raise TableError(f"{path}: {key} has shape {a[key].shape}, expected {shape}; {fix}")
     off, T, tau = a["offsets"], a["T"], a["tau"]
     if (tau.ndim != 2 or tau.shape[1] != len(COLUMNS) or off[0] != 0
             or off[-1] != tau.shape[0] or np.any(T < 2) or np.any(np.diff(off) != T)):
         raise TableError(f"{path}: trajectories (tau {tau.shape}, T, offsets) are "
-                         f"inconsistent; {_FIX}")
+                         f"inconsistent; {fix}")
     for key in ("points", "query_used", "weights", "distance", "dx_b", "dy_b", "dpsi", "tau"):
         if not np.all(np.isfinite(a[key])):
-            raise TableError(f"{path}: {key} contains NaN or inf; {_FIX}")
+            raise TableError(f"{path}: {key} contains NaN or inf; {fix}")
 
 
 def _versions() -> dict[str, str | None]:
@@ -309,7 +317,7 @@ def _versions() -> dict[str, str | None]:
 def build_table(library_dir: str | Path, kind: str = "real", out_dir: str | Path | None = None,
                 workers: int | None = None, resume: bool = True, progress: bool = True, *,
                 config: TableConfig | None = None, datadriven: DataDrivenConfig | None = None,
-                chunk: int | None = None) -> Path:
+                chunk: int | None = None, note: str = "") -> Path:
     """Build (or finish) the lookup table of the ``kind`` primitives in ``library_dir``.
 
     Writes into ``out_dir`` (default ``<library_dir>/table``) and returns it. ``workers``
@@ -318,7 +326,9 @@ def build_table(library_dir: str | Path, kind: str = "real", out_dir: str | Path
     build loses at most the unflushed entries; with ``resume`` a later call computes only the
     missing ones (or returns at once when the table is complete and up to date). Chunks from
     another library, grid or config are discarded. ``config``/``datadriven`` default to
-    table.toml/datadriven.toml. Raises LibraryError for an invalid library.
+    table.toml/datadriven.toml. With ``progress``, one line says what is built, where and
+    about how long it takes (``note`` appended: why it is built), then a progress bar.
+    Raises LibraryError for an invalid library.
     """
     library_dir = Path(library_dir)
     tc = config if config is not None else load_table_config()
@@ -356,8 +366,10 @@ def build_table(library_dir: str | Path, kind: str = "real", out_dir: str | Path
     n_done = sum(len(v) for v in done.values())
     start = time.perf_counter()
     if tasks:
-        _say(progress, f"lookup table: {len(tasks)} of {sum(totals.values())} entries to compute "
-                       f"({n_done} already done) with {workers} worker(s)")
+        eta = len(tasks) * tc.table.entry_seconds / workers
+        _say(progress, f"lookup table of {library_dir} into {out}: {len(tasks)} of "
+                       f"{sum(totals.values())} entries to compute ({n_done} already done) with "
+                       f"{workers} worker(s), about {_duration(eta)}{note}")
         _run(tasks, _make_state(prims, grids, dd), workers, chunk, partial, header_sha, done,
              progress, sum(totals.values()), n_done)
     elapsed = time.perf_counter() - start
@@ -369,6 +381,11 @@ def build_table(library_dir: str | Path, kind: str = "real", out_dir: str | Path
     _finish(out, header, header_sha, done, prims, lib, dd, tc, workers, elapsed)
     shutil.rmtree(partial, ignore_errors=True)
     return out
+
+
+def _duration(seconds: float) -> str:
+    """``seconds`` as a rough duration for people ("40 s", "4 min")."""
+    return f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.0f} min"
 
 
 def _say(progress: bool, text: str) -> None:
@@ -633,33 +650,34 @@ class LookupTable:
 
 def load_table(directory: str | Path, library_dir: str | Path | None = None, *,
                config: TableConfig | None = None,
-               datadriven: DataDrivenConfig | None = None) -> LookupTable:
+               datadriven: DataDrivenConfig | None = None, fix: str = _FIX) -> LookupTable:
     """Load and validate the table in ``directory``.
 
     Checks table.json (schema, fields), each direction's file (present, sha256, arrays,
     shapes, grid) and the library it was built from (``library_dir``, default the one recorded
     in table.json, relative to ``directory``): its manifest sha256 must match and it must
     itself load (models unchanged). Any failure raises :class:`TableError` naming the file and
-    the fix. Changed settings (table.toml/datadriven.toml since the build) are not an error:
-    they are listed in :attr:`LookupTable.stale`.
+    the fix (``fix``: what to do about it, default re-running the calibration). Changed
+    settings (table.toml/datadriven.toml since the build) are not an error: they are listed in
+    :attr:`LookupTable.stale`.
     """
     directory = Path(directory)
     if not directory.is_dir():
-        raise TableError(f"lookup table {directory} not found; build it: {_FIX}")
+        raise TableError(f"lookup table {directory} not found; build it: {fix}")
     path = directory / MANIFEST
     if not path.is_file():
         partial = " (an interrupted build: resume it)" if (directory / PARTIAL).is_dir() else ""
         raise TableError(f"{path} is missing: the table in {directory} is incomplete"
-                         f"{partial}; {_FIX}")
+                         f"{partial}; {fix}")
     try:
         manifest = json.loads(path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise TableError(f"{path}: corrupt or truncated JSON ({exc}); {_FIX}") from None
+        raise TableError(f"{path}: corrupt or truncated JSON ({exc}); {fix}") from None
     if not isinstance(manifest, dict):
-        raise TableError(f"{path}: expected a JSON object; {_FIX}")
+        raise TableError(f"{path}: expected a JSON object; {fix}")
     if manifest.get("schema_version") != TABLE_SCHEMA_VERSION:
         raise TableError(f"{path}: schema_version {manifest.get('schema_version')!r}, this "
-                         f"mjdrift reads {TABLE_SCHEMA_VERSION}; rebuild the table: {_FIX}")
+                         f"mjdrift reads {TABLE_SCHEMA_VERSION}; rebuild the table: {fix}")
     try:
         kind = manifest["library"]["kind"]
         recorded_sha = manifest["library"]["manifest_sha256"]
@@ -672,7 +690,7 @@ def load_table(directory: str | Path, library_dir: str | Path | None = None, *,
             _ = (files[d]["file"], files[d]["sha256"], files[d]["dt"], files[d]["primitives"])
         _ = (scale["r"], scale["beta"], scale["V"])
     except (KeyError, TypeError, ValueError) as exc:
-        raise TableError(f"{path}: missing or malformed field ({exc!r}); {_FIX}") from None
+        raise TableError(f"{path}: missing or malformed field ({exc!r}); {fix}") from None
 
     # The library it was built for.
     lib_dir = Path(library_dir) if library_dir is not None else (
@@ -680,10 +698,10 @@ def load_table(directory: str | Path, library_dir: str | Path | None = None, *,
     lib_manifest = lib_dir / "manifest.json"
     if not lib_manifest.is_file():
         raise TableError(f"{path}: its library {lib_dir} has no manifest.json (moved or "
-                         f"deleted?); pass library_dir or {_FIX}")
+                         f"deleted?); pass library_dir or {fix}")
     if _sha256(lib_manifest.read_bytes()) != recorded_sha:
         raise TableError(f"{path}: built for another library: {lib_manifest} has changed "
-                         f"since the table was built; {_FIX}")
+                         f"since the table was built; {fix}")
     try:
         lib = load_library(lib_dir, kind)
     except LibraryError as exc:
@@ -693,24 +711,24 @@ def load_table(directory: str | Path, library_dir: str | Path | None = None, *,
     for d in DIRECTIONS:
         fpath = directory / files[d]["file"]
         if not fpath.is_file():
-            raise TableError(f"{fpath}: listed in {MANIFEST} but missing; {_FIX}")
+            raise TableError(f"{fpath}: listed in {MANIFEST} but missing; {fix}")
         data = fpath.read_bytes()
         if _sha256(data) != files[d]["sha256"]:
             raise TableError(f"{fpath}: sha256 does not match {MANIFEST} (truncated or edited "
-                             f"after the build); {_FIX}")
+                             f"after the build); {fix}")
         a = _read_npz(fpath, data, (*_ENTRY_KEYS, *(f"axis_{x}" for x in AXES),
-                                    "library_states"))
+                                    "library_states"), fix)
         n = [int(v) for v in grids[d]["n"]]
         n_prims = len(lib.primitives(d))
         if files[d]["primitives"] != n_prims:
             raise TableError(f"{fpath}: built on {files[d]['primitives']} primitives, the "
-                             f"library has {n_prims}; {_FIX}")
-        _check_arrays(fpath, a, int(np.prod(n)), n_prims)
+                             f"library has {n_prims}; {fix}")
+        _check_arrays(fpath, a, int(np.prod(n)), n_prims, fix)
         for name, axis in zip(AXES, _axes(grids[d]), strict=True):
             if a[f"axis_{name}"].shape != axis.shape or not np.allclose(a[f"axis_{name}"],
                                                                        axis, 0, 1e-12):
                 raise TableError(f"{fpath}: axis {name} does not match the grid in "
-                                 f"{MANIFEST}; {_FIX}")
+                                 f"{MANIFEST}; {fix}")
         for v in a.values():
             v.flags.writeable = False  # entries are shared by every query
         arrays[d] = a
