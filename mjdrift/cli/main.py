@@ -18,7 +18,7 @@ PROG = "mjdrift"
 
 # command: one line for --help (the code is the module mjdrift.cli.<command>; the old front
 # end scripts/<name>.py runs the same: run_task, calibrate, identify, evaluate_inertia,
-# compare_baselines, robustness, benchmark, sweep, train_rl)
+# compare_baselines, robustness, ablation, benchmark, sweep, train_rl)
 COMMANDS: dict[str, str] = {
     "run": "run a drift task in MuJoCo: summary, log, figures, video",
     "calibrate": "rebuild the primitive library and its lookup table, or check one",
@@ -26,6 +26,7 @@ COMMANDS: dict[str, str] = {
     "evaluate": "single inertia drifts from random states with each reference method",
     "compare": "the 8-shape with the planner, the baselines and the RL policy, side by side",
     "robustness": "the planner's target and robustness runs, tabulated",
+    "ablation": "the planner's additions, each off from tuned and on from paper, tabulated",
     "benchmark": "throughput of physics, closed loop and planner, written to JSON",
     "sweep": "Monte-Carlo robustness sweep on Dask: success rate per parameter bin",
     "train_rl": "train the deep-RL (PPO) drift baseline (needs the rl extra)",
