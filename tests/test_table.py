@@ -11,9 +11,11 @@ e.g. the centre of a 3 x 3 x 3 one, the weights spread over the neighbours by de
 
 from __future__ import annotations
 
+import io
 import json
 import shutil
 import time
+import zipfile
 
 import numpy as np
 import pytest
@@ -210,14 +212,17 @@ def test_interrupted_build_resumes_to_the_one_shot_table(built, tmp_path, monkey
                 chunk=5)
     assert len(calls) == 54 - 23  # only the missing entries
     assert not (out / ".partial").exists()
-    got, want = _arrays(out), _arrays(reference)
+    assert _arrays(out)["ccw_to_cw"].keys() == _arrays(reference)["ccw_to_cw"].keys()
+    got, want = load_table(out).arrays, load_table(reference).arrays
     for d in want:
         assert got[d].keys() == want[d].keys()
         for key in want[d]:
             if want[d][key].dtype.kind == "f":
                 # The weight solver warm-starts from its previous query, so a resumed build
-                # (other query order) agrees to the solver's tolerance, not to the last bit.
-                np.testing.assert_allclose(got[d][key], want[d][key], rtol=0, atol=1e-9,
+                # (other query order) agrees to the solver's tolerance, not to the last bit;
+                # the trajectories, stored as float32, to their last bit (one float32 step).
+                rtol = 2.0**-23 if key == "tau" else 0.0
+                np.testing.assert_allclose(got[d][key], want[d][key], rtol=rtol, atol=1e-9,
                                            err_msg=f"{d}:{key}")
             else:
                 np.testing.assert_array_equal(got[d][key], want[d][key], err_msg=f"{d}:{key}")
@@ -233,6 +238,54 @@ def test_interrupted_build_resumes_to_the_one_shot_table(built, tmp_path, monkey
     assert load_table(out, config=TableConfig.make(points=2)).shape("ccw_to_cw") == (2, 2, 2)
 
 
+def test_trajectories_are_stored_compactly_and_schema_1_still_loads(copy, monkeypatch):
+    """Schema 2: the trajectories as compressed float32 byte planes (loaded as float64, the
+    float32 rounding of what the build computed); a schema-1 table (float64, uncompressed)
+    still loads, to the same numbers up to that rounding."""
+    lib_dir, out = copy
+    built = {}
+    finish = tb._finish
+
+    def keep(out_dir, header, header_sha, done, *args):
+        built.update({d: np.concatenate([done[d][i]["tau"] for i in range(len(done[d]))])
+                      for d in done})
+        return finish(out_dir, header, header_sha, done, *args)
+
+    monkeypatch.setattr(tb, "_finish", keep)
+    build_table(lib_dir, "ideal", out_dir=out, workers=1, config=CONFIG, progress=False,
+                resume=False)
+    table = load_table(out, config=CONFIG)
+    manifest = json.loads((out / "table.json").read_text())
+    assert manifest["schema_version"] == 2
+    for d in ("ccw_to_cw", "cw_to_ccw"):
+        with np.load(out / f"{d}.npz") as npz:
+            assert "tau" not in npz.files
+            planes = npz["tau_planes"]
+            assert planes.dtype == np.uint8 and planes.shape == (5, 4, built[d].shape[0])
+            compressed = {i.compress_type for i in zipfile.ZipFile(out / f"{d}.npz").infolist()}
+            assert compressed == {zipfile.ZIP_DEFLATED}
+        tau = table.arrays[d]["tau"]
+        assert tau.dtype == np.float64 and tau.shape == built[d].shape
+        np.testing.assert_array_equal(tau, built[d].astype(np.float32))
+        # Every other array as built (float64).
+        assert table.arrays[d]["weights"].dtype == np.float64
+
+    # The same table in schema 1.
+    for d in ("ccw_to_cw", "cw_to_ccw"):
+        with np.load(out / f"{d}.npz") as npz:
+            arrays = {k: npz[k] for k in npz.files if k != "tau_planes"}
+        arrays["tau"] = built[d]
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        (out / f"{d}.npz").write_bytes(buf.getvalue())
+        manifest["directions"][d]["sha256"] = tb._sha256(buf.getvalue())
+    (out / "table.json").write_text(json.dumps({**manifest, "schema_version": 1}))
+    old = load_table(out, config=CONFIG)
+    for d in ("ccw_to_cw", "cw_to_ccw"):
+        np.testing.assert_array_equal(old.arrays[d]["tau"], built[d])
+        np.testing.assert_allclose(table.arrays[d]["tau"], built[d], rtol=2.0**-23, atol=0)
+
+
 def test_missing_corrupt_and_mismatched_tables_are_refused(copy):
     lib_dir, out = copy
     npz = out / "ccw_to_cw.npz"
@@ -246,14 +299,16 @@ def test_missing_corrupt_and_mismatched_tables_are_refused(copy):
         load_table(out)
     npz.write_bytes(data)
 
-    # Corrupt but re-hashed: the content checks behind the sha256 still catch it.
+    # Corrupt but re-hashed: the content checks behind the sha256 still catch it (in a zip
+    # header, or inside the compressed trajectories).
     manifest = json.loads((out / "table.json").read_text())
-    bad = data[:100] + b"\0" * 64 + data[164:]
-    npz.write_bytes(bad)
-    manifest["directions"]["ccw_to_cw"]["sha256"] = tb._sha256(bad)
-    (out / "table.json").write_text(json.dumps(manifest))
-    with pytest.raises(TableError, match=r"ccw_to_cw\.npz: (corrupt|.*shape|.*missing)"):
-        load_table(out)
+    for at in (100, len(data) // 2):
+        bad = data[:at] + b"\0" * 64 + data[at + 64:]
+        npz.write_bytes(bad)
+        manifest["directions"]["ccw_to_cw"]["sha256"] = tb._sha256(bad)
+        (out / "table.json").write_text(json.dumps(manifest))
+        with pytest.raises(TableError, match=r"ccw_to_cw\.npz: (corrupt|.*shape|.*missing)"):
+            load_table(out)
     npz.write_bytes(data)
 
     (out / "table.json").write_text('{"schema_version": 1, "libr')

@@ -143,9 +143,14 @@ def test_wheel_contents(installed):
                  "mjdrift-0.1.0.dist-info/licenses/LICENSE"):
         assert name in names, name
     assert any(n.startswith("mjdrift/_data/primitives/real/") for n in names)
+    # The nominal library's lookup table ships (the real-time reference); the friction
+    # libraries' tables, built locally, do not.
+    shipped = "mjdrift/_data/primitives/table/"
+    assert sorted(n for n in names if n.startswith(shipped)) == [
+        shipped + f for f in ("README.md", "ccw_to_cw.npz", "cw_to_ccw.npz", "table.json")]
     assert not [n for n in names if "__pycache__" in n or n.endswith(".pyc")
-                or "/table/" in n or n.startswith(("models/", "primitives/", "scripts/",
-                                                   "tests/"))]
+                or ("/table/" in n and not n.startswith(shipped))
+                or n.startswith(("models/", "primitives/", "scripts/", "tests/"))]
     entry_points = zipfile.ZipFile(wheel).read("mjdrift-0.1.0.dist-info/entry_points.txt")
     assert b"mjdrift = mjdrift.cli.main:main" in entry_points
 
@@ -158,11 +163,14 @@ def test_installed_copy_runs_outside_the_checkout(installed, tmp_path):
     where = _check(_run([venv / "bin" / "python", "-c",
                          "import mjdrift.resources as r; print(r.is_installed_copy()); "
                          "print(r.models_dir()); print(r.shipped_library_dir()); "
-                         "print(r.default_calibration_out())"], cwd=work, env=env))
-    copy, models, library, calibration_out = where.stdout.split("\n")[:4]
+                         "print(r.default_calibration_out()); "
+                         "from mjdrift.datadriven.table_cache import table_for; "
+                         "print(table_for().directory)"], cwd=work, env=env))
+    copy, models, library, calibration_out, table = where.stdout.split("\n")[:5]
     assert copy == "True"
     assert Path(models).is_relative_to(package) and Path(library).is_relative_to(package)
     assert not Path(calibration_out).is_relative_to(package.parent)
+    assert Path(table) == Path(library) / "table"  # the shipped table, no build at first use
 
     help_text = _check(_run([mjdrift, "--help"], cwd=work, env=env)).stdout
     for command in COMMANDS:

@@ -39,6 +39,7 @@ import shutil
 import sys
 import time
 import zipfile
+import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -56,7 +57,9 @@ __all__ = [
     "load_table_config", "build_table", "load_table", "LookupTable",
 ]
 
-TABLE_SCHEMA_VERSION = 1
+# 2: trajectories stored as float32 byte planes, compressed (1: float64, uncompressed).
+TABLE_SCHEMA_VERSION = 2
+_READABLE = (1, 2)  # schema versions load_table reads
 TABLE_FILE = CONFIG_DIR / "table.toml"
 MANIFEST = "table.json"
 PARTIAL = ".partial"
@@ -64,9 +67,11 @@ AXES = ("r", "beta", "V")
 _FIX = "re-run `python scripts/calibrate.py`"
 _FLAT = 1e-9  # scaled: an axis narrower than this has a single grid point
 _EDGE = 1e-9  # scaled: a query this far outside the grid box still counts as inside (round-off)
-# Keys of every per-direction .npz (chunks add "indices"); see _README.
+# Keys of every chunk .npz (with "indices"); see _README. A direction's .npz of schema 2
+# stores "tau" as "tau_planes" (_planes).
 _ENTRY_KEYS = ("points", "query_used", "weights", "projected", "distance", "T", "dx_b",
                "dy_b", "dpsi", "offsets", "tau")
+_BYTES = 4  # bytes of a stored trajectory value (float32)
 
 
 class TableError(LibraryError):
@@ -256,11 +261,32 @@ def _unpack(arrays: dict[str, np.ndarray]) -> list[dict[str, Any]]:
     } for i in range(len(arrays["T"]))]  # fmt: skip
 
 
-def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
-    # Uncompressed: trajectories in float64 barely compress, and loading stays a plain read.
+def _npz_bytes(arrays: dict[str, np.ndarray], compressed: bool = False) -> bytes:
+    # Chunks (a build's intermediate files) uncompressed and in float64: exact and fast.
     buf = io.BytesIO()
-    np.savez(buf, **arrays)
+    (np.savez_compressed if compressed else np.savez)(buf, **arrays)
     return buf.getvalue()
+
+
+def _planes(tau: np.ndarray) -> np.ndarray:
+    """Trajectories (rows, 5) as float32 byte planes (5, 4, rows) uint8: per column, plane k
+    holds byte k of every value. Along a smooth trajectory the sign, exponent and high
+    mantissa bytes barely change, so deflate packs these planes to 2/3 of the float32 values
+    as they are (the shipped table: 4.4 MB instead of 6.6 MB; float64 uncompressed: 14 MB).
+    float32 keeps 7 significant digits: 1e-7 rad/s, rad and m/s, 4e-6 rad/s of omega."""
+    f = np.ascontiguousarray(np.asarray(tau).T, dtype="<f4")  # (5, rows)
+    return np.ascontiguousarray(f.view(np.uint8).reshape(f.shape[0], -1, _BYTES)
+                                .transpose(0, 2, 1))
+
+
+def _from_planes(path: Path, planes: np.ndarray, fix: str) -> np.ndarray:
+    """The (rows, 5) float64 trajectories of :func:`_planes`."""
+    if planes.dtype != np.uint8 or planes.ndim != 3 or planes.shape[:2] != (len(COLUMNS),
+                                                                            _BYTES):
+        raise TableError(f"{path}: tau_planes is {planes.dtype} {planes.shape}, expected "
+                         f"uint8 ({len(COLUMNS)}, {_BYTES}, rows); {fix}")
+    f = np.ascontiguousarray(planes.transpose(0, 2, 1)).view("<f4")[..., 0]  # (5, rows)
+    return np.ascontiguousarray(f.T, dtype=np.float64)
 
 
 def _read_npz(path: Path, data: bytes, keys: tuple[str, ...],
@@ -273,7 +299,7 @@ def _read_npz(path: Path, data: bytes, keys: tuple[str, ...],
             return {k: npz[k] for k in keys}
     except TableError:
         raise
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
+    except (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError, KeyError) as exc:
         raise TableError(f"{path}: corrupt or truncated ({exc}); {fix}") from None
 
 
@@ -510,7 +536,9 @@ def _finish(out, header, header_sha, done, prims, lib, dd, tc, workers, elapsed)
             arrays[f"axis_{name}"] = axis
         arrays["library_states"] = np.array([p.initial_state for p in prims[d]])
         arrays["library_grid_points"] = np.array([p.grid_point for p in prims[d]])
-        data = _npz_bytes(arrays)
+        # Small enough to ship with the library (everything else stays float64).
+        arrays["tau_planes"] = _planes(arrays.pop("tau"))
+        data = _npz_bytes(arrays, compressed=True)
         _atomic_write(out / f"{d}.npz", data)
         directions[d] = {
             "file": f"{d}.npz", "sha256": _sha256(data), "entries": n,
@@ -675,9 +703,10 @@ def load_table(directory: str | Path, library_dir: str | Path | None = None, *,
         raise TableError(f"{path}: corrupt or truncated JSON ({exc}); {fix}") from None
     if not isinstance(manifest, dict):
         raise TableError(f"{path}: expected a JSON object; {fix}")
-    if manifest.get("schema_version") != TABLE_SCHEMA_VERSION:
-        raise TableError(f"{path}: schema_version {manifest.get('schema_version')!r}, this "
-                         f"mjdrift reads {TABLE_SCHEMA_VERSION}; rebuild the table: {fix}")
+    version = manifest.get("schema_version")
+    if version not in _READABLE:
+        raise TableError(f"{path}: schema_version {version!r}, this mjdrift reads "
+                         f"{' and '.join(map(str, _READABLE))}; rebuild the table: {fix}")
     try:
         kind = manifest["library"]["kind"]
         recorded_sha = manifest["library"]["manifest_sha256"]
@@ -716,8 +745,11 @@ def load_table(directory: str | Path, library_dir: str | Path | None = None, *,
         if _sha256(data) != files[d]["sha256"]:
             raise TableError(f"{fpath}: sha256 does not match {MANIFEST} (truncated or edited "
                              f"after the build); {fix}")
-        a = _read_npz(fpath, data, (*_ENTRY_KEYS, *(f"axis_{x}" for x in AXES),
+        stored = _ENTRY_KEYS if version == 1 else (*_ENTRY_KEYS[:-1], "tau_planes")
+        a = _read_npz(fpath, data, (*stored, *(f"axis_{x}" for x in AXES),
                                     "library_states"), fix)
+        if version != 1:
+            a["tau"] = _from_planes(fpath, a.pop("tau_planes"), fix)
         n = [int(v) for v in grids[d]["n"]]
         n_prims = len(lib.primitives(d))
         if files[d]["primitives"] != n_prims:
@@ -756,15 +788,19 @@ Written by `mjdrift.datadriven.table.build_table` (do not edit: every file is ch
   `config` (metric scales, weights, barycenter and table settings) and its `config_sha256`,
   `versions`, `build`, and `directions`: per direction its file, sha256, entry and projected
   counts, sample period `dt` (s) and the channel scaler used by the soft-DTW average.
-- `<direction>.npz` (numpy, uncompressed), N = n_r * n_beta * n_V entries, entry
+- `<direction>.npz` (numpy, compressed), N = n_r * n_beta * n_V entries, entry
   (i_r * n_beta + i_beta) * n_V + i_V for grid index (i_r, i_beta, i_V):
   `points` (N, 3) grid point; `query_used` (N, 3) the point the weights reproduce (its
   projection onto the hull of the library's initial states when `projected`); `weights`
   (N, n) over the library's primitives (order of `library_states` (n, 3));
   `projected` (N,) bool; `distance` (N,) scaled distance to the hull; `T` (N,) samples;
-  `dx_b`, `dy_b` (N,) m and `dpsi` (N,) rad; `tau` (sum T, 5) the trajectories one after
-  the other, columns r, beta, V, omega, delta (rad/s, rad, m/s, rad/s, rad), entry i in rows
-  `offsets[i]:offsets[i+1]`; `axis_r`, `axis_beta`, `axis_V` the grid axes.
+  `dx_b`, `dy_b` (N,) m and `dpsi` (N,) rad; the trajectories one after the other, columns
+  r, beta, V, omega, delta (rad/s, rad, m/s, rad/s, rad), entry i in rows
+  `offsets[i]:offsets[i+1]`, stored as `tau_planes` (5, 4, sum T) uint8: the float32
+  little-endian values of column c, byte k of each in `tau_planes[c, k]` (so `tau` (sum T, 5)
+  = `tau_planes.transpose(0, 2, 1).copy().view("<f4")[..., 0].T`); `axis_r`, `axis_beta`,
+  `axis_V` the grid axes; `library_states` (n, 3) and `library_grid_points` (n, 3).
 - `.partial/` exists only while a build is unfinished: `header.json` and chunk files of
-  finished entries (same arrays plus `indices`), reused by a resumed build.
+  finished entries (uncompressed, `tau` (rows, 5) float64, plus `indices`), reused by a
+  resumed build.
 """
