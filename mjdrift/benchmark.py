@@ -13,12 +13,13 @@ What :func:`run_benchmarks` measures (keys of the JSON written by ``scripts/benc
   controller in the loop (``sustained_controller_us`` per call);
 - ``closed_loop_rtf``: simulated seconds per wall-clock second of a full figure-8 run through
   :func:`mjdrift.runner.run_episode` (entry, planner, controllers, physics, logging,
-  summary) with the planner's reference method (default "online"), and
+  summary) with the planner's reference method (default "table", the real-time one), and
   ``closed_loop_vs_raw``: its physics steps per second over the raw rate; ``closed_loop``
   has the details (per-mode control-step statistics, the time spent building references at
   the switches, a breakdown of the wall time, ``setup_s``: the simulator's construction
   inside the run, cold as in a fresh process and cached as in these runs),
-  ``closed_loop_table`` the same run with the lookup table (the real-time reference);
+  ``closed_loop_table`` the same run with the lookup table when the headline run used another
+  reference;
 - ``control_step_us``: median, p99, max, mean and count over 1 ms of the driver call
   (planner + controllers) of every step of that run;
 - ``weights_us``, ``predict_us``: :meth:`WeightSolver.solve` and :meth:`PrimitiveSet.predict`
@@ -218,7 +219,7 @@ def _timed_run(task, laps: int, params: Params, reference: str, library: Path | 
 
 
 def closed_loop(params: Params | None = None, laps: int = 2, *, task_name: str = "figure8",
-                reference: str = "online", library: Path | None = None,
+                reference: str = "table", library: Path | None = None,
                 max_time: float | None = None, raw_rate: float | None = None,
                 repeats: int = 1, replay: bool = True,
                 paired_raw: Simulator | None = None,
@@ -425,7 +426,7 @@ def _module(key: tuple[str, int, str]) -> str:
 
 
 def profile_closed_loop(params: Params | None = None, laps: int = 2, *,
-                        task_name: str = "figure8", reference: str = "online",
+                        task_name: str = "figure8", reference: str = "table",
                         library: Path | None = None, max_time: float | None = None,
                         top: int = 15) -> dict[str, Any]:
     """cProfile of one closed-loop run (driver construction excluded): the ``top`` functions
@@ -637,7 +638,7 @@ def calibration_timing(workers: int = 2, table: bool = True, progress: bool = Tr
 
 # --- all of it -------------------------------------------------------------------------------
 
-def run_benchmarks(params: Params | None = None, *, laps: int = 2, reference: str = "online",
+def run_benchmarks(params: Params | None = None, *, laps: int = 2, reference: str = "table",
                    profile: bool = True, calibrate: bool = False, calibrate_table: bool = True,
                    workers: int = 2, table_loop: bool = True, table_repeats: int = 3,
                    raw_steps: int = 20000, control_steps: int = 2000,

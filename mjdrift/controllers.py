@@ -92,7 +92,7 @@ class DriverController:
         return list(getattr(self.driver, "references", []))
 
 
-def load_primitive_set(library: Path | None = None, reference: str = "online"):
+def load_primitive_set(library: Path | None = None, reference: str = "table"):
     """The calibrated (real) primitives of ``library`` (default: the shipped ``primitives/``)
     for the planner, averaged by ``reference``; for ``"table"`` the library's lookup table,
     else its cached one, built at first use (minutes, announced:
@@ -113,7 +113,7 @@ def load_primitive_set(library: Path | None = None, reference: str = "online"):
 
 def make_driver(task: Task, params: Params, wheel_radius: float,
                 library: Path | None = None, settle_filter: float = 0.0,
-                reference: str = "online", controller: str = "planner",
+                reference: str = "table", controller: str = "planner",
                 primitives=None) -> Driver:
     """The driver for ``task``: entry + sustained drift for one circle, the primitive planner
     (with the real primitives of ``library``, averaged by ``reference``) for several.
@@ -140,7 +140,7 @@ def make_driver(task: Task, params: Params, wheel_radius: float,
 
 
 def make(name: str = "planner", *, library: str | Path | None = None,
-         reference: str = "online", preload: bool = False,
+         reference: str = "table", preload: bool = False,
          policy: str | Path | None = None) -> DriverController:
     """The project's controller ``name`` (one of :data:`CONTROLLERS`).
 

@@ -9,7 +9,7 @@ describes either a distribution to sample or a fixed list of named runs:
   optionally ``max_time_s`` (simulated time limit of a run; default ``metrics.toml``).
 - ``[controller]``: ``name`` (one of ``mjdrift.controllers.CONTROLLERS``: planner,
   sustained, no_planner, model_inversion, ...) and ``reference`` (online, table, linear,
-  nearest).
+  nearest; default table, the real-time one).
 - ``[[friction]]`` (one table per range): ``scale = [low, high]`` (uniform), ``library``
   ("nominal" = the shipped library, the name of a shipped library folder such as
   "friction_0.8", or a library folder relative to the sweep file) and ``weight`` (the chance
@@ -381,7 +381,7 @@ def sweep_config_from_dict(data: Mapping[str, Any], source: str = "<memory>",
         max_time = r.number(sweep["max_time_s"], "[sweep] max_time_s", positive=True)
     ctl = r.keys(data.get("controller", {}), "[controller]", CONTROLLER_KEYS)
     controller = r.string(ctl.get("name", "planner"), "[controller] name", controller_names())
-    reference = r.string(ctl.get("reference", "online"), "[controller] reference",
+    reference = r.string(ctl.get("reference", "table"), "[controller] reference",
                          reference_names())
     report = r.keys(data.get("report", {}), "[report]", ("goal", "bins"))
     goal = r.number(report.get("goal", 0.98), "[report] goal", low=0.0, high=1.0)

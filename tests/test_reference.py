@@ -150,3 +150,24 @@ def test_the_reference_of_a_prediction_is_the_predicted_one(lib, method):
         assert (tracked.T, tracked.displacement) == (pred.T, pytest.approx(pred.displacement))
         assert tracked.grid_point == moved  # labelled with the state it was asked for
         assert alone.T != tracked.T
+
+
+def test_the_default_reference_is_the_table():
+    """The real-time method is the default of the controllers, the benchmark, the comparison
+    and the sweeps (the run command and the runner switch separately)."""
+    import inspect
+
+    from mjdrift import benchmark, controllers
+    from mjdrift.cli import benchmark as cli_benchmark
+    from mjdrift.cli import compare as cli_compare
+    from mjdrift.sweep_config import sweep_config_from_dict
+
+    for fn in (controllers.make, controllers.make_driver, controllers.load_primitive_set,
+               benchmark.run_benchmarks, benchmark.closed_loop, benchmark.profile_closed_loop):
+        assert inspect.signature(fn).parameters["reference"].default == "table", fn.__name__
+    for parser in (cli_benchmark.build_parser(), cli_compare.build_parser()):
+        assert parser.parse_args([]).reference == "table"
+    config = sweep_config_from_dict({
+        "schema_version": 1, "sweep": {"name": "s", "runs": 1, "tasks": ["figure8"]},
+        "friction": [{"scale": [1.0, 1.0]}]})
+    assert config.reference == "table"

@@ -40,9 +40,10 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
                         help="replace an existing --out file")
     parser.add_argument("--laps", type=int, default=2,
                         help="laps of the figure-8 closed loop (default 2)")
-    parser.add_argument("--reference", default="online",
+    parser.add_argument("--reference", default="table",
                         choices=REFERENCE_METHODS,
-                        help="reference method of the planner (default: online)")
+                        help="reference method of the planner (default: table, the real-time "
+                             "one)")
     parser.add_argument("--no-profile", action="store_true",
                         help="skip the cProfile run of the closed loop")
     parser.add_argument("--no-table-loop", action="store_true",

@@ -67,8 +67,9 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true",
                    help="replace an earlier comparison in --out (deleted first)")
     p.add_argument("--reference", choices=REFERENCE_METHODS,
-                   default="online",
-                   help="how the planner averages primitives (default online; see the run command)")
+                   default="table",
+                   help="how the planner averages primitives (default table, the real-time "
+                        "one; see the run command)")
     p.add_argument("--max-time", type=float, default=None, metavar="S",
                    help="simulated time limit per method in s (default from metrics.toml)")
     p.add_argument("--quiet", action="store_true", help="no progress output")

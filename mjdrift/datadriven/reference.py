@@ -23,16 +23,22 @@ Methods (:data:`~mjdrift.datadriven.REFERENCE_METHODS`):
 
 from __future__ import annotations
 
+import functools
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
 from mjdrift.datadriven import REFERENCE_METHODS, DataDrivenConfig, load_datadriven_config
-from mjdrift.datadriven.barycenter import ChannelScaler, linear_average, softdtw_average
 from mjdrift.datadriven.weights import WeightSolver
 from mjdrift.primitives.primitive import DIRECTIONS, Primitive
+
+if TYPE_CHECKING:
+    from mjdrift.datadriven.barycenter import ChannelScaler
+
+# The averaging methods import mjdrift.datadriven.barycenter when they are built: its tslearn
+# import takes seconds, which the table and nearest methods need not pay.
 
 METHODS = REFERENCE_METHODS
 
@@ -99,10 +105,16 @@ class OnlineReference(_AveragedReference):
 
     name = "online"
 
+    def __init__(self, data: PrimitiveSet):
+        from mjdrift.datadriven.barycenter import softdtw_average
+
+        super().__init__(data)
+        self._softdtw_average = softdtw_average
+
     def _average(self, direction, weights, grid_point):
         d = self.data
-        return softdtw_average(d.primitives[direction], weights, d.scalers[direction],
-                               d.config.barycenter, grid_point=grid_point)
+        return self._softdtw_average(d.primitives[direction], weights, d.scalers[direction],
+                                     d.config.barycenter, grid_point=grid_point)
 
 
 class LinearReference(_AveragedReference):
@@ -110,8 +122,15 @@ class LinearReference(_AveragedReference):
 
     name = "linear"
 
+    def __init__(self, data: PrimitiveSet):
+        from mjdrift.datadriven.barycenter import linear_average
+
+        super().__init__(data)
+        self._linear_average = linear_average
+
     def _average(self, direction, weights, grid_point):
-        return linear_average(self.data.primitives[direction], weights, grid_point=grid_point)
+        return self._linear_average(self.data.primitives[direction], weights,
+                                    grid_point=grid_point)
 
 
 class _EntryReference(ReferenceMethod):
@@ -202,10 +221,17 @@ class PrimitiveSet:
             # Columns: T, dx_b, dy_b, dpsi, terminal r, beta, V (averaged linearly).
             self.linear[direction] = np.array(
                 [[p.T, p.dx_b, p.dy_b, p.dpsi, *p.terminal_state] for p in prims])
-        # Per direction: mirrored r, beta and delta would blur one shared standardisation.
-        self.scalers = {d: ChannelScaler.fit(self.primitives[d]) for d in DIRECTIONS}
         self.scales = np.array(self.config.metric.as_tuple())
         self.reference_method: ReferenceMethod = METHOD_CLASSES[method](self)
+
+    @functools.cached_property
+    def scalers(self) -> dict[str, ChannelScaler]:
+        """Per direction, the channel standardisation of the soft-DTW average (computed at
+        first use)."""
+        from mjdrift.datadriven.barycenter import ChannelScaler
+
+        # Per direction: mirrored r, beta and delta would blur one shared standardisation.
+        return {d: ChannelScaler.fit(self.primitives[d]) for d in DIRECTIONS}
 
     @classmethod
     def from_library(cls, library, method: str = "online",
