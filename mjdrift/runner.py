@@ -396,7 +396,7 @@ def run_episode(task: Task, laps: int, *, params=None, perturbation=None, noise:
                 seed: int = 0, progress: bool = False, max_time: float | None = None,
                 settings=None, record_frames: bool = False, library: Path | None = None,
                 command_line: Sequence[str] | None = None, driver=None,
-                reference: str = "online", controller: str = "planner",
+                reference: str = "table", controller: str = "planner",
                 start: str = "rest") -> Episode:
     """:func:`run` on a new environment of ``task`` with the project's controller
     ``controller`` (``library``, ``reference`` for the planner), or with ``driver`` (a driver

@@ -34,14 +34,14 @@ def _case(name):
 def test_the_twelve_runs_of_the_fixed_sweep():
     config = _script().load_config()
     assert config.fixed and [c.name for c in config.cases] == [
-        "figure8_20", "three_circle_10", "olympic_5", "table", "f08_own_lib",
+        "figure8_20", "three_circle_10", "olympic_5", "online", "f08_own_lib",
         "f08_nominal_lib", "f12_own_lib", "f12_nominal_lib", "delay40", "noise_s0",
         "noise_s1", "noise_s2"]
     runs = {c.name: c for c in config.cases}
     assert (runs["figure8_20"].task, runs["figure8_20"].laps) == ("figure8", 20)
     assert (runs["three_circle_10"].task, runs["three_circle_10"].laps) == ("three_circle", 10)
     assert (runs["olympic_5"].task, runs["olympic_5"].laps) == ("olympic_rings", 5)
-    assert runs["table"].reference == "table" and runs["delay40"].delay_ms == 40.0
+    assert runs["online"].reference == "online" and runs["delay40"].delay_ms == 40.0
     for name, scale in (("f08", 0.8), ("f12", 1.2)):
         own, nominal = runs[f"{name}_own_lib"], runs[f"{name}_nominal_lib"]
         assert own.friction_scale == nominal.friction_scale == scale
@@ -52,7 +52,7 @@ def test_the_twelve_runs_of_the_fixed_sweep():
     others = [c for c in config.cases if not c.name.startswith("noise")]
     assert not any(c.noise for c in others)
     assert all(c.start == "rest" and c.controller == "planner" for c in config.cases)
-    assert all(c.reference == "online" for c in config.cases if c.name != "table")
+    assert all(c.reference == "table" for c in config.cases if c.name != "online")
     assert config.save_runs  # each run's folder, as the run command writes it
 
 

@@ -286,7 +286,7 @@ def test_every_controller_and_reference_is_accepted_and_shipped_configs_load():
                 (name, reference)
     default = load_sweep_config(DEFAULT_CONFIG)
     assert (default.runs, default.laps, default.tasks, default.reference) == \
-        (200, 5, ("figure8",), "online")
+        (200, 5, ("figure8",), "table")
     assert [(f.low, f.high, f.library) for f in default.friction] == [(0.95, 1.05, "nominal")]
     assert (default.delay_ms.low, default.delay_ms.high, default.noise_probability) == \
         (10.0, 40.0, 0.5)

@@ -5,7 +5,7 @@
 
 (``python scripts/robustness.py ...`` is the same.) The runs are a fixed sweep,
 ``mjdrift/config/sweeps/robustness.toml`` (one ``[[case]]`` per run: the 8-shape 20 laps,
-three circles 10, Olympic rings 5, the lookup table, friction x0.8 / x1.2 with the nominal and
+three circles 10, Olympic rings 5, the online barycenter, friction x0.8 / x1.2 with the nominal and
 the matching library, 40 ms delay, noise with three seeds), run on the sweep machinery
 (:mod:`mjdrift.sweep`: a Dask LocalCluster with one warm worker per core, or the cluster of
 ``--scheduler``). Each run's row goes to ``DIR/results.jsonl`` and its folder (summary.json,

@@ -74,11 +74,13 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
                    help="noisy motion-capture pose + Kalman filter for the controller")
     p.add_argument("--seed", type=int, default=0, help="random seed of the noise (default 0)")
     p.add_argument("--reference", choices=REFERENCE_METHODS,
-                   default="online",
-                   help="how the planner averages primitives: the soft-DTW barycenter for the "
-                        "exact state (default, online: about 1-2 s per switch, not real time), "
-                        "the pre-computed lookup table (microseconds), a linear time warp, or "
-                        "the nearest single primitive")
+                   default="table",
+                   help="how the planner averages primitives: the pre-computed lookup table of "
+                        "soft-DTW averages (default, table: microseconds, real time; shipped "
+                        "for the packaged library, built once into a user cache for another), "
+                        "the soft-DTW barycenter for the exact state (online: about 1 s per "
+                        "switch, the simulation waits), a linear time warp, or the nearest "
+                        "single primitive")
     p.add_argument("--controller", choices=tuple(CONTROLLERS), default="planner",
                    help="what drives the circles: the primitive planner (default), "
                         "sustained drift on the first circle only (sustained), the "
