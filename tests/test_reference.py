@@ -113,14 +113,16 @@ def test_entry_methods_predict_and_track_their_entry(lib, direction, state):
 
     primitives = _fresh(lib, "table")
     assert type(primitives.reference_method) is TableReference
-    entry, info = table.query(direction, state)
+    _, info = table.query(direction, state)
     pred = primitives.predict(direction, state)
-    assert pred.entry is entry
+    blend = table.blend(direction, state)
     np.testing.assert_array_equal(pred.weights, table.weights(direction, info["index"]))
     assert (pred.projected, pred.distance) == (info["projected"], info["hull_distance"])
-    assert (pred.T, pred.displacement) == (entry.T, entry.displacement)
-    np.testing.assert_array_equal(pred.terminal, entry.terminal_state)
-    assert primitives.reference(direction, state) is entry
+    # The cheap prediction is what the blended reference does.
+    assert pred.T == blend.T
+    assert pred.displacement == pytest.approx(blend.displacement, abs=1e-12)
+    np.testing.assert_allclose(pred.terminal, blend.terminal_state, atol=1e-12)
+    _same_primitive(primitives.reference(direction, state, pred), blend)
 
     primitives = _fresh(lib, "nearest")
     assert type(primitives.reference_method) is NearestReference
@@ -144,8 +146,11 @@ def test_the_reference_of_a_prediction_is_the_predicted_one(lib, method):
     pred = primitives.predict("ccw_to_cw", planned)
     tracked = primitives.reference("ccw_to_cw", moved, pred)
     alone = primitives.reference("ccw_to_cw", moved)
-    if method in ("table", "nearest"):
+    if method == "nearest":
         assert tracked is pred.entry and alone is not pred.entry
+    elif method == "table":  # the blend made for the planned state
+        assert tracked.grid_point == planned and alone.grid_point == moved
+        assert (tracked.T, tracked.displacement) == (pred.T, pytest.approx(pred.displacement))
     else:
         assert (tracked.T, tracked.displacement) == (pred.T, pytest.approx(pred.displacement))
         assert tracked.grid_point == moved  # labelled with the state it was asked for
@@ -171,3 +176,24 @@ def test_the_default_reference_is_the_table():
         "schema_version": 1, "sweep": {"name": "s", "runs": 1, "tasks": ["figure8"]},
         "friction": [{"scale": [1.0, 1.0]}]})
     assert config.reference == "table"
+
+
+def test_the_table_blend_is_the_entry_on_a_grid_point_and_between_entries_elsewhere(lib):
+    _, table = lib
+    direction = "ccw_to_cw"
+    axes = table.grid(direction)
+    on = tuple(float(ax[1]) if len(ax) > 1 else float(ax[0]) for ax in axes)
+    entry, _ = table.query(direction, on)
+    blend = table.blend(direction, on)
+    assert blend.T == entry.T
+    np.testing.assert_allclose(blend.tau, entry.tau, atol=1e-9)
+    # Halfway along r between two grid points: the mean of their outcomes.
+    if len(axes[0]) > 1:
+        half = (0.5 * float(axes[0][1] + axes[0][2]), *on[1:])
+        a, _ = table.query(direction, (float(axes[0][1]), *on[1:]))
+        b, _ = table.query(direction, (float(axes[0][2]), *on[1:]))
+        mid = table.blend(direction, half)
+        assert mid.dx_b == pytest.approx(0.5 * (a.dx_b + b.dx_b))
+        assert mid.T == round(0.5 * (a.T + b.T)) or abs(mid.T - 0.5 * (a.T + b.T)) <= 0.5
+    with pytest.raises(ValueError, match="finite"):
+        table.blend(direction, (float("nan"), 0.0, 1.0))

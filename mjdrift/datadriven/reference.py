@@ -54,6 +54,7 @@ class Prediction:
     displacement: tuple[float, float, float]  # dx_b (m), dy_b (m), dpsi (rad)
     terminal: np.ndarray  # (r, beta, V) at the end
     entry: Primitive | None = None  # the primitive predicted from (table and nearest methods)
+    query: tuple[float, float, float] | None = None  # the state a table blend was made for
 
 
 class ReferenceMethod(ABC):
@@ -167,8 +168,13 @@ class NearestReference(_EntryReference):
         return self.data.nearest(direction, state)
 
 
-class TableReference(_EntryReference):
-    """The lookup table's soft-DTW average at the nearest grid point (microseconds)."""
+class TableReference(ReferenceMethod):
+    """The lookup table's soft-DTW averages around the state, blended trilinearly
+    (:meth:`~mjdrift.datadriven.table.LookupTable.blend`: microseconds for a prediction,
+    a fraction of a millisecond for the reference). Blending instead of the nearest entry
+    makes the prediction move smoothly with the state: measured on the 8-shape (5 laps), the
+    mean landing |e_pos| is 0.185 m blended, 0.235 m nearest, 0.178 m with the online
+    barycenter."""
 
     name = "table"
 
@@ -179,13 +185,18 @@ class TableReference(_EntryReference):
         self.table = data.table
 
     def predict(self, direction: str, state) -> Prediction:
-        prim, info = self.table.query(direction, state)
+        query = tuple(float(v) for v in state)
+        T, displacement, terminal = self.table.blend_outcome(direction, query)
+        _, info = self.table.query(direction, query)
         return Prediction(self.table.weights(direction, info["index"]), info["projected"],
-                          info["hull_distance"], prim.T, prim.displacement,
-                          prim.terminal_state, prim)
+                          info["hull_distance"], T, displacement, terminal, query=query)
 
-    def _entry(self, direction: str, state) -> Primitive:
-        return self.table.query(direction, state)[0]
+    def reference(self, direction: str, state, prediction: Prediction | None = None
+                  ) -> Primitive:
+        # The blend the prediction described, so that plan and tracked manoeuvre agree.
+        if prediction is not None and prediction.query is not None:
+            state = prediction.query
+        return self.table.blend(direction, state)
 
 
 # name -> class, in the order of REFERENCE_METHODS

@@ -599,6 +599,10 @@ class LookupTable:
                 for lo, hi, n, s in zip(g["lo"], g["hi"], g["n"], self.scale, strict=True))
             self._entries[d] = self._make_entries(d, arrays[d], float(
                 manifest["directions"][d]["dt"]))
+        # Per direction, per entry: T, dx_b, dy_b, dpsi and the terminal (r, beta, V), for the
+        # blended predictions of every control step (no trajectory needed there).
+        self._outcomes = {d: np.array([[p.T, *p.displacement, *p.terminal_state]
+                                       for p, *_ in self._entries[d]]) for d in DIRECTIONS}
 
     def _make_entries(self, d: str, a: dict, dt: float) -> list[tuple[Primitive, tuple, bool,
                                                                        float]]:
@@ -667,6 +671,60 @@ class LookupTable:
             "outside": outside > _EDGE, "outside_distance": outside, "projected": projected,
             "hull_distance": hull_distance,
         }
+
+    def corners(self, direction: str, state) -> list[tuple[int, float]]:
+        """The grid points around reduced ``state`` (clamped to the grid box) and their
+        trilinear weights, as (flat entry index, weight) pairs with the weights summing to 1;
+        one point per flat axis, two per other axis (state validated as by :meth:`query`)."""
+        self.query(direction, state)  # the same checks and errors
+        parts: list[list[tuple[int, float]]] = []
+        for xa, (lo, step, n, _hi, _s) in zip((float(v) for v in state),
+                                             self._grid[direction], strict=True):
+            if n == 1:
+                parts.append([(0, 1.0)])
+                continue
+            u = min(max((xa - lo) / step, 0.0), n - 1.0)
+            k = min(int(u), n - 2)
+            f = u - k
+            parts.append([(k, 1.0 - f), (k + 1, f)])
+        _, nj, nk = self.shape(direction)
+        return [((i * nj + j) * nk + k, wi * wj * wk)
+                for i, wi in parts[0] for j, wj in parts[1] for k, wk in parts[2]
+                if wi * wj * wk > 0.0]
+
+    def blend_outcome(self, direction: str, state
+                      ) -> tuple[int, tuple[float, float, float], np.ndarray]:  # fmt: skip
+        """What :meth:`blend` would give, without the trajectories (every control step):
+        T (samples), displacement (dx_b m, dy_b m, dpsi rad), terminal (r, beta, V)."""
+        corners = self.corners(direction, state)
+        rows = self._outcomes[direction][[i for i, _ in corners]]
+        v = np.array([w for _, w in corners]) @ rows
+        T = max(2, int(round(float(v[0]))))
+        return T, (float(v[1]), float(v[2]), float(v[3])), v[4:7]
+
+    def blend(self, direction: str, state) -> Primitive:
+        """The stored averages around reduced ``state`` blended trilinearly: T, displacement
+        and, after each is resampled onto the blended length (start and end kept), the
+        trajectories. Neighbouring entries are a quarter of a library spacing apart and
+        nearly alike, so the blend is smooth in the state where :meth:`query` steps."""
+        entries = self._entries[direction]
+        corners = self.corners(direction, state)
+        prims = [entries[i][0] for i, _ in corners]
+        w = np.array([wi for _, wi in corners])
+        T = max(2, int(round(float(w @ [p.T for p in prims]))))
+        grid = np.linspace(0.0, 1.0, T)
+        tau = np.zeros((T, prims[0].tau.shape[1]))
+        for wi, p in zip(w, prims, strict=True):
+            src = np.linspace(0.0, 1.0, p.T)
+            tau += wi * np.column_stack([np.interp(grid, src, p.tau[:, c])
+                                         for c in range(p.tau.shape[1])])
+        disp = w @ np.array([p.displacement for p in prims])
+        return Primitive(direction=direction, kind=self.kind, dt=prims[0].dt, tau=tau,
+                         dx_b=float(disp[0]), dy_b=float(disp[1]), dpsi=float(disp[2]),
+                         grid_point=tuple(float(v) for v in state),
+                         info={"method": "table (blended)",
+                               "table_indices": [i for i, _ in corners],
+                               "table_weights": w.tolist()})
 
     def weights(self, direction: str, index: tuple[int, int, int]) -> np.ndarray:
         """Weights of grid point ``index`` over the candidate primitives it was built on (the
