@@ -14,6 +14,11 @@ from mjdrift.tasks import load_task
 MAX_E_POS = 0.15  # m
 MAX_E_SLIP = 0.25  # rad
 MAX_E_DIR = 0.35  # rad
+# What the settled window leaves out, as the shipped library and planner do today (measured:
+# 8-shape 5 laps, mean landing |e_pos| 0.185 m, off-circle p99 0.31 m); the targets,
+# 0.08 m and 0.15 m, are not met yet.
+MEAN_LANDING_E_POS = 0.25  # m, at the hand-over, mean over the run
+OFF_CIRCLE_P99 = 0.40  # m, the path after the entry
 
 
 def _run(task, laps):
@@ -43,6 +48,12 @@ def _check(summary, laps):
     confined = summary["confined"]
     assert confined["within_box"]
     assert confined["max_distance_to_circles_m"] <= 0.6
+    # Every transition landed on its circle, and the landings are as close as the planner
+    # gets them today.
+    landing = summary["landing"]
+    assert landing["count"] == len(transitions) and landing["unlanded"] == 0
+    assert landing["mean_e_pos"] <= MEAN_LANDING_E_POS, landing
+    assert summary["off_circle"]["p99_m"] <= OFF_CIRCLE_P99, summary["off_circle"]
 
 
 def test_figure8_several_laps():
