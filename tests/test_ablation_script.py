@@ -10,7 +10,9 @@ SUMMARY = {
     "bounded": True, "laps_completed": 5, "laps_requested": 5, "transitions_succeeded": 10,
     "transitions_attempted": 10, "entry_time_s": 9.7, "failure": None, "sim_time_s": 120.0,
     "settled": {"max_abs_e_pos": 0.1, "max_abs_e_slip": 0.2, "max_abs_e_dir": 0.05},
-    "growth": None, "confined": {"within_box": True, "max_distance_to_circles_m": 0.44},
+    "growth": {"first_lap": 1, "last_lap": 5, "e_pos": {"ratio": 1.1}, "e_slip": {"ratio": 0.9},
+               "e_dir": {"ratio": None}, "within": True},
+    "confined": {"within_box": True, "max_distance_to_circles_m": 0.44},
     "landing": {"count": 10, "mean_e_pos": 0.2, "worst_e_pos": 0.3, "worst_e_slip": 0.05},
     "off_circle": {"p99_m": 0.25, "max_m": 0.44},
 }
@@ -35,6 +37,9 @@ def test_a_subset_keeps_the_indices_of_the_whole():
     assert len(whole) == 18 * 11 and len(set(whole.values())) == len(whole)
     assert [(s.name, s.planner) for s in part] == [("paper+dwell/delay40", "paper+dwell")]
     assert part[0].index == whole["paper+dwell/delay40"]
+    # A combination outside the eighteen comes after them.
+    (combo,) = ablation.samples(config, ["tuned-dwell-approach"], ["delay40"])
+    assert combo.index == 18 * 11 + 5 and combo.planner == "tuned-dwell-approach"
 
 
 def test_the_table_from_finished_rows(tmp_path, capsys):
@@ -49,11 +54,11 @@ def test_the_table_from_finished_rows(tmp_path, capsys):
     (record,) = data["variants"]
     assert record["variant"] == "tuned" and record["bounded"] == 1
     assert record["landing_e_pos_mean_m"] == 0.2 and record["off_circle_p99_worst_m"] == 0.25
-    assert "| tuned | 1/1 | 10/10 | 0.200 | 0.300 | 0.250 | 0.250 | - |" in (
+    assert "| tuned | 1/1 | 1/1 | 10/10 | 0.200 | 0.300 | 0.250 | 0.250 | - |" in (
         tmp_path / "ablation.md").read_text()
 
 
 def test_bad_input_is_one_line(tmp_path, capsys):
     assert ablation.main(["--variants", "tuned-warp", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
-    assert "unknown tuned-warp" in err and err.count("\n") == 1
+    assert "unknown planner addition(s) warp" in err and err.count("\n") == 1

@@ -45,8 +45,12 @@ def variants() -> list[str]:
 
 def samples(config: SweepConfig, chosen: list[str], cases: list[str]) -> list:
     """The sweep samples: each chosen case under each chosen variant; the index is fixed by
-    the full variant and case lists, so a subset reuses (and extends) the same results."""
-    every_variant, every_case = variants(), [c.name for c in config.cases]
+    the full variant and case lists, so a subset reuses (and extends) the same results (a
+    variant outside :func:`variants`, such as "tuned-approach-dwell", comes after them in
+    the order given)."""
+    every_variant = variants()
+    every_variant += [v for v in chosen if v not in every_variant]
+    every_case = [c.name for c in config.cases]
     out = []
     for variant in chosen:
         for case in config.cases:
@@ -78,13 +82,14 @@ def summarise(rows) -> list[dict]:
         out.append({
             "variant": variant, "runs": len(rs),
             "bounded": sum(bool(r.metrics and r.metrics.bounded) for r in rs),
+            # the sweep's rule: bounded, no growth, every transition settled, inside the box
+            "passed": sum(bool(r.success) for r in rs),
             "transitions": f"{settled}/{attempted}",
             "landing_e_pos_mean_m": statistics.fmean(mean_land) if mean_land else None,
             "landing_e_pos_worst_m": max(worst_land) if worst_land else None,
             "off_circle_p99_mean_m": statistics.fmean(p99) if p99 else None,
             "off_circle_p99_worst_m": max(p99) if p99 else None,
-            "not_bounded": [r.name.split("/", 1)[1] for r in rs
-                            if not (r.metrics and r.metrics.bounded)],
+            "not_passed": [r.name.split("/", 1)[1] for r in rs if not r.success],
         })
     return out
 
@@ -93,15 +98,16 @@ def markdown(records: list[dict]) -> str:
     def num(v):
         return "-" if v is None else f"{v:.3f}"
 
-    lines = ["| variant | bounded | transitions settled | landing e_pos mean (m) | "
+    lines = ["| variant | bounded | passed | transitions settled | landing e_pos mean (m) | "
              "landing e_pos worst (m) | off-circle p99 mean (m) | off-circle p99 worst (m) | "
-             "not bounded |", "|---|---|---|---|---|---|---|---|"]
+             "not passed |", "|---|---|---|---|---|---|---|---|---|"]
     for r in records:
         lines.append(
-            f"| {r['variant']} | {r['bounded']}/{r['runs']} | {r['transitions']} | "
+            f"| {r['variant']} | {r['bounded']}/{r['runs']} | {r['passed']}/{r['runs']} | "
+            f"{r['transitions']} | "
             f"{num(r['landing_e_pos_mean_m'])} | {num(r['landing_e_pos_worst_m'])} | "
             f"{num(r['off_circle_p99_mean_m'])} | {num(r['off_circle_p99_worst_m'])} | "
-            f"{', '.join(r['not_bounded']) or '-'} |")
+            f"{', '.join(r['not_passed']) or '-'} |")
     return "\n".join(lines) + "\n"
 
 
@@ -110,8 +116,9 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, default=Path("runs/ablation"), metavar="DIR",
                         help="output folder (default runs/ablation)")
     parser.add_argument("--variants", nargs="+", metavar="NAME", default=None,
-                        help="only these planner variants (default: all; e.g. tuned paper "
-                             "tuned-approach paper+dwell)")
+                        help="only these planner variants (default: the 18 of the ablation; "
+                             "any 'tuned-A-B' or 'paper+A+B' is accepted, e.g. tuned paper "
+                             "tuned-approach paper+dwell+approach)")
     parser.add_argument("--cases", nargs="+", metavar="NAME", default=None,
                         help="only these cases of ablation.toml (default: all)")
     where = parser.add_mutually_exclusive_group()
@@ -124,16 +131,21 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
+    from mjdrift.planner_variants import variant_overlay
+
     config = load_config()
     all_variants, all_cases = variants(), [c.name for c in config.cases]
     try:
         args = build_parser(prog).parse_args(argv)
-        for given, known, what in ((args.variants, all_variants, "--variants"),
-                                   (args.cases, all_cases, "--cases")):
-            unknown = sorted(set(given or ()) - set(known))
-            if unknown:
-                raise UsageError(f"{what}: unknown {', '.join(unknown)} (known: "
-                                 f"{', '.join(known)})")
+        unknown = sorted(set(args.cases or ()) - set(all_cases))
+        if unknown:
+            raise UsageError(f"--cases: unknown {', '.join(unknown)} (known: "
+                             f"{', '.join(all_cases)})")
+        for spec in args.variants or ():
+            try:
+                variant_overlay(spec)
+            except ValueError as exc:
+                raise UsageError(f"--variants: {exc}") from None
         if args.workers is not None and args.workers < 1:
             raise UsageError(f"--workers must be >= 1, got {args.workers}")
         if args.out.exists() and not args.out.is_dir():
@@ -143,7 +155,7 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
         return 2
     from mjdrift.sweep import SweepError, run_sweep
 
-    chosen = [v for v in all_variants if v in (args.variants or all_variants)]
+    chosen = list(dict.fromkeys(args.variants)) if args.variants else all_variants
     todo = samples(config, chosen, args.cases or all_cases)
 
     def announce(result) -> None:
