@@ -66,7 +66,8 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
                         help="delete a library in --out first (a fresh build; without it an "
                              "existing library there is resumed)")
     parser.add_argument("--no-table", action="store_true",
-                        help="skip the lookup table (the planner then needs --reference online)")
+                        help="skip the lookup table (the planner's 'table' reference then "
+                             "builds it into the user cache at first use)")
     parser.add_argument("--friction-scale", type=float, default=1.0, metavar="F",
                         help="calibrate on a car with F times the tyre friction of params.toml, "
                              "in [0.2, 5] (default 1; use a separate --out)")
