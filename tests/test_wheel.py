@@ -21,8 +21,8 @@ import pytest
 from mjdrift.cli import main as cli_main
 
 ROOT = Path(__file__).resolve().parent.parent
-COMMANDS = ("run", "calibrate", "identify", "evaluate", "compare", "robustness", "benchmark",
-            "sweep", "train_rl")
+COMMANDS = ("run", "calibrate", "identify", "evaluate", "compare", "robustness", "ablation",
+            "benchmark", "sweep", "train_rl")
 
 
 def _run(cmd, *, cwd=None, env=None, timeout=600):
