@@ -82,9 +82,10 @@ def _main(argv: list[str] | None, prog: str) -> int:
         return _error(prog, str(exc))
     table = None
     try:
-        from mjdrift.datadriven.table import load_table
+        from mjdrift.datadriven.table_cache import table_for
 
-        table = load_table(library / "table", library)
+        # Beside the library, else the user cache (built there once, with a progress bar).
+        table = table_for(library)
     except LibraryError as exc:
         print(f"{prog}: lookup table unavailable ({exc}); lut_barycenter skipped",
               file=sys.stderr)
