@@ -41,6 +41,30 @@ def check_run_options(laps: int, max_time: float | None, out: Path | None) -> No
         raise UsageError(f"--out: {out} exists and is not a directory")
 
 
+def add_cluster_options(parser: argparse.ArgumentParser) -> None:
+    """``--scheduler ADDRESS | --workers N`` and ``--quiet`` of the commands that run on Dask
+    (sweep, robustness, ablation); :func:`check_cluster_options` checks them."""
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="address of a running Dask scheduler (tcp://host:port) instead "
+                            "of a LocalCluster")
+    where.add_argument("--workers", type=int, default=None, metavar="N",
+                       help="worker processes of the LocalCluster (default: one per core)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def check_cluster_options(args: argparse.Namespace) -> None:
+    """--workers >= 1, a non-empty --scheduler and an --out that is a folder if it exists
+    (UsageError)."""
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    if args.scheduler is not None and not args.scheduler.strip():
+        raise UsageError("--scheduler needs an address (tcp://host:port)")
+    out = getattr(args, "out", None)
+    if out is not None and out.exists() and not out.is_dir():
+        raise UsageError(f"--out: {out} exists and is not a directory")
+
+
 def check_workers(workers: int, option: str = "--workers") -> None:
     """1 <= workers <= MAX_WORKERS (UsageError)."""
     if not 1 <= workers <= MAX_WORKERS:

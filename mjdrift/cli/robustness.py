@@ -25,7 +25,7 @@ import json
 import sys
 from pathlib import Path
 
-from mjdrift.cli import OneLineParser, UsageError
+from mjdrift.cli import OneLineParser, UsageError, add_cluster_options, check_cluster_options
 from mjdrift.sweep_config import SWEEPS_DIR, SweepConfig, load_sweep_config
 
 PROG = "robustness.py"  # the name in messages when not run as `mjdrift robustness`
@@ -96,22 +96,14 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
                         help="output folder (default runs/robustness)")
     parser.add_argument("--only", nargs="+", metavar="NAME", choices=run_names(),
                         help="run only these (default: all)")
-    where = parser.add_mutually_exclusive_group()
-    where.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                       help="address of a running Dask scheduler instead of a LocalCluster")
-    where.add_argument("--workers", type=int, default=None, metavar="N",
-                       help="worker processes of the LocalCluster (default: one per core)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_cluster_options(parser)
     return parser
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     try:
         args = build_parser(prog).parse_args(argv)
-        if args.workers is not None and args.workers < 1:
-            raise UsageError(f"--workers must be >= 1, got {args.workers}")
-        if args.out.exists() and not args.out.is_dir():
-            raise UsageError(f"--out: {args.out} exists and is not a directory")
+        check_cluster_options(args)
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
