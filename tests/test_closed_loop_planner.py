@@ -15,10 +15,10 @@ MAX_E_POS = 0.15  # m
 MAX_E_SLIP = 0.25  # rad
 MAX_E_DIR = 0.35  # rad
 # What the settled window leaves out, as the shipped library and planner do today (measured:
-# 8-shape 5 laps, mean landing |e_pos| 0.185 m, off-circle p99 0.31 m); the targets,
-# 0.08 m and 0.15 m, are not met yet.
-MEAN_LANDING_E_POS = 0.25  # m, at the hand-over, mean over the run
-OFF_CIRCLE_P99 = 0.40  # m, the path after the entry
+# 8-shape 10 laps, mean landing |e_pos| 0.04 m at the hand-over, off-circle p99 0.26 m); the
+# issue's p99 target of 0.15 m is not met yet.
+MEAN_LANDING_E_POS = 0.08  # m, at the hand-over, mean over the run
+OFF_CIRCLE_P99 = 0.32  # m, the path after the entry
 
 
 def _run(task, laps):
