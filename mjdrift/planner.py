@@ -12,7 +12,9 @@ Modes (the driver interface of :mod:`mjdrift.driver`):
   its end pose (dx_b, dy_b, dpsi) from the current pose and computes the predicted terminal
   error e_hat against circle k+1 (eq. error, with the primitive's terminal (r, beta, V)),
   scaled to one number. The switch happens at the best moment: the first local minimum of
-  e_hat below eps_end (one control step after it, when e_hat starts rising again);
+  e_hat below eps_end (one control step after it, when e_hat starts rising again), or with
+  ``switch_at_minimum`` off at the first e_hat within eps_end (the paper's rule; the additions
+  and their switches: :mod:`mjdrift.planner_variants`);
 - ``inertia`` towards circle k+1: the averaged primitive (by the reference method of the
   :class:`PrimitiveSet`) tracked with the feedforward/feedback law (yaw-rate gain scaled by
   ``tracking_rate_scale``) plus yaw feedback (``tracking_yaw_gain``); it ends when |e_slip|
