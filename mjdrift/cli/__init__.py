@@ -41,7 +41,8 @@ def check_run_options(laps: int, max_time: float | None, out: Path | None) -> No
         raise UsageError(f"--out: {out} exists and is not a directory")
 
 
-def add_cluster_options(parser: argparse.ArgumentParser) -> None:
+def add_cluster_options(parser: argparse.ArgumentParser,
+                        quiet_help: str = "no progress bar") -> None:
     """``--scheduler ADDRESS | --workers N`` and ``--quiet`` of the commands that run on Dask
     (sweep, robustness, ablation); :func:`check_cluster_options` checks them."""
     where = parser.add_mutually_exclusive_group()
@@ -50,7 +51,7 @@ def add_cluster_options(parser: argparse.ArgumentParser) -> None:
                             "of a LocalCluster")
     where.add_argument("--workers", type=int, default=None, metavar="N",
                        help="worker processes of the LocalCluster (default: one per core)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--quiet", action="store_true", help=quiet_help)
 
 
 def check_cluster_options(args: argparse.Namespace) -> None:

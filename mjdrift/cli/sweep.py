@@ -30,7 +30,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from mjdrift.cli import OneLineParser, UsageError
+from mjdrift.cli import OneLineParser, UsageError, add_cluster_options, check_cluster_options
 
 PROG = "sweep.py"  # the name in messages when not run as `mjdrift sweep`
 EXIT_MET, EXIT_SHORT, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -47,13 +47,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="output folder (default runs/sweep-<config name>); an existing one "
                         "resumes")
-    where = p.add_mutually_exclusive_group()
-    where.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                       help="address of a running Dask scheduler (tcp://host:port) instead "
-                            "of a LocalCluster")
-    where.add_argument("--workers", type=int, default=None, metavar="N",
-                       help="worker processes of the LocalCluster (default: one per core)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    add_cluster_options(p, quiet_help="no progress bar, no summary")
     return p
 
 
@@ -62,12 +56,7 @@ def check_options(args: argparse.Namespace) -> None:
         raise UsageError(f"--runs must be >= 1, got {args.runs}")
     if args.seed is not None and args.seed < 0:
         raise UsageError(f"--seed must be >= 0, got {args.seed}")
-    if args.workers is not None and args.workers < 1:
-        raise UsageError(f"--workers must be >= 1, got {args.workers}")
-    if args.out is not None and args.out.exists() and not args.out.is_dir():
-        raise UsageError(f"--out: {args.out} exists and is not a directory")
-    if args.scheduler is not None and not args.scheduler.strip():
-        raise UsageError("--scheduler needs an address (tcp://host:port)")
+    check_cluster_options(args)
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:

@@ -638,16 +638,7 @@ class LookupTable:
         (the grid point was outside the library's hull; its weights are those of its
         projection). The Primitive is shared and read-only. Raises ValueError for an unknown
         direction or a non-finite or malformed state."""
-        grid = self._grid.get(direction)
-        if grid is None:
-            raise ValueError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
-        try:
-            x0, x1, x2 = state
-            x = (float(x0), float(x1), float(x2))
-        except (TypeError, ValueError):
-            raise ValueError(f"state must be (r, beta, V), got {state!r}") from None
-        if not math.isfinite(x[0] + x[1] + x[2]):  # NaN or inf anywhere
-            raise ValueError(f"state (r, beta, V) must be finite, got {x}")
+        grid, x = self._checked(direction, state)
         flat = 0
         index = []
         d2 = 0.0
@@ -672,14 +663,28 @@ class LookupTable:
             "hull_distance": hull_distance,
         }
 
+    def _checked(self, direction: str, state) -> tuple[tuple, tuple[float, float, float]]:
+        """The grid of ``direction`` and ``state`` as three finite floats (ValueError
+        otherwise)."""
+        grid = self._grid.get(direction)
+        if grid is None:
+            raise ValueError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
+        try:
+            x0, x1, x2 = state
+            x = (float(x0), float(x1), float(x2))
+        except (TypeError, ValueError):
+            raise ValueError(f"state must be (r, beta, V), got {state!r}") from None
+        if not math.isfinite(x[0] + x[1] + x[2]):  # NaN or inf anywhere
+            raise ValueError(f"state (r, beta, V) must be finite, got {x}")
+        return grid, x
+
     def corners(self, direction: str, state) -> list[tuple[int, float]]:
         """The grid points around reduced ``state`` (clamped to the grid box) and their
         trilinear weights, as (flat entry index, weight) pairs with the weights summing to 1;
         one point per flat axis, two per other axis (state validated as by :meth:`query`)."""
-        self.query(direction, state)  # the same checks and errors
+        grid, x = self._checked(direction, state)
         parts: list[list[tuple[int, float]]] = []
-        for xa, (lo, step, n, _hi, _s) in zip((float(v) for v in state),
-                                             self._grid[direction], strict=True):
+        for xa, (lo, step, n, _hi, _s) in zip(x, grid, strict=True):
             if n == 1:
                 parts.append([(0, 1.0)])
                 continue
@@ -696,7 +701,10 @@ class LookupTable:
                       ) -> tuple[int, tuple[float, float, float], np.ndarray]:  # fmt: skip
         """What :meth:`blend` would give, without the trajectories (every control step):
         T (samples), displacement (dx_b m, dy_b m, dpsi rad), terminal (r, beta, V)."""
-        corners = self.corners(direction, state)
+        return self._blend_outcome(direction, self.corners(direction, state))
+
+    def _blend_outcome(self, direction: str, corners: list[tuple[int, float]]
+                       ) -> tuple[int, tuple[float, float, float], np.ndarray]:  # fmt: skip
         rows = self._outcomes[direction][[i for i, _ in corners]]
         v = np.array([w for _, w in corners]) @ rows
         T = max(2, int(round(float(v[0]))))
@@ -709,18 +717,17 @@ class LookupTable:
         nearly alike, so the blend is smooth in the state where :meth:`query` steps."""
         entries = self._entries[direction]
         corners = self.corners(direction, state)
+        T, disp, _ = self._blend_outcome(direction, corners)
         prims = [entries[i][0] for i, _ in corners]
         w = np.array([wi for _, wi in corners])
-        T = max(2, int(round(float(w @ [p.T for p in prims]))))
         grid = np.linspace(0.0, 1.0, T)
         tau = np.zeros((T, prims[0].tau.shape[1]))
         for wi, p in zip(w, prims, strict=True):
             src = np.linspace(0.0, 1.0, p.T)
             tau += wi * np.column_stack([np.interp(grid, src, p.tau[:, c])
                                          for c in range(p.tau.shape[1])])
-        disp = w @ np.array([p.displacement for p in prims])
         return Primitive(direction=direction, kind=self.kind, dt=prims[0].dt, tau=tau,
-                         dx_b=float(disp[0]), dy_b=float(disp[1]), dpsi=float(disp[2]),
+                         dx_b=disp[0], dy_b=disp[1], dpsi=disp[2],
                          grid_point=tuple(float(v) for v in state),
                          info={"method": "table (blended)",
                                "table_indices": [i for i, _ in corners],
