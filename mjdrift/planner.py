@@ -78,9 +78,12 @@ class PlannerDriver:
         self._revolutions = 0.0
         self._bearing: float | None = None
         self._armed = False
-        # Fallback bookkeeping: revolutions at the start of the watched revolution, the best
-        # prediction in it so far and the best of the previous one.
-        self._armed_at, self._best_seen, self._best_last = 0.0, math.inf, math.inf
+        # Fallback bookkeeping: revolutions watched with a prediction since the watched
+        # revolution began (steps that are not calm do not count), the revolutions at the
+        # previous step's prediction (None: that step made none), the best prediction of the
+        # watched revolution so far and the best of the previous one.
+        self._watched, self._rev_last = 0.0, None
+        self._best_seen, self._best_last = math.inf, math.inf
         self._e_prev = math.inf
         self._tracker: PrimitiveTracker | None = None
         self._k = 0
@@ -119,19 +122,9 @@ class PlannerDriver:
         prediction it came from."""
         # Python floats: this runs every control step, and numpy costs more than it saves on
         # 3-vectors (the prediction itself takes a numpy state).
-        x, y, psi, xdot, ydot, psidot = (state.tolist() if isinstance(state, np.ndarray)
-                                         else [float(v) for v in state])
-        reduced = (psidot, wrap_angle(math.atan2(ydot, xdot) - psi), math.hypot(xdot, ydot))
-        # The yaw rate of a sliding car jitters by a few hundredths; the primitives'
-        # displacements differ by metres across the grid, so the weights would amplify that
-        # jitter into a jumping prediction. Judge a short-time mean of the reduced state.
+        x, y, psi = (float(state[0]), float(state[1]), float(state[2]))
         if self._reduced_mean is None:
-            self._reduced_mean = np.array(reduced)
-        else:
-            alpha = min(1.0, self.dt / self.p.state_filter) if self.p.state_filter > 0 else 1.0
-            mean = self._reduced_mean.tolist()
-            self._reduced_mean = np.array([m + alpha * (r - m)
-                                           for m, r in zip(mean, reduced, strict=True)])
+            self._filter_reduced(state)
         pred = self.primitives.predict(self.direction(), self._reduced_mean)
         dx, dy, dpsi = pred.displacement
         xe, ye, psie = body_to_world((x, y, psi), dx, dy, dpsi)
@@ -141,6 +134,23 @@ class PlannerDriver:
         e_hat = math.sqrt((e_slip / p.scale_e_slip) ** 2 + (e_pos / p.scale_e_pos) ** 2
                           + (e_dir / p.scale_e_dir) ** 2)
         return e_hat, (e_slip, e_pos, e_dir), pred
+
+    def _filter_reduced(self, state: np.ndarray) -> None:
+        """Update the short-time mean of the reduced state (r, beta, V) predictions use.
+
+        The yaw rate of a sliding car jitters by a few hundredths (by tenths with pose noise,
+        from the velocity estimate); the primitives' displacements differ by metres across
+        the grid, so the weights would amplify that jitter into a jumping prediction."""
+        x, y, psi, xdot, ydot, psidot = (state.tolist() if isinstance(state, np.ndarray)
+                                         else [float(v) for v in state])
+        reduced = (psidot, wrap_angle(math.atan2(ydot, xdot) - psi), math.hypot(xdot, ydot))
+        if self._reduced_mean is None:
+            self._reduced_mean = np.array(reduced)
+            return
+        alpha = min(1.0, self.dt / self.p.state_filter) if self.p.state_filter > 0 else 1.0
+        mean = self._reduced_mean.tolist()
+        self._reduced_mean = np.array([m + alpha * (r - m)
+                                       for m, r in zip(mean, reduced, strict=True)])
 
     def _advance_revolutions(self, state: np.ndarray) -> None:
         circle = self.task.circles[self.target_index]
@@ -198,15 +208,25 @@ class PlannerDriver:
         if self._approach_since is None:
             self._approach(t)
         if not self._approach_ready(t, calm):
-            self._armed, self._e_prev, self._reduced_mean = False, math.inf, None
+            # Still ramping: nothing is watched yet. Not calm after the ramp (with pose noise
+            # one step in ten): no switch from this step, but the state filter and the
+            # revolution watched for the fallback go on, or noise would restart them for ever.
+            if not self._approach_ramped:
+                self._armed, self._reduced_mean = False, None
+            elif self._armed:
+                self._filter_reduced(state)
+            self._e_prev, self._rev_last = math.inf, None
             return command
+        self._filter_reduced(state)
         e_hat, errors, pred = self.predicted_error(state)
         if not self._armed:
-            self._armed_at, self._best_seen, self._best_last = self._revolutions, math.inf, \
-                math.inf
-        elif self._revolutions - self._armed_at >= 1.0:
+            self._watched, self._best_seen, self._best_last = 0.0, math.inf, math.inf
+        elif self._rev_last is not None:
+            self._watched += self._revolutions - self._rev_last
+        self._rev_last = self._revolutions
+        if self._watched >= 1.0:
             # A revolution watched: its best becomes the bar of the next one.
-            self._armed_at += 1.0
+            self._watched -= 1.0
             self._best_last, self._best_seen = self._best_seen, math.inf
         if self.p.switch_at_minimum:
             if self._armed and self._e_prev <= self._threshold() and e_hat > self._e_prev:
@@ -225,12 +245,13 @@ class PlannerDriver:
     def _threshold(self) -> float:
         """The predicted error a local minimum must not exceed to trigger the switch.
 
-        eps_end, unless a whole revolution has been watched without any prediction below
-        it (e.g. on a car whose grip differs from the library's): the best minimum of the
-        circle then recurs once per revolution, and waiting longer cannot beat it, so accept
-        one within ``fallback_margin`` of the previous revolution's best rather than drift on
-        the circle for ever (the previous revolution's, so that one jittery prediction
-        cannot set the bar for good)."""
+        eps_end, unless a whole revolution has been watched without any prediction below it
+        (e.g. on a car whose grip differs from the library's): the best minimum of the circle
+        then recurs once per revolution, and waiting longer cannot beat it, so accept one
+        within ``fallback_margin`` of the previous revolution's best rather than drift on the
+        circle for ever (the previous revolution's, so that one jittery prediction cannot set
+        the bar for good). Only steps with a prediction count towards the revolution: with
+        pose noise, a revolution whose steps were mostly not calm has a best that is no bar."""
         if not self.p.fallback or not math.isfinite(self._best_last):
             return self.p.end_error
         return max(self.p.end_error, (1.0 + self.p.fallback_margin) * self._best_last)

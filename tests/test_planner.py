@@ -116,3 +116,41 @@ def test_tracker_gains_scale_only_the_yaw_rate_gain():
     negative = dataclasses.replace(load_params().planner, tracking_rate_scale=-0.1)
     with pytest.raises(ParameterError, match="tracking_rate_scale"):
         negative.validate("[planner]")
+
+
+def _on_circle(bearing, slip_error=0.0, speed=1.9):
+    """A steady counter-clockwise drift state (beta -1) on the 8-shape's first circle, the
+    car's yaw turned by ``slip_error`` (so |e_slip| is that)."""
+    centre = load_task("figure8").circles[0].center
+    course = bearing + math.pi / 2
+    psi = course + 1.0 + slip_error
+    return np.array([centre[0] + math.cos(bearing), centre[1] + math.sin(bearing), psi,
+                     speed * math.cos(course), speed * math.sin(course), speed])
+
+
+def _watch(planner, calm_every, steps=400):
+    """Drive the approach around the circle (1.33 revolutions in ``steps``); every step is
+    calm except where ``step % 10 >= calm_every``."""
+    planner.mode, planner._revolutions = "sustained", 5.0  # dwell done
+    for k in range(steps):
+        state = _on_circle(2 * math.pi * k / 300, 0.3 if k % 10 >= calm_every else 0.0)
+        planner._sustained(state, 10.0 + 0.01 * k)
+        assert planner.mode == "sustained"  # end_error unreachable, fallback off: no switch
+
+
+def test_a_step_that_is_not_calm_does_not_restart_the_watch():
+    # One step in ten not calm (pose noise): the state filter and the watched revolution go
+    # on, so a revolution is watched and its best becomes the bar.
+    planner = _planner(approach_offset=0.0, approach_time=0.0, end_error=0.01, fallback=False)
+    _watch(planner, calm_every=9)
+    assert planner._armed and planner._reduced_mean is not None
+    assert math.isfinite(planner._best_last)
+
+
+def test_a_revolution_mostly_not_calm_sets_no_bar():
+    # Two calm steps in ten: 1.33 revolutions driven, but only one step in ten (from one
+    # prediction to the next) watched, about 0.13 revolutions.
+    planner = _planner(approach_offset=0.0, approach_time=0.0, end_error=0.01, fallback=False)
+    _watch(planner, calm_every=2)
+    assert planner._best_last == math.inf
+    assert planner._watched == pytest.approx(0.133, abs=0.02)
