@@ -113,16 +113,22 @@ def test_entry_methods_predict_and_track_their_entry(lib, direction, state):
 
     primitives = _fresh(lib, "table")
     assert type(primitives.reference_method) is TableReference
-    _, info = table.query(direction, state)
     pred = primitives.predict(direction, state)
     blend = table.blend(direction, state)
-    np.testing.assert_array_equal(pred.weights, table.weights(direction, info["index"]))
-    assert (pred.projected, pred.distance) == (info["projected"], info["hull_distance"])
-    # The cheap prediction is what the blended reference does.
-    assert pred.T == blend.T
-    assert pred.displacement == pytest.approx(blend.displacement, abs=1e-12)
-    np.testing.assert_allclose(pred.terminal, blend.terminal_state, atol=1e-12)
+    # The prediction is the weights of the exact state and their linear averages, as online.
+    lam = result.weights
+    np.testing.assert_array_equal(pred.weights, lam)
+    assert (pred.projected, pred.distance) == (result.projected, result.distance)
+    assert pred.T == int(round(lam @ [p.T for p in prims]))
+    assert pred.displacement == pytest.approx(
+        tuple(lam @ np.array([p.displacement for p in prims])), abs=1e-12)
+    np.testing.assert_allclose(pred.terminal, lam @ np.array([p.terminal_state
+                                                               for p in prims]), atol=1e-12)
+    # The tracked reference is the table's blend for that state, close to what was predicted.
+    assert pred.query == tuple(float(v) for v in state)
     _same_primitive(primitives.reference(direction, state, pred), blend)
+    assert abs(pred.T - blend.T) <= 0.05 * blend.T
+    assert pred.displacement == pytest.approx(blend.displacement, abs=0.1)
 
     primitives = _fresh(lib, "nearest")
     assert type(primitives.reference_method) is NearestReference

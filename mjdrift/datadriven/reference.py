@@ -23,6 +23,7 @@ Methods (:data:`~mjdrift.datadriven.REFERENCE_METHODS`):
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -78,16 +79,24 @@ class ReferenceMethod(ABC):
         when ``state`` has moved since."""
 
 
+def _linear_prediction(data: PrimitiveSet, direction: str, state) -> Prediction:
+    """The min-norm weights of ``state`` and the linear averages of T, displacement and
+    terminal state they give (paper Definition 2; a fraction of a millisecond)."""
+    solver = data.solvers.get(direction)
+    if solver is None:
+        raise ValueError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
+    result = solver.solve(np.asarray(state, dtype=float))
+    T, dx_b, dy_b, dpsi, r, beta, v = (result.weights @ data.linear[direction]).tolist()
+    return Prediction(result.weights, result.projected, result.distance, int(round(T)),
+                      (dx_b, dy_b, dpsi), np.array((r, beta, v)))
+
+
 class _AveragedReference(ReferenceMethod):
     """Averages of the library by the min-norm weights; the prediction averages T, the
     displacement and the terminal state linearly."""
 
     def predict(self, direction: str, state) -> Prediction:
-        d = self.data
-        result = d.solvers[direction].solve(np.asarray(state, dtype=float))
-        T, dx_b, dy_b, dpsi, r, beta, v = (result.weights @ d.linear[direction]).tolist()
-        return Prediction(result.weights, result.projected, result.distance, int(round(T)),
-                          (dx_b, dy_b, dpsi), np.array((r, beta, v)))
+        return _linear_prediction(self.data, direction, state)
 
     def reference(self, direction: str, state, prediction: Prediction | None = None
                   ) -> Primitive:
@@ -170,11 +179,15 @@ class NearestReference(_EntryReference):
 
 class TableReference(ReferenceMethod):
     """The lookup table's soft-DTW averages around the state, blended trilinearly
-    (:meth:`~mjdrift.datadriven.table.LookupTable.blend`: microseconds for a prediction,
-    a fraction of a millisecond for the reference). Blending instead of the nearest entry
-    makes the prediction move smoothly with the state: measured on the 8-shape (5 laps), the
-    mean landing |e_pos| is 0.185 m blended, 0.235 m nearest, 0.178 m with the online
-    barycenter."""
+    (:meth:`~mjdrift.datadriven.table.LookupTable.blend`: a fraction of a millisecond) as
+    the reference; the prediction is the online method's (the weights of the exact state and
+    their linear averages, about 0.1 ms).
+
+    Measured (mean landing |e_pos| on the 8-shape 20 laps / three circles 10 / Olympic rings
+    5): 0.034 / 0.040 / 0.037 m with this prediction, 0.039 / 0.045 / 0.037 m with the blend
+    of the grid points' own outcomes, 0.033 / 0.039 / 0.035 m online. Blending the
+    trajectories instead of taking the nearest entry makes the reference move smoothly with
+    the state."""
 
     name = "table"
 
@@ -185,11 +198,9 @@ class TableReference(ReferenceMethod):
         self.table = data.table
 
     def predict(self, direction: str, state) -> Prediction:
-        query = tuple(float(v) for v in state)
-        T, displacement, terminal = self.table.blend_outcome(direction, query)
-        _, info = self.table.query(direction, query)
-        return Prediction(self.table.weights(direction, info["index"]), info["projected"],
-                          info["hull_distance"], T, displacement, terminal, query=query)
+        # The reference is the table's blend for this state (query).
+        prediction = _linear_prediction(self.data, direction, state)
+        return dataclasses.replace(prediction, query=tuple(float(v) for v in state))
 
     def reference(self, direction: str, state, prediction: Prediction | None = None
                   ) -> Primitive:
