@@ -34,9 +34,12 @@ def config():
     # One rollout: these tests are about steps 1-3 and 5 (the iteration has its own tests in
     # test_calibration_iteration.py; the synthetic primitive has no optimiser to re-solve).
     # No settling tail: the recorded manoeuvre is replayed sample for sample.
+    # No retries from rescue guides: a rejected flip stays the first guide's (the rescue has
+    # its own tests below).
     base = load_calibration_config()
     return dataclasses.replace(
         base, tracking=dataclasses.replace(base.tracking, feedforward_advance=0.0),
+        guide=dataclasses.replace(base.guide, retry_guides=0.0),
         iteration=dataclasses.replace(base.iteration, iterations=0.0),
         acceptance=dataclasses.replace(base.acceptance, settle_tail=0.0))
 

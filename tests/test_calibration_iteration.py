@@ -91,7 +91,7 @@ def test_packaged_settings_iterate(config):
 _FAKE_GUIDE = SimpleNamespace(radius=1.0, switch_step=100, sim=SimpleNamespace(control_dt=0.01),
                               drift_state=None, drift_distance=None, approach=None,
                               drift_settled=True,
-                              approach_history=[])
+                              approach_history=[], beta=None, rescue=[], rescued=False)
 
 
 def _fake_rollout(terminals, monkeypatch, start=CENTRE):
@@ -111,7 +111,7 @@ def _fake_rollout(terminals, monkeypatch, start=CENTRE):
         err = cal.scaled_distance(terminals[k], target, design.trajopt.scale)
         return cal._Rollout(reference, guide, tau, (1.0, 2.0, 3.0), [status] * 4, err)
 
-    monkeypatch.setattr(cal, "run_guide", lambda *args, **kwargs: _FAKE_GUIDE)
+    monkeypatch.setattr(cal, "guides", lambda *args, **kwargs: iter([_FAKE_GUIDE]))
     monkeypatch.setattr(cal, "_rollout", rollout)
     return rollout, calls
 

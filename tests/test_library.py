@@ -368,10 +368,9 @@ def test_an_old_format_manifest_is_stale_not_an_error(both_kinds):
         "; stale (rebuild with mjdrift calibrate): built before config values were recorded")
 
 
-# Accepted real primitives of each shipped library, at least. The offline-pipeline issue asks
-# for 50 of 54 on every car; the x0.8 car's design model, identified without being told its
-# grip, gives 49 (the note of that issue says which five fail and why).
-MIN_ACCEPTED = {"": 50, "friction_0.8": 49, "friction_1.2": 50}
+# Accepted real primitives of each shipped library, at least: the offline-pipeline issue asks
+# for 50 of 54 on every car.
+MIN_ACCEPTED = {"": 50, "friction_0.8": 50, "friction_1.2": 50}
 
 
 @pytest.mark.parametrize("name", ["", "friction_0.8", "friction_1.2"])
@@ -381,6 +380,19 @@ def test_the_shipped_libraries_are_current(name):
     assert len(load_library(directory, "real")) >= MIN_ACCEPTED[name]
     summary = check_library(directory)
     assert "stale" not in summary, summary
+
+
+@pytest.mark.parametrize("name", ["", "friction_0.8", "friction_1.2"])
+def test_every_shipped_primitive_starts_within_the_gap_goal(name):
+    # The guide's switch state (r, beta, V) of every accepted primitive is within
+    # calibration.toml's gap goal of its grid point (the offline-pipeline issue's maximum).
+    from mjdrift.primitives.calibration import load_calibration_config
+
+    goal = load_calibration_config().guide.gap_goal
+    library = load_library(ROOT / "primitives" / name, "real")
+    for prim in [p for d in ("ccw_to_cw", "cw_to_ccw") for p in library.primitives(d)]:
+        gap = np.abs(np.array(prim.info["calibration"]["reached_gap"]))
+        assert np.all(gap <= goal), (prim.direction, prim.grid_point, gap.tolist())
 
 
 def test_the_first_sample_is_checked_in_the_recorded_metric(both_kinds):

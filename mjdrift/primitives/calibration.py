@@ -20,6 +20,15 @@ scales, ``primitive.toml``, judge every distance here):
    (``reached_state``, ``reached_gap``). Every run is deterministic, so later rollouts replay
    the guide to the same switch step (restoring an mjData snapshot would also have to restore
    the controllers and filters).
+   (c) *Rescue* (only where (a)-(b) fall short): a switch farther from the grid point than
+   ``gap_goal_*`` in any of (r, beta, V) (e.g. a |beta| 0.7 drift the car does not hold, or a
+   grid point the approach cannot reach from that drift) tries other drifts, the grid point's
+   |beta| and ``rescue_beta`` on ``rescue_radii`` radii, each with an approach whose
+   infeasible targets are moved back towards the last feasible one, its passes ranked by the
+   goal; the first that meets it is the switch. A flip rejected in step 5 is tried again
+   from the next rescue pass that meets the goal (``retry_guides`` at most; the first guide
+   is always tried, so a grid point accepted without the rescue stays accepted), and the
+   first accepted attempt is kept (``guide_attempts``, ``guide_rescue`` in its info).
 2. **Track** the reference with :class:`~mjdrift.control.tracking.PrimitiveTracker` for its
    length plus a settling tail (``acceptance.settle_tail``: the final sample, the target drift
    and its inputs, held), recording the state the controller sees every step. The tail is
@@ -61,7 +70,7 @@ import math
 import multiprocessing as mp
 import signal
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -109,6 +118,7 @@ __all__ = [
     "GuideOutcome",
     "GuideTimeout",
     "run_guide",
+    "guides",
     "calibrate_primitive",
     "calibrate_many",
 ]
@@ -139,6 +149,13 @@ class GuideConfig:
     approach_T_min: float  # s, shortest approach
     approach_T_max: float  # s, longest approach
     approach_skip: float  # scaled distance below which the drift's own state is kept
+    gap_goal_r: float  # rad/s, |r - r0| beyond which the rescue guides are tried
+    gap_goal_beta: float  # rad, |beta - beta0| likewise
+    gap_goal_V: float  # m/s, |V - V0| likewise
+    rescue_beta: float  # rad, |beta| of the rescue drifts besides the grid point's own
+    rescue_radii: float  # rescue drift radii per |beta| (a whole number; 0: no rescue)
+    rescue_approach_iterations: float  # approach solves from each rescue drift
+    retry_guides: float  # rescue guides a rejected flip is tried again from (whole number)
 
     def validate(self, where: str) -> None:
         for name in ("radius_min", "radius_max", "low_beta_radius_min", "settle_e_slip",
@@ -162,6 +179,19 @@ class GuideConfig:
         if not 0 < self.approach_T_min < self.approach_T_max <= 3 or self.approach_skip < 0:
             raise ParameterError(f"{where}: need 0 < approach_T_min < approach_T_max <= 3 s "
                                  f"and approach_skip >= 0")
+        for name in ("gap_goal_r", "gap_goal_beta", "gap_goal_V", "rescue_beta"):
+            if getattr(self, name) <= 0:
+                raise ParameterError(f"{where}.{name}: must be > 0, got {getattr(self, name)}")
+        for name in ("rescue_radii", "rescue_approach_iterations", "retry_guides"):
+            n = getattr(self, name)
+            if n != int(n) or not 0 <= n <= 5:
+                raise ParameterError(f"{where}.{name}: must be a whole number in [0, 5], "
+                                     f"got {n}")
+
+    @property
+    def gap_goal(self) -> np.ndarray:
+        """(r, beta, V) bound of a reached state's gap from its grid point."""
+        return np.array([self.gap_goal_r, self.gap_goal_beta, self.gap_goal_V])
 
 
 @dataclass(frozen=True)
@@ -374,13 +404,15 @@ def _drift_reset(sim: Simulator, controller: SustainedDriftController, circle: C
 def _run_guide(params: Params, seed: int, circle: Circle, beta_mag: float,
                grid_point: np.ndarray, config: CalibrationConfig, design: Design,
                noise: bool = False, *, approach: Primitive | None = None, start: int = 0,
-               stop_at: int | None = None) -> tuple[Simulator, int, float, np.ndarray, bool]:
+               stop_at: int | None = None, metric: Callable[[np.ndarray], float] | None = None
+               ) -> tuple[Simulator, int, float, np.ndarray, bool]:
     """Run the guide from its reset: the sustained drift, and with ``approach`` that reference
     tracked from control step ``start`` on. Returns (sim, step, distance, reduced state,
     settled) of the step nearest the grid point: within the window after the drift settled
     (no approach; a drift that never settles within ``timeout``: within the last window before
     it, ``settled`` False), or during the approach. With ``stop_at``: stop after that many
-    control steps instead.
+    control steps instead. ``metric`` (of the reduced state) picks the approach's step instead
+    of the scaled distance (which is still the distance returned).
     ``noise``: the controllers see the Kalman estimate from noisy poses (seeded)."""
     g, scale = config.guide, design.trajopt.scale
     sim = Simulator(params, seed=seed, noise=noise)
@@ -394,6 +426,7 @@ def _run_guide(params: Params, seed: int, circle: Circle, beta_mag: float,
     max_steps = int(round(g.timeout / dt)) if tracker is None else start + tracker.steps
     inside, window_start = 0, None
     best_k, best_d, best_x = 0, math.inf, np.full(3, np.nan)
+    best_key = math.inf
     late: tuple[int, np.ndarray | None, float] = (0, None, math.inf)  # unsettled fallback
     for k in range(max_steps + 1):
         x = sim.measured_reduced_state()
@@ -401,8 +434,9 @@ def _run_guide(params: Params, seed: int, circle: Circle, beta_mag: float,
         if stop_at is not None and k == stop_at:
             return sim, k, d, x, True
         if tracker is not None and k >= start:
-            if stop_at is None and d < best_d:
-                best_k, best_d, best_x = k, d, x
+            key = d if metric is None else metric(x)
+            if stop_at is None and key < best_key:
+                best_k, best_key, best_d, best_x = k, key, d, x
             if k == max_steps:
                 break
             delta, omega = tracker(sim.measured, k - start)
@@ -442,7 +476,9 @@ class GuideOutcome:
     ``drift_state`` / ``drift_distance`` the nearest state of the sustained drift alone, and
     ``approach`` the approach reference tracked from it (None if the drift's state was kept);
     ``drift_settled`` False when the drift never settled and its state nearest the grid point
-    in the last window before the timeout was taken instead.
+    in the last window before the timeout was taken instead; ``beta`` the guide drift's
+    |beta|; ``rescue`` the rescue guides tried (empty when the first guide met the goal),
+    ``rescued`` True for a rescue guide's pass.
     """
 
     sim: Simulator
@@ -457,6 +493,9 @@ class GuideOutcome:
     approach_history: list[dict] = field(default_factory=list)
     drift_settled: bool = True
     replay: Callable[[], Simulator] | None = field(default=None, repr=False)
+    beta: float | None = None
+    rescue: list[dict] = field(default_factory=list)
+    rescued: bool = False
     _used: bool = field(default=False, repr=False)
 
     def fresh_sim(self) -> Simulator:
@@ -471,7 +510,8 @@ class GuideOutcome:
 
 def run_guide(grid_point: Any, direction: str, params: Params | None = None,
               config: CalibrationConfig | None = None, seed: int = 0,
-              design: Design | None = None, noise: bool = False) -> GuideOutcome:
+              design: Design | None = None, noise: bool = False, *,
+              rescue: bool = False) -> GuideOutcome:
     """Guide the car into ``grid_point`` for a primitive of ``direction`` (module doc, step 1).
 
     The sustained drift nearest the grid point is held until settled; from its nearest state,
@@ -479,12 +519,32 @@ def run_guide(grid_point: Any, direction: str, params: Params | None = None,
     steady arrival, tracked like a primitive) carries the car through the grid point, which
     need not be a steady drift of this car. The approach's target is moved against its miss
     (``approach_iterations`` solves, as the calibration iteration); the switch is the step
-    nearest the grid point over all of them. ``design`` defaults to the packaged one;
+    nearest the grid point over all of them. With ``rescue``, a switch that misses the gap
+    goal tries the rescue guides (module doc, step 1c) and the first of them meeting the goal
+    is returned (the first of :func:`guides`; calibration uses them all). ``design`` defaults
+    to the packaged one;
     ``noise`` makes every controller see a Kalman estimate from noisy poses (seeded).
 
     Raises :class:`GuideTimeout` if no state to switch from was found and
     :class:`~mjdrift.sim.SimulationError` if the simulation fails. Deterministic for a seed.
     """
+    for outcome in guides(grid_point, direction, params, config, seed, design, noise,
+                          rescue=rescue):
+        return outcome  # the first guide, or the rescue pass nearest the goal
+    raise AssertionError("guides() yields at least one guide")
+
+
+def guides(grid_point: Any, direction: str, params: Params | None = None,
+           config: CalibrationConfig | None = None, seed: int = 0,
+           design: Design | None = None, noise: bool = False, *,
+           rescue: bool = True) -> Iterator[GuideOutcome]:
+    """The guides into ``grid_point`` in the order calibration tries them (:func:`run_guide`
+    is the first). The first guide (the drift nearest the grid point and its approach) comes
+    first if its switch meets the gap goal (``gap_goal_*``), followed lazily by the rescue
+    passes that meet it too (each drift of :func:`_rescue_passes`), for retries of a rejected
+    flip. If the first guide misses the goal, the rescue passes meeting it come first, then
+    the rescue pass nearest the goal if nearer than the first guide, then the first guide.
+    Without rescue (``rescue`` False or ``rescue_radii`` 0): the first guide alone."""
     params = params if params is not None else load_params()
     config = config if config is not None else load_calibration_config()
     g = config.guide
@@ -498,30 +558,155 @@ def run_guide(grid_point: Any, direction: str, params: Params | None = None,
     run = functools.partial(_run_guide, params, seed, circle, beta_mag, grid, config, design,
                             noise)
     _, drift_k, drift_d, drift_x, settled = run()
-    best: tuple[Primitive | None, int, float] = (None, drift_k, drift_d)
-    history: list[dict] = []
+    first = _Pass(run, radius, circle, beta_mag, drift_k, drift_x, drift_d, settled, None,
+                  drift_k, drift_d, drift_x)
     if g.approach_iterations and drift_d > g.approach_skip:
-        target, previous = grid.copy(), None
-        for i in range(int(g.approach_iterations)):
-            approach, why = _approach(drift_x, target, design, g, previous)
+        first = _approach_passes(first, grid, design, g, int(g.approach_iterations), 0, None)
+    goal = g.gap_goal
+
+    def excess(p: _Pass) -> float:
+        return _goal_excess(p.x, grid, goal)
+
+    if excess(first) <= 1:
+        yield _outcome(first, [])
+    if not (rescue and g.rescue_radii):
+        if excess(first) > 1:
+            yield _outcome(first, [])
+        return
+    record: list[dict] = [{"beta": first.beta, "radius": first.radius, "first": True,
+                           "drift_state": first.drift_x.tolist(), "reached": first.x.tolist(),
+                           "excess": excess(first), "approach_history": first.history}]
+    near: _Pass | None = None  # the rescue pass nearest the goal that misses it
+    for found, entry in _rescue_passes(grid, params, seed, config, design, noise,
+                                       circle_dir):
+        record.append(entry)
+        if found is None:
+            continue
+        if excess(found) <= 1:
+            yield _outcome(found, record, rescued=True)
+        elif near is None or excess(found) < excess(near):
+            near = found
+    if excess(first) > 1:
+        if near is not None and excess(near) < excess(first):
+            yield _outcome(near, record, rescued=True)
+        yield _outcome(first, record)
+
+
+def _outcome(p: _Pass, record: list[dict], rescued: bool = False) -> GuideOutcome:
+    """The car at ``p``'s switch (the guide replayed to it), with the rescue ``record`` so
+    far."""
+    replay = functools.partial(p.run, approach=p.approach, start=p.drift_k, stop_at=p.k)
+    sim, _, dist, _, _ = replay()
+    return GuideOutcome(sim, p.k, sim.measured_reduced_state(), dist, p.radius, p.circle,
+                        p.drift_x, p.drift_d, p.approach, p.history, p.settled,
+                        lambda: replay()[0], p.beta, list(record), rescued)
+
+
+def _goal_excess(x: np.ndarray, grid: np.ndarray, goal: np.ndarray) -> float:
+    """max over (r, beta, V) of |x - grid| / goal: <= 1 when the gap meets the goal."""
+    return float(np.max(np.abs(np.asarray(x, float) - grid) / goal))
+
+
+@dataclass
+class _Pass:
+    """One guide drift and its best pass: ``run`` replays it (see :func:`_run_guide`); the
+    switch is step ``k`` (reduced state ``x``, scaled distance ``d``) of the drift alone or of
+    ``approach`` tracked from the drift's step ``drift_k``."""
+
+    run: Callable[..., tuple[Simulator, int, float, np.ndarray, bool]]
+    radius: float
+    circle: Circle
+    beta: float
+    drift_k: int
+    drift_x: np.ndarray
+    drift_d: float
+    settled: bool
+    approach: Primitive | None
+    k: int
+    d: float
+    x: np.ndarray
+    history: list[dict] = field(default_factory=list)
+
+
+def _approach_passes(drift: _Pass, grid: np.ndarray, design: Design, g: GuideConfig,
+                     solves: int, backtracks: int,
+                     metric: Callable[[np.ndarray], float] | None) -> _Pass:
+    """Approaches from ``drift``'s state: each target moved against the last pass's miss
+    (``approach_gain``); an infeasible target is moved halfway back to the last feasible one
+    (the drift's state before the first) up to ``backtracks`` times, else the solves stop.
+    Returns the best pass (by ``metric``, default the scaled distance), ``drift``'s own state
+    included."""
+    key = (lambda p: p.d) if metric is None else (lambda p: metric(p.x))
+    best = drift
+    history: list[dict] = []
+    base, proposed, previous = drift.drift_x, grid.copy(), None
+    for i in range(solves):
+        target = proposed
+        for j in range(backtracks + 1):
+            if j:
+                target = base + 0.5 ** j * (proposed - base)
+            approach, why = _approach(drift.drift_x, target, design, g, previous)
             entry: dict[str, Any] = {"solve": i, "target": target.tolist(), "trajopt": why}
             history.append(entry)
-            if approach is None:
+            if approach is not None:
                 break
+        if approach is None:
+            break
+        try:
+            _, k, d, x, _ = drift.run(approach=approach, start=drift.drift_k, metric=metric)
+        except SimulationError as exc:
+            entry["failed"] = f"SimulationError ({exc.kind}): {exc}"
+            break
+        entry.update(reached=x.tolist(), distance=d, step=k)
+        candidate = dataclasses.replace(drift, approach=approach, k=k, d=d, x=x)
+        if key(candidate) < key(best):
+            best = candidate
+        base, previous = target, approach
+        proposed = target - g.approach_gain * (x - grid)
+    return dataclasses.replace(best, history=history)
+
+
+def _rescue_passes(grid: np.ndarray, params: Params, seed: int, config: CalibrationConfig,
+                   design: Design, noise: bool, circle_dir: str
+                   ) -> Iterator[tuple[_Pass | None, dict]]:
+    """The rescue guides, one drift at a time: the grid point's |beta| and ``rescue_beta``,
+    each on ``rescue_radii`` radii over those the controller holds, with approaches whose
+    infeasible targets are backed off and whose passes are ranked by the gap goal. Yields
+    (the best pass or None when the drift failed, its record)."""
+    g = config.guide
+    goal = g.gap_goal
+    betas = [abs(float(grid[1]))]
+    if abs(g.rescue_beta - betas[0]) > 1e-9:
+        betas.append(g.rescue_beta)
+
+    def excess(x: np.ndarray) -> float:
+        return _goal_excess(x, grid, goal)
+
+    for beta_mag in betas:
+        r_min = g.radius_min
+        if beta_mag < g.low_beta:
+            r_min = max(r_min, g.low_beta_radius_min)
+        for radius in np.linspace(min(r_min, g.radius_max), g.radius_max,
+                                  int(g.rescue_radii)):
+            radius = float(radius)
+            circle = Circle((0.0, 0.0), radius, circle_dir)
+            run = functools.partial(_run_guide, params, seed, circle, beta_mag, grid, config,
+                                    design, noise)
+            entry: dict[str, Any] = {"beta": beta_mag, "radius": radius}
             try:
-                _, k, d, x, _ = run(approach=approach, start=drift_k)
-            except SimulationError as exc:
-                entry["failed"] = f"SimulationError ({exc.kind}): {exc}"
-                break
-            entry.update(reached=x.tolist(), distance=d, step=k)
-            if d < best[2]:
-                best = (approach, k, d)
-            target = target - g.approach_gain * (x - grid)
-            previous = approach
-    replay = functools.partial(run, approach=best[0], start=drift_k, stop_at=best[1])
-    sim, _, dist, _, _ = replay()
-    return GuideOutcome(sim, best[1], sim.measured_reduced_state(), dist, radius, circle,
-                        drift_x, drift_d, best[0], history, settled, lambda: replay()[0])
+                _, drift_k, drift_d, drift_x, settled = run()
+            except (GuideTimeout, SimulationError) as exc:
+                entry["failed"] = f"{type(exc).__name__}: {exc}"
+                yield None, entry
+                continue
+            drift = _Pass(run, radius, circle, beta_mag, drift_k, drift_x, drift_d, settled,
+                          None, drift_k, drift_d, drift_x)
+            found = _approach_passes(drift, grid, design, g, int(g.rescue_approach_iterations),
+                                     BACKTRACKS, excess)
+            entry.update(drift_state=drift_x.tolist(), drift_settled=settled,
+                         reached=found.x.tolist(), excess=excess(found.x),
+                         approach_history=found.history)
+            yield found, entry
 
 
 def _approach(start: np.ndarray, target: np.ndarray, design: Design, guide: GuideConfig,
@@ -679,7 +864,8 @@ def _resolve(ideal: Primitive, target: np.ndarray, design: Design, previous: Pri
 def calibrate_primitive(ideal: Primitive, params: Params | None = None,
                         config: CalibrationConfig | None = None,
                         seed: int = 0, design: Design | None = None) -> CalibrationResult:
-    """Guide, track, iterate and check one ideal primitive on the MuJoCo car (module doc).
+    """Guide, track, iterate and check one ideal primitive on the MuJoCo car (module doc),
+    from the guides of :func:`guides` in turn until one is accepted (step 1c).
 
     ``design`` is the model and optimiser of the re-solves (default
     :meth:`Design.packaged`; only used when ``config.iteration.iterations > 0``).
@@ -696,131 +882,175 @@ def calibrate_primitive(ideal: Primitive, params: Params | None = None,
     direction = ideal.direction
     target = target_state(direction, design)
     info: dict[str, Any] = {"seed": seed, "guide": "sustained-drift controller"}
+    base_info = dict(info)
 
     def result(accepted: bool, reason: str, real: Primitive | None = None,
                reached: np.ndarray | None = None, dist: float | None = None,
-               term: float | None = None) -> CalibrationResult:
+               term: float | None = None, info: dict[str, Any] = info) -> CalibrationResult:
         return CalibrationResult(tuple(float(v) for v in grid), direction, accepted, reason,
                                  real, reached, dist, term, time.perf_counter() - t_start, info)
 
-    try:
-        guide = run_guide(grid, direction, params, config, seed, design)
-        first = _rollout(ideal, guide, direction, params, config, design)
-    except GuideTimeout as exc:
-        return result(False, str(exc))
-    except SimulationError as exc:
-        return result(False, f"SimulationError during the guide ({exc.kind}): {exc}")
-    except _TrackingFailed as exc:
-        return result(False, str(exc), None, exc.reached,
-                      scaled_distance(exc.reached, grid, scale))
-
-    history: list[dict[str, Any]] = [{"iteration": 0, "reference_target": target.tolist(),
-                                      "terminal_state": first.terminal.tolist(),
-                                      "terminal_error": first.terminal_error}]
-    best, best_k, last = first, 0, first
-    reference_target = target.copy()
-    for k in range(1, it_cfg.count + 1):
-        if _rank(best, acc) <= (False, it_cfg.good_enough):
-            break  # near enough: another re-solve costs more than it can gain
-        # Move the optimiser's target against the miss of the last rollout (a fixed-point
-        # iteration on the terminal state; the guide is deterministic, so every rollout
-        # starts from the same switch state and only the reference differs).
-        assert design is not None
-        # A shifted target the model cannot reach in steady drift makes the re-solve
-        # infeasible: halve the step until it is feasible (BACKTRACKS times at most).
-        shift = it_cfg.gain * (last.terminal - target)
-        for _ in range(BACKTRACKS + 1):
-            candidate = reference_target - shift
-            reference, sol, why = _resolve(ideal, candidate, design, last.reference,
-                                           start=last.reached)
-            if reference is not None:
-                break
-            shift = shift / 2
-        entry: dict[str, Any] = {"iteration": k, "reference_target": candidate.tolist()}
-        history.append(entry)
-        entry["trajopt"] = {"status": sol.status, "T_opt": sol.T, "cost": sol.cost,
-                            "iterations": sol.iterations, "solve_time_s": sol.solve_time_s}
-        if reference is None:
-            entry["failed"] = f"trajopt: {why}"
-            break
-        reference_target = candidate
+    def attempt(guide: GuideOutcome) -> CalibrationResult:
+        """Track, iterate and judge from ``guide``'s switch (steps 2-5)."""
+        info = dict(base_info)
         try:
-            last = _rollout(reference, guide, direction, params, config, design)
-        except (GuideTimeout, SimulationError, _TrackingFailed) as exc:
-            entry["failed"] = f"rollout: {exc}"
-            break
-        entry.update(terminal_state=last.terminal.tolist(), terminal_error=last.terminal_error)
-        if _rank(last, acc) < _rank(best, acc):
-            best, best_k = last, k
+            first = _rollout(ideal, guide, direction, params, config, design)
+        except _TrackingFailed as exc:
+            return result(False, str(exc), None, exc.reached,
+                          scaled_distance(exc.reached, grid, scale), info=info)
+        history: list[dict[str, Any]] = [{"iteration": 0, "reference_target": target.tolist(),
+                                          "terminal_state": first.terminal.tolist(),
+                                          "terminal_error": first.terminal_error}]
+        best, best_k, last = first, 0, first
+        reference_target = target.copy()
+        for k in range(1, it_cfg.count + 1):
+            if _rank(best, acc) <= (False, it_cfg.good_enough):
+                break  # near enough: another re-solve costs more than it can gain
+            # Move the optimiser's target against the miss of the last rollout (a fixed-point
+            # iteration on the terminal state; the guide is deterministic, so every rollout
+            # starts from the same switch state and only the reference differs).
+            assert design is not None
+            # A shifted target the model cannot reach in steady drift makes the re-solve
+            # infeasible: halve the step until it is feasible (BACKTRACKS times at most).
+            shift = it_cfg.gain * (last.terminal - target)
+            for _ in range(BACKTRACKS + 1):
+                candidate = reference_target - shift
+                reference, sol, why = _resolve(ideal, candidate, design, last.reference,
+                                               start=last.reached)
+                if reference is not None:
+                    break
+                shift = shift / 2
+            entry: dict[str, Any] = {"iteration": k, "reference_target": candidate.tolist()}
+            history.append(entry)
+            entry["trajopt"] = {"status": sol.status, "T_opt": sol.T, "cost": sol.cost,
+                                "iterations": sol.iterations, "solve_time_s": sol.solve_time_s}
+            if reference is None:
+                entry["failed"] = f"trajopt: {why}"
+                break
+            reference_target = candidate
+            try:
+                last = _rollout(reference, guide, direction, params, config, design)
+            except (GuideTimeout, SimulationError, _TrackingFailed) as exc:
+                entry["failed"] = f"rollout: {exc}"
+                break
+            entry.update(terminal_state=last.terminal.tolist(),
+                         terminal_error=last.terminal_error)
+            if _rank(last, acc) < _rank(best, acc):
+                best, best_k = last, k
 
-    guide, statuses, tau = best.guide, best.statuses, best.tau
-    reached = best.reached
-    dist0 = scaled_distance(reached, grid, scale)
-    term = best.terminal_error
-    err = np.array([(s.e_r, s.e_beta, s.e_V) for s in statuses])
-    if best_k == 0:
-        reference_info: dict[str, Any] = {"kind": "ideal"}
-    else:
-        ref = best.reference.info
-        reference_info = {"kind": "re-solved", "iteration": best_k,
-                          "target": history[best_k]["reference_target"],
-                          **{key: ref[key] for key in ("T_opt", "cost", "status", "N",
-                                                       "knots_X", "knots_U", "input_hold")}}
-    info.update(
-        guide_radius=guide.radius,
-        guide_beta=abs(float(grid[1])),
-        drift_state=None if guide.drift_state is None else guide.drift_state.tolist(),
-        drift_distance=guide.drift_distance,
-        drift_settled=guide.drift_settled,
-        approach=None if guide.approach is None else {
-            "T_opt": guide.approach.info.get("T_opt"), "knots_X": guide.approach.info.get(
-                "knots_X"), "knots_U": guide.approach.info.get("knots_U")},
-        approach_history=guide.approach_history,
-        reached_gap=(reached - grid).tolist(),
-        switch_time_s=guide.switch_step * guide.sim.control_dt,
-        reached_state=reached.tolist(),
-        distance_from_grid=dist0,
-        terminal_state=best.terminal.tolist(),
-        terminal_error=term,
-        target=target.tolist(),
-        tolerance=acc.tolerance,
-        tracking_rms=np.sqrt(np.mean(err ** 2, axis=0)).tolist(),  # (r, |beta|, V) errors
-        saturation_fraction=[float(np.mean([s.delta_saturated for s in statuses])),
-                             float(np.mean([s.omega_saturated for s in statuses]))],
-        ideal_displacement=list(ideal.displacement),
-        gains=[config.tracking.k_V, config.tracking.k_beta, config.tracking.k_r,
-               config.tracking.feedforward_advance],
-        iteration={"iterations": it_cfg.count, "gain": it_cfg.gain, "chosen": best_k,
-                   "first_terminal_error": first.terminal_error, "history": history},
-        reference=reference_info,
-    )
-    slowest = best.min_speed
-    # A start this far from its grid point is another grid point's primitive: the library
-    # refuses it (its MAX_GRID_GAP), so calibration does not accept it.
-    far = dist0 > MAX_GRID_GAP
-    accepted = term <= acc.tolerance and slowest >= acc.min_speed and not far
-    chosen = (f" (rollout {best_k} of {len(history) - 1} re-solves; first rollout "
-              f"{first.terminal_error:.3f})" if it_cfg.count else "")
-    if far:
-        reason = (f"the guide reached a state {dist0:.2f} (scaled) from the grid point, more "
-                  f"than a primitive may start from it ({MAX_GRID_GAP:g}; reached "
-                  f"{np.round(reached, 3).tolist()})")
-    elif accepted:
-        reason = f"accepted: terminal error {term:.3f} <= {acc.tolerance:g}{chosen}"
-    elif term > acc.tolerance:
-        reason = (f"terminal error {term:.3f} > tolerance {acc.tolerance:g}{chosen} "
-                  f"(terminal state {np.round(best.terminal, 3).tolist()}, "
-                  f"target {target.tolist()})")
-    else:
-        reason = (f"speed fell to {slowest:.2f} m/s < min_speed {acc.min_speed:g}{chosen} "
-                  f"(terminal error {term:.3f})")
-    info["min_speed"] = slowest
-    info["reason"] = reason
-    dx_b, dy_b, dpsi = best.displacement
-    real = Primitive(direction=direction, kind="real", dt=ideal.dt, tau=tau, dx_b=dx_b,
-                     dy_b=dy_b, dpsi=dpsi, grid_point=tuple(float(v) for v in grid),
-                     info={"calibration": json_ready(info)})
-    return result(accepted, reason, real, reached, dist0, term)
+        guide, statuses, tau = best.guide, best.statuses, best.tau
+        reached = best.reached
+        dist0 = scaled_distance(reached, grid, scale)
+        term = best.terminal_error
+        err = np.array([(s.e_r, s.e_beta, s.e_V) for s in statuses])
+        if best_k == 0:
+            reference_info: dict[str, Any] = {"kind": "ideal"}
+        else:
+            ref = best.reference.info
+            reference_info = {"kind": "re-solved", "iteration": best_k,
+                              "target": history[best_k]["reference_target"],
+                              **{key: ref[key] for key in ("T_opt", "cost", "status", "N",
+                                                           "knots_X", "knots_U", "input_hold")}}
+        info.update(
+            guide_radius=guide.radius,
+            guide_beta=abs(float(grid[1])) if guide.beta is None else guide.beta,
+            drift_state=None if guide.drift_state is None else guide.drift_state.tolist(),
+            drift_distance=guide.drift_distance,
+            drift_settled=guide.drift_settled,
+            approach=None if guide.approach is None else {
+                "T_opt": guide.approach.info.get("T_opt"), "knots_X": guide.approach.info.get(
+                    "knots_X"), "knots_U": guide.approach.info.get("knots_U")},
+            approach_history=guide.approach_history,
+            **({"guide_rescue": guide.rescue} if guide.rescue else {}),
+            reached_gap=(reached - grid).tolist(),
+            switch_time_s=guide.switch_step * guide.sim.control_dt,
+            reached_state=reached.tolist(),
+            distance_from_grid=dist0,
+            terminal_state=best.terminal.tolist(),
+            terminal_error=term,
+            target=target.tolist(),
+            tolerance=acc.tolerance,
+            tracking_rms=np.sqrt(np.mean(err ** 2, axis=0)).tolist(),  # (r, |beta|, V) errors
+            saturation_fraction=[float(np.mean([s.delta_saturated for s in statuses])),
+                                 float(np.mean([s.omega_saturated for s in statuses]))],
+            ideal_displacement=list(ideal.displacement),
+            gains=[config.tracking.k_V, config.tracking.k_beta, config.tracking.k_r,
+                   config.tracking.feedforward_advance],
+            iteration={"iterations": it_cfg.count, "gain": it_cfg.gain, "chosen": best_k,
+                       "first_terminal_error": first.terminal_error, "history": history},
+            reference=reference_info,
+        )
+        slowest = best.min_speed
+        # A start this far from its grid point is another grid point's primitive: the library
+        # refuses it (its MAX_GRID_GAP), so calibration does not accept it.
+        far = dist0 > MAX_GRID_GAP
+        accepted = term <= acc.tolerance and slowest >= acc.min_speed and not far
+        chosen = (f" (rollout {best_k} of {len(history) - 1} re-solves; first rollout "
+                  f"{first.terminal_error:.3f})" if it_cfg.count else "")
+        if far:
+            reason = (f"the guide reached a state {dist0:.2f} (scaled) from the grid point, more "
+                      f"than a primitive may start from it ({MAX_GRID_GAP:g}; reached "
+                      f"{np.round(reached, 3).tolist()})")
+        elif accepted:
+            reason = f"accepted: terminal error {term:.3f} <= {acc.tolerance:g}{chosen}"
+        elif term > acc.tolerance:
+            reason = (f"terminal error {term:.3f} > tolerance {acc.tolerance:g}{chosen} "
+                      f"(terminal state {np.round(best.terminal, 3).tolist()}, "
+                      f"target {target.tolist()})")
+        else:
+            reason = (f"speed fell to {slowest:.2f} m/s < min_speed {acc.min_speed:g}{chosen} "
+                      f"(terminal error {term:.3f})")
+        info["min_speed"] = slowest
+        info["reason"] = reason
+        dx_b, dy_b, dpsi = best.displacement
+        real = Primitive(direction=direction, kind="real", dt=ideal.dt, tau=tau, dx_b=dx_b,
+                         dy_b=dy_b, dpsi=dpsi, grid_point=tuple(float(v) for v in grid),
+                         info={"calibration": json_ready(info)})
+        return result(accepted, reason, real, reached, dist0, term, info=info)
+
+    # Guides in turn (:func:`guides`): a rejected flip is tried again from another guide's
+    # switch (up to retry_guides rescue guides; the first guide is always tried), and the
+    # first accepted is kept; with none accepted, the attempt nearest acceptance.
+    attempts: list[CalibrationResult] = []
+    rescued = 0
+    try:
+        for guide in guides(grid, direction, params, config, seed, design):
+            if guide.rescued:
+                if rescued >= config.guide.retry_guides:
+                    continue
+                rescued += 1
+            res = attempt(guide)
+            attempts.append(res)
+            if res.accepted:
+                break
+    except GuideTimeout as exc:
+        if not attempts:
+            return result(False, str(exc))
+    except SimulationError as exc:
+        if not attempts:
+            return result(False, f"SimulationError during the guide ({exc.kind}): {exc}")
+    chosen = next((r for r in attempts if r.accepted), None)
+    if chosen is None:
+        chosen = min(attempts, key=functools.partial(_attempt_rank, min_speed=acc.min_speed))
+    if len(attempts) > 1:
+        chosen.info["guide_attempts"] = [
+            {"reason": r.reason, "accepted": r.accepted, "terminal_error": r.terminal_error,
+             "reached_state": None if r.reached_state is None else r.reached_state.tolist()}
+            for r in attempts]
+        if chosen.real is not None:
+            chosen.real.info["calibration"]["guide_attempts"] = json_ready(
+                chosen.info["guide_attempts"])
+    chosen.wall_time_s = time.perf_counter() - t_start
+    return chosen
+
+
+def _attempt_rank(res: CalibrationResult, min_speed: float) -> tuple[bool, bool, float]:
+    """Order of rejected attempts: a start the library takes, a kept speed, then the
+    smallest terminal error."""
+    far = res.distance_from_grid is None or res.distance_from_grid > MAX_GRID_GAP
+    slow = float(res.info.get("min_speed", 0.0)) < min_speed
+    term = math.inf if res.terminal_error is None else res.terminal_error
+    return (far, slow, term)
 
 
 # --------------------------------------------------------------------------------------------
