@@ -76,7 +76,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     p.add_argument("--reference", choices=REFERENCE_METHODS,
                    default="table",
                    help="how the planner averages primitives: the pre-computed lookup table of "
-                        "soft-DTW averages (default, table: microseconds, real time; shipped "
+                        "soft-DTW averages (default, table: under 1 ms, real time; shipped "
                         "for the packaged library, built once into a user cache for another), "
                         "the soft-DTW barycenter for the exact state (online: about 1 s per "
                         "switch, the simulation waits), a linear time warp, or the nearest "

@@ -11,8 +11,9 @@ and hands the planner's two calls to one :class:`ReferenceMethod`:
 
 Methods (:data:`~mjdrift.datadriven.REFERENCE_METHODS`):
 
-- ``"table"`` (:class:`TableReference`): the pre-computed soft-DTW average of the nearest grid
-  point of the lookup table (:mod:`mjdrift.datadriven.table`): microseconds, the real-time path;
+- ``"table"`` (:class:`TableReference`): the pre-computed soft-DTW averages of the lookup
+  table (:mod:`mjdrift.datadriven.table`) around the state, blended, predicted by the weights
+  of the exact state: a fraction of a millisecond, the real-time path;
 - ``"online"`` (:class:`OnlineReference`): the weighted soft-DTW barycenter for the exact
   state; 1-2 s per switch at the packaged full resolution, ~0.17 s with ``time_step = 3`` in
   datadriven.toml: it pauses the simulation at the switch and is not a real-time path;
