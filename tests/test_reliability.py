@@ -721,7 +721,12 @@ def test_an_interrupt_that_c_code_drops_still_ends_the_command():
     """)
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    assert proc.stdout.readline().strip() == "ready"
+    line = proc.stdout.readline().strip()
+    if line != "ready":  # say why the child did not start (once seen on a loaded machine)
+        proc.kill()
+        out, err = proc.communicate()
+        pytest.fail(f"child not ready: rc {proc.returncode}, stdout {line + out!r}, "
+                    f"stderr {err[-2000:]!r}")
     rc, _, err, seconds = _stop(proc, signal.SIGINT)
     assert rc == 130 and seconds < interrupts.GRACE_S + interrupts.SWALLOWED_S + 3, (rc, err)
     assert "dropper: interrupted by SIGINT" in err and "dropped the interrupt" in err

@@ -81,9 +81,17 @@ def scheduler():
 
 def _dask_processes():
     """This process's children but Python's multiprocessing resource tracker (which lives as
-    long as the process that started it)."""
-    return [p for p in psutil.Process().children(recursive=True)
-            if "resource_tracker" not in " ".join(p.cmdline())]
+    long as the process that started it) and processes that have already exited (a zombie
+    not yet reaped, or gone since the listing: on a loaded machine they linger a moment)."""
+    alive = []
+    for p in psutil.Process().children(recursive=True):
+        try:
+            if p.status() != psutil.STATUS_ZOMBIE and "resource_tracker" not in " ".join(
+                    p.cmdline()):
+                alive.append(p)
+        except (psutil.ZombieProcess, psutil.NoSuchProcess):
+            continue
+    return alive
 
 
 def test_sweep_of_four_runs_on_a_local_cluster(tmp_path, capsys):
