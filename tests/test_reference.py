@@ -89,13 +89,7 @@ def test_averaged_methods_are_weights_then_average(lib, direction, state):
         assert type(primitives.reference_method) is (OnlineReference if method == "online"
                                                      else LinearReference)
         pred = primitives.predict(direction, state)
-        np.testing.assert_array_equal(pred.weights, lam)
-        assert (pred.projected, pred.distance) == (result.projected, result.distance)
-        assert pred.T == int(round(lam @ [p.T for p in prims]))
-        assert pred.displacement == pytest.approx(
-            tuple(lam @ np.array([p.displacement for p in prims])), abs=1e-12)
-        np.testing.assert_allclose(pred.terminal, lam @ np.array([p.terminal_state
-                                                                   for p in prims]), atol=1e-12)
+        _is_linear_prediction(pred, prims, result)
         assert pred.entry is None
         if method == "online":
             want = softdtw_average(prims, lam, ChannelScaler.fit(prims),
@@ -104,6 +98,19 @@ def test_averaged_methods_are_weights_then_average(lib, direction, state):
             want = linear_average(prims, lam, grid_point=grid_point)
         _same_primitive(primitives.reference(direction, state, pred), want)
         _same_primitive(_fresh(lib, method).reference(direction, state), want)
+
+
+def _is_linear_prediction(pred, prims, result):
+    """``pred`` is the weights of ``result`` and the linear averages of T, displacement and
+    terminal state of ``prims`` they give."""
+    lam = result.weights
+    np.testing.assert_array_equal(pred.weights, lam)
+    assert (pred.projected, pred.distance) == (result.projected, result.distance)
+    assert pred.T == int(round(lam @ [p.T for p in prims]))
+    assert pred.displacement == pytest.approx(
+        tuple(lam @ np.array([p.displacement for p in prims])), abs=1e-12)
+    np.testing.assert_allclose(pred.terminal, lam @ np.array([p.terminal_state
+                                                               for p in prims]), atol=1e-12)
 
 
 @pytest.mark.parametrize(("direction", "state"), CASES)
@@ -116,14 +123,7 @@ def test_entry_methods_predict_and_track_their_entry(lib, direction, state):
     pred = primitives.predict(direction, state)
     blend = table.blend(direction, state)
     # The prediction is the weights of the exact state and their linear averages, as online.
-    lam = result.weights
-    np.testing.assert_array_equal(pred.weights, lam)
-    assert (pred.projected, pred.distance) == (result.projected, result.distance)
-    assert pred.T == int(round(lam @ [p.T for p in prims]))
-    assert pred.displacement == pytest.approx(
-        tuple(lam @ np.array([p.displacement for p in prims])), abs=1e-12)
-    np.testing.assert_allclose(pred.terminal, lam @ np.array([p.terminal_state
-                                                               for p in prims]), atol=1e-12)
+    _is_linear_prediction(pred, prims, result)
     # The tracked reference is the table's blend for that state, close to what was predicted.
     assert pred.query == tuple(float(v) for v in state)
     _same_primitive(primitives.reference(direction, state, pred), blend)

@@ -24,7 +24,6 @@ Methods (:data:`~mjdrift.datadriven.REFERENCE_METHODS`):
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -80,16 +79,21 @@ class ReferenceMethod(ABC):
         when ``state`` has moved since."""
 
 
-def _linear_prediction(data: PrimitiveSet, direction: str, state) -> Prediction:
+def _linear_prediction(data: PrimitiveSet, direction: str, state,
+                       record_query: bool = False) -> Prediction:
     """The min-norm weights of ``state`` and the linear averages of T, displacement and
-    terminal state they give (paper Definition 2; a fraction of a millisecond)."""
+    terminal state they give (paper Definition 2; a fraction of a millisecond); with
+    ``record_query`` the state is kept as the prediction's ``query`` (the table blends its
+    reference for it)."""
     solver = data.solvers.get(direction)
     if solver is None:
         raise ValueError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
-    result = solver.solve(np.asarray(state, dtype=float))
+    p = np.asarray(state, dtype=float)
+    result = solver.solve(p)  # checks the state
     T, dx_b, dy_b, dpsi, r, beta, v = (result.weights @ data.linear[direction]).tolist()
     return Prediction(result.weights, result.projected, result.distance, int(round(T)),
-                      (dx_b, dy_b, dpsi), np.array((r, beta, v)))
+                      (dx_b, dy_b, dpsi), np.array((r, beta, v)),
+                      query=tuple(p.tolist()) if record_query else None)
 
 
 class _AveragedReference(ReferenceMethod):
@@ -200,8 +204,7 @@ class TableReference(ReferenceMethod):
 
     def predict(self, direction: str, state) -> Prediction:
         # The reference is the table's blend for this state (query).
-        prediction = _linear_prediction(self.data, direction, state)
-        return dataclasses.replace(prediction, query=tuple(float(v) for v in state))
+        return _linear_prediction(self.data, direction, state, record_query=True)
 
     def reference(self, direction: str, state, prediction: Prediction | None = None
                   ) -> Primitive:
