@@ -104,6 +104,7 @@ def test_layout_readme_and_no_temporaries(library_dir):
 def test_check_library_summary(library_dir):
     summary = check_library(library_dir, planner=False)
     assert "54 ideal" in summary and "models match" in summary and "\n" not in summary
+    assert "landing gap" in summary  # how the flips fit touching circles (+ lands outside)
     # The planner needs real primitives: an ideal set alone does not pass the check.
     with pytest.raises(LibraryError, match="lists no real primitives"):
         check_library(library_dir)

@@ -50,3 +50,41 @@ def test_integrated_straight_line():
 def test_bad_primitives_are_refused(bad):
     with pytest.raises(ValueError):
         _primitive(**bad)
+
+
+def _landing(phi: float, shift: float = 0.0, radius: float = 1.0) -> Primitive:
+    """A flip that leaves its ccw circle at the touching point and then drives the touching
+    cw circle for ``phi`` rad, its end moved ``shift`` m along the line of the two centres."""
+    beta0, beta1 = -1.0, 1.0
+    chi0 = beta0  # start velocity direction in the start body frame
+    normal_right = np.array([math.sin(chi0), -math.cos(chi0)])
+    centre_a, centre_b = -radius * normal_right, radius * normal_right
+    # On the cw circle the car's bearing from its centre turns by -phi.
+    bearing = math.atan2(-normal_right[1], -normal_right[0]) - phi
+    end = centre_b + radius * np.array([math.cos(bearing), math.sin(bearing)])
+    end += shift * (centre_b - centre_a) / np.linalg.norm(centre_b - centre_a)
+    chi1 = chi0 - phi
+    tau = _primitive().tau.copy()
+    tau[0, 1], tau[-1, 1] = beta0, beta1
+    return _primitive(tau=tau, dx_b=float(end[0]), dy_b=float(end[1]), dpsi=chi1 - beta1)
+
+
+@pytest.mark.parametrize("phi", [0.0, 0.7, 2.0])
+def test_a_flip_onto_the_touching_circle_has_no_landing_gap(phi):
+    assert _landing(phi).landing_gap(1.0) == pytest.approx(0.0, abs=1e-12)
+    assert _landing(phi, radius=1.5).landing_gap(1.5) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_the_landing_gap_is_the_miss_along_the_line_of_centres():
+    for shift in (-0.3, 0.25):
+        p = _landing(1.1, shift)
+        assert p.landing_gap(1.0) == pytest.approx(shift, abs=1e-12)
+        assert p.mirrored().landing_gap(1.0) == pytest.approx(shift, abs=1e-12)
+    # The gap depends on the circles it is measured for.
+    assert _landing(0.7).landing_gap(1.3) != pytest.approx(0.0, abs=1e-3)
+
+
+@pytest.mark.parametrize("radius", [0.0, -1.0, math.nan, math.inf])
+def test_the_landing_gap_needs_a_positive_radius(radius):
+    with pytest.raises(ValueError, match="radius must be a positive number"):
+        _primitive().landing_gap(radius)

@@ -13,8 +13,24 @@ from pathlib import Path
 from mjdrift.primitives import library as lib
 from mjdrift.primitives.build import library_staleness
 from mjdrift.primitives.primitive import DIRECTIONS
+from mjdrift.primitives.target import load_primitive_target
 
 __all__ = ["check_library"]
+
+
+def _target_radius(provenance: dict) -> float:
+    """m, the circle of the library's target drift |V / r| (its recorded design target, else
+    the packaged primitive.toml's): the tasks' circles the primitives are built for."""
+    try:
+        r, _, v = (float(x) for x in provenance["inputs"]["trajopt"]["target"])
+    except (KeyError, TypeError, ValueError):
+        r, _, v = load_primitive_target().target
+    return abs(v / r)
+
+
+def _median(values: list[float]) -> float:
+    n = len(values)
+    return values[n // 2] if n % 2 else 0.5 * (values[n // 2 - 1] + values[n // 2])
 
 
 def check_library(directory: str | Path | None = None, *, planner: bool = True) -> str:
@@ -27,6 +43,7 @@ def check_library(directory: str | Path | None = None, *, planner: bool = True) 
     if planner and "real" not in libraries:
         raise lib.LibraryError(f"{directory / lib.MANIFEST}: lists no real primitives, which "
                                f"the planner needs (an unfinished build?); {lib.FIX}")
+    radius = _target_radius(manifest["provenance"])
     parts = []
     for kind, library in libraries.items():
         if planner and kind == "real":
@@ -35,10 +52,14 @@ def check_library(directory: str | Path | None = None, *, planner: bool = True) 
                     raise lib.LibraryError(f"{directory / lib.MANIFEST}: no real {direction} "
                                            f"primitive, which the planner needs; {lib.FIX}")
         counts = "/".join(str(len(library.primitives(d))) for d in DIRECTIONS)
-        durations = [p.duration for d in DIRECTIONS for p in library.primitives(d)]
+        prims = [p for d in DIRECTIONS for p in library.primitives(d)]
+        durations = [p.duration for p in prims]
+        gaps = sorted(p.landing_gap(radius) for p in prims)
         parts.append(f"{len(library)} {kind} ({counts} {'/'.join(DIRECTIONS)}, "
-                     f"T {min(durations):.2f}-{max(durations):.2f} s)")  # fmt: skip
+                     f"T {min(durations):.2f}-{max(durations):.2f} s, landing gap "
+                     f"{gaps[0]:+.2f}/{_median(gaps):+.2f}/{gaps[-1]:+.2f} m)")  # fmt: skip
     summary = f"{directory}: " + ", ".join(parts) + f"; built {manifest.get('created_utc')}"
+    summary += f" (landing gap min/median/max on touching {radius:g} m circles: > 0 lands outside)"
     summary += "; models match"
     stale = library_staleness(manifest["provenance"], list(libraries))
     if stale:

@@ -81,6 +81,28 @@ class Primitive:
     def displacement(self) -> tuple[float, float, float]:
         return (self.dx_b, self.dy_b, self.dpsi)
 
+    def landing_gap(self, radius: float) -> float:
+        """How far the flip lands from a circle touching the one it leaves (m).
+
+        The tasks chain touching circles of one ``radius`` driven in opposite senses.  The
+        flip leaves its first circle tangentially (centre ``radius`` to the inside of the
+        start velocity) and ends in a drift the other way round (centre ``radius`` to the
+        other side of the end velocity); the planner chooses where on the first circle to
+        leave, so the flip can land on the next circle exactly when the two centres are
+        2 ``radius`` apart.  Returns that distance minus 2 ``radius``: 0 for a flip that fits,
+        > 0 for one that ends outside the next circle, < 0 inside.  From the stored
+        displacement (initial body frame) and the first and last sideslip."""
+        if not (math.isfinite(radius) and radius > 0):
+            raise ValueError(f"radius must be a positive number of metres, got {radius!r}")
+        # Which side the first circle's centre lies on: left of the velocity for ccw.
+        side = 1.0 if self.direction == "ccw_to_cw" else -1.0
+        chi0 = float(self.tau[0, 1])  # start velocity direction in the start body frame
+        chi1 = self.dpsi + float(self.tau[-1, 1])
+        ax, ay = -side * radius * math.sin(chi0), side * radius * math.cos(chi0)
+        bx = self.dx_b + side * radius * math.sin(chi1)
+        by = self.dy_b - side * radius * math.cos(chi1)
+        return math.hypot(bx - ax, by - ay) - 2.0 * radius
+
     def mirrored(self) -> Primitive:
         """The same manoeuvre reflected left-right: r, beta, delta, dy_b, dpsi change sign."""
         tau = self.tau * np.array([-1.0, -1.0, 1.0, 1.0, -1.0])
