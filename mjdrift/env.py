@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import collections
 import math
+from array import array
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -112,12 +113,19 @@ class LapCounter:
         return False
 
 
+STATE_SIZE = 6  # floats of a full state (x, y, psi, xdot, ydot, psidot)
+
+
 @dataclass
 class EpisodeRecord:
-    """What :class:`DriftTask` records during an episode (one row per control step)."""
+    """What :class:`DriftTask` records during an episode (one row per control step).
+
+    ``states`` holds the true full states back to back, :data:`STATE_SIZE` floats a sample:
+    a flat buffer of doubles adds no object per step for the garbage collector to count
+    (tens of ms when a full collection falls inside a run)."""
 
     times: list[float] = field(default_factory=list)
-    states: list = field(default_factory=list)  # true full states
+    states: array = field(default_factory=lambda: array("d"))
     deltas: list[float] = field(default_factory=list)
     omegas: list[float] = field(default_factory=list)
     modes: list[str] = field(default_factory=list)
@@ -130,11 +138,11 @@ class EpisodeRecord:
         """Cut the per-step lists to the samples all of them have (and the frames to their
         times): an exception or interrupt in the middle of logging a step may leave one
         list a sample longer than the others."""
-        per_step = (self.times, self.states, self.deltas, self.omegas, self.modes,
-                    self.targets, self.laps)
-        n = min(map(len, per_step))
+        per_step = (self.times, self.deltas, self.omegas, self.modes, self.targets, self.laps)
+        n = min(min(map(len, per_step)), len(self.states) // STATE_SIZE)
         for values in per_step:
             del values[n:]
+        del self.states[n * STATE_SIZE:]
         m = min(len(self.frame_times), len(self.frames))
         del self.frame_times[m:]
         del self.frames[m:]
@@ -216,6 +224,10 @@ class DriftTask(control.Task):
         self._min_tilt_cosine = math.cos(self._max_tilt) + _PRETEST_MARGIN
         self._errors_on = [drift_errors_on(c, task.beta_ref_of(i))
                            for i, c in enumerate(task.circles)]
+        # The observation's per-target entries, copied into each observation.
+        self._target_rows = [np.array([*c.center, c.radius, task.beta_ref_of(i)])
+                             for i, c in enumerate(task.circles)]
+        self._target_indices = [np.array(i, dtype=np.int64) for i in range(len(task.circles))]
         self._frame_dt = 1.0 / settings.video.fps
         self.logging = True  # off: no episode log, laps or schedule (mjdrift.sim.Simulator)
         self._drift_start = None  # cached settled drift (start="drift")
@@ -273,14 +285,35 @@ class DriftTask(control.Task):
         self._warnings = data.warning.number.copy()
         self._warning_counts = data.warning.number  # a view into mjData
         self._warnings_bytes = self._warnings.tobytes()
+        self._qpos, self._qvel = data.qpos, data.qvel  # views into mjData, like the warnings
         self.command = command
-        self.true = np.array(physics.com_state(data.qpos.tolist(), data.qvel.tolist()))
+        self._set_true(physics.com_state(data.qpos.tolist(), data.qvel.tolist()))
         if self._estimator is not None:
-            self._estimator.reset(self.true[:3], self.true[3:])
-            self.measured = self.true.copy()
+            self._estimator.reset(self._true[:3], self._true[3:])
+            self._estimate = self.true.copy()
         else:
-            self.measured = self.true
+            self._estimate = None
         self._version, self._sensed_for = 0, None  # _version counts the sensed states
+
+    def _set_true(self, state: tuple[float, ...]) -> None:
+        """Hold the true full state of a new sample (six floats); :attr:`true` makes its
+        array at the first read."""
+        self._true, self._true_array = state, None
+
+    @property
+    def true(self) -> np.ndarray:
+        """The true full state (x, y, psi, xdot, ydot, psidot) of the last sample: CoM, world
+        frame. One array per sample, made when first read: the control loop reads the floats
+        (log, laps, sensing) and needs none."""
+        if self._true_array is None:
+            self._true_array = np.array(self._true)
+        return self._true_array
+
+    @property
+    def measured(self) -> np.ndarray:
+        """The full state the controller sees: :attr:`true`, or the Kalman estimate under
+        ``noise``."""
+        return self.true if self._estimate is None else self._estimate
 
     def _start_in_drift(self, physics: CarPhysics) -> None:
         """Reset into a sustained drift on circle 0 and hold it with the sustained-drift
@@ -303,14 +336,14 @@ class DriftTask(control.Task):
                                     p.sim.control_dt)
             limit = int(round(self.settings.episode.max_time_base / p.sim.control_dt))
             for _ in range(limit):
-                if monitor.update(self.true, physics.time_s):
+                if monitor.update(self._true, physics.time_s):
                     break
                 # The true state, no sensing: the noise stream is the episode's alone.
                 self.logging, logging = False, self.logging
-                self.before_step(controller(self.true), physics)
+                self.before_step(controller(self._true), physics)
                 self.logging = logging
                 physics.step(p.sim.substeps)
-                self.true = self._checked_state(physics)
+                self._set_true(self._checked_state(physics))
             else:
                 raise SimulationError(
                     f"drift start: the sustained drift on circle 0 did not settle within "
@@ -375,18 +408,18 @@ class DriftTask(control.Task):
         self.command = (delta, omega)
 
     def _log(self, physics: CarPhysics, delta: float, omega: float) -> None:
-        rec, true = self.record, self.true
+        rec, true = self.record, self._true
         t = physics.raw_data.time
         if self.record_frames and t >= len(rec.frames) * self._frame_dt - 1e-9:
             rec.frame_times.append(t)
             rec.frames.append(physics.raw_data.qpos.copy())
         if not self._reported:
-            self._schedule.update(self.measured, t)
+            self._schedule.update(self._true if self._estimate is None else self._estimate, t)
             self.mode, self.target = self._schedule.mode, self._schedule.target
         self._reported = False
         mode, target = self.mode, self.target
         rec.times.append(t)
-        rec.states.append(true)
+        rec.states.extend(true)
         rec.deltas.append(delta)
         rec.omegas.append(omega)
         rec.modes.append(mode)
@@ -415,23 +448,23 @@ class DriftTask(control.Task):
         if self.failure is not None or self.finished:
             return  # the episode is over: the step after its last sample is not judged
         try:
-            self.true = self._checked_state(physics)
+            self._set_true(self._checked_state(physics))
         except SimulationError as exc:
             self.error = exc
             self.failure = f"simulation failed ({exc.kind}): {exc}"
             return
         if self._estimator is not None:
-            noisy_pose = self._noise_model.measure(self.true[:3])
-            self.measured = np.asarray(self._estimator.update(noisy_pose), dtype=float)
-        else:
-            self.measured = self.true
+            noisy_pose = self._noise_model.measure(self._true[:3])
+            self._estimate = np.asarray(self._estimator.update(noisy_pose), dtype=float)
         self._version += 1
 
-    def _checked_state(self, physics: CarPhysics) -> np.ndarray:
+    def _checked_state(self, physics: CarPhysics) -> tuple[float, ...]:
+        """The CoM full state after a step, as floats; :class:`SimulationError` on a MuJoCo
+        warning, a non-finite state, a blow-up or a roll-over."""
         data = physics.raw_data
         if self._warning_counts.tobytes() != self._warnings_bytes:
             self._check_warnings(data)
-        qpos, qvel = data.qpos.tolist(), data.qvel.tolist()
+        qpos, qvel = self._qpos.tolist(), self._qvel.tolist()
         # A NaN or inf anywhere makes a sum non-finite.
         if not (math.isfinite(sum(qpos)) and math.isfinite(sum(qvel))):
             raise SimulationError("state became NaN/inf", float(data.time), "nan")
@@ -441,7 +474,7 @@ class DriftTask(control.Task):
         if (vx * vx + vy * vy + vz * vz > self._max_speed_squared
                 or 1.0 - 2.0 * (a * a + b * b) < self._min_tilt_cosine):
             self._check_motion(data, qpos, qvel, i, j)  # near a limit: the exact test
-        return np.array(physics.com_state(qpos, qvel))
+        return physics.com_state(qpos, qvel)
 
     def _check_warnings(self, data) -> None:
         """Raise on any MuJoCo warning counted since the reset."""
@@ -474,7 +507,9 @@ class DriftTask(control.Task):
         target, computed once per state and target (reward and observation share them)."""
         key = (self._version, self.target)
         if self._sensed_for != key:
-            x, y, psi, xdot, ydot, psidot = self.measured.tolist()
+            estimate = self._estimate
+            x, y, psi, xdot, ydot, psidot = self._true if estimate is None \
+                else estimate.tolist()
             beta = wrap_angle(math.atan2(ydot, xdot) - psi)
             self._sensed_values = ([psidot, beta, math.hypot(xdot, ydot)],
                                    self._errors_on[self.target](x, y, psi, beta))
@@ -488,13 +523,13 @@ class DriftTask(control.Task):
     def get_observation(self, physics: CarPhysics) -> collections.OrderedDict:
         reduced, errors = self._sensed()
         k = self.target
-        circle = self.task.circles[k]
+        # New arrays every step: a controller may keep or change what it was given.
         return collections.OrderedDict(
-            state=self.measured.copy(),
+            state=np.array(self._true) if self._estimate is None else self._estimate.copy(),
             reduced=np.array(reduced),
             errors=np.array(errors),
-            target=np.array([*circle.center, circle.radius, self.task.beta_ref_of(k)]),
-            target_index=np.array(k, dtype=np.int64),
+            target=self._target_rows[k].copy(),
+            target_index=self._target_indices[k].copy(),
             time=np.array(physics.raw_data.time),
         )
 
@@ -528,7 +563,7 @@ class DriftTask(control.Task):
         rec = self.record
         k = len(rec.times)
         t = np.array(rec.times, dtype=float)
-        states = np.array(rec.states, dtype=float).reshape(k, 6)
+        states = np.array(rec.states, dtype=float).reshape(k, STATE_SIZE)
         targets = np.array(rec.targets, dtype=int)
         x, y, psi, xdot, ydot, psidot = states.T
         beta = np.asarray(wrap_angle(np.arctan2(ydot, xdot) - psi)) if k else np.zeros(0)

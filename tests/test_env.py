@@ -13,7 +13,7 @@ from gymnasium.utils.env_checker import check_env
 
 import mjdrift
 from mjdrift.control.sustained import SustainedDriftController
-from mjdrift.env import DriftTask, StartState
+from mjdrift.env import STATE_SIZE, DriftTask, StartState
 from mjdrift.gym import OBSERVATION, flatten
 from mjdrift.physics import CarPhysics
 
@@ -66,7 +66,8 @@ def test_observation_is_the_estimate_under_noise_and_the_log_the_truth():
     assert not np.allclose(ts.observation["state"][:2], task.true[:2], atol=1e-6)
     assert np.allclose(ts.observation["state"][:2], task.true[:2], atol=0.05)
     log = task.log()
-    assert np.array_equal(np.array(task.record.states[-1][:2]), [log["x"][-1], log["y"][-1]])
+    assert np.array_equal(np.array(task.record.states[-STATE_SIZE:][:2]),
+                          [log["x"][-1], log["y"][-1]])
 
 
 def test_random_actions_end_with_a_clear_reason():

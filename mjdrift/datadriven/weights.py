@@ -132,9 +132,10 @@ class WeightSolver:
         self._fast = rank == 4 and k > 0
         self._At = np.ascontiguousarray(A.T)  # (n, 4)
         self._all = np.ones(n, dtype=bool)
-        # Warm start: the support of the last inside-the-hull solution, and the Cholesky
-        # factor of A_S A_S^T for the support it was last computed for.
-        self._support = self._all
+        # Warm start: the support of the last inside-the-hull solution (all points when that
+        # one had fewer than _MIN_SUPPORT) with its key, and the Cholesky factor of A_S A_S^T
+        # for the support it was last computed for.
+        self._set_support(self._all)
         self._factor_key: bytes | None = None
         self._factor: np.ndarray | None = None
         self._outside = False  # the last query was outside the hull (projected)
@@ -157,11 +158,12 @@ class WeightSolver:
         p = np.asarray(p, dtype=float)
         if p.shape != (3,):
             raise ValueError(f"query must be (r, beta, V) of shape (3,), got shape {p.shape}")
-        if not math.isfinite(_add(p)):  # NaN or inf anywhere makes the sum non-finite
-            raise ValueError(f"query (r, beta, V) must be finite, got {p.tolist()}")
         # [scaled p; 1] = affine @ p + offset, written out on floats (the same two roundings
         # per entry as the matrix product, whose off-diagonal terms are exact zeros).
         p0, p1, p2 = p.tolist()
+        isfinite = math.isfinite
+        if not (isfinite(p0) and isfinite(p1) and isfinite(p2)):
+            raise ValueError(f"query (r, beta, V) must be finite, got {p.tolist()}")
         (i0, o0), (i1, o1), (i2, o2) = self._affine_rows
         b = np.array((p0 * i0 + o0, p1 * i1 + o1, p2 * i2 + o2, 1.0))
         if self.n == 1:
@@ -170,14 +172,16 @@ class WeightSolver:
         if self._fast:
             # After a query outside the hull, where the support iteration cannot converge,
             # try only the warm start: the next query is likely outside too.
-            fast = self._min_norm_fast(b, 1 if self._outside else _FAST_ITER)
-            if fast is not None:
+            lam = self._min_norm_fast(b, 1 if self._outside else _FAST_ITER)
+            if lam is not None:
                 self._outside = False
-                return self._result(fast[0], b, 0.0, p, fast[1])
+                # Certified by the fast path, more tightly than _result checks: weights >= 0
+                # by construction, |A lambda - b| <= _FAST_RESIDUAL_TOL.
+                return WeightsResult(lam, False, 0.0, p.copy())
         lam = self._min_norm(b)
         if lam is not None:
             if self._fast:
-                self._support = lam > 0.0  # the next query (nearby) starts from here
+                self._set_support(lam > 0.0)  # the next query (nearby) starts from here
                 self._outside = False
             return self._result(lam, b, 0.0, p)
         self._outside = True
@@ -221,16 +225,20 @@ class WeightSolver:
         lam[lam < _ZERO] = 0.0
         return lam / lam.sum()
 
-    def _min_norm_fast(self, b: np.ndarray,
-                       iterations: int = _FAST_ITER) -> tuple[np.ndarray, np.ndarray] | None:
-        """The KKT active-set solution of the module docstring and its residual A lambda - b,
-        after at most ``iterations`` support updates, or None when it cannot be certified
-        (the caller then solves the LDP)."""
-        A, At = self._A, self._At
-        support = self._support
+    def _set_support(self, support: np.ndarray) -> None:
+        """Start the next fast solve from ``support`` (a mask over the points), or from all
+        points (the unconstrained minimum-norm solution) when it has fewer than
+        _MIN_SUPPORT."""
         if np.count_nonzero(support) < _MIN_SUPPORT:
-            support = self._all  # S = all: the unconstrained minimum-norm solution
-        key = support.tobytes()
+            support = self._all
+        self._support, self._support_key = support, support.tobytes()
+
+    def _min_norm_fast(self, b: np.ndarray, iterations: int = _FAST_ITER) -> np.ndarray | None:
+        """The KKT active-set solution of the module docstring after at most ``iterations``
+        support updates, or None when it cannot be certified (the caller then solves the
+        LDP)."""
+        A, At = self._A, self._At
+        support, key = self._support, self._support_key
         for _ in range(iterations):
             if key == self._factor_key:
                 y, info = _dpotrs(self._factor, b)
@@ -259,8 +267,9 @@ class WeightSolver:
         tol = _FAST_RESIDUAL_TOL
         if not (abs(r0) <= tol and abs(r1) <= tol and abs(r2) <= tol and abs(r3) <= tol):
             return None  # ill-conditioned support (or NaN): leave it to the LDP
-        self._support = support
-        return g, residual
+        # A support reached here had a factor, so it has at least _MIN_SUPPORT points.
+        self._support, self._support_key = support, key
+        return g
 
     def _project(self, b: np.ndarray) -> tuple[np.ndarray, float]:
         """Nearest hull point ([q; 1], scaled) to scaled query ``b`` = [p; 1], and ||q - p||."""
@@ -274,12 +283,10 @@ class WeightSolver:
         return q, float(np.linalg.norm(q[:3] - b[:3]))
 
     def _result(self, lam: np.ndarray, target: np.ndarray, distance: float,
-                p: np.ndarray, residual: np.ndarray | None = None) -> WeightsResult:
-        """Check ``lam`` against its scaled target [q; 1] and package it (``residual``, when
-        given, is ``A lam - target``, already computed). Explicit checks, not ``assert``,
-        which ``python -O`` would strip."""
-        if residual is None:
-            residual = self._A @ lam - target  # rows: point (3), sum - 1
+                p: np.ndarray) -> WeightsResult:
+        """Check ``lam`` against its scaled target [q; 1] and package it. Explicit checks, not
+        ``assert``, which ``python -O`` would strip."""
+        residual = self._A @ lam - target  # rows: point (3), sum - 1
         r0, r1, r2, r3 = residual.tolist()
         tol = _RESIDUAL_TOL
         # Comparisons written so that NaN fails them.
