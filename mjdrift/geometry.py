@@ -264,7 +264,9 @@ def body_to_world(pose: Any, dx_b: Any, dy_b: Any, dpsi: Any) -> tuple[Any, Any,
     if (isinstance(x, _SCALAR) and isinstance(y, _SCALAR) and isinstance(psi, _SCALAR)
             and isinstance(dx_b, _SCALAR) and isinstance(dy_b, _SCALAR)
             and isinstance(dpsi, _SCALAR)):
-        x, y, psi, dx_b, dy_b, dpsi = (float(v) for v in (x, y, psi, dx_b, dy_b, dpsi))
+        # Converted one by one: a generator over the six costs more than the arithmetic.
+        x, y, psi, dx_b, dy_b, dpsi = (float(x), float(y), float(psi), float(dx_b),
+                                       float(dy_b), float(dpsi))
         c, s = math.cos(psi), math.sin(psi)
         return x + c * dx_b - s * dy_b, y + s * dx_b + c * dy_b, psi + dpsi
     x, y, psi = (np.asarray(v, dtype=float) for v in pose)

@@ -314,7 +314,9 @@ def _loop(env, task: DriftTask, controller, progress: bool, clock: list[float]) 
     bar = tqdm(total=round(task.max_time, 1), unit="s", desc=task.task.name, leave=False,
                disable=None if progress else True,
                bar_format="{desc}: {n:.1f}/{total:.0f} s sim [{elapsed}<{remaining}]{postfix}")
-    shown = physics.raw_data.time
+    data = physics.raw_data
+    shown = data.time
+    step, report = env.step, task.report  # bound once: the loop runs every control step
     try:
         while True:
             if pending() is not None:
@@ -331,9 +333,9 @@ def _loop(env, task: DriftTask, controller, progress: bool, clock: list[float]) 
                 break
             try:
                 if reports:
-                    task.report(controller.mode, controller.target_index,
-                                bool(getattr(controller, "busy", False)))
-                timestep = env.step(action)
+                    report(controller.mode, controller.target_index,
+                           bool(getattr(controller, "busy", False)))
+                timestep = step(action)
             except Exception as exc:  # a bad action, or the simulation itself raised
                 if interrupts.is_interrupt(exc):
                     raise KeyboardInterrupt(str(exc)) from exc
@@ -341,7 +343,7 @@ def _loop(env, task: DriftTask, controller, progress: bool, clock: list[float]) 
                 break
             if timestep.last():
                 break
-            t = physics.raw_data.time
+            t = data.time
             if t - shown >= 0.5:
                 bar.update(round(t - shown, 2))
                 shown = t

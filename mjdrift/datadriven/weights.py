@@ -262,10 +262,12 @@ class WeightSolver:
         # max(0, A^T y), and the LDP path's clean-up of round-off-level weights, at once.
         g[g < _ZERO] = 0.0
         g /= _add(g)
-        residual = A @ g - b
-        r0, r1, r2, r3 = residual.tolist()
+        # The residual A lambda - b, subtracted on floats (the same roundings as numpy's).
+        a0, a1, a2, a3 = (A @ g).tolist()
+        b0, b1, b2, b3 = b.tolist()
         tol = _FAST_RESIDUAL_TOL
-        if not (abs(r0) <= tol and abs(r1) <= tol and abs(r2) <= tol and abs(r3) <= tol):
+        if not (abs(a0 - b0) <= tol and abs(a1 - b1) <= tol and abs(a2 - b2) <= tol
+                and abs(a3 - b3) <= tol):
             return None  # ill-conditioned support (or NaN): leave it to the LDP
         # A support reached here had a factor, so it has at least _MIN_SUPPORT points.
         self._support, self._support_key = support, key
