@@ -9,6 +9,7 @@ library_staleness`).
 from __future__ import annotations
 
 from pathlib import Path
+from statistics import median
 
 from mjdrift.primitives import library as lib
 from mjdrift.primitives.build import library_staleness
@@ -26,11 +27,6 @@ def _target_radius(provenance: dict) -> float:
     except (KeyError, TypeError, ValueError):
         r, _, v = load_primitive_target().target
     return abs(v / r)
-
-
-def _median(values: list[float]) -> float:
-    n = len(values)
-    return values[n // 2] if n % 2 else 0.5 * (values[n // 2 - 1] + values[n // 2])
 
 
 def check_library(directory: str | Path | None = None, *, planner: bool = True) -> str:
@@ -57,7 +53,7 @@ def check_library(directory: str | Path | None = None, *, planner: bool = True) 
         gaps = sorted(p.landing_gap(radius) for p in prims)
         parts.append(f"{len(library)} {kind} ({counts} {'/'.join(DIRECTIONS)}, "
                      f"T {min(durations):.2f}-{max(durations):.2f} s, landing gap "
-                     f"{gaps[0]:+.2f}/{_median(gaps):+.2f}/{gaps[-1]:+.2f} m)")  # fmt: skip
+                     f"{gaps[0]:+.2f}/{median(gaps):+.2f}/{gaps[-1]:+.2f} m)")  # fmt: skip
     summary = f"{directory}: " + ", ".join(parts) + f"; built {manifest.get('created_utc')}"
     summary += f" (landing gap min/median/max on touching {radius:g} m circles: > 0 lands outside)"
     summary += "; models match"
