@@ -697,14 +697,10 @@ class LookupTable:
                 for i, wi in parts[0] for j, wj in parts[1] for k, wk in parts[2]
                 if wi * wj * wk > 0.0]
 
-    def blend_outcome(self, direction: str, state
-                      ) -> tuple[int, tuple[float, float, float], np.ndarray]:  # fmt: skip
-        """What :meth:`blend` would give, without the trajectories (every control step):
-        T (samples), displacement (dx_b m, dy_b m, dpsi rad), terminal (r, beta, V)."""
-        return self._blend_outcome(direction, self.corners(direction, state))
-
     def _blend_outcome(self, direction: str, corners: list[tuple[int, float]]
                        ) -> tuple[int, tuple[float, float, float], np.ndarray]:  # fmt: skip
+        """The blended T (samples), displacement (dx_b m, dy_b m, dpsi rad) and terminal
+        (r, beta, V) of the table entries ``corners`` (index, weight)."""
         rows = self._outcomes[direction][[i for i, _ in corners]]
         v = np.array([w for _, w in corners]) @ rows
         T = max(2, int(round(float(v[0]))))
