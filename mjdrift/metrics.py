@@ -376,18 +376,30 @@ def landings(log: Mapping[str, np.ndarray], window: float) -> dict[str, Any]:
 def off_circle(log: Mapping[str, np.ndarray], centres: np.ndarray, radius: float
                ) -> dict[str, Any]:  # fmt: skip
     """Distance (m) of the path to the nearest of the task's circles (``centres`` (n, 2) m,
-    ``radius`` m) over every sample after the entry: p99, max and mean; None before."""
-    after = np.asarray(log["mode"]) != "entry"
+    ``radius`` m) over every sample after the entry: p99, max and mean; None before.
+
+    ``by_mode`` splits the same samples by the controller's mode: "sustained" (the drift on
+    a circle, hand-over swings included: the stages whose error the paper bounds) and
+    "inertia" (the flips, whose path between the circles the paper leaves free)."""
+    mode = np.asarray(log["mode"])
+    after = mode != "entry"
     out: dict[str, Any] = {"samples": int(after.sum()), "rule": "every sample after the entry"}
     if not after.any():
-        return {**out, "p99_m": None, "max_m": None, "mean_m": None}
+        return {**out, "p99_m": None, "max_m": None, "mean_m": None, "by_mode": {}}
     x = np.asarray(log["x"], dtype=float)[after]
     y = np.asarray(log["y"], dtype=float)[after]
     c = np.asarray(centres, dtype=float).reshape(-1, 2)
     d = np.min(np.abs(np.hypot(x[:, None] - c[None, :, 0], y[:, None] - c[None, :, 1])
                       - radius), axis=1)
+    modes = mode[after]
+    by_mode = {}
+    for name in ("sustained", "inertia"):
+        dm = d[modes == name]
+        by_mode[name] = {"samples": int(dm.size),
+                         "p99_m": float(np.percentile(dm, 99)) if dm.size else None,
+                         "max_m": float(dm.max()) if dm.size else None}
     return {**out, "p99_m": float(np.percentile(d, 99)), "max_m": float(d.max()),
-            "mean_m": float(d.mean())}
+            "mean_m": float(d.mean()), "by_mode": by_mode}
 
 
 def transitions(mode: np.ndarray) -> tuple[int, int]:

@@ -91,6 +91,7 @@ class RunMetrics:
     entry_time_s: float | None
     sim_time_s: float
     off_circle_p99_m: float | None = None  # the path after the entry (summary "off_circle")
+    off_circle_sustained_p99_m: float | None = None  # its sustained-drift samples alone
 
     @classmethod
     def from_summary(cls, summary) -> RunMetrics:
@@ -103,6 +104,7 @@ class RunMetrics:
             return _finite(g.get("ratio")) if isinstance(g, dict) else None
 
         landing = summary.get("landing") or {}
+        off = summary.get("off_circle") or {}
         within = growth.get("within") if growth else None
         return cls(
             bounded=bool(summary["bounded"]),
@@ -122,7 +124,9 @@ class RunMetrics:
             landing_e_pos_mean_m=_finite(landing.get("mean_e_pos")),
             landing_e_slip_max_rad=_finite(landing.get("worst_e_slip")),
             max_distance_to_circles_m=_finite(confined.get("max_distance_to_circles_m")),
-            off_circle_p99_m=_finite((summary.get("off_circle") or {}).get("p99_m")),
+            off_circle_p99_m=_finite(off.get("p99_m")),
+            off_circle_sustained_p99_m=_finite(
+                (off.get("by_mode", {}).get("sustained") or {}).get("p99_m")),
             entry_time_s=_finite(summary.get("entry_time_s")),
             sim_time_s=float(summary["sim_time_s"]))
 

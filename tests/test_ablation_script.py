@@ -14,7 +14,8 @@ SUMMARY = {
                "e_dir": {"ratio": None}, "within": True},
     "confined": {"within_box": True, "max_distance_to_circles_m": 0.44},
     "landing": {"count": 10, "mean_e_pos": 0.2, "worst_e_pos": 0.3, "worst_e_slip": 0.05},
-    "off_circle": {"p99_m": 0.25, "max_m": 0.44},
+    "off_circle": {"p99_m": 0.25, "max_m": 0.44,
+                   "by_mode": {"sustained": {"samples": 90, "p99_m": 0.2, "max_m": 0.3}}},
 }
 
 
@@ -54,7 +55,8 @@ def test_the_table_from_finished_rows(tmp_path, capsys):
     (record,) = data["variants"]
     assert record["variant"] == "tuned" and record["bounded"] == 1
     assert record["landing_e_pos_mean_m"] == 0.2 and record["off_circle_p99_worst_m"] == 0.25
-    assert "| tuned | 1/1 | 1/1 | 10/10 | 0.200 | 0.300 | 0.250 | 0.250 | - |" in (
+    assert record["off_circle_sustained_p99_mean_m"] == 0.2
+    assert "| tuned | 1/1 | 1/1 | 10/10 | 0.200 | 0.300 | 0.250 | 0.250 | 0.200 | - |" in (
         tmp_path / "ablation.md").read_text()
 
 

@@ -53,7 +53,13 @@ def _check(summary, laps):
     landing = summary["landing"]
     assert landing["count"] == len(transitions) and landing["unlanded"] == 0
     assert landing["mean_e_pos"] <= MEAN_LANDING_E_POS, landing
-    assert summary["off_circle"]["p99_m"] <= OFF_CIRCLE_P99, summary["off_circle"]
+    off = summary["off_circle"]
+    assert off["p99_m"] <= OFF_CIRCLE_P99, off
+    # The planner's modes after the entry are the sustained drift and the flips: the split
+    # covers every sample, and the worst one lies in one of them.
+    stages = off["by_mode"].values()
+    assert sum(part["samples"] for part in stages) == off["samples"]
+    assert max(part["max_m"] for part in stages if part["samples"]) == off["max_m"]
 
 
 def test_figure8_several_laps():

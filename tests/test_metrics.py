@@ -281,5 +281,14 @@ def test_off_circle_distance_after_the_entry():
     out = off_circle(log, np.array([[-2.0, 0.0], [2.0, 0.0]]), 1.0)
     assert out["samples"] == n - 10
     assert out["max_m"] == pytest.approx(0.3) and out["p99_m"] < 0.3
+    assert out["by_mode"]["sustained"]["samples"] == n - 10
+    assert out["by_mode"]["sustained"]["max_m"] == pytest.approx(0.3)
+    assert out["by_mode"]["inertia"] == {"samples": 0, "p99_m": None, "max_m": None}
+    # A flip's samples are split off: the far sample inside one counts only there.
+    flip = {**log, "mode": log["mode"].copy()}
+    flip["mode"][n - 3 : n - 1] = "inertia"
+    split = off_circle(flip, np.array([[-2.0, 0.0], [2.0, 0.0]]), 1.0)["by_mode"]
+    assert split["inertia"]["samples"] == 2 and split["inertia"]["max_m"] == pytest.approx(0.3)
+    assert split["sustained"]["samples"] == n - 12 and split["sustained"]["max_m"] < 0.01
     only_entry = {**log, "mode": np.array(["entry"] * n)}
     assert off_circle(only_entry, np.zeros((1, 2)), 1.0)["max_m"] is None

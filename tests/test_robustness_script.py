@@ -23,7 +23,8 @@ SUMMARY = {
     "transitions": [{"settled": True, "actual": {"e_pos": -0.3, "e_slip": 0.05}},
                     {"settled": True, "actual": {"e_pos": 0.1, "e_slip": -0.02}}],
     "landing": {"count": 2, "mean_e_pos": 0.2, "worst_e_pos": 0.3, "worst_e_slip": 0.05},
-    "off_circle": {"p99_m": 0.25, "max_m": 0.44},
+    "off_circle": {"p99_m": 0.25, "max_m": 0.44,
+                   "by_mode": {"sustained": {"samples": 90, "p99_m": 0.2, "max_m": 0.3}}},
 }
 
 
@@ -59,7 +60,7 @@ def test_the_twelve_runs_of_the_fixed_sweep():
 def test_reuses_rows_and_tabulates(tmp_path, capsys):
     metrics = RunMetrics.from_summary(SUMMARY)
     assert (metrics.landing_e_pos_max_m, metrics.landing_e_pos_mean_m) == (0.3, 0.2)
-    assert metrics.off_circle_p99_m == 0.25
+    assert (metrics.off_circle_p99_m, metrics.off_circle_sustained_p99_m) == (0.25, 0.2)
     sample = _case("delay40")
     ResultsFile(tmp_path / RESULTS).append(
         Row(sample.index, sample.name, sample, *judge(metrics, None), None, metrics, 30.0))

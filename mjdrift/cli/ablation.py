@@ -77,6 +77,7 @@ def summarise(rows) -> list[dict]:
         mean_land = values(rs, "landing_e_pos_mean_m")
         worst_land = values(rs, "landing_e_pos_max_m")
         p99 = values(rs, "off_circle_p99_m")
+        p99_sustained = values(rs, "off_circle_sustained_p99_m")
         attempted = sum(r.metrics.transitions_attempted for r in rs if r.metrics is not None)
         settled = sum(r.metrics.transitions_settled for r in rs if r.metrics is not None)
         out.append({
@@ -89,6 +90,8 @@ def summarise(rows) -> list[dict]:
             "landing_e_pos_worst_m": max(worst_land) if worst_land else None,
             "off_circle_p99_mean_m": statistics.fmean(p99) if p99 else None,
             "off_circle_p99_worst_m": max(p99) if p99 else None,
+            "off_circle_sustained_p99_mean_m":
+                statistics.fmean(p99_sustained) if p99_sustained else None,
             "not_passed": [r.name.split("/", 1)[1] for r in rs if not r.success],
         })
     return out
@@ -100,13 +103,15 @@ def markdown(records: list[dict]) -> str:
 
     lines = ["| variant | bounded | passed | transitions settled | landing e_pos mean (m) | "
              "landing e_pos worst (m) | off-circle p99 mean (m) | off-circle p99 worst (m) | "
-             "not passed |", "|---|---|---|---|---|---|---|---|---|"]
+             "off-circle p99 in sustained drift, mean (m) | not passed |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in records:
         lines.append(
             f"| {r['variant']} | {r['bounded']}/{r['runs']} | {r['passed']}/{r['runs']} | "
             f"{r['transitions']} | "
             f"{num(r['landing_e_pos_mean_m'])} | {num(r['landing_e_pos_worst_m'])} | "
             f"{num(r['off_circle_p99_mean_m'])} | {num(r['off_circle_p99_worst_m'])} | "
+            f"{num(r.get('off_circle_sustained_p99_mean_m'))} | "
             f"{', '.join(r['not_passed']) or '-'} |")
     return "\n".join(lines) + "\n"
 
