@@ -31,7 +31,8 @@ What :func:`run_benchmarks` measures (keys of the JSON written by ``scripts/benc
   its fixed cost per Python call inflates Python-heavy code, so read the shares, and the
   unprofiled figures above for absolute times);
 - ``calibration_s`` (only when asked: it takes many minutes): the offline pipeline;
-- ``targets``: issue 7's targets against the measured figures.
+- ``targets``: issue 7's targets against the measured figures; ``closed_loop_vs_raw`` has its
+  ``ceiling``, ``control_vs_raw`` (the environment alone, stepped with constant controls).
 """
 
 from __future__ import annotations
@@ -832,7 +833,10 @@ def targets(results: dict[str, Any]) -> dict[str, Any]:
             "closed_loop_vs_raw": {
                 "value": vs_raw, "target": f">= {TARGETS['closed_loop_vs_raw']}",
                 "met": vs_raw is not None and vs_raw >= TARGETS["closed_loop_vs_raw"],
-                "paired_median": run.get("paired", {}).get("vs_raw_median")},
+                "paired_median": run.get("paired", {}).get("vs_raw_median"),
+                # No closed loop beats the environment stepped with constant controls and no
+                # controller at all: a target above this is out of reach of any controller.
+                "ceiling": results.get("control_vs_raw")},
             "closed_loop_rtf": {
                 "value": run["rtf"], "target": f">= {TARGETS['closed_loop_rtf']:g}",
                 "met": run["rtf"] >= TARGETS["closed_loop_rtf"]},

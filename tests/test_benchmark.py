@@ -239,6 +239,7 @@ def test_run_benchmarks_keys_and_types(quick_results):
                                                 "control_step_p99_us", "stack_share_of_physics"}
     for target in res["targets"]["reference"].values():
         assert isinstance(target["met"], bool) and "target" in target
+    assert res["targets"]["reference"]["closed_loop_vs_raw"]["ceiling"] == res["control_vs_raw"]
     assert res["machine"]["mujoco"]
     json.dumps(res)
 

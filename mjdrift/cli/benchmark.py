@@ -116,6 +116,9 @@ def report(results: dict, out: Path) -> None:
         for name, check in checks.items():
             paired = check.get("paired_median")
             paired = f" (median of the paired repeats {paired:.3f})" if paired else ""
+            if check.get("ceiling"):
+                paired += (f"; ceiling {check['ceiling']:.3f}, the environment stepped with "
+                           "constant controls and no controller")
             print(f"{'target (' + run + ')':>32}: {name} {show(check['value'])} "
                   f"{check['target']}: {'met' if check['met'] else 'NOT met'}{paired}")
     print(f"written to {out}")
