@@ -17,7 +17,8 @@ Modes (the driver interface of :mod:`mjdrift.driver`):
   and their switches: :mod:`mjdrift.planner_variants`);
 - ``inertia`` towards circle k+1: the averaged primitive (by the reference method of the
   :class:`PrimitiveSet`) tracked with the feedforward/feedback law (yaw-rate gain scaled by
-  ``tracking_rate_scale``) plus yaw feedback (``tracking_yaw_gain``); it ends when |e_slip|
+  ``tracking_rate_scale``, its errors low-passed over ``tracking_error_filter``) plus yaw
+  feedback (``tracking_yaw_gain``); it ends when |e_slip|
   against circle k+1 is below eps_slip (after a minimum fraction of the primitive) or when the
   primitive is exhausted, and the sustained-drift controller takes over on circle k+1.
 
@@ -58,7 +59,8 @@ class PlannerDriver:
         self.primitives = primitives
         self.gains = gains
         # The planner's tracker: calibration's law with its yaw-rate gain scaled
-        # ([planner] tracking_rate_scale) and yaw feedback added (tracking_yaw_gain).
+        # ([planner] tracking_rate_scale), its errors low-passed (tracking_error_filter) and
+        # yaw feedback added (tracking_yaw_gain).
         self._tracking_gains = dataclasses.replace(gains,
                                                    k_r=gains.k_r * self.p.tracking_rate_scale)
         self.dt = params.sim.control_dt
@@ -262,7 +264,7 @@ class PlannerDriver:
         direction = self.direction()
         reference = self.primitives.reference(direction, reduced, pred)
         self._tracker = PrimitiveTracker(self.params, self._tracking_gains, reference,
-                                         self.p.tracking_yaw_gain)
+                                         self.p.tracking_yaw_gain, self.p.tracking_error_filter)
         self.references.append(reference)
         self._k = 0
         origin = self.target_index

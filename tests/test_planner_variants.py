@@ -7,7 +7,7 @@ from mjdrift.params import ParameterError, load_params
 from mjdrift.planner_variants import load_additions, planner_overlay, variant_overlay
 
 NAMES = ("dwell", "approach", "local_minimum", "fallback", "late_handover", "state_filter",
-         "rate_gain", "yaw_feedback")
+         "rate_gain", "yaw_feedback", "error_filter")
 
 
 def test_every_addition_is_listed_and_tuned_is_the_parameter_file():
@@ -22,8 +22,8 @@ def test_paper_switches_every_addition_off():
     assert tuned.switch_at_minimum and tuned.fallback and tuned.wait_for_settled
     assert not (p.switch_at_minimum or p.fallback or p.wait_for_settled)
     assert (p.dwell, p.approach_offset, p.approach_gain, p.handover_min_fraction,
-            p.state_filter, p.tracking_yaw_gain, p.tracking_rate_scale) == (
-        0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+            p.state_filter, p.tracking_yaw_gain, p.tracking_rate_scale,
+            p.tracking_error_filter) == (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0)
     # What the machine shares with tuned is untouched: the thresholds of its own rules.
     assert (p.end_error, p.handover_e_slip, p.init_e_pos) == (
         tuned.end_error, tuned.handover_e_slip, tuned.init_e_pos)

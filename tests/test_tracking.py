@@ -82,6 +82,26 @@ def test_yaw_feedback_steers_a_car_that_turns_too_little(params):
         PrimitiveTracker(params, g, ref, -1.0)
 
 
+def test_error_filter_low_passes_the_feedback_errors(params):
+    """A yaw-rate excess of 0.2 rad/s from the second sample on: unfiltered, the law answers
+    at once; with a 0.03 s filter at dt 0.01 s a quarter of the remaining error enters per
+    step, and the answer converges to the unfiltered one. The feedforward is not filtered."""
+    g = TrackingGains(k_V=20.0, k_beta=100.0, k_r=0.5, feedforward_advance=0.0)
+    ref = _primitive(np.tile([2.0, -1.0, 1.9, 80.0, 0.1], (60, 1)))
+    plain, filtered = PrimitiveTracker(params, g, ref), PrimitiveTracker(params, g, ref,
+                                                                         error_filter=0.03)
+    assert plain(_state(2.0, -1.0, 1.9), 0) == filtered(_state(2.0, -1.0, 1.9), 0)
+    deltas = [filtered(_state(2.2, -1.0, 1.9), k)[0] for k in range(1, 50)]
+    assert plain(_state(2.2, -1.0, 1.9), 1)[0] == pytest.approx(0.1 - 0.5 * 0.2)
+    assert deltas[0] == pytest.approx(0.1 - 0.5 * 0.25 * 0.2)
+    assert deltas[1] == pytest.approx(0.1 - 0.5 * (1 - 0.75 ** 2) * 0.2)
+    assert deltas[-1] == pytest.approx(0.1 - 0.5 * 0.2, abs=1e-6)
+    assert filtered.status.e_r == pytest.approx(0.2, abs=1e-6)  # the error the law used
+    for bad in (-0.01, float("nan")):
+        with pytest.raises(ValueError, match="error_filter"):
+            PrimitiveTracker(params, g, ref, error_filter=bad)
+
+
 def test_commands_clip_to_actuator_limits(params):
     g = TrackingGains(k_V=20.0, k_beta=100.0, k_r=0.5, feedforward_advance=0.0)
     ref = _primitive(np.tile([1.9, -1.0, 1.9, 80.0, 0.1], (5, 1)))

@@ -9,7 +9,10 @@ At control step k (period ``primitive.dt``, the control period) with reference s
 The last term (optional, ``yaw_gain``; the planner uses it, calibration does not) feeds back
 the yaw the car has turned since the switch against the reference's (the trapezoidal integral
 of r_bar): the yaw-rate term alone lets a small yaw-rate deficit add up to a heading error,
-which moves where the manoeuvre ends.
+which moves where the manoeuvre ends. With ``error_filter`` (s; the planner's, calibration has
+none) the three errors r - r_bar, |beta| - |beta_bar|, V - V_bar pass a first-order low-pass
+before the gains: the estimator's noise is filtered while the flip's fast motion, which the
+reference carries, is not delayed.
 
 Units: r in rad/s, beta in rad, V in m/s, omega in rad/s (wheel speed), delta in rad (front
 wheel angle, + left). The law is mirror-invariant (|beta|, and r with delta change sign
@@ -82,7 +85,8 @@ def load_tracking_gains(path: str | Path | None = None) -> TrackingGains:
 
 @dataclass
 class TrackingStatus:
-    """Diagnostics of the last command: errors (measured - reference) and saturation."""
+    """Diagnostics of the last command: errors (measured - reference, as the law used them:
+    low-passed with an error filter) and saturation."""
 
     k: int = 0
     e_r: float = 0.0  # rad/s
@@ -103,7 +107,7 @@ class PrimitiveTracker:
     """
 
     def __init__(self, params: Params, gains: TrackingGains, primitive: Primitive,
-                 yaw_gain: float = 0.0):
+                 yaw_gain: float = 0.0, error_filter: float = 0.0):
         if abs(primitive.dt - params.sim.control_dt) > 1e-9:
             raise ValueError(f"primitive dt {primitive.dt} s differs from the control period "
                              f"{params.sim.control_dt} s: resample it first")
@@ -126,6 +130,13 @@ class PrimitiveTracker:
         if not (math.isfinite(yaw_gain) and yaw_gain >= 0):
             raise ValueError(f"yaw_gain must be a number >= 0 (rad/rad), got {yaw_gain}")
         self.yaw_gain = float(yaw_gain)
+        if not (math.isfinite(error_filter) and error_filter >= 0):
+            raise ValueError(f"error_filter must be a time constant >= 0 s, got {error_filter}")
+        # First-order low-pass of the (r, |beta|, V) tracking errors, per control step: the
+        # reference carries the flip's fast motion, so what is filtered is the slow deviation
+        # from it, and the estimator's noise in it (0: the errors as measured).
+        self._alpha = primitive.dt / (error_filter + primitive.dt)
+        self._errors: tuple[float, float, float] | None = None
         # Reference yaw turned since the switch (rad), and the car's, accumulated per call
         # (the car's is also what the planner records as the manoeuvre's dpsi).
         r = self._r
@@ -164,6 +175,12 @@ class PrimitiveTracker:
         e_r = psidot - self._r_l[j]
         e_beta = abs(beta) - self._beta_l[j]
         e_v = speed - self._v_l[j]
+        if self._alpha < 1.0:
+            if self._errors is not None:
+                a, (f_r, f_beta, f_v) = self._alpha, self._errors
+                e_r, e_beta, e_v = (f_r + a * (e_r - f_r), f_beta + a * (e_beta - f_beta),
+                                    f_v + a * (e_v - f_v))
+            self._errors = (e_r, e_beta, e_v)
         omega = self._omega_l[j_ff] - g.k_V * e_v - g.k_beta * e_beta
         delta = self._delta_l[j_ff] - g.k_r * e_r
         if self._last_psi is not None:
