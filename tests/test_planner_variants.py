@@ -7,7 +7,7 @@ from mjdrift.params import ParameterError, load_params
 from mjdrift.planner_variants import load_additions, planner_overlay, variant_overlay
 
 NAMES = ("dwell", "approach", "local_minimum", "fallback", "late_handover", "state_filter",
-         "rate_gain", "yaw_feedback", "error_filter")
+         "rate_gain", "yaw_feedback")
 
 
 def test_every_addition_is_listed_and_tuned_is_the_parameter_file():

@@ -121,7 +121,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, default=Path("runs/ablation"), metavar="DIR",
                         help="output folder (default runs/ablation)")
     parser.add_argument("--variants", nargs="+", metavar="NAME", default=None,
-                        help="only these planner variants (default: the 20 of the ablation; "
+                        help="only these planner variants (default: the 18 of the ablation; "
                              "any 'tuned-A-B' or 'paper+A+B' is accepted, e.g. tuned paper "
                              "tuned-approach paper+dwell+approach)")
     parser.add_argument("--cases", nargs="+", metavar="NAME", default=None,
