@@ -12,7 +12,8 @@ of r_bar): the yaw-rate term alone lets a small yaw-rate deficit add up to a hea
 which moves where the manoeuvre ends. With ``error_filter`` (s; the planner's, calibration has
 none) the three errors r - r_bar, |beta| - |beta_bar|, V - V_bar pass a first-order low-pass
 before the gains: the estimator's noise is filtered while the flip's fast motion, which the
-reference carries, is not delayed.
+reference carries, is not delayed; the feedback on the deviation is, which actuator delay
+makes costly (the planner leaves it off by default).
 
 Units: r in rad/s, beta in rad, V in m/s, omega in rad/s (wheel speed), delta in rad (front
 wheel angle, + left). The law is mirror-invariant (|beta|, and r with delta change sign
