@@ -175,10 +175,11 @@ def report(summary: dict, out: Path) -> str:
             f"worst within {land['window_s']:g} s after: {_fmt(land['worst_max_e_pos'], 'm')}, "
             f"{_fmt(land['worst_max_e_slip'], 'rad')}, {_fmt(land['worst_max_e_dir'], 'rad')}")
     oc = summary["off_circle"]
+    by_mode = oc.get("by_mode", {})
     stages = "".join(
         f"; {label} p99 {_fmt(part['p99_m'], 'm')}, max {_fmt(part['max_m'], 'm')}"
-        for label, part in (("sustained drift", oc.get("by_mode", {}).get("sustained")),
-                            ("inertia drifts", oc.get("by_mode", {}).get("inertia")))
+        for label, part in (("sustained drift", by_mode.get("sustained")),
+                            ("inertia drifts", by_mode.get("inertia")))
         if part and part["samples"])
     lines.append(f"path after the entry, distance to the nearest circle: p99 "
                  f"{_fmt(oc['p99_m'], 'm')}, max {_fmt(oc['max_m'], 'm')}{stages}")
