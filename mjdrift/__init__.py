@@ -5,7 +5,7 @@ offscreen GL backend can still be chosen before MuJoCo loads)::
 
     env = mjdrift.load("figure8")                 # a dm_control environment
     episode = mjdrift.run(env, controller, laps=3) # any controller(timestep) -> action
-    mjdrift.controllers.make("planner")            # the project's controllers
+    mjdrift.controllers.make("planner")             # the project's controllers
 
 ``import mjdrift`` also registers the gymnasium ids ``mjdrift/Circle-v0``,
 ``mjdrift/Figure8-v0``, ``mjdrift/ThreeCircle-v0`` and ``mjdrift/OlympicRings-v0``.
@@ -17,9 +17,10 @@ import importlib
 
 __all__ = ["load", "run", "controllers", "Episode", "Summary", "StartState"]
 
-_LAZY = {"load": ("mjdrift.env", "load"), "StartState": ("mjdrift.env", "StartState"),
-         "run": ("mjdrift.runner", "run"), "Episode": ("mjdrift.runner", "Episode"),
-         "Summary": ("mjdrift.runner", "Summary")}
+_LAZY = {"load": ("mjdrift.sim.env", "load"), "StartState": ("mjdrift.sim.env", "StartState"),
+         "run": ("mjdrift.analysis.runner", "run"),
+         "Episode": ("mjdrift.analysis.runner", "Episode"),
+         "Summary": ("mjdrift.analysis.runner", "Summary")}
 GYM_IDS = {"mjdrift/Circle-v0": "circle", "mjdrift/Figure8-v0": "figure8",
            "mjdrift/ThreeCircle-v0": "three_circle", "mjdrift/OlympicRings-v0": "olympic_rings"}
 
@@ -29,7 +30,7 @@ def __getattr__(name: str):
         module, attr = _LAZY[name]
         return getattr(importlib.import_module(module), attr)
     if name == "controllers":
-        return importlib.import_module("mjdrift.controllers")
+        return importlib.import_module("mjdrift.control.controllers")
     raise AttributeError(f"module 'mjdrift' has no attribute {name!r}")
 
 
@@ -40,7 +41,8 @@ def _register_gymnasium() -> None:
         return
     for env_id, task in GYM_IDS.items():
         if env_id not in gymnasium.registry:
-            gymnasium.register(env_id, entry_point="mjdrift.gym:DriftEnv", kwargs={"task": task})
+            gymnasium.register(env_id, entry_point="mjdrift.sim.gym:DriftEnv",
+                               kwargs={"task": task})
 
 
 _register_gymnasium()

@@ -10,7 +10,7 @@ Every number also has a plausible upper bound (``LIMITS`` of its section: far be
 
 ``load_params(overlay=...)`` merges an overlay ``{section: {key: value}}`` onto the file's data
 before validation (built from ``--params FILE`` / ``--set section.key=value`` by
-:mod:`mjdrift.overrides`): an unknown section or key is an error, the values are checked
+:mod:`mjdrift.cli.overrides`): an unknown section or key is an error, the values are checked
 exactly like the file's, and :attr:`Params.overrides` records what was overridden.
 """
 
@@ -256,7 +256,7 @@ class PlannerParams:
     tracking_yaw_gain: float  # rad of steering per rad of yaw lag behind the primitive
     tracking_rate_scale: float  # fraction of calibration.toml k_r the planner's tracker uses
     tracking_error_filter: float  # s, time constant of the low-pass on its tracking errors
-    # Switches of the additions to the paper's state machine (mjdrift.planner_variants).
+    # Switches of the additions to the paper's state machine (mjdrift.control.planner_variants).
     wait_for_settled: bool  # leave a circle only once the last hand-over's drift has settled
     switch_at_minimum: bool  # switch at the first local minimum of e_hat below eps_end
     fallback: bool  # after a revolution with no e_hat below eps_end, lower the bar
@@ -463,7 +463,7 @@ def load_params(path: str | Path | None = None, *,
                 overlay: Mapping[str, Mapping[str, Any]] | None = None) -> Params:
     """Load and validate the platform parameters (default: the packaged ``params.toml``).
 
-    ``overlay`` (``{section: {key: value}}``, e.g. from :func:`mjdrift.overrides.build_overlay`)
+    ``overlay`` (``{section: {key: value}}``, e.g. from :func:`mjdrift.cli.overrides.build_overlay`)
     is merged onto the file's values before validation; an unknown section or key raises
     :class:`ParameterError` listing the valid names.  The applied values are recorded in
     :attr:`Params.overrides`.  Without an overlay the result is exactly the file's."""

@@ -4,7 +4,7 @@ them (module-scoped: one per test module, never shared state between modules).""
 import pytest
 
 from mjdrift.params import load_params
-from mjdrift.sim import Simulator
+from mjdrift.sim.simulator import Simulator
 
 
 @pytest.fixture(scope="module")

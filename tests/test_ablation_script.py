@@ -3,8 +3,8 @@ table from the sweep's rows (finished rows are reused, nothing is run), and bad 
 
 import json
 
+from mjdrift.analysis.sweep import RESULTS, ResultsFile, Row, RunMetrics, judge
 from mjdrift.cli import ablation
-from mjdrift.sweep import RESULTS, ResultsFile, Row, RunMetrics, judge
 
 SUMMARY = {
     "bounded": True, "laps_completed": 5, "laps_requested": 5, "transitions_succeeded": 10,

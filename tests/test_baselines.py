@@ -12,24 +12,24 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mjdrift.baselines import (
+from mjdrift.analysis.runner import run_episode
+from mjdrift.control.baselines import (
     BASELINES_FILE,
     ModelInversionDriver,
     NoPlannerDriver,
     load_baselines_config,
     make_baseline_driver,
 )
-from mjdrift.bicycle import drift_equilibrium, load_bicycle, reduced_dynamics
+from mjdrift.control.controllers import make_driver
 from mjdrift.control.model_inversion import (
     ModelInversionController,
     _box_lsq2,
     model_function,
     solve_inputs,
 )
-from mjdrift.controllers import make_driver
+from mjdrift.design.bicycle import drift_equilibrium, load_bicycle, reduced_dynamics
 from mjdrift.geometry import Circle, mirror_pose
 from mjdrift.params import ParameterError, load_params
-from mjdrift.runner import run_episode
 from mjdrift.tasks import Crossing, load_task, task_crossings
 
 SCRIPTS = Path(__file__).resolve().parent.parent / "scripts"

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mjdrift import benchmark as bench
-from mjdrift.controllers import load_primitive_set
-from mjdrift.runner import Summary
-from mjdrift.sim import Simulator
+from mjdrift.analysis import benchmark as bench
+from mjdrift.analysis.runner import Summary
+from mjdrift.control.controllers import load_primitive_set
+from mjdrift.sim.simulator import Simulator
 
 STAT_KEYS = {"count", "median", "p99", "max", "mean", "over_1ms"}
 

@@ -10,7 +10,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from mjdrift import bicycle as bk
+from mjdrift.design import bicycle as bk
 from mjdrift.params import BICYCLE_FILE, ParameterError
 
 # A fixed parameter set for tests of the file format and the tyre curve's shape, so they do

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from mjdrift import bicycle as bk
 from mjdrift import params as _params
+from mjdrift.design import bicycle as bk
 from mjdrift.primitives import build, trajopt
 from mjdrift.primitives.build import REPORT_FILE, STATE_FILE, calibrate_library
 from mjdrift.primitives.calibration import load_calibration_config
@@ -300,7 +300,7 @@ def test_identification_inside_the_build(tmp_path, quick, other_bicycle, monkeyp
         shutil.copy(other_bicycle, bicycle_path)
         return {}
 
-    from mjdrift import identification
+    from mjdrift.design import identification
 
     monkeypatch.setattr(identification, "identify", fake_identify)
     report, log = _rerun(tmp_path, quick, friction_scale=1.2)

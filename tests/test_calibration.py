@@ -23,7 +23,7 @@ from mjdrift.primitives.calibration import (
 )
 from mjdrift.primitives.primitive import Primitive, displacement_from_poses, integrate_poses
 from mjdrift.primitives.target import scaled_distance
-from mjdrift.sim import SimulationError, reduced_from_full
+from mjdrift.sim.simulator import SimulationError, reduced_from_full
 
 GRID_POINT = (1.9, -1.0, 1.9)  # a sustained-drift-compatible grid point (R = 1 m)
 

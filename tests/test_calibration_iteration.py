@@ -12,7 +12,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from mjdrift.bicycle import load_bicycle
+from mjdrift.design.bicycle import load_bicycle
 from mjdrift.params import ParameterError
 from mjdrift.primitives import calibration as cal
 from mjdrift.primitives.build import REPORT_FILE, STATE_FILE, calibrate_library

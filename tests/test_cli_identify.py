@@ -8,9 +8,9 @@ import json
 
 import pytest
 
-from mjdrift import bicycle as bk
-from mjdrift import identification as ident
 from mjdrift.cli import identify
+from mjdrift.design import bicycle as bk
+from mjdrift.design import identification as ident
 from mjdrift.params import load_params
 
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from mjdrift.runner import run_episode
+from mjdrift.analysis.runner import run_episode
 from mjdrift.tasks import load_task
 
 # issue targets for consecutive drift (settled window: 1.5 s after each hand-over excluded)

@@ -13,8 +13,8 @@ import math
 import numpy as np
 import pytest
 
-from mjdrift.env import LapCounter
-from mjdrift.runner import run_episode
+from mjdrift.analysis.runner import run_episode
+from mjdrift.sim.env import LapCounter
 from mjdrift.tasks import load_task
 
 LAPS = 3

@@ -13,9 +13,9 @@ from gymnasium.utils.env_checker import check_env
 
 import mjdrift
 from mjdrift.control.sustained import SustainedDriftController
-from mjdrift.env import STATE_SIZE, DriftTask, StartState
-from mjdrift.gym import OBSERVATION, flatten
-from mjdrift.physics import CarPhysics
+from mjdrift.sim.env import STATE_SIZE, DriftTask, StartState
+from mjdrift.sim.gym import OBSERVATION, flatten
+from mjdrift.sim.physics import CarPhysics
 
 TASKS = ("circle", "figure8", "three_circle", "olympic_rings")
 
@@ -185,7 +185,7 @@ def test_physics_named_reads_agree_with_dm_control_indexing():
     env = mjdrift.load("circle", start="drift")
     env.reset()
     physics = env.physics
-    from mjdrift.physics import STEER_JOINTS, WHEEL_JOINTS
+    from mjdrift.sim.physics import STEER_JOINTS, WHEEL_JOINTS
 
     assert np.array_equal(physics.wheel_speeds(), physics.named.data.qvel[list(WHEEL_JOINTS)])
     assert np.array_equal(physics.steer_angles(), physics.named.data.qpos[list(STEER_JOINTS)])

@@ -1,4 +1,4 @@
-"""Tests of mjdrift.estimation: motion-capture noise and the pose Kalman filter."""
+"""Tests of mjdrift.sim.estimation: motion-capture noise and the pose Kalman filter."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy.linalg import solve_discrete_are
 
-from mjdrift.estimation import PoseKalmanFilter, PoseNoise, wrap_angle
 from mjdrift.params import EstimationParams, load_params
+from mjdrift.sim.estimation import PoseKalmanFilter, PoseNoise, wrap_angle
 
 DT = 0.01  # s, control period
 SETTLE = 2.0  # s, discarded before error statistics

@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from mjdrift.evaluation import METHODS, evaluate
+from mjdrift.analysis.evaluation import METHODS, evaluate
 from mjdrift.primitives.library import load_library
 
 

@@ -10,10 +10,10 @@ import math
 import numpy as np
 import pytest
 
-from mjdrift import bicycle as bk
-from mjdrift import identification as ident
+from mjdrift.design import bicycle as bk
+from mjdrift.design import identification as ident
 from mjdrift.params import BICYCLE_FILE
-from mjdrift.sim import Simulator
+from mjdrift.sim.simulator import Simulator
 
 
 @pytest.fixture(scope="module")

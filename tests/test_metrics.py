@@ -6,17 +6,9 @@ import json
 import numpy as np
 import pytest
 
-from mjdrift.metrics import (
-    BoundsConfig,
-    MetricsConfig,
-    landings,
-    load_metrics_config,
-    off_circle,
-    settled_window,
-    summarize,
-    transitions,
-)
+from mjdrift.analysis.metrics import landings, off_circle, settled_window, summarize, transitions
 from mjdrift.params import ParameterError
+from mjdrift.run_settings import BoundsConfig, MetricsConfig, load_metrics_config
 
 DT = 0.01  # s
 
@@ -215,7 +207,9 @@ def test_bad_settings_file(tmp_path, edit, match):
 def test_growth_slack_is_the_resolution_of_a_lap_maximum():
     """A ratio of two small maxima above the limit is within it once the slack is counted;
     the slack is configured, validated, and absent without a config."""
-    from mjdrift.metrics import GrowthConfig, ParameterError, growth
+    from mjdrift.analysis.metrics import growth
+    from mjdrift.params import ParameterError
+    from mjdrift.run_settings import GrowthConfig
 
     def lap(n, e_dir):
         return {"lap": n, "complete": True, "settled_samples": 10, "handovers": 2,

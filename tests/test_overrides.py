@@ -9,7 +9,7 @@ import tomllib
 
 import pytest
 
-from mjdrift.overrides import build_overlay, merge_overlays, parse_assignment, read_overlay
+from mjdrift.cli.overrides import build_overlay, merge_overlays, parse_assignment, read_overlay
 from mjdrift.params import (
     _SECTIONS,
     PARAMS_FILE,

@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
+from mjdrift.control.planner import PlannerDriver
 from mjdrift.control.tracking import load_tracking_gains
 from mjdrift.datadriven.reference import Prediction
 from mjdrift.geometry import body_to_world
 from mjdrift.params import ParameterError, load_params
-from mjdrift.planner import PlannerDriver
 from mjdrift.tasks import load_task
 
 WHEEL_RADIUS = 0.05  # m; only the entry and sustained controllers use it

@@ -1,10 +1,10 @@
-"""The paper's state machine and the additions (mjdrift.planner_variants): the overlays, the
+"""The paper's state machine and the additions (mjdrift.control.planner_variants): the overlays, the
 switches they set in the planner, and clear errors for unknown names and bad files."""
 
 import pytest
 
+from mjdrift.control.planner_variants import load_additions, planner_overlay, variant_overlay
 from mjdrift.params import ParameterError, load_params
-from mjdrift.planner_variants import load_additions, planner_overlay, variant_overlay
 
 NAMES = ("dwell", "approach", "local_minimum", "fallback", "late_handover", "state_filter",
          "rate_gain", "yaw_feedback")

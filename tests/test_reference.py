@@ -168,10 +168,11 @@ def test_the_default_reference_is_the_table():
     and the sweeps (the run command and the runner switch separately)."""
     import inspect
 
-    from mjdrift import benchmark, controllers
+    from mjdrift.analysis import benchmark
+    from mjdrift.analysis.sweep_config import sweep_config_from_dict
     from mjdrift.cli import benchmark as cli_benchmark
     from mjdrift.cli import compare as cli_compare
-    from mjdrift.sweep_config import sweep_config_from_dict
+    from mjdrift.control import controllers
 
     for fn in (controllers.make, controllers.make_driver, controllers.load_primitive_set,
                benchmark.run_benchmarks, benchmark.closed_loop, benchmark.profile_closed_loop):

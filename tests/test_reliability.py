@@ -147,7 +147,7 @@ def test_an_ipopt_solve_raises_the_interrupt(capfd):
     """IPOPT inside CasADi swallows the KeyboardInterrupt of a signal handler and returns
     NonIpopt_Exception_Thrown: the solve raises it instead of returning a failed solution
     (which the grid would follow with a cold start), without CasADi's warning."""
-    from mjdrift.bicycle import load_bicycle
+    from mjdrift.design.bicycle import load_bicycle
     from mjdrift.primitives.trajopt import InertiaDriftOcp, load_trajopt_config
 
     ocp = InertiaDriftOcp(load_bicycle(), load_trajopt_config())
@@ -583,8 +583,8 @@ def test_run_upper_bounds(capsys, argv, fragment):
 
 
 def test_metrics_upper_bounds(tmp_path):
-    from mjdrift.metrics import METRICS_FILE, load_metrics_config
     from mjdrift.params import ParameterError
+    from mjdrift.run_settings import METRICS_FILE, load_metrics_config
 
     path = tmp_path / "metrics.toml"
     path.write_text(METRICS_FILE.read_text().replace("max_time_base = 20.0",

@@ -3,8 +3,16 @@ sweep's rows (finished rows are reused, nothing is run again), and bad input."""
 
 import json
 
+from mjdrift.analysis.sweep import (
+    RESULTS,
+    ResultsFile,
+    Row,
+    RunMetrics,
+    error_row,
+    judge,
+    library_dir,
+)
 from mjdrift.resources import shipped_library_dir
-from mjdrift.sweep import RESULTS, ResultsFile, Row, RunMetrics, error_row, judge, library_dir
 
 
 def _script():

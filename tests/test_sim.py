@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjdrift.physics import (
+from mjdrift.sim.physics import (
     CAR_FILE,
     SCENE_FILE,
     Perturbation,
@@ -18,7 +18,7 @@ from mjdrift.physics import (
     clear_platform_cache,
     settled_platform,
 )
-from mjdrift.sim import Simulator
+from mjdrift.sim.simulator import Simulator
 
 
 def test_scene_structure(sim):

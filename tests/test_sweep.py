@@ -7,7 +7,7 @@ import json
 import psutil
 import pytest
 
-from mjdrift.sweep import (
+from mjdrift.analysis.sweep import (
     RESULTS,
     ResultsFile,
     Row,
@@ -19,7 +19,7 @@ from mjdrift.sweep import (
     run_sweep,
     wilson,
 )
-from mjdrift.sweep_config import (
+from mjdrift.analysis.sweep_config import (
     DEFAULT_CONFIG,
     SWEEPS_DIR,
     SweepConfigError,
@@ -283,7 +283,7 @@ def test_cli_bad_input_is_one_line_exit_2(tmp_path, capsys):
 
 
 def test_every_controller_and_reference_is_accepted_and_shipped_configs_load():
-    from mjdrift.controllers import CONTROLLERS
+    from mjdrift.control.controllers import CONTROLLERS
     from mjdrift.datadriven import REFERENCE_METHODS
 
     for name in CONTROLLERS:

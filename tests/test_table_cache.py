@@ -161,7 +161,7 @@ def test_an_unusable_cached_table_is_a_clear_error(lib, tmp_path, monkeypatch):
 
 
 def test_the_planner_loads_its_table_through_table_for(lib, monkeypatch):
-    from mjdrift.controllers import load_primitive_set
+    from mjdrift.control.controllers import load_primitive_set
 
     build_table(lib, "real", workers=1, config=CONFIG, progress=False)
     asked = []

@@ -14,7 +14,7 @@ from mjdrift.control.tracking import PrimitiveTracker, TrackingGains, load_track
 from mjdrift.geometry import Circle
 from mjdrift.params import ParameterError
 from mjdrift.primitives.primitive import Primitive
-from mjdrift.sim import Simulator, reduced_from_full
+from mjdrift.sim.simulator import Simulator, reduced_from_full
 
 SCALE = np.array([0.4, 0.3, 0.4])  # rad/s, rad, m/s: one grid step of the primitive grid
 

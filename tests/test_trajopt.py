@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mjdrift import bicycle as bk
+from mjdrift.design import bicycle as bk
 from mjdrift.params import ParameterError
 from mjdrift.primitives import trajopt as to
 from mjdrift.primitives.primitive import displacement_from_poses

@@ -6,9 +6,9 @@
 (``python scripts/ablation.py ...`` is the same.) Every ``[[case]]`` of
 ``mjdrift/config/sweeps/ablation.toml`` (the 8-shape 10 laps, three circles 5, Olympic rings 3,
 the 8-shape 5 laps with friction x0.8 / x1.2 on their own libraries, 40 ms delay, pose noise
-seeds 0-4) is run once per planner variant (:mod:`mjdrift.planner_variants`): "tuned",
+seeds 0-4) is run once per planner variant (:mod:`mjdrift.control.planner_variants`): "tuned",
 "paper", "tuned-NAME" and "paper+NAME" for every addition. The runs go through the sweep
-machinery (:mod:`mjdrift.sweep`, Dask): rows in ``DIR/results.jsonl`` (default
+machinery (:mod:`mjdrift.analysis.sweep`, Dask): rows in ``DIR/results.jsonl`` (default
 ``runs/ablation``), finished rows reused. Per variant, ``DIR/ablation.md`` and
 ``DIR/ablation.json`` give the bounded runs, the mean and worst landing |e_pos| (m, at the
 hand-over after each transition), the mean and worst off-circle p99 (m, the path after the
@@ -24,8 +24,8 @@ import statistics
 import sys
 from pathlib import Path
 
+from mjdrift.analysis.sweep_config import SWEEPS_DIR, SweepConfig, load_sweep_config
 from mjdrift.cli import OneLineParser, UsageError, add_cluster_options, check_cluster_options
-from mjdrift.sweep_config import SWEEPS_DIR, SweepConfig, load_sweep_config
 
 PROG = "ablation.py"  # the name in messages when not run as `mjdrift ablation`
 CONFIG = SWEEPS_DIR / "ablation.toml"
@@ -37,7 +37,7 @@ def load_config() -> SweepConfig:
 
 def variants() -> list[str]:
     """Every variant measured: tuned, paper, each addition off from tuned, on from paper."""
-    from mjdrift.planner_variants import load_additions
+    from mjdrift.control.planner_variants import load_additions
 
     names = [a.name for a in load_additions()]
     return ["tuned", "paper", *(f"tuned-{n}" for n in names), *(f"paper+{n}" for n in names)]
@@ -131,7 +131,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    from mjdrift.planner_variants import variant_overlay
+    from mjdrift.control.planner_variants import variant_overlay
 
     config = load_config()
     all_variants, all_cases = variants(), [c.name for c in config.cases]
@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
-    from mjdrift.sweep import SweepError, run_sweep
+    from mjdrift.analysis.sweep import SweepError, run_sweep
 
     chosen = list(dict.fromkeys(args.variants)) if args.variants else all_variants
     todo = samples(config, chosen, args.cases or all_cases)

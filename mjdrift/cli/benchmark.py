@@ -7,8 +7,8 @@
 2 for bad input (one line), 130 / 143 when SIGINT / SIGTERM stopped it (nothing written).
 
 Everything runs in one process, so the ratios (closed loop vs raw physics) are fair; absolute
-rates depend on the machine and on what else it runs. See mjdrift/benchmark.py for what each
-key means.
+rates depend on the machine and on what else it runs. See mjdrift/analysis/benchmark.py for
+what each key means.
 """
 
 import argparse
@@ -16,7 +16,7 @@ import json
 import sys
 from pathlib import Path
 
-from mjdrift.benchmark import run_benchmarks
+from mjdrift.analysis.benchmark import run_benchmarks
 from mjdrift.cli import (
     EXIT_BAD_INPUT,
     OneLineParser,

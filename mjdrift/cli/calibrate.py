@@ -121,7 +121,7 @@ def _main(argv: list[str] | None, prog: str) -> int:
 
 def _check_bicycle(path) -> None:
     """A --bicycle file must be a bicycle model file that loads (UsageError otherwise)."""
-    from mjdrift.bicycle import load_bicycle
+    from mjdrift.design.bicycle import load_bicycle
 
     try:
         load_bicycle(path)

@@ -14,7 +14,7 @@ Runs the built-in ``figure8`` task with each controller - ``planner`` (the propo
 ``rl`` (the deep-RL baseline: the shipped PPO policy, mjdrift/rl/; it was trained from a
 settled drift and has no entry manoeuvre, so it starts from the environment's ``start="drift"``
 on the first circle, recorded in its summary) - through the same runner and metrics
-(:func:`mjdrift.runner.run_episode`), and writes:
+(:func:`mjdrift.analysis.runner.run_episode`), and writes:
 
 - ``DIR/comparison.json``: per method bounded, laps completed, settled error maxima,
   transitions attempted / succeeded, lap-to-lap growth, confinement, failure; provenance
@@ -85,7 +85,7 @@ def provenance(argv: list[str], prog: str = PROG) -> dict:
     import mujoco
     import numpy
 
-    from mjdrift.baselines import BASELINES_FILE
+    from mjdrift.control.baselines import BASELINES_FILE
     from mjdrift.params import BICYCLE_FILE, PARAMS_FILE
     from mjdrift.primitives.library import DEFAULT_DIR, MANIFEST
 
@@ -131,8 +131,8 @@ def method_record(summary: dict, run_dir: Path) -> dict:
 def run_method(method: str, laps: int, args: argparse.Namespace, argv: list[str],
                out: Path, say, prog: str = PROG) -> tuple[dict, object]:
     """Run one method; returns (its comparison record, the episode result or None)."""
-    from mjdrift.plots import plot_errors, plot_path
-    from mjdrift.runner import run_episode
+    from mjdrift.analysis.plots import plot_errors, plot_path
+    from mjdrift.analysis.runner import run_episode
     from mjdrift.tasks import load_task
 
     task = load_task(args.task)
@@ -156,7 +156,7 @@ def run_method(method: str, laps: int, args: argparse.Namespace, argv: list[str]
                 "run_dir": str(run_dir)}, None
     result.write_summary(run_dir / "summary.json")
     result.write_log(run_dir)  # log.csv, log.npz, log.columns.json
-    from mjdrift.metrics import load_metrics_config
+    from mjdrift.run_settings import load_metrics_config
 
     with atomic_path(run_dir / "path.png") as tmp:
         plot_path(task, result.log, tmp, title=f"{args.task}: {method}")
@@ -259,10 +259,10 @@ def _main(argv: list[str], prog: str) -> int:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
-    from mjdrift.baselines import load_baselines_config
-    from mjdrift.controllers import load_primitive_set
-    from mjdrift.metrics import load_metrics_config
+    from mjdrift.control.baselines import load_baselines_config
+    from mjdrift.control.controllers import load_primitive_set
     from mjdrift.params import ParameterError, load_params
+    from mjdrift.run_settings import load_metrics_config
 
     try:  # fail now, not after a method has run, when an input is unusable
         load_params()
@@ -281,8 +281,8 @@ def _main(argv: list[str], prog: str) -> int:
 
 
 def _compare(args: argparse.Namespace, argv: list[str], prog: str) -> int:
+    from mjdrift.analysis.runner import RunInterrupted
     from mjdrift.files import json_ready
-    from mjdrift.runner import RunInterrupted
 
     def say(text: str) -> None:
         if not args.quiet:

@@ -6,7 +6,7 @@
 
 Writes DIR/inertia_report.json, DIR/average.png (two primitives and their average) and
 DIR/tracking.png (reference vs actual during one inertia drift), each atomically. See
-mjdrift/evaluation.py. DIR is checked before any work (an earlier run's outputs are refused
+mjdrift/analysis/evaluation.py. DIR is checked before any work (an earlier run's outputs are refused
 unless ``--overwrite``) and locked while written. Exit 0, 2 for bad input (one line), 130 /
 143 when SIGINT / SIGTERM stopped it (nothing written then).
 """
@@ -69,7 +69,7 @@ def _main(argv: list[str] | None, prog: str) -> int:
         folder.check()
     except UsageError as exc:
         return _error(prog, str(exc))
-    from mjdrift.evaluation import evaluate, plot_average_example, plot_tracking_example
+    from mjdrift.analysis.evaluation import evaluate, plot_average_example, plot_tracking_example
     from mjdrift.files import atomic_path, atomic_write
     from mjdrift.primitives.calibration import Design
     from mjdrift.primitives.library import DEFAULT_DIR, LibraryError, load_library

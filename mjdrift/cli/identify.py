@@ -42,7 +42,13 @@ from mjdrift.cli import (
     guard,
     main_guarded,
 )
-from mjdrift.identification import DEFAULT_BETAS, DEFAULT_RADII, default_plan, identify, tiny_plan
+from mjdrift.design.identification import (
+    DEFAULT_BETAS,
+    DEFAULT_RADII,
+    default_plan,
+    identify,
+    tiny_plan,
+)
 from mjdrift.params import BICYCLE_FILE
 from mjdrift.resources import is_installed_copy, user_data_dir
 

@@ -7,7 +7,7 @@
 ``mjdrift/config/sweeps/robustness.toml`` (one ``[[case]]`` per run: the 8-shape 20 laps,
 three circles 10, Olympic rings 5, the online barycenter, friction x0.8 / x1.2 with the nominal and
 the matching library, 40 ms delay, noise with three seeds), run on the sweep machinery
-(:mod:`mjdrift.sweep`: a Dask LocalCluster with one warm worker per core, or the cluster of
+(:mod:`mjdrift.analysis.sweep`: a Dask LocalCluster with one warm worker per core, or the cluster of
 ``--scheduler``). Each run's row goes to ``DIR/results.jsonl`` and its folder (summary.json,
 log, figures) to ``DIR/<name>/`` (default ``DIR``: ``runs/robustness`` in the current
 directory); runs that already have a row are reused (delete the row, or the file, to redo
@@ -25,8 +25,8 @@ import json
 import sys
 from pathlib import Path
 
+from mjdrift.analysis.sweep_config import SWEEPS_DIR, SweepConfig, load_sweep_config
 from mjdrift.cli import OneLineParser, UsageError, add_cluster_options, check_cluster_options
-from mjdrift.sweep_config import SWEEPS_DIR, SweepConfig, load_sweep_config
 
 PROG = "robustness.py"  # the name in messages when not run as `mjdrift robustness`
 CONFIG = SWEEPS_DIR / "robustness.toml"
@@ -42,7 +42,7 @@ def run_names() -> list[str]:
 
 
 def row(name: str, result) -> dict:
-    """The table row of one run's sweep row (:class:`mjdrift.sweep.Row`)."""
+    """The table row of one run's sweep row (:class:`mjdrift.analysis.sweep.Row`)."""
     m = result.metrics
     if m is None:  # the run raised before it had a summary
         return {"run": name, "bounded": False, "laps": "-", "transitions": "-",
@@ -63,7 +63,7 @@ def row(name: str, result) -> dict:
         "within_box": m.within_box,
         "max_distance_to_circles_m": m.max_distance_to_circles_m,
         "entry_s": m.entry_time_s, "failure": result.failure,
-        # the sweep's judgement (mjdrift.sweep.SUCCESS_RULE) and why not
+        # the sweep's judgement (mjdrift.analysis.sweep.SUCCESS_RULE) and why not
         "success": result.success, "reason": result.reason,
     }
 
@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
-    from mjdrift.sweep import SweepError, run_sweep
+    from mjdrift.analysis.sweep import SweepError, run_sweep
 
     config = load_config()
     names = args.only or [case.name for case in config.cases]

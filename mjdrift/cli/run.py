@@ -15,7 +15,7 @@ TASK is a built-in task name (circle, figure8, three_circle, olympic_rings) or a
 summary.json, log.csv / log.npz / log.columns.json, path.png, errors.png (inertia.png for the
 planner) and, with ``--video``, video.mp4. ``--controller`` picks what drives the circles: the
 primitive planner (default), the sustained-drift controller on the first circle, or one of
-the baselines of mjdrift.baselines (no_planner, model_inversion; settings in
+the baselines of mjdrift.control.baselines (no_planner, model_inversion; settings in
 config/baselines.toml). ``--set`` and ``--params`` override ``params.toml`` values for this
 run (validated like the file, recorded in summary.json).
 
@@ -48,11 +48,11 @@ from mjdrift.cli import (
     guard,
     main_guarded,
 )
+from mjdrift.control.planner_variants import PLANNERS
 from mjdrift.datadriven import REFERENCE_METHODS
-from mjdrift.planner_variants import PLANNERS
 
-# The names of the controllers and the starts (kept here: importing mjdrift.controllers or
-# mjdrift.env would load MuJoCo before the GL backend is chosen); test_run_task checks them.
+# The names of the controllers and the starts (kept here: importing mjdrift.control.controllers or
+# mjdrift.sim.env would load MuJoCo before the GL backend is chosen); test_run_task checks them.
 CONTROLLERS = ("planner", "sustained", "no_planner", "model_inversion", "rl")
 START_MODES = ("rest", "drift")
 
@@ -210,17 +210,17 @@ def _main(argv: list[str], prog: str) -> int:
     # The GL backend must be chosen before anything imports mujoco (all mjdrift imports below).
     video_backend = None
     if args.video:
-        from mjdrift.render import select_gl_backend
+        from mjdrift.sim.render import select_gl_backend
 
         video_backend = select_gl_backend()
 
-    from mjdrift import controllers
-    from mjdrift.env import make_environment
-    from mjdrift.metrics import load_metrics_config
-    from mjdrift.overrides import build_overlay, merge_overlays
+    from mjdrift.cli.overrides import build_overlay, merge_overlays
+    from mjdrift.control import controllers
+    from mjdrift.control.planner_variants import planner_overlay
     from mjdrift.params import ParameterError, load_params
-    from mjdrift.physics import Perturbation
-    from mjdrift.planner_variants import planner_overlay
+    from mjdrift.run_settings import load_metrics_config
+    from mjdrift.sim.env import make_environment
+    from mjdrift.sim.physics import Perturbation
     from mjdrift.tasks import TaskError, load_task
 
     try:
@@ -276,8 +276,8 @@ def _check_library_period(args: argparse.Namespace, task, params) -> None:
 def _drive(args, argv, prog, task, env, controller, settings, out: Path,
            video_backend) -> int:
     """The run and its outputs, in the locked folder ``out``."""
-    from mjdrift.render import GL_BACKENDS, RenderError
-    from mjdrift.runner import RunInterrupted, run
+    from mjdrift.analysis.runner import RunInterrupted, run
+    from mjdrift.sim.render import GL_BACKENDS, RenderError
 
     progress = not args.quiet and sys.stderr.isatty()
     try:

@@ -8,7 +8,7 @@ Usage::
 
 (``python scripts/sweep.py ...`` and ``python -m mjdrift.cli.sweep ...`` are the same.)
 
-The sweep file (format in :mod:`mjdrift.sweep_config`; default
+The sweep file (format in :mod:`mjdrift.analysis.sweep_config`; default
 ``mjdrift/config/sweeps/default.toml``: 200 runs of figure8, 5 laps, friction x U[0.95, 1.05],
 delay U[10, 40] ms, pose noise on half of the runs) says what to run and what to sample;
 sample i depends only on (seed, i). The runs go to a Dask cluster: by default a LocalCluster
@@ -60,7 +60,7 @@ def check_options(args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    from mjdrift.sweep_config import SweepConfigError, load_sweep_config
+    from mjdrift.analysis.sweep_config import SweepConfigError, load_sweep_config
 
     argv = sys.argv[1:] if argv is None else argv
     try:
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
-    from mjdrift.sweep import RESULTS, SweepError, run_sweep, wilson, write_report
+    from mjdrift.analysis.sweep import RESULTS, SweepError, run_sweep, wilson, write_report
 
     out = args.out if args.out is not None else Path("runs") / f"sweep-{config.name}"
     progress = not args.quiet  # one update per finished run: readable in a log too

@@ -8,7 +8,7 @@ vehicle model for the inputs that produce the required state derivatives. On thi
 locked differential, all four tyres sliding in a drift) the course rate cannot be commanded
 through the inputs: the total tyre force is pinned at about mu m g, so chi_dot = a_perp / V
 with a_perp nearly fixed, and the model's sensitivity of beta_dot to (delta, omega) at the
-drift equilibrium is ~0.03 against ~16 for r_dot (see :func:`mjdrift.bicycle.linearize`).
+drift equilibrium is ~0.03 against ~16 for r_dot (see :func:`mjdrift.design.bicycle.linearize`).
 The path is therefore followed through the speed, which is what the course-rate law becomes
 when the force is saturated (kappa = a_perp / V^2), and the inversion solves the model's r_dot
 and V_dot rows for (delta, omega):
@@ -16,7 +16,7 @@ and V_dot rows for (delta, omega):
 - path loop (errors against the target circle, written for counter-clockwise):
   ``kappa_des = 1/R + pos_kp e_pos - dir_kd e_dir + int(pos_ki e_pos)`` and
   ``V_des = sqrt(a_ref / kappa_des)``, with ``a_ref = V_eq^2 / R`` from the model's drift
-  equilibrium at (beta_ref, R) (:func:`mjdrift.bicycle.drift_equilibrium`);
+  equilibrium at (beta_ref, R) (:func:`mjdrift.design.bicycle.drift_equilibrium`);
   ``Vdot_des = speed_k (V_des - V)``;
 - sideslip loop through the yaw rate (beta_dot = chi_dot - r):
   ``betadot_des = -beta_k e_beta - int(beta_ki e_beta)``,
@@ -47,7 +47,12 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from mjdrift.bicycle import BicycleParams, NoEquilibriumError, drift_equilibrium, reduced_dynamics
+from mjdrift.design.bicycle import (
+    BicycleParams,
+    NoEquilibriumError,
+    drift_equilibrium,
+    reduced_dynamics,
+)
 from mjdrift.geometry import Circle, drift_errors, wrap_angle
 from mjdrift.params import ParameterError, Params
 

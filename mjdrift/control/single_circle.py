@@ -1,13 +1,13 @@
 """Entry manoeuvre from rest, then sustained drift on a task's only circle (a driver: see
-:mod:`mjdrift.driver`)."""
+:mod:`mjdrift.control.driver`)."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from mjdrift.control.driver import ModeEvent
 from mjdrift.control.entry import EntryManoeuvre
 from mjdrift.control.settle import SettleMonitor
-from mjdrift.driver import ModeEvent
 from mjdrift.geometry import lateral_acceleration
 from mjdrift.params import Params
 from mjdrift.tasks import Task

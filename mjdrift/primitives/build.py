@@ -3,7 +3,7 @@ optimisation) -> calibration on the MuJoCo car -> library on disk -> lookup tabl
 
 **Design model.** The packaged ``bicycle.toml``; or ``bicycle`` (a file written by ``mjdrift
 identify``); or, for a car with ``friction_scale`` != 1 and no file, the model identified on
-that car in this build (:func:`mjdrift.identification.identify` on the perturbed car, into
+that car in this build (:func:`mjdrift.design.identification.identify` on the perturbed car, into
 ``<out>/identification/``, reused on resume while the car and the plan are the same). The
 friction scale changes only the MuJoCo car (params.toml tyre friction times F): nothing
 multiplies the design model or the calibration settings by it.
@@ -47,8 +47,8 @@ import numpy as np
 
 from mjdrift import interrupts
 from mjdrift import params as _params
-from mjdrift.bicycle import BicycleParams, load_bicycle
 from mjdrift.datadriven.table import build_table
+from mjdrift.design.bicycle import BicycleParams, load_bicycle
 from mjdrift.files import atomic_path, atomic_write, file_sha256, json_ready
 from mjdrift.params import ParameterError, Params, load_params
 from mjdrift.primitives import library as lib
@@ -65,7 +65,7 @@ from mjdrift.primitives.target import load_primitive_target
 from mjdrift.primitives.trajopt import TrajoptConfig, grid_points, load_trajopt_config
 
 if TYPE_CHECKING:  # identification (scipy) is imported only when a build identifies the car
-    from mjdrift.identification import Plan
+    from mjdrift.design.identification import Plan
 
 __all__ = [
     "STATE_FILE",
@@ -197,7 +197,7 @@ def settings_sha256(values: dict[str, Any]) -> str:
 
 def identification_plan(params_path: str, friction_scale: float) -> Plan:
     """The plan of an identification inside a build: ``mjdrift identify``'s default."""
-    from mjdrift.identification import default_plan
+    from mjdrift.design.identification import default_plan
 
     return default_plan(params_path=params_path, friction_scale=friction_scale)
 
@@ -221,7 +221,7 @@ def _car(friction_scale: float) -> Params:
     params = load_params(_params.CONFIG_DIR / "params.toml")
     if friction_scale == 1.0:
         return params
-    from mjdrift.identification import scaled_friction
+    from mjdrift.design.identification import scaled_friction
 
     return scaled_friction(params, friction_scale)
 
@@ -389,7 +389,7 @@ def _identified_design(out: Path, friction_scale: float, params: Params, resume:
     log(f"design model: identifying the car with {friction_scale:g} x the tyre friction "
         f"(mjdrift identify's plan; about a minute on 2 cores) into {where}")
     record_path.unlink(missing_ok=True)
-    from mjdrift import identification
+    from mjdrift.design import identification
 
     identification.identify(plan, where, workers=workers, bicycle_path=bicycle_path,
                             progress=progress, log=lambda text: log("  " + text))

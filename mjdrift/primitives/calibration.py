@@ -98,10 +98,10 @@ from mjdrift.params import (
 from mjdrift.primitives.library import MAX_GRID_GAP
 from mjdrift.primitives.primitive import Primitive, displacement_from_poses
 from mjdrift.primitives.target import scaled_distance, target_for
-from mjdrift.sim import SimulationError, Simulator, reduced_from_full
+from mjdrift.sim.simulator import SimulationError, Simulator, reduced_from_full
 
 if TYPE_CHECKING:  # trajopt (CasADi) is imported only when a re-solve needs it
-    from mjdrift.bicycle import BicycleParams
+    from mjdrift.design.bicycle import BicycleParams
     from mjdrift.primitives.trajopt import InertiaDriftOcp, OcpSolution, TrajoptConfig
 
 __all__ = [
@@ -268,7 +268,7 @@ class Design:
     @classmethod
     def packaged(cls, params: Params | None = None) -> Design:
         """The packaged ``bicycle.toml`` and ``trajopt.toml`` (platform limits from params)."""
-        from mjdrift.bicycle import load_bicycle
+        from mjdrift.design.bicycle import load_bicycle
         from mjdrift.primitives.trajopt import load_trajopt_config
 
         return cls(load_bicycle(), load_trajopt_config(params=params))
@@ -278,7 +278,7 @@ class Design:
         """The design a library was built with, from its manifest provenance (``inputs``:
         ``design.bicycle`` the bicycle values, ``trajopt`` the effective optimiser settings;
         see :mod:`mjdrift.primitives.build`); None for a library that did not record them."""
-        from mjdrift.bicycle import BicycleParams
+        from mjdrift.design.bicycle import BicycleParams
         from mjdrift.primitives.trajopt import OcpParams, TrajoptConfig
 
         inputs = provenance.get("inputs") if isinstance(provenance, dict) else None
@@ -353,7 +353,7 @@ def drift_acceleration(design: Design, beta: float) -> float:
     """|r V| (m/s^2) of the design model's steady drift at sideslip ``beta`` (rad) on a 1 m
     circle: the lateral acceleration of a sustained drift of this car (nearly independent of
     the radius), which places the guide's circle."""
-    from mjdrift.bicycle import drift_equilibrium
+    from mjdrift.design.bicycle import drift_equilibrium
 
     eq = drift_equilibrium(design.bike, abs(beta), R=1.0)
     return abs(eq.r * eq.V)
@@ -526,7 +526,8 @@ def run_guide(grid_point: Any, direction: str, params: Params | None = None,
     ``noise`` makes every controller see a Kalman estimate from noisy poses (seeded).
 
     Raises :class:`GuideTimeout` if no state to switch from was found and
-    :class:`~mjdrift.sim.SimulationError` if the simulation fails. Deterministic for a seed.
+    :class:`~mjdrift.sim.physics.SimulationError` if the simulation fails. Deterministic for a
+    seed.
     """
     for outcome in guides(grid_point, direction, params, config, seed, design, noise,
                           rescue=rescue):

@@ -65,7 +65,7 @@ from mjdrift.files import atomic_write as _atomic_write
 from mjdrift.files import package_version
 from mjdrift.primitives.primitive import COLUMNS, DIRECTIONS, KINDS, Primitive
 from mjdrift.resources import shipped_library_dir
-from mjdrift.sim import CAR_FILE, SCENE_FILE
+from mjdrift.sim.simulator import CAR_FILE, SCENE_FILE
 
 __all__ = [
     "LIBRARY_SCHEMA_VERSION",

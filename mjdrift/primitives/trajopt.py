@@ -6,7 +6,7 @@ clockwise drift (-1.9, 1.0, 1.9)) the optimal control problem is
     min_{T, x(.), u(.)}  r_time T + int_0^T  r_omega (omega / omega_max)^2
                                               + r_delta (delta / delta_max)^2  dt
                          + r_rate sum_k |u_n,k+1 - u_n,k|^2
-    s.t.  x' = rbV(x, u)  (mjdrift.bicycle.reduced_dynamics, evaluated symbolically),
+    s.t.  x' = rbV(x, u)  (mjdrift.design.bicycle.reduced_dynamics, evaluated symbolically),
           x(0) = x0,  |(x(T) - x_des) / scale| <= eps,
           |rbV(x_k, u_k) / scale| <= eps_dot over the last ``arrival_intervals`` intervals,
           omega_min <= omega <= omega_max,  |delta| <= delta_max,
@@ -80,10 +80,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from mjdrift import bicycle as _bicycle
 from mjdrift import interrupts
 from mjdrift import params as _params
-from mjdrift.bicycle import BicycleParams
+from mjdrift.design import bicycle as _bicycle
+from mjdrift.design.bicycle import BicycleParams
 from mjdrift.params import ParameterError
 from mjdrift.primitives.primitive import Primitive, displacement_from_poses, integrate_poses
 from mjdrift.primitives.target import PrimitiveTarget, load_primitive_target
@@ -230,7 +230,7 @@ def config_for_design(config: TrajoptConfig, bike: BicycleParams,
     The target is a drift on a circle (radius |V / r|) at a sideslip; on a car with other
     grip the same circle and sideslip are driven at another speed.  With s = V_bike / V_ref of
     the two models' steady drifts on that circle at that sideslip
-    (:func:`mjdrift.bicycle.drift_equilibrium`), the target's r and V, the grid's r0 and V0
+    (:func:`mjdrift.design.bicycle.drift_equilibrium`), the target's r and V, the grid's r0 and V0
     and the speed bounds are multiplied by s; sideslip angles stay.  Nothing but the two
     models decides s (no friction factor is assumed)."""
     reference = reference if reference is not None else _bicycle.load_bicycle()

@@ -11,7 +11,7 @@ with ``a`` the normalised action in [-1, 1]^2. When the drift is lost (|e_pos| >
 ``lost_e_pos`` or |e_slip| > ``lost_e_slip``) or the simulation fails, the episode ends with
 ``-lost_penalty`` added (the sideslip test waits ``lost_grace`` s after the target moves to
 the next circle, whose sideslip has the other sign). Only training uses it: runs are judged
-by :mod:`mjdrift.metrics`.
+by :mod:`mjdrift.analysis.metrics`.
 """
 
 from __future__ import annotations

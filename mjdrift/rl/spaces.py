@@ -2,7 +2,7 @@
 the controller (:mod:`mjdrift.rl.controller`) so both compute exactly the same numbers.
 
 Observation (:data:`FEATURES`, 8 floats) from the environment's observation dict
-(:class:`mjdrift.env.DriftTask`) and the command held since the last step, written in the
+(:class:`mjdrift.sim.env.DriftTask`) and the command held since the last step, written in the
 counter-clockwise frame of the target circle: for a clockwise target (beta_ref > 0) every
 signed angle and rate (r, beta, e_slip, e_dir, delta) changes sign, as the sustained-drift
 controller mirrors its measurements. Position, speed and wheel speed are unchanged. The world

@@ -2,13 +2,13 @@
 
 A controller is any callable ``controller(timestep) -> (delta, omega)`` (rad, rad/s), with an
 optional ``reset(env)`` called at the start of each episode. The observation it gets is
-:class:`mjdrift.env.DriftTask`'s (``state``, ``reduced``, ``errors``, ``target``, ...).
+:class:`mjdrift.sim.env.DriftTask`'s (``state``, ``reduced``, ``errors``, ``target``, ...).
 
 A controller that plans its own switches may also expose ``mode`` ("entry", "sustained",
 "inertia"), ``target_index`` (its target circle), ``busy`` (a transition still being judged)
-and ``events`` (:class:`~mjdrift.driver.ModeEvent`); :func:`mjdrift.runner.run` passes them
-to the task, so the log, laps and metrics follow them. The project's controllers are built by
-:func:`make`::
+and ``events`` (:class:`~mjdrift.control.driver.ModeEvent`);
+:func:`mjdrift.analysis.runner.run` passes them to the task, so the log, laps and metrics
+follow them. The project's controllers are built by :func:`make`::
 
     controller = mjdrift.controllers.make("planner", reference="table")
 """
@@ -21,8 +21,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from mjdrift.control.driver import Driver, ModeEvent
 from mjdrift.control.single_circle import SingleCircleDriver
-from mjdrift.driver import Driver, ModeEvent
 from mjdrift.params import Params
 from mjdrift.tasks import Task
 
@@ -34,12 +34,12 @@ CONTROLLERS = {
     "model_inversion": "bicycle-model inversion, sideslip flipped at the tangency points",
     "rl": "deep-RL baseline: a PPO policy (numpy) from a settled drift, mjdrift/rl/",
 }
-# What drives several circles: the primitive planner or a baseline (mjdrift.baselines).
+# What drives several circles: the primitive planner or a baseline (mjdrift.control.baselines).
 DRIVERS = ("planner", "no_planner", "model_inversion")
 
 
 class Controller(Protocol):
-    """What :func:`mjdrift.runner.run` drives the environment with (module docstring)."""
+    """What :func:`mjdrift.analysis.runner.run` drives the environment with (module docstring)."""
 
     def __call__(self, timestep) -> Any: ...
 
@@ -119,19 +119,19 @@ def make_driver(task: Task, params: Params, wheel_radius: float,
     (with the real primitives of ``library``, averaged by ``reference``) for several.
 
     ``controller`` (one of :data:`CONTROLLERS`) other than "planner" picks a baseline of
-    :mod:`mjdrift.baselines` instead, for any number of circles. ``settle_filter`` (s) is the
-    time constant of the errors judged by the settle tests.
+    :mod:`mjdrift.control.baselines` instead, for any number of circles. ``settle_filter`` (s)
+    is the time constant of the errors judged by the settle tests.
     """
     if controller not in DRIVERS:
         raise ValueError(f"unknown controller {controller!r} (known: {', '.join(DRIVERS)})")
     if controller != "planner":
-        from mjdrift.baselines import make_baseline_driver
+        from mjdrift.control.baselines import make_baseline_driver
 
         return make_baseline_driver(controller, task, params, wheel_radius, settle_filter)
     if len(task.circles) == 1:
         return SingleCircleDriver(task, params, wheel_radius, settle_filter)
+    from mjdrift.control.planner import PlannerDriver
     from mjdrift.control.tracking import load_tracking_gains
-    from mjdrift.planner import PlannerDriver
 
     if primitives is None:
         primitives = load_primitive_set(library, reference)
@@ -185,7 +185,7 @@ def make(name: str = "planner", *, library: str | Path | None = None,
         return DriverController(name, build, {"controller": name, "reference": reference,
                                               "library": None if library is None
                                               else str(library)})
-    from mjdrift.baselines import load_baselines_config, make_baseline_driver
+    from mjdrift.control.baselines import load_baselines_config, make_baseline_driver
 
     config = load_baselines_config()  # fail now on a bad baselines.toml
 

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from mjdrift.metrics import VideoConfig
+from mjdrift.run_settings import VideoConfig
 from mjdrift.tasks import Task
 
 if TYPE_CHECKING:
@@ -120,7 +120,7 @@ def render_model(task: Task, scene: str | Path | None = None,
     """
     import mujoco
 
-    from mjdrift.sim import SCENE_FILE
+    from mjdrift.sim.simulator import SCENE_FILE
 
     spec = mujoco.MjSpec.from_file(str(scene if scene is not None else SCENE_FILE))
     spec.visual.quality.offsamples = int(samples)

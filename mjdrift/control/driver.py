@@ -29,7 +29,7 @@ class ModeEvent:
 
 
 class Driver(Protocol):
-    """What :func:`mjdrift.runner.run_episode` drives the car with (see the module
+    """What :func:`mjdrift.analysis.runner.run_episode` drives the car with (see the module
     docstring)."""
 
     mode: str

@@ -40,7 +40,7 @@ from mjdrift.primitives.calibration import (
 from mjdrift.primitives.library import Library
 from mjdrift.primitives.primitive import DIRECTIONS, Primitive
 from mjdrift.primitives.target import scaled_distance
-from mjdrift.sim import SimulationError
+from mjdrift.sim.simulator import SimulationError
 
 METHODS = ("lut_barycenter", "online_barycenter", "nearest_primitive", "ideal_primitive")
 DRIFTING_BETA = 0.5  # rad: a car with less sideslip at the end has lost the drift

@@ -29,7 +29,7 @@ import numpy as np
 
 with warnings.catch_warnings():
     # Without MUJOCO_GL, dm_control tries GLFW at import and warns on a machine without a
-    # display; rendering here goes through mjdrift.render, which picks a headless backend.
+    # display; rendering here goes through mjdrift.sim.render, which picks a headless backend.
     warnings.simplefilter("ignore")
     from dm_control import mujoco as dm_mujoco
     from dm_control.mujoco import wrapper
@@ -194,7 +194,7 @@ class CarPhysics(dm_mujoco.Physics):
 
     Reads are of the current state; positions and velocities are of the CoM, world frame.
     ``step`` is a plain ``mj_step`` of the compiled model (no dm_control "legacy" step and no
-    exception on MuJoCo warnings: :class:`mjdrift.env.DriftTask` checks the state after every
+    exception on MuJoCo warnings: :class:`mjdrift.sim.env.DriftTask` checks the state after every
     control step and ends the episode with the reason).
     """
 

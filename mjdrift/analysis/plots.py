@@ -1,6 +1,6 @@
 """Figures of an episode: the driven path over the target circles, and the errors over time.
 
-Inputs are a task and an episode log (the columns of :data:`mjdrift.env.LOG_COLUMNS`:
+Inputs are a task and an episode log (the columns of :data:`mjdrift.sim.env.LOG_COLUMNS`:
 world-frame positions in m, errors in m and rad, time in s). Colours follow the paper's
 figures: target circles grey, entry thin dark grey, sustained drift blue, inertia drift red.
 """
@@ -16,7 +16,7 @@ matplotlib.use("Agg")  # files only: no display is needed or wanted
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mjdrift.metrics import settled_window  # noqa: E402
+from mjdrift.analysis.metrics import settled_window  # noqa: E402
 from mjdrift.tasks import Task  # noqa: E402
 
 MODE_STYLE = {

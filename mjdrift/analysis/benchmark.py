@@ -12,7 +12,7 @@ What :func:`run_benchmarks` measures (keys of the JSON written by ``scripts/benc
   with its health checks) against that; ``sustained_drift_*``: the sustained-drift
   controller in the loop (``sustained_controller_us`` per call);
 - ``closed_loop_rtf``: simulated seconds per wall-clock second of a full figure-8 run through
-  :func:`mjdrift.runner.run_episode` (entry, planner, controllers, physics, logging,
+  :func:`mjdrift.analysis.runner.run_episode` (entry, planner, controllers, physics, logging,
   summary) with the planner's reference method (default "table", the real-time one), and
   ``closed_loop_vs_raw``: its physics steps per second over the raw rate; ``closed_loop``
   has the details (per-mode control-step statistics, the time spent building references at
@@ -55,7 +55,7 @@ import numpy as np
 from mjdrift.control.sustained import SustainedDriftController
 from mjdrift.geometry import Circle
 from mjdrift.params import Params, load_params
-from mjdrift.sim import Simulator
+from mjdrift.sim.simulator import Simulator
 
 Say = Callable[[str], None]
 
@@ -146,7 +146,7 @@ _clock_ns = time.perf_counter_ns
 
 
 class TimedDriver:
-    """Wraps a driver of :mod:`mjdrift.driver` and records the wall time (ns) of every call
+    """Wraps a driver of :mod:`mjdrift.control.driver` and records the wall time (ns) of every call
     and the mode it was made in; everything else is the wrapped driver's.
 
     A planner's primitive set (``driver.primitives``) is instrumented too: the queries of
@@ -196,8 +196,8 @@ class TimedDriver:
 
 
 def _make_driver(task, params: Params, reference: str, library: Path | None):
-    from mjdrift.controllers import make_driver
-    from mjdrift.metrics import load_metrics_config
+    from mjdrift.control.controllers import make_driver
+    from mjdrift.run_settings import load_metrics_config
 
     settle_filter = load_metrics_config().window.settle_filter
     wheel_radius = Simulator(params).wheel_radius
@@ -208,7 +208,7 @@ def _timed_run(task, laps: int, params: Params, reference: str, library: Path | 
                max_time: float | None, instrumented: bool = True):
     """One run through :func:`run_episode`: (result, driver, wall s). ``instrumented`` wraps
     the driver in a :class:`TimedDriver`; otherwise the run is exactly what a user runs."""
-    from mjdrift.runner import run_episode
+    from mjdrift.analysis.runner import run_episode
 
     driver = _make_driver(task, params, reference, library)
     if instrumented:
@@ -320,10 +320,10 @@ def closed_loop(params: Params | None = None, laps: int = 2, *, task_name: str =
 def setup_timing(params: Params, repeats: int = 3) -> dict[str, float]:
     """Wall time (s) of building a :class:`Simulator` (compiled and settled model): ``cold``
     as the first run of a process pays it, ``cached`` as every later run on the same platform
-    does (the platform is built once per process, :func:`mjdrift.physics.settled_platform`); the
+    does (the platform is built once per process, :func:`mjdrift.sim.physics.settled_platform`); the
     best of ``repeats`` each. The closed-loop runs above are of the cached kind (the driver's
     construction builds the platform first)."""
-    from mjdrift import physics as physics_module
+    from mjdrift.sim import physics as physics_module
 
     def best(fn) -> float:
         out = math.inf
@@ -433,7 +433,7 @@ def profile_closed_loop(params: Params | None = None, laps: int = 2, *,
     """cProfile of one closed-loop run (driver construction excluded): the ``top`` functions
     by cumulative and by own time, and own time summed per module (file, or package for
     third-party code). ``share`` is of the profiled total."""
-    from mjdrift.runner import run_episode
+    from mjdrift.analysis.runner import run_episode
     from mjdrift.tasks import load_task
 
     params = params if params is not None else load_params()
@@ -480,7 +480,7 @@ def profile_closed_loop(params: Params | None = None, laps: int = 2, *,
 
 def realistic_queries(result, max_queries: int | None = None) -> dict[str, np.ndarray]:
     """Reduced states (r, beta, V) the car had in sustained drift during ``result`` (an
-    :class:`~mjdrift.runner.Episode`), per inertia-drift direction (from the targeted
+    :class:`~mjdrift.analysis.runner.Episode`), per inertia-drift direction (from the targeted
     circle's sense), in time order."""
     log = result.log
     mode = np.asarray(log["mode"])
@@ -653,7 +653,7 @@ def run_benchmarks(params: Params | None = None, *, laps: int = 2, reference: st
     conservative when other processes load the machine. ``raw_steps``, ``control_steps`` and
     ``max_time`` (s, of every closed-loop run; default: the episode's own limit) shorten the
     measurements (tests)."""
-    from mjdrift.controllers import load_primitive_set
+    from mjdrift.control.controllers import load_primitive_set
     from mjdrift.primitives.library import LibraryError
 
     params = params if params is not None else load_params()

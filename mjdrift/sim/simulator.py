@@ -2,9 +2,9 @@
 identification, evaluation, benchmarks): ``reset(pose, velocity)``, ``step(delta, omega)``,
 read state; a failure raises instead of ending an episode.
 
-Every step goes through :class:`mjdrift.env.DriftTask` and ``control.Environment`` (the same
+Every step goes through :class:`mjdrift.sim.env.DriftTask` and ``control.Environment`` (the same
 saturation, checks and sensing as a closed-loop run), with the episode log switched off.
-Frames and units: :mod:`mjdrift.physics`.
+Frames and units: :mod:`mjdrift.sim.physics`.
 """
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 from dm_control.rl import control
 
-from mjdrift.env import NOMINAL, DriftTask, StartState
-from mjdrift.metrics import load_metrics_config
 from mjdrift.params import Params, load_params
-from mjdrift.physics import (  # noqa: F401  (the platform's names, for the offline tools)
+from mjdrift.run_settings import load_metrics_config
+from mjdrift.sim.env import NOMINAL, DriftTask, StartState
+from mjdrift.sim.physics import (  # noqa: F401  (the platform's names, for the offline tools)
     CAR_FILE,
     CHASSIS,
     SCENE_FILE,

@@ -2,7 +2,7 @@
 
 The loop is the environment's: ``timestep = env.reset()``, then ``env.step(controller(
 timestep))`` until the episode ends (laps done, failure, time limit). A controller that plans
-its own switches has them passed to the task (:meth:`mjdrift.env.DriftTask.report`). The
+its own switches has them passed to the task (:meth:`mjdrift.sim.env.DriftTask.report`). The
 :class:`Episode` holds the log (the true state, errors against the circle targeted at each
 sample), the controller's events, the summary (:class:`Summary`, the content of
 ``summary.json``) and what a video needs; :meth:`Episode.save` writes the outputs.
@@ -31,11 +31,11 @@ import numpy as np
 from tqdm import tqdm
 
 from mjdrift import interrupts
+from mjdrift.analysis.metrics import off_circle, summarize
+from mjdrift.control.driver import ModeEvent
 from mjdrift.control.entry import EntryError
-from mjdrift.driver import ModeEvent
-from mjdrift.env import LOG_COLUMNS, DriftTask
 from mjdrift.files import atomic_path, atomic_write, file_sha256, json_ready, package_version
-from mjdrift.metrics import off_circle, summarize
+from mjdrift.sim.env import LOG_COLUMNS, DriftTask
 from mjdrift.tasks import Task
 
 LOG_FORMAT_VERSION = 1
@@ -112,7 +112,7 @@ class RunInterrupted(KeyboardInterrupt):
 
 @dataclass
 class Episode:
-    """One run: log columns (:data:`mjdrift.env.LOG_COLUMNS`), the controller's events, the
+    """One run: log columns (:data:`mjdrift.sim.env.LOG_COLUMNS`), the controller's events, the
     summary, and the MuJoCo qpos at the video rate (``frames`` rows at ``frame_times`` s) for
     rendering without a second simulation."""
 
@@ -155,10 +155,10 @@ class Episode:
     def save_video(self, path: str | Path, *, camera: str = "track", progress: bool = False,
                    settings=None) -> int:
         """Render the recorded frames to ``path`` (mp4) with the car's trail; returns the
-        number of frames. Raises :class:`mjdrift.render.RenderError` when rendering is
+        number of frames. Raises :class:`mjdrift.sim.render.RenderError` when rendering is
         impossible here (no frames recorded, no OpenGL backend)."""
-        from mjdrift.metrics import load_metrics_config
-        from mjdrift.render import RenderError, render_video
+        from mjdrift.run_settings import load_metrics_config
+        from mjdrift.sim.render import RenderError, render_video
 
         if not len(self.frames):
             raise RenderError("no frames recorded: run with record_frames=True")
@@ -173,10 +173,10 @@ class Episode:
              progress: bool = False, video_settings=None) -> list[Path]:
         """Write summary.json, log.csv / log.npz / log.columns.json, path.png, errors.png,
         inertia.png (when the controller tracked primitives) and with ``video`` video.mp4
-        (needs ``record_frames``; raises :class:`mjdrift.render.RenderError` if rendering is
+        (needs ``record_frames``; raises :class:`mjdrift.sim.render.RenderError` if rendering is
         impossible here). Returns the files written. Every file is written atomically (a
         temporary sibling moved into place): an interruption leaves whole files only."""
-        from mjdrift.plots import plot_errors, plot_inertia, plot_path
+        from mjdrift.analysis.plots import plot_errors, plot_inertia, plot_path
 
         out = Path(directory)
         out.mkdir(parents=True, exist_ok=True)
@@ -402,10 +402,10 @@ def run_episode(task: Task, laps: int, *, params=None, perturbation=None, noise:
                 start: str = "rest") -> Episode:
     """:func:`run` on a new environment of ``task`` with the project's controller
     ``controller`` (``library``, ``reference`` for the planner), or with ``driver`` (a driver
-    object of :mod:`mjdrift.driver`, recorded under the ``controller`` name)."""
-    from mjdrift.controllers import DriverController, make
-    from mjdrift.env import make_environment
-    from mjdrift.physics import Perturbation
+    object of :mod:`mjdrift.control.driver`, recorded under the ``controller`` name)."""
+    from mjdrift.control.controllers import DriverController, make
+    from mjdrift.sim.env import make_environment
+    from mjdrift.sim.physics import Perturbation
 
     perturbation = perturbation if perturbation is not None else Perturbation()
     env = make_environment(task, perturbation, noise=noise, seed=seed, params=params,

@@ -1,6 +1,6 @@
 """The drift testbed as a dm_control environment: ``load(task) -> control.Environment``.
 
-The split is dm_control's suite's: :class:`~mjdrift.physics.CarPhysics` is the car,
+The split is dm_control's suite's: :class:`~mjdrift.sim.physics.CarPhysics` is the car,
 :class:`DriftTask` owns the episode (start state, the target circle, laps, the drift errors,
 the log, termination, reward and observation), and ``control.Environment`` steps them at the
 control period (``params.toml [sim] control_dt``, 10 ms).
@@ -20,7 +20,7 @@ Observation (what a controller may use; the true state only without ``noise``):
 - ``time`` (): simulated time (s).
 
 The target: a controller that plans its own switches (the primitive planner, the baselines)
-names its target (:func:`mjdrift.runner.run` passes it on with :meth:`DriftTask.report`);
+names its target (:func:`mjdrift.analysis.runner.run` passes it on with :meth:`DriftTask.report`);
 otherwise the task moves the target on at each tangency point after ``metrics.toml
 [targets] dwell`` revolutions. Reward per step: ``metrics.toml [reward]``. The episode ends
 with discount 0 when the simulation fails (NaN, MuJoCo warning, blow-up, roll-over) or the
@@ -42,9 +42,9 @@ from dm_env import specs
 from mjdrift.control.settle import SettleMonitor
 from mjdrift.control.sustained import SustainedDriftController
 from mjdrift.geometry import drift_errors_many, drift_errors_on, wrap_angle
-from mjdrift.metrics import MetricsConfig, load_metrics_config
 from mjdrift.params import Params, load_params
-from mjdrift.physics import CarPhysics, Perturbation, SimulationError
+from mjdrift.run_settings import MetricsConfig, load_metrics_config
+from mjdrift.sim.physics import CarPhysics, Perturbation, SimulationError
 from mjdrift.tasks import Task, load_task, task_crossings
 
 START_MODES = ("rest", "drift")
@@ -229,7 +229,7 @@ class DriftTask(control.Task):
                              for i, c in enumerate(task.circles)]
         self._target_indices = [np.array(i, dtype=np.int64) for i in range(len(task.circles))]
         self._frame_dt = 1.0 / settings.video.fps
-        self.logging = True  # off: no episode log, laps or schedule (mjdrift.sim.Simulator)
+        self.logging = True  # off: no log, laps or schedule (mjdrift.sim.simulator.Simulator)
         self._drift_start = None  # cached settled drift (start="drift")
 
     def reseed(self, seed: int) -> None:
@@ -237,7 +237,7 @@ class DriftTask(control.Task):
         self.seed = seed
         self.rng = np.random.default_rng(seed)
         if self.noise:
-            from mjdrift.estimation import PoseKalmanFilter, PoseNoise
+            from mjdrift.sim.estimation import PoseKalmanFilter, PoseNoise
 
             self._noise_model = PoseNoise(self.params.estimation, self.rng)
             self._estimator = PoseKalmanFilter(self.params.estimation,
@@ -621,7 +621,7 @@ def make_environment(task: str | Task, perturbation: Perturbation = NOMINAL, *,
                      settings: MetricsConfig | None = None,
                      record_frames: bool = False) -> control.Environment:
     """:func:`load` with the platform perturbation given as a
-    :class:`~mjdrift.physics.Perturbation` (delay in s)."""
+    :class:`~mjdrift.sim.physics.Perturbation` (delay in s)."""
     task = task if isinstance(task, Task) else load_task(task)
     params = params if params is not None else load_params()
     settings = settings if settings is not None else load_metrics_config()

@@ -1,12 +1,12 @@
 """Monte-Carlo robustness sweeps on Dask: many runs of the planner (or a baseline) over a
 spread of grips, delays, pose noise, start states and task placements.
 
-The samples come from a sweep file (:mod:`mjdrift.sweep_config`). :func:`run_sweep` runs
+The samples come from a sweep file (:mod:`mjdrift.analysis.sweep_config`). :func:`run_sweep` runs
 them on a ``dask.distributed`` cluster: a :class:`~distributed.LocalCluster` with one worker
 process per core (one thread each) by default, or the cluster behind a scheduler address.
 Every worker process keeps what a run needs warm across the runs it gets (module caches
 here: the controller with its loaded primitive set per (controller, library, reference), the
-tasks, the parameters; :mod:`mjdrift.physics` caches the compiled platforms and numba its
+tasks, the parameters; :mod:`mjdrift.sim.physics` caches the compiled platforms and numba its
 kernels), so a run costs its simulation only, not a process start, the imports, the
 compilation and the library load.
 
@@ -41,8 +41,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mjdrift.analysis.sweep_config import NOMINAL, Sample, SweepConfig
 from mjdrift.files import atomic_write, json_ready, package_version
-from mjdrift.sweep_config import NOMINAL, Sample, SweepConfig
 
 RESULTS = "results.jsonl"
 MANIFEST = "sweep.json"
@@ -95,7 +95,8 @@ class RunMetrics:
 
     @classmethod
     def from_summary(cls, summary) -> RunMetrics:
-        """From a run's summary (:class:`mjdrift.runner.Summary` or summary.json's dict)."""
+        """From a run's summary (:class:`~mjdrift.analysis.runner.Summary` or summary.json's
+        dict)."""
         settled, confined = summary["settled"], summary["confined"]
         growth = summary.get("growth") or {}
 
@@ -267,13 +268,13 @@ def run_sample(sample: Sample, save_dir: str | None = None) -> Row:
     (summary.json, log, figures)."""
     t0 = time.perf_counter()
     try:
-        import mjdrift.controllers as controllers
-        from mjdrift.env import make_environment
-        from mjdrift.metrics import load_metrics_config
+        import mjdrift.control.controllers as controllers
+        from mjdrift.analysis.runner import run
+        from mjdrift.control.planner_variants import variant_overlay
         from mjdrift.params import load_params
-        from mjdrift.physics import Perturbation
-        from mjdrift.planner_variants import variant_overlay
-        from mjdrift.runner import run
+        from mjdrift.run_settings import load_metrics_config
+        from mjdrift.sim.env import make_environment
+        from mjdrift.sim.physics import Perturbation
         from mjdrift.tasks import load_task
 
         task = _cached(("task", sample.task), lambda: load_task(sample.task))

@@ -1,6 +1,6 @@
 """Identification of the bicycle design model from MuJoCo (paper section III).
 
-MuJoCo is the "real" platform and the Pacejka bicycle model (:mod:`mjdrift.bicycle`) the
+MuJoCo is the "real" platform and the Pacejka bicycle model (:mod:`mjdrift.design.bicycle`) the
 design model.  The pipeline:
 
 1. **Vehicle constants from the compiled model** (:func:`vehicle_constants`): mass, composite
@@ -17,7 +17,7 @@ design model.  The pipeline:
 4. **Evaluation** (:func:`evaluate_equilibria`, :func:`r2_per_channel`): predicted vs measured
    equilibrium inputs and the transient R^2 per channel.
 
-Conventions are those of :mod:`mjdrift.bicycle`: reduced state (r [rad/s], beta [rad],
+Conventions are those of :mod:`mjdrift.design.bicycle`: reduced state (r [rad/s], beta [rad],
 V [m/s]), inputs (delta [rad], omega [rad/s]); beta < 0 with r > 0 is a counter-clockwise
 drift.  Times in s, sampled at the control rate (``params.sim.control_dt``).
 """
@@ -42,12 +42,12 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.signal import savgol_filter
 
-from mjdrift import bicycle as bk
 from mjdrift.control.sustained import SustainedDriftController
+from mjdrift.design import bicycle as bk
 from mjdrift.files import json_ready
 from mjdrift.geometry import Circle
 from mjdrift.params import PARAMS_FILE, Params, load_params
-from mjdrift.sim import CAR_FILE, CHASSIS, SCENE_FILE, SimulationError, Simulator
+from mjdrift.sim.simulator import CAR_FILE, CHASSIS, SCENE_FILE, SimulationError, Simulator
 
 __all__ = [
     "SLIP_EPS",

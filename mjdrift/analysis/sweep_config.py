@@ -52,7 +52,7 @@ SWEEPS_DIR = Path(__file__).resolve().parent / "config" / "sweeps"
 DEFAULT_CONFIG = SWEEPS_DIR / "default.toml"
 NOMINAL = "nominal"  # the shipped library (mjdrift.resources.shipped_library_dir())
 STARTS = ("rest", "drift")
-MAX_DELAY_MS = 500.0  # mjdrift.physics.Perturbation's limit
+MAX_DELAY_MS = 500.0  # mjdrift.sim.physics.Perturbation's limit
 NOISE_SEED_LIMIT = 2**31 - 1
 # The order of the uniform numbers drawn for a sample (one each, always all of them).
 DRAWS = ("task", "friction_range", "friction_scale", "delay", "noise", "start",
@@ -61,7 +61,7 @@ DRAWS = ("task", "friction_range", "friction_scale", "delay", "noise", "start",
 
 def controller_names() -> tuple[str, ...]:
     """The controllers ``mjdrift.controllers.make`` builds (the ``[controller] name``s)."""
-    from mjdrift.controllers import CONTROLLERS
+    from mjdrift.control.controllers import CONTROLLERS
 
     return tuple(CONTROLLERS)
 
@@ -128,7 +128,7 @@ class Sample:
     rotation_deg: float = 0.0
     translation_m: tuple[float, float] = (0.0, 0.0)
     max_time_s: float | None = None  # None: metrics.toml's time limit
-    planner: str = "tuned"  # the planner variant (mjdrift.planner_variants.variant_overlay)
+    planner: str = "tuned"  # the planner variant (mjdrift.control.planner_variants.variant_overlay)
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)

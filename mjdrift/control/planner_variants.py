@@ -3,7 +3,7 @@
 The paper's Fig. 4 machine switches from sustained drift when the errors are within eps_init
 and the predicted terminal error within eps_end, tracks the averaged primitive with the
 calibration's law, and hands over once |e_slip| <= eps_slip. The project's planner
-(:mod:`mjdrift.planner`) adds rules on top; ``config/planner_variants.toml`` lists each one
+(:mod:`mjdrift.control.planner`) adds rules on top; ``config/planner_variants.toml`` lists each one
 with the ``params.toml [planner]`` values that switch it off. A variant is a parameter
 overlay (``{"planner": {key: value}}``) that :func:`mjdrift.params.load_params` applies:
 

@@ -20,7 +20,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from mjdrift.env import load
+from mjdrift.sim.env import load
 
 OBSERVATION = (("state", 6), ("reduced", 3), ("errors", 3), ("target", 4),
                ("target_index", 1), ("time", 1))

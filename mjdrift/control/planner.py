@@ -1,6 +1,6 @@
 """The primitive-based planner: the finite-state machine of the paper's Fig. 4.
 
-Modes (the driver interface of :mod:`mjdrift.driver`):
+Modes (the driver interface of :mod:`mjdrift.control.driver`):
 
 - ``entry``: the guide manoeuvre from rest onto circle 0, until the drift there has settled;
 - ``sustained`` on circle k: the sustained-drift controller. Once the car has done ``dwell``
@@ -14,7 +14,7 @@ Modes (the driver interface of :mod:`mjdrift.driver`):
   scaled to one number. The switch happens at the best moment: the first local minimum of
   e_hat below eps_end (one control step after it, when e_hat starts rising again), or with
   ``switch_at_minimum`` off at the first e_hat within eps_end (the paper's rule; the additions
-  and their switches: :mod:`mjdrift.planner_variants`);
+  and their switches: :mod:`mjdrift.control.planner_variants`);
 - ``inertia`` towards circle k+1: the averaged primitive (by the reference method of the
   :class:`PrimitiveSet`) tracked with the feedforward/feedback law (yaw-rate gain scaled by
   ``tracking_rate_scale``, its errors low-passed over ``tracking_error_filter``) plus yaw
@@ -34,11 +34,11 @@ import math
 
 import numpy as np
 
+from mjdrift.control.driver import ModeEvent
 from mjdrift.control.entry import EntryManoeuvre
 from mjdrift.control.settle import SettleMonitor
 from mjdrift.control.tracking import PrimitiveTracker, TrackingGains
 from mjdrift.datadriven.reference import PrimitiveSet
-from mjdrift.driver import ModeEvent
 from mjdrift.geometry import body_to_world, drift_errors_on, lateral_acceleration, wrap_angle
 from mjdrift.params import Params, SettleParams
 from mjdrift.tasks import Task
