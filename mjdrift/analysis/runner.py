@@ -68,6 +68,8 @@ class Summary:
     # Only for an interrupted command: the signal, what it interrupted ("the run", "the
     # outputs") and what of the outputs is missing.
     interrupted: dict | None = None
+    # Only when a video was asked for: whether it was written, the GL back-end, and why not.
+    video: dict | None = None
 
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
@@ -95,7 +97,7 @@ class Summary:
 
 
 _SUMMARY_KEYS = frozenset(f.name for f in dataclasses.fields(Summary))
-_OPTIONAL_KEYS = ("transitions", "interrupted")  # in summary.json only when not None
+_OPTIONAL_KEYS = ("transitions", "interrupted", "video")  # in summary.json only when set
 _MISSING = object()
 
 
