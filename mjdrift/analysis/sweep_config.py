@@ -47,8 +47,10 @@ from typing import Any
 
 import numpy as np
 
+from mjdrift.params import CONFIG_DIR
+
 SCHEMA_VERSION = 1
-SWEEPS_DIR = Path(__file__).resolve().parent / "config" / "sweeps"
+SWEEPS_DIR = CONFIG_DIR / "sweeps"
 DEFAULT_CONFIG = SWEEPS_DIR / "default.toml"
 NOMINAL = "nominal"  # the shipped library (mjdrift.resources.shipped_library_dir())
 STARTS = ("rest", "drift")
