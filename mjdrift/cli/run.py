@@ -13,19 +13,22 @@ Usage::
 TASK is a built-in task name (circle, figure8, three_circle, olympic_rings) or a task file
 (TOML). Outputs go to ``--out`` (default: a new folder ``runs/<timestamp>-<task>``):
 summary.json, log.csv / log.npz / log.columns.json, path.png, errors.png (inertia.png for the
-planner) and, with ``--video``, video.mp4. ``--controller`` picks what drives the circles: the
-primitive planner (default), the sustained-drift controller on the first circle, or one of
-the baselines of mjdrift.control.baselines (no_planner, model_inversion; settings in
-config/baselines.toml). ``--set`` and ``--params`` override ``params.toml`` values for this
-run (validated like the file, recorded in summary.json).
+planner) and, with ``--video``, video.mp4, rendered offscreen with ``MUJOCO_GL=egl`` or
+``osmesa`` (unless set, the first that works; docs/rendering.md): summary.json's ``video``
+says whether it was written, with which backend, and if not why. ``--controller`` picks what
+drives the circles: the primitive planner (default), the sustained-drift controller on the
+first circle, or one of the baselines of mjdrift.control.baselines (no_planner,
+model_inversion; settings in config/baselines.toml). ``--set`` and ``--params`` override
+``params.toml`` values for this run (validated like the file, recorded in summary.json).
 
 An output folder that holds an earlier run's outputs is refused unless ``--overwrite``
 (which deletes them first); a folder another mjdrift process is writing is refused.
 
 Exit status: 0 when the run stayed bounded, 1 when it diverged or failed (the outputs are
-still written), 2 for bad input (task file, parameters, option values, output folder) with a
-one-line message, 130 / 143 when SIGINT / SIGTERM stopped it (summary.json then says
-``interrupted``, with the log so far; a video being rendered is deleted).
+still written; a video that cannot be rendered changes neither), 2 for bad input (task file,
+parameters, option values, output folder, a MUJOCO_GL value MuJoCo rejects) with a one-line
+message, 130 / 143 when SIGINT / SIGTERM stopped it (summary.json then says ``interrupted``,
+with the log so far; a video being rendered is deleted).
 """
 
 from __future__ import annotations
@@ -208,11 +211,16 @@ def _main(argv: list[str], prog: str) -> int:
         return EXIT_BAD_INPUT
 
     # The GL backend must be chosen before anything imports mujoco (all mjdrift imports below).
-    video_backend = None
-    if args.video:
-        from mjdrift.sim.render import select_gl_backend
+    from mjdrift.sim.render import gl_setting_problem, select_gl_backend
 
-        video_backend = select_gl_backend()
+    problem = gl_setting_problem()  # would fail the import of mujoco with a traceback
+    if problem is not None:
+        print(f"{prog}: error: {problem}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    video_backend = None
+    gl_failures: dict[str, str] = {}  # the backends that were tried and failed: why
+    if args.video:
+        video_backend = select_gl_backend(failures=gl_failures)
 
     from mjdrift.cli.overrides import build_overlay, merge_overlays
     from mjdrift.control import controllers
@@ -253,7 +261,7 @@ def _main(argv: list[str], prog: str) -> int:
     try:
         with folder:  # created, locked against a second process, earlier outputs cleared
             return _drive(args, argv, prog, task, env, controller, settings, out,
-                          video_backend)
+                          video_backend, gl_failures)
     except UsageError as exc:  # the folder is in use by another process
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -274,10 +282,12 @@ def _check_library_period(args: argparse.Namespace, task, params) -> None:
 
 
 def _drive(args, argv, prog, task, env, controller, settings, out: Path,
-           video_backend) -> int:
+           video_backend, gl_failures) -> int:
     """The run and its outputs, in the locked folder ``out``."""
+    import dataclasses
+
     from mjdrift.analysis.runner import RunInterrupted, run
-    from mjdrift.sim.render import GL_BACKENDS, RenderError
+    from mjdrift.sim.render import RenderError, no_backend_error
 
     progress = not args.quiet and sys.stderr.isatty()
     try:
@@ -297,6 +307,10 @@ def _drive(args, argv, prog, task, env, controller, settings, out: Path,
         print(f"{prog}: the run failed: {type(exc).__name__}: {exc}; summary.json in {out}",
               file=sys.stderr)
         return EXIT_DIVERGED
+    if args.video:  # what summary.json says until the video is done (e.g. interrupted)
+        video = {"requested": True, "written": False, "backend": video_backend, "frames": 0,
+                 "reason": "not rendered: the command stopped before the video was written"}
+        result.summary = dataclasses.replace(result.summary, video=video)
     step = "the outputs"
     try:
         result.save(out)
@@ -304,13 +318,19 @@ def _drive(args, argv, prog, task, env, controller, settings, out: Path,
             step = "the video"
             try:
                 if video_backend is None:
-                    raise RenderError("offscreen rendering unavailable: no OpenGL backend "
-                                      f"works here (tried MUJOCO_GL={', '.join(GL_BACKENDS)})")
-                result.save_video(out / "video.mp4", camera=args.camera, progress=progress,
-                                  settings=settings.video)
-                print(f"video: {len(result.frames)} frames -> {out / 'video.mp4'}")
+                    raise no_backend_error(gl_failures)
+                frames = result.save_video(out / "video.mp4", camera=args.camera,
+                                           progress=progress, settings=settings.video)
+                video = dict(video, written=True, frames=frames, reason=None)
+                print(f"video: {frames} frames (MUJOCO_GL={video_backend}) -> "
+                      f"{out / 'video.mp4'}")
             except RenderError as exc:
-                print(f"video skipped: {exc}", file=sys.stderr)
+                video = dict(video, reason=str(exc))
+                print(f"video skipped: {exc} (recorded in summary.json's \"video\"; not counted "
+                      f"in the exit status)", file=sys.stderr)
+            # The summary was written before the video: again, atomically, with the outcome.
+            result.summary = dataclasses.replace(result.summary, video=video)
+            result.write_summary(out / "summary.json")
     except KeyboardInterrupt as exc:
         with interrupts.stopping():
             _mark_interrupted(result, out, exc, step)

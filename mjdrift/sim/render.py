@@ -9,12 +9,15 @@ the ffmpeg binary of imageio-ffmpeg.
 
 MuJoCo picks its OpenGL backend from ``MUJOCO_GL`` when ``mujoco`` is *first imported*, so
 this module imports mujoco only inside its functions, and :func:`select_gl_backend` must run
-before anything else imports mujoco (the script entry point calls it first).
+before anything else imports mujoco (the script entry point calls it first). The two headless
+back-ends and the system packages they need are in docs/rendering.md (:data:`GL_PACKAGES`); a
+:class:`RenderError`'s message names the missing piece and the fix.
 """
 
 from __future__ import annotations
 
 import os
+import platform
 import subprocess
 import sys
 from collections.abc import Mapping, Sequence
@@ -30,6 +33,13 @@ if TYPE_CHECKING:
     import mujoco
 
 GL_BACKENDS = ("egl", "osmesa")  # headless backends, in order of preference
+# The Debian/Ubuntu packages each headless backend needs (EGL: the vendor-neutral loader and
+# Mesa's EGL with its software driver; a GPU driver's EGL works in their place).
+GL_PACKAGES = {"egl": ("libegl1", "libegl-mesa0", "libgl1-mesa-dri"), "osmesa": ("libosmesa6",)}
+GL_NAMES = {"egl": "EGL", "osmesa": "OSMesa"}
+# The MUJOCO_GL values MuJoCo's Python package accepts on Linux (any other fails its import).
+_MUJOCO_GL_LINUX = ("", "egl", "osmesa", "glx", "glfw", "enable", "enabled", "on", "true", "1",
+                    "disable", "disabled", "off", "false", "0")
 CAMERAS = ("track", "top")
 LINE_Z = 0.004  # m, height of the trail above the floor (above the rings: no z-fighting)
 RING_WIDTH = 0.02  # m, drawn width of a target circle
@@ -49,28 +59,90 @@ class RenderError(RuntimeError):
     """Offscreen rendering is not possible here (no working OpenGL backend) or failed."""
 
 
-def select_gl_backend(candidates: Sequence[str] = GL_BACKENDS) -> str | None:
+def _install(backend: str) -> str:
+    packages = " ".join(GL_PACKAGES[backend])
+    return f"apt-get install {packages}"
+
+
+def render_fix(backend: str | None) -> str:
+    """What to do when offscreen rendering with ``backend`` (a MUJOCO_GL value; None: no
+    backend works) is impossible: the system packages to install, or the other backend."""
+    key = (backend or "").lower().strip()
+    pyopengl = os.environ.get("PYOPENGL_PLATFORM", "").lower().strip()
+    if key in GL_BACKENDS and pyopengl and pyopengl != key:
+        return (f"PYOPENGL_PLATFORM={pyopengl} contradicts MUJOCO_GL={key}: unset "
+                f"PYOPENGL_PLATFORM or set it to {key}")
+    if key in GL_BACKENDS:
+        other = next(b for b in GL_BACKENDS if b != key)
+        return (f"install {GL_NAMES[key]}'s system packages (Debian/Ubuntu: {_install(key)}) or "
+                f"use MUJOCO_GL={other} ({_install(other)}); see docs/rendering.md")
+    either = " or ".join(f"MUJOCO_GL={b} ({_install(b)})" for b in GL_BACKENDS)
+    if backend is None:
+        unset = f", with PYOPENGL_PLATFORM unset (it is {pyopengl})" if pyopengl else ""
+        return f"install one headless backend's system packages (Debian/Ubuntu): {either}{unset}"
+    return f"use a headless backend: {either}; see docs/rendering.md"
+
+
+def unavailable(backend: str | None, problem: str) -> RenderError:
+    """The RenderError of a backend that cannot render here: ``problem``, then the fix."""
+    where = "" if backend is None else f" (MUJOCO_GL={backend})"
+    problem = problem.strip().rstrip(".")
+    return RenderError(f"offscreen rendering unavailable{where}: {problem}; fix: "
+                       f"{render_fix(backend)}")
+
+
+def gl_setting_problem() -> str | None:
+    """Why ``MUJOCO_GL`` as set would make every ``import mujoco`` fail (None: it would not)."""
+    value = os.environ.get("MUJOCO_GL")
+    if value is None or platform.system() != "Linux" or value.lower().strip() in _MUJOCO_GL_LINUX:
+        return None
+    return (f"MUJOCO_GL={value!r} is not a value MuJoCo accepts: unset it, or for videos set "
+            f"MUJOCO_GL={' or '.join(GL_BACKENDS)} (docs/rendering.md)")
+
+
+def _last_line(text: str, limit: int = 300) -> str:
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    line = lines[-1] if lines else "failed without a message"
+    return line if len(line) <= limit else line[:limit - 3] + "..."
+
+
+def select_gl_backend(candidates: Sequence[str] = GL_BACKENDS,
+                      failures: dict[str, str] | None = None) -> str | None:
     """Make ``MUJOCO_GL`` name a working headless backend; return it (None if none works).
 
     A value the user set is kept. Otherwise each candidate is tried in a short subprocess
     (a failed GL initialisation cannot be undone in this process) and the first that
-    renders is exported. Without effect once mujoco has been imported.
+    renders is exported; ``failures`` (if given) receives each failed candidate's error line.
+    Without effect once mujoco has been imported.
     """
     if os.environ.get("MUJOCO_GL"):
         return os.environ["MUJOCO_GL"]
     if "mujoco" in sys.modules:
+        if failures is not None:
+            failures.update(dict.fromkeys(candidates, "not tried: mujoco was already imported"))
         return None
     for backend in candidates:
         env = dict(os.environ, MUJOCO_GL=backend)
         try:
-            ok = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True,
-                                timeout=60).returncode == 0
-        except (OSError, subprocess.TimeoutExpired):
-            ok = False
-        if ok:
+            proc = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True,
+                                  text=True, timeout=60)
+            error = None if proc.returncode == 0 else _last_line(proc.stderr)
+        except subprocess.TimeoutExpired:
+            error = "the probe timed out after 60 s"
+        except OSError as exc:
+            error = f"the probe could not start: {exc}"
+        if error is None:
             os.environ["MUJOCO_GL"] = backend
             return backend
+        if failures is not None:
+            failures[backend] = error
     return None
+
+
+def no_backend_error(failures: Mapping[str, str]) -> RenderError:
+    """The RenderError of :func:`select_gl_backend` finding no backend (its ``failures``)."""
+    tried = "; ".join(f"MUJOCO_GL={b}: {e}" for b, e in failures.items()) or "none tried"
+    return unavailable(None, f"no OpenGL backend works here ({tried})")
 
 
 def _add_segment(scene: mujoco.MjvScene, a: np.ndarray, b: np.ndarray, width: float,
@@ -161,8 +233,7 @@ def render_video(frames: np.ndarray, frame_times: np.ndarray, task: Task,
     try:
         renderer = mujoco.Renderer(model, height, width)
     except Exception as exc:  # the GL stack raises many types; all mean "cannot render"
-        backend = os.environ.get("MUJOCO_GL", "<unset>")
-        raise RenderError(f"offscreen rendering unavailable (MUJOCO_GL={backend}): "
+        raise unavailable(os.environ.get("MUJOCO_GL", "<unset>"),
                           f"{type(exc).__name__}: {exc}") from None
     # Shadows, reflections and the skybox cost most of the frame time on software Mesa.
     for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
