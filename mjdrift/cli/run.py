@@ -37,6 +37,7 @@ import argparse
 import datetime
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -211,16 +212,17 @@ def _main(argv: list[str], prog: str) -> int:
         return EXIT_BAD_INPUT
 
     # The GL backend must be chosen before anything imports mujoco (all mjdrift imports below).
-    from mjdrift.sim.render import gl_setting_problem, select_gl_backend
+    from mjdrift.sim.render import choose_gl_backend, gl_setting_problem
 
     problem = gl_setting_problem()  # would fail the import of mujoco with a traceback
     if problem is not None:
         print(f"{prog}: error: {problem}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    video_backend = None
-    gl_failures: dict[str, str] = {}  # the backends that were tried and failed: why
+    video_backend = video_error = None  # video_error: why the video cannot be rendered here
     if args.video:
-        video_backend = select_gl_backend(failures=gl_failures)
+        video_backend, video_error = choose_gl_backend()
+    else:  # nothing renders: a GL backend broken here must not fail the import of mujoco
+        os.environ["MUJOCO_GL"] = "disable"
 
     from mjdrift.cli.overrides import build_overlay, merge_overlays
     from mjdrift.control import controllers
@@ -261,7 +263,7 @@ def _main(argv: list[str], prog: str) -> int:
     try:
         with folder:  # created, locked against a second process, earlier outputs cleared
             return _drive(args, argv, prog, task, env, controller, settings, out,
-                          video_backend, gl_failures)
+                          video_backend, video_error)
     except UsageError as exc:  # the folder is in use by another process
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -282,12 +284,12 @@ def _check_library_period(args: argparse.Namespace, task, params) -> None:
 
 
 def _drive(args, argv, prog, task, env, controller, settings, out: Path,
-           video_backend, gl_failures) -> int:
+           video_backend, video_error) -> int:
     """The run and its outputs, in the locked folder ``out``."""
     import dataclasses
 
     from mjdrift.analysis.runner import RunInterrupted, run
-    from mjdrift.sim.render import RenderError, no_backend_error
+    from mjdrift.sim.render import RenderError
 
     progress = not args.quiet and sys.stderr.isatty()
     try:
@@ -317,8 +319,8 @@ def _drive(args, argv, prog, task, env, controller, settings, out: Path,
         if args.video:
             step = "the video"
             try:
-                if video_backend is None:
-                    raise no_backend_error(gl_failures)
+                if video_error is not None:
+                    raise video_error
                 frames = result.save_video(out / "video.mp4", camera=args.camera,
                                            progress=progress, settings=settings.video)
                 video = dict(video, written=True, frames=frames, reason=None)

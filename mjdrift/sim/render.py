@@ -106,14 +106,29 @@ def _last_line(text: str, limit: int = 300) -> str:
     return line if len(line) <= limit else line[:limit - 3] + "..."
 
 
+def probe_gl_backend(backend: str) -> str | None:
+    """Why MuJoCo cannot render offscreen with ``MUJOCO_GL=backend`` here (its error line), or
+    None when it can: tried in a short subprocess (a failed GL initialisation cannot be undone
+    in a process)."""
+    env = dict(os.environ, MUJOCO_GL=backend)
+    try:
+        proc = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True,
+                              text=True, timeout=60)
+    except subprocess.TimeoutExpired:
+        return "the probe timed out after 60 s"
+    except OSError as exc:
+        return f"the probe could not start: {exc}"
+    return None if proc.returncode == 0 else _last_line(proc.stderr)
+
+
 def select_gl_backend(candidates: Sequence[str] = GL_BACKENDS,
                       failures: dict[str, str] | None = None) -> str | None:
     """Make ``MUJOCO_GL`` name a working headless backend; return it (None if none works).
 
-    A value the user set is kept. Otherwise each candidate is tried in a short subprocess
-    (a failed GL initialisation cannot be undone in this process) and the first that
-    renders is exported; ``failures`` (if given) receives each failed candidate's error line.
-    Without effect once mujoco has been imported.
+    A value the user set is kept (not probed). Otherwise each candidate is probed
+    (:func:`probe_gl_backend`) and the first that renders is exported; ``failures`` (if
+    given) receives each failed candidate's error line. Without effect once mujoco has been
+    imported.
     """
     if os.environ.get("MUJOCO_GL"):
         return os.environ["MUJOCO_GL"]
@@ -122,21 +137,36 @@ def select_gl_backend(candidates: Sequence[str] = GL_BACKENDS,
             failures.update(dict.fromkeys(candidates, "not tried: mujoco was already imported"))
         return None
     for backend in candidates:
-        env = dict(os.environ, MUJOCO_GL=backend)
-        try:
-            proc = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True,
-                                  text=True, timeout=60)
-            error = None if proc.returncode == 0 else _last_line(proc.stderr)
-        except subprocess.TimeoutExpired:
-            error = "the probe timed out after 60 s"
-        except OSError as exc:
-            error = f"the probe could not start: {exc}"
+        error = probe_gl_backend(backend)
         if error is None:
             os.environ["MUJOCO_GL"] = backend
             return backend
         if failures is not None:
             failures[backend] = error
     return None
+
+
+def choose_gl_backend(candidates: Sequence[str] = GL_BACKENDS
+                      ) -> tuple[str | None, RenderError | None]:
+    """The backend of a video rendered later in this process, chosen before mujoco is imported:
+    ``(backend, None)`` when it renders here (MUJOCO_GL as the user set it, else the first
+    candidate that works, exported), else ``(MUJOCO_GL as set or None, the RenderError saying
+    why and the fix)``. In that case MUJOCO_GL becomes ``disable`` in this process: MuJoCo
+    and dm_control set up the backend when imported, and a broken one (e.g. EGL without a
+    driver) would fail the import, and with it the run, not just the video.
+    """
+    user = os.environ.get("MUJOCO_GL") or None
+    if user is None:
+        failures: dict[str, str] = {}
+        backend = select_gl_backend(candidates, failures)
+        return (backend, None) if backend is not None else (None, no_backend_error(failures))
+    if "mujoco" in sys.modules:
+        return user, None  # already set up: render_video will say if it cannot render
+    error = probe_gl_backend(user)
+    if error is None:
+        return user, None
+    os.environ["MUJOCO_GL"] = "disable"
+    return user, unavailable(user, error)
 
 
 def no_backend_error(failures: Mapping[str, str]) -> RenderError:
