@@ -133,11 +133,13 @@ def test_an_unrenderable_video_is_recorded_in_the_summary(backend, tmp_path):
     assert ("PYOPENGL_PLATFORM" if backend == "osmesa" else "libegl-mesa0") in fix
 
 
-def test_a_run_without_video_ignores_a_broken_backend(tmp_path):
+@pytest.mark.parametrize("setting", [BROKEN["osmesa"], {"MUJOCO_GL": "nonsense"}])
+def test_a_run_without_video_ignores_the_gl_setting(setting, tmp_path):
+    """No video, no GL: a broken or unknown backend cannot fail the run."""
     out = tmp_path / "run"
     proc = subprocess.run([*RUN, "circle", "--laps", "1", "--out", str(out), "--quiet"],
-                          env=dict(_env("osmesa"), **BROKEN["osmesa"]), capture_output=True,
-                          text=True, timeout=300)
+                          env=dict(_env("osmesa"), **setting), capture_output=True, text=True,
+                          timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert "video" not in json.loads((out / "summary.json").read_text())
 
@@ -159,11 +161,14 @@ def test_a_rendered_video_is_recorded_in_the_summary(tmp_path):
     assert f"video: {video['frames']} frames (MUJOCO_GL={backend})" in proc.stdout
 
 
-def test_a_mujoco_gl_value_mujoco_rejects_is_bad_input(tmp_path):
-    proc = subprocess.run([*RUN, "circle", "--laps", "1", "--out", str(tmp_path / "run")],
-                          env=_env("nonsense"), capture_output=True, text=True, timeout=120)
+@pytest.mark.parametrize("value", ["nonsense", "EGL"])
+def test_a_mujoco_gl_value_mujoco_rejects_is_bad_input_for_a_video(value, tmp_path):
+    """(dm_control takes the value as spelled: EGL would fail its import.)"""
+    proc = subprocess.run([*RUN, "circle", "--laps", "1", "--video", "--out",
+                           str(tmp_path / "run")], env=_env(value), capture_output=True,
+                          text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.strip().splitlines() == [
-        "python -m mjdrift.cli.run: error: MUJOCO_GL='nonsense' is not a value MuJoCo accepts: "
-        "unset it, or for videos set MUJOCO_GL=egl or osmesa (docs/rendering.md)"]
+        f"python -m mjdrift.cli.run: error: MUJOCO_GL={value!r} is not a value MuJoCo accepts: "
+        "for a video set MUJOCO_GL=egl or osmesa, or unset it (docs/rendering.md)"]
     assert not (tmp_path / "run").exists()

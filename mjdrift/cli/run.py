@@ -26,9 +26,9 @@ An output folder that holds an earlier run's outputs is refused unless ``--overw
 
 Exit status: 0 when the run stayed bounded, 1 when it diverged or failed (the outputs are
 still written; a video that cannot be rendered changes neither), 2 for bad input (task file,
-parameters, option values, output folder, a MUJOCO_GL value MuJoCo rejects) with a one-line
-message, 130 / 143 when SIGINT / SIGTERM stopped it (summary.json then says ``interrupted``,
-with the log so far; a video being rendered is deleted).
+parameters, option values, output folder, with --video a MUJOCO_GL value MuJoCo rejects) with
+a one-line message, 130 / 143 when SIGINT / SIGTERM stopped it (summary.json then says
+``interrupted``, with the log so far; a video being rendered is deleted).
 """
 
 from __future__ import annotations
@@ -214,14 +214,14 @@ def _main(argv: list[str], prog: str) -> int:
     # The GL backend must be chosen before anything imports mujoco (all mjdrift imports below).
     from mjdrift.sim.render import choose_gl_backend, gl_setting_problem
 
-    problem = gl_setting_problem()  # would fail the import of mujoco with a traceback
-    if problem is not None:
-        print(f"{prog}: error: {problem}", file=sys.stderr)
-        return EXIT_BAD_INPUT
     video_backend = video_error = None  # video_error: why the video cannot be rendered here
     if args.video:
+        problem = gl_setting_problem()  # would fail the import of mujoco with a traceback
+        if problem is not None:
+            print(f"{prog}: error: {problem}", file=sys.stderr)
+            return EXIT_BAD_INPUT
         video_backend, video_error = choose_gl_backend()
-    else:  # nothing renders: a GL backend broken here must not fail the import of mujoco
+    else:  # nothing renders: a GL backend set but broken here must not fail mujoco's import
         os.environ["MUJOCO_GL"] = "disable"
 
     from mjdrift.cli.overrides import build_overlay, merge_overlays

@@ -37,8 +37,9 @@ GL_BACKENDS = ("egl", "osmesa")  # headless backends, in order of preference
 # Mesa's EGL with its software driver; a GPU driver's EGL works in their place).
 GL_PACKAGES = {"egl": ("libegl1", "libegl-mesa0", "libgl1-mesa-dri"), "osmesa": ("libosmesa6",)}
 GL_NAMES = {"egl": "EGL", "osmesa": "OSMesa"}
-# The MUJOCO_GL values MuJoCo's Python package accepts on Linux (any other fails its import).
-_MUJOCO_GL_LINUX = ("", "egl", "osmesa", "glx", "glfw", "enable", "enabled", "on", "true", "1",
+# The MUJOCO_GL values both MuJoCo and dm_control accept on Linux, as spelled (any other fails
+# the import of one of them; dm_control is case-sensitive and has no "glx").
+_MUJOCO_GL_LINUX = ("", "egl", "osmesa", "glfw", "enable", "enabled", "on", "true", "1",
                     "disable", "disabled", "off", "false", "0")
 CAMERAS = ("track", "top")
 LINE_Z = 0.004  # m, height of the trail above the floor (above the rings: no z-fighting)
@@ -92,12 +93,13 @@ def unavailable(backend: str | None, problem: str) -> RenderError:
 
 
 def gl_setting_problem() -> str | None:
-    """Why ``MUJOCO_GL`` as set would make every ``import mujoco`` fail (None: it would not)."""
+    """Why ``MUJOCO_GL`` as set would fail the import of mujoco or dm_control (None: it would
+    not)."""
     value = os.environ.get("MUJOCO_GL")
-    if value is None or platform.system() != "Linux" or value.lower().strip() in _MUJOCO_GL_LINUX:
+    if value is None or platform.system() != "Linux" or value in _MUJOCO_GL_LINUX:
         return None
-    return (f"MUJOCO_GL={value!r} is not a value MuJoCo accepts: unset it, or for videos set "
-            f"MUJOCO_GL={' or '.join(GL_BACKENDS)} (docs/rendering.md)")
+    return (f"MUJOCO_GL={value!r} is not a value MuJoCo accepts: for a video set "
+            f"MUJOCO_GL={' or '.join(GL_BACKENDS)}, or unset it (docs/rendering.md)")
 
 
 def _last_line(text: str, limit: int = 300) -> str:
