@@ -221,7 +221,9 @@ def _main(argv: list[str], prog: str) -> int:
             print(f"{prog}: error: {problem}", file=sys.stderr)
             return EXIT_BAD_INPUT
         video_backend, video_error = choose_gl_backend()
-    else:  # nothing renders: a GL backend set but broken here must not fail mujoco's import
+    elif "mujoco" not in sys.modules:  # a command's own process (not main() called in one
+        # that has mujoco already): nothing renders, and a GL backend set but broken here must
+        # not fail the import of mujoco / dm_control
         os.environ["MUJOCO_GL"] = "disable"
 
     from mjdrift.cli.overrides import build_overlay, merge_overlays
@@ -297,6 +299,9 @@ def _drive(args, argv, prog, task, env, controller, settings, out: Path,
                      progress=progress, record_frames=args.video,
                      command_line=[*prog.split(), *argv])
     except RunInterrupted as exc:
+        if args.video:
+            exc.episode.summary = dataclasses.replace(exc.episode.summary, video=_video_entry(
+                video_backend, "not rendered: the run was interrupted"))
         with interrupts.stopping():
             exc.episode.write_summary(out / "summary.json")
             exc.episode.write_log(out)
@@ -305,13 +310,13 @@ def _drive(args, argv, prog, task, env, controller, settings, out: Path,
               f"and the log so far in {out}", file=sys.stderr)
         return interrupts.exit_status(exc)
     except Exception as exc:  # the run machinery itself failed: still a summary, exit 1
-        _write_failure_summary(out, task, args, argv, prog, exc)
+        _write_failure_summary(out, task, args, argv, prog, exc, video_backend)
         print(f"{prog}: the run failed: {type(exc).__name__}: {exc}; summary.json in {out}",
               file=sys.stderr)
         return EXIT_DIVERGED
     if args.video:  # what summary.json says until the video is done (e.g. interrupted)
-        video = {"requested": True, "written": False, "backend": video_backend, "frames": 0,
-                 "reason": "not rendered: the command stopped before the video was written"}
+        video = _video_entry(video_backend,
+                             "not rendered: the command stopped before the video was written")
         result.summary = dataclasses.replace(result.summary, video=video)
     step = "the outputs"
     try:
@@ -344,6 +349,12 @@ def _drive(args, argv, prog, task, env, controller, settings, out: Path,
     return EXIT_BOUNDED if result.summary["bounded"] else EXIT_DIVERGED
 
 
+def _video_entry(backend: str | None, reason: str) -> dict:
+    """summary.json's ``video`` of a video asked for and not (yet) written."""
+    return {"requested": True, "written": False, "backend": backend, "frames": 0,
+            "reason": reason}
+
+
 def _mark_interrupted(result, out: Path, exc: BaseException, step: str) -> None:
     """The finished run's summary and log, the summary saying that writing the outputs was
     interrupted and which of them are missing (figures, video); a video is never left
@@ -361,13 +372,16 @@ def _mark_interrupted(result, out: Path, exc: BaseException, step: str) -> None:
     result.write_summary(out / "summary.json")
 
 
-def _write_failure_summary(out: Path, task, args, argv, prog, exc: Exception) -> None:
+def _write_failure_summary(out: Path, task, args, argv, prog, exc: Exception,
+                           video_backend: str | None = None) -> None:
     """A minimal summary.json when the run could not produce its own (a bug)."""
     from mjdrift.files import atomic_write
 
     summary = {"task": task.name, "laps_requested": args.laps, "laps_completed": 0,
                "bounded": False, "failure": f"the run failed: {type(exc).__name__}: {exc}",
                "config": {"command_line": [*prog.split(), *argv]}}
+    if args.video:
+        summary["video"] = _video_entry(video_backend, "not rendered: the run failed")
     atomic_write(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
 
 
