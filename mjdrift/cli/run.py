@@ -13,18 +13,21 @@ Usage::
 TASK is a built-in task name (circle, figure8, three_circle, olympic_rings) or a task file
 (TOML). Outputs go to ``--out`` (default: a new folder ``runs/<timestamp>-<task>``):
 summary.json, log.csv / log.npz / log.columns.json, path.png, errors.png (inertia.png for the
-planner) and, with ``--video``, video.mp4. ``--controller`` picks what drives the circles: the
-primitive planner (default), the sustained-drift controller on the first circle, or one of
-the baselines of mjdrift.control.baselines (no_planner, model_inversion; settings in
-config/baselines.toml). ``--set`` and ``--params`` override ``params.toml`` values for this
-run (validated like the file, recorded in summary.json).
+planner) and, with ``--video``, video.mp4, rendered offscreen with ``MUJOCO_GL=egl`` or
+``osmesa`` (unless set, the first that works; docs/rendering.md): summary.json's ``video``
+says whether it was written, with which backend, and if not why. ``--controller`` picks what
+drives the circles: the primitive planner (default), the sustained-drift controller on the
+first circle, or one of the baselines of mjdrift.control.baselines (no_planner,
+model_inversion; settings in config/baselines.toml). ``--set`` and ``--params`` override
+``params.toml`` values for this run (validated like the file, recorded in summary.json).
 
 An output folder that holds an earlier run's outputs is refused unless ``--overwrite``
 (which deletes them first); a folder another mjdrift process is writing is refused.
 
 Exit status: 0 when the run stayed bounded, 1 when it diverged or failed (the outputs are
-still written), 2 for bad input (task file, parameters, option values, output folder) with a
-one-line message, 130 / 143 when SIGINT / SIGTERM stopped it (summary.json then says
+still written; a video that cannot be rendered changes neither), 2 for bad input (task file,
+parameters, option values, output folder, with --video a MUJOCO_GL value MuJoCo rejects) with
+a one-line message, 130 / 143 when SIGINT / SIGTERM stopped it (summary.json then says
 ``interrupted``, with the log so far; a video being rendered is deleted).
 """
 
@@ -34,6 +37,7 @@ import argparse
 import datetime
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -208,11 +212,19 @@ def _main(argv: list[str], prog: str) -> int:
         return EXIT_BAD_INPUT
 
     # The GL backend must be chosen before anything imports mujoco (all mjdrift imports below).
-    video_backend = None
-    if args.video:
-        from mjdrift.sim.render import select_gl_backend
+    from mjdrift.sim.render import choose_gl_backend, gl_setting_problem
 
-        video_backend = select_gl_backend()
+    video_backend = video_error = None  # video_error: why the video cannot be rendered here
+    if args.video:
+        problem = gl_setting_problem()  # would fail the import of mujoco with a traceback
+        if problem is not None:
+            print(f"{prog}: error: {problem}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        video_backend, video_error = choose_gl_backend()
+    elif "mujoco" not in sys.modules:  # a command's own process (not main() called in one
+        # that has mujoco already): nothing renders, and a GL backend set but broken here must
+        # not fail the import of mujoco / dm_control
+        os.environ["MUJOCO_GL"] = "disable"
 
     from mjdrift.cli.overrides import build_overlay, merge_overlays
     from mjdrift.control import controllers
@@ -253,7 +265,7 @@ def _main(argv: list[str], prog: str) -> int:
     try:
         with folder:  # created, locked against a second process, earlier outputs cleared
             return _drive(args, argv, prog, task, env, controller, settings, out,
-                          video_backend)
+                          video_backend, video_error)
     except UsageError as exc:  # the folder is in use by another process
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -274,10 +286,12 @@ def _check_library_period(args: argparse.Namespace, task, params) -> None:
 
 
 def _drive(args, argv, prog, task, env, controller, settings, out: Path,
-           video_backend) -> int:
+           video_backend, video_error) -> int:
     """The run and its outputs, in the locked folder ``out``."""
+    import dataclasses
+
     from mjdrift.analysis.runner import RunInterrupted, run
-    from mjdrift.sim.render import GL_BACKENDS, RenderError
+    from mjdrift.sim.render import RenderError
 
     progress = not args.quiet and sys.stderr.isatty()
     try:
@@ -285,6 +299,9 @@ def _drive(args, argv, prog, task, env, controller, settings, out: Path,
                      progress=progress, record_frames=args.video,
                      command_line=[*prog.split(), *argv])
     except RunInterrupted as exc:
+        if args.video:
+            exc.episode.summary = dataclasses.replace(exc.episode.summary, video=_video_entry(
+                video_backend, "not rendered: the run was interrupted"))
         with interrupts.stopping():
             exc.episode.write_summary(out / "summary.json")
             exc.episode.write_log(out)
@@ -293,24 +310,34 @@ def _drive(args, argv, prog, task, env, controller, settings, out: Path,
               f"and the log so far in {out}", file=sys.stderr)
         return interrupts.exit_status(exc)
     except Exception as exc:  # the run machinery itself failed: still a summary, exit 1
-        _write_failure_summary(out, task, args, argv, prog, exc)
+        _write_failure_summary(out, task, args, argv, prog, exc, video_backend)
         print(f"{prog}: the run failed: {type(exc).__name__}: {exc}; summary.json in {out}",
               file=sys.stderr)
         return EXIT_DIVERGED
+    if args.video:  # what summary.json says until the video is done (e.g. interrupted)
+        video = _video_entry(video_backend,
+                             "not rendered: the command stopped before the video was written")
+        result.summary = dataclasses.replace(result.summary, video=video)
     step = "the outputs"
     try:
         result.save(out)
         if args.video:
             step = "the video"
             try:
-                if video_backend is None:
-                    raise RenderError("offscreen rendering unavailable: no OpenGL backend "
-                                      f"works here (tried MUJOCO_GL={', '.join(GL_BACKENDS)})")
-                result.save_video(out / "video.mp4", camera=args.camera, progress=progress,
-                                  settings=settings.video)
-                print(f"video: {len(result.frames)} frames -> {out / 'video.mp4'}")
+                if video_error is not None:
+                    raise video_error
+                frames = result.save_video(out / "video.mp4", camera=args.camera,
+                                           progress=progress, settings=settings.video)
+                video = dict(video, written=True, frames=frames, reason=None)
+                print(f"video: {frames} frames (MUJOCO_GL={video_backend}) -> "
+                      f"{out / 'video.mp4'}")
             except RenderError as exc:
-                print(f"video skipped: {exc}", file=sys.stderr)
+                video = dict(video, reason=str(exc))
+                print(f"video skipped: {exc} (recorded in summary.json's \"video\"; not counted "
+                      f"in the exit status)", file=sys.stderr)
+            # The summary was written before the video: again, atomically, with the outcome.
+            result.summary = dataclasses.replace(result.summary, video=video)
+            result.write_summary(out / "summary.json")
     except KeyboardInterrupt as exc:
         with interrupts.stopping():
             _mark_interrupted(result, out, exc, step)
@@ -320,6 +347,12 @@ def _drive(args, argv, prog, task, env, controller, settings, out: Path,
         return interrupts.exit_status(exc)
     print(report(result.summary, out))
     return EXIT_BOUNDED if result.summary["bounded"] else EXIT_DIVERGED
+
+
+def _video_entry(backend: str | None, reason: str) -> dict:
+    """summary.json's ``video`` of a video asked for and not (yet) written."""
+    return {"requested": True, "written": False, "backend": backend, "frames": 0,
+            "reason": reason}
 
 
 def _mark_interrupted(result, out: Path, exc: BaseException, step: str) -> None:
@@ -339,13 +372,16 @@ def _mark_interrupted(result, out: Path, exc: BaseException, step: str) -> None:
     result.write_summary(out / "summary.json")
 
 
-def _write_failure_summary(out: Path, task, args, argv, prog, exc: Exception) -> None:
+def _write_failure_summary(out: Path, task, args, argv, prog, exc: Exception,
+                           video_backend: str | None = None) -> None:
     """A minimal summary.json when the run could not produce its own (a bug)."""
     from mjdrift.files import atomic_write
 
     summary = {"task": task.name, "laps_requested": args.laps, "laps_completed": 0,
                "bounded": False, "failure": f"the run failed: {type(exc).__name__}: {exc}",
                "config": {"command_line": [*prog.split(), *argv]}}
+    if args.video:
+        summary["video"] = _video_entry(video_backend, "not rendered: the run failed")
     atomic_write(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
 
 
