@@ -862,6 +862,35 @@ def _resolve(ideal: Primitive, target: np.ndarray, design: Design, previous: Pri
     return prim, sol, "ok"
 
 
+@dataclass
+class _Calibration:
+    """What every step of one primitive's calibration shares: the ideal, the car, the
+    settings, the grid point (r m, beta rad, V m/s), the target and the start time."""
+
+    ideal: Primitive
+    params: Params
+    config: CalibrationConfig
+    design: Design
+    grid: np.ndarray
+    target: np.ndarray
+    base_info: dict[str, Any]
+    t_start: float  # s, time.perf_counter() at the start of the calibration
+
+    @property
+    def direction(self) -> str:
+        return self.ideal.direction
+
+    def result(self, accepted: bool, reason: str, real: Primitive | None = None,
+               reached: np.ndarray | None = None, dist: float | None = None,
+               term: float | None = None, info: dict[str, Any] | None = None
+               ) -> CalibrationResult:
+        """A :class:`CalibrationResult` timed from the start (``info`` default: the base)."""
+        return CalibrationResult(tuple(float(v) for v in self.grid), self.direction, accepted,
+                                 reason, real, reached, dist, term,
+                                 time.perf_counter() - self.t_start,
+                                 self.base_info if info is None else info)
+
+
 def calibrate_primitive(ideal: Primitive, params: Params | None = None,
                         config: CalibrationConfig | None = None,
                         seed: int = 0, design: Design | None = None) -> CalibrationResult:
@@ -875,164 +904,55 @@ def calibrate_primitive(ideal: Primitive, params: Params | None = None,
     t_start = time.perf_counter()
     params = params if params is not None else load_params()
     config = config if config is not None else load_calibration_config()
-    acc, it_cfg = config.acceptance, config.iteration
     if design is None:
         design = Design.packaged(params)
-    scale = design.trajopt.scale
     grid = np.asarray(ideal.grid_point, float)
-    direction = ideal.direction
-    target = target_state(direction, design)
-    info: dict[str, Any] = {"seed": seed, "guide": "sustained-drift controller"}
-    base_info = dict(info)
+    cal = _Calibration(ideal, params, config, design, grid,
+                       target_state(ideal.direction, design),
+                       {"seed": seed, "guide": "sustained-drift controller"}, t_start)
+    attempts, failed = _attempts_over_guides(cal, seed)
+    if failed is not None:
+        return failed
+    chosen = _choose_attempt(attempts, config.acceptance.min_speed)
+    chosen.wall_time_s = time.perf_counter() - t_start
+    return chosen
 
-    def result(accepted: bool, reason: str, real: Primitive | None = None,
-               reached: np.ndarray | None = None, dist: float | None = None,
-               term: float | None = None, info: dict[str, Any] = info) -> CalibrationResult:
-        return CalibrationResult(tuple(float(v) for v in grid), direction, accepted, reason,
-                                 real, reached, dist, term, time.perf_counter() - t_start, info)
 
-    def attempt(guide: GuideOutcome) -> CalibrationResult:
-        """Track, iterate and judge from ``guide``'s switch (steps 2-5)."""
-        info = dict(base_info)
-        try:
-            first = _rollout(ideal, guide, direction, params, config, design)
-        except _TrackingFailed as exc:
-            return result(False, str(exc), None, exc.reached,
-                          scaled_distance(exc.reached, grid, scale), info=info)
-        history: list[dict[str, Any]] = [{"iteration": 0, "reference_target": target.tolist(),
-                                          "terminal_state": first.terminal.tolist(),
-                                          "terminal_error": first.terminal_error}]
-        best, best_k, last = first, 0, first
-        reference_target = target.copy()
-        for k in range(1, it_cfg.count + 1):
-            if _rank(best, acc) <= (False, it_cfg.good_enough):
-                break  # near enough: another re-solve costs more than it can gain
-            # Move the optimiser's target against the miss of the last rollout (a fixed-point
-            # iteration on the terminal state; the guide is deterministic, so every rollout
-            # starts from the same switch state and only the reference differs).
-            assert design is not None
-            # A shifted target the model cannot reach in steady drift makes the re-solve
-            # infeasible: halve the step until it is feasible (BACKTRACKS times at most).
-            shift = it_cfg.gain * (last.terminal - target)
-            for _ in range(BACKTRACKS + 1):
-                candidate = reference_target - shift
-                reference, sol, why = _resolve(ideal, candidate, design, last.reference,
-                                               start=last.reached)
-                if reference is not None:
-                    break
-                shift = shift / 2
-            entry: dict[str, Any] = {"iteration": k, "reference_target": candidate.tolist()}
-            history.append(entry)
-            entry["trajopt"] = {"status": sol.status, "T_opt": sol.T, "cost": sol.cost,
-                                "iterations": sol.iterations, "solve_time_s": sol.solve_time_s}
-            if reference is None:
-                entry["failed"] = f"trajopt: {why}"
-                break
-            reference_target = candidate
-            try:
-                last = _rollout(reference, guide, direction, params, config, design)
-            except (GuideTimeout, SimulationError, _TrackingFailed) as exc:
-                entry["failed"] = f"rollout: {exc}"
-                break
-            entry.update(terminal_state=last.terminal.tolist(),
-                         terminal_error=last.terminal_error)
-            if _rank(last, acc) < _rank(best, acc):
-                best, best_k = last, k
+def _attempts_over_guides(cal: _Calibration, seed: int
+                          ) -> tuple[list[CalibrationResult], CalibrationResult | None]:
+    """(the attempts, or the failed result when the guides failed before any attempt).
 
-        guide, statuses, tau = best.guide, best.statuses, best.tau
-        reached = best.reached
-        dist0 = scaled_distance(reached, grid, scale)
-        term = best.terminal_error
-        err = np.array([(s.e_r, s.e_beta, s.e_V) for s in statuses])
-        if best_k == 0:
-            reference_info: dict[str, Any] = {"kind": "ideal"}
-        else:
-            ref = best.reference.info
-            reference_info = {"kind": "re-solved", "iteration": best_k,
-                              "target": history[best_k]["reference_target"],
-                              **{key: ref[key] for key in ("T_opt", "cost", "status", "N",
-                                                           "knots_X", "knots_U", "input_hold")}}
-        info.update(
-            guide_radius=guide.radius,
-            guide_beta=abs(float(grid[1])) if guide.beta is None else guide.beta,
-            drift_state=None if guide.drift_state is None else guide.drift_state.tolist(),
-            drift_distance=guide.drift_distance,
-            drift_settled=guide.drift_settled,
-            approach=None if guide.approach is None else {
-                "T_opt": guide.approach.info.get("T_opt"), "knots_X": guide.approach.info.get(
-                    "knots_X"), "knots_U": guide.approach.info.get("knots_U")},
-            approach_history=guide.approach_history,
-            **({"guide_rescue": guide.rescue} if guide.rescue else {}),
-            reached_gap=(reached - grid).tolist(),
-            switch_time_s=guide.switch_step * guide.sim.control_dt,
-            reached_state=reached.tolist(),
-            distance_from_grid=dist0,
-            terminal_state=best.terminal.tolist(),
-            terminal_error=term,
-            target=target.tolist(),
-            tolerance=acc.tolerance,
-            tracking_rms=np.sqrt(np.mean(err ** 2, axis=0)).tolist(),  # (r, |beta|, V) errors
-            saturation_fraction=[float(np.mean([s.delta_saturated for s in statuses])),
-                                 float(np.mean([s.omega_saturated for s in statuses]))],
-            ideal_displacement=list(ideal.displacement),
-            gains=[config.tracking.k_V, config.tracking.k_beta, config.tracking.k_r,
-                   config.tracking.feedforward_advance],
-            iteration={"iterations": it_cfg.count, "gain": it_cfg.gain, "chosen": best_k,
-                       "first_terminal_error": first.terminal_error, "history": history},
-            reference=reference_info,
-        )
-        slowest = best.min_speed
-        # A start this far from its grid point is another grid point's primitive: the library
-        # refuses it (its MAX_GRID_GAP), so calibration does not accept it.
-        far = dist0 > MAX_GRID_GAP
-        accepted = term <= acc.tolerance and slowest >= acc.min_speed and not far
-        chosen = (f" (rollout {best_k} of {len(history) - 1} re-solves; first rollout "
-                  f"{first.terminal_error:.3f})" if it_cfg.count else "")
-        if far:
-            reason = (f"the guide reached a state {dist0:.2f} (scaled) from the grid point, more "
-                      f"than a primitive may start from it ({MAX_GRID_GAP:g}; reached "
-                      f"{np.round(reached, 3).tolist()})")
-        elif accepted:
-            reason = f"accepted: terminal error {term:.3f} <= {acc.tolerance:g}{chosen}"
-        elif term > acc.tolerance:
-            reason = (f"terminal error {term:.3f} > tolerance {acc.tolerance:g}{chosen} "
-                      f"(terminal state {np.round(best.terminal, 3).tolist()}, "
-                      f"target {target.tolist()})")
-        else:
-            reason = (f"speed fell to {slowest:.2f} m/s < min_speed {acc.min_speed:g}{chosen} "
-                      f"(terminal error {term:.3f})")
-        info["min_speed"] = slowest
-        info["reason"] = reason
-        dx_b, dy_b, dpsi = best.displacement
-        real = Primitive(direction=direction, kind="real", dt=ideal.dt, tau=tau, dx_b=dx_b,
-                         dy_b=dy_b, dpsi=dpsi, grid_point=tuple(float(v) for v in grid),
-                         info={"calibration": json_ready(info)})
-        return result(accepted, reason, real, reached, dist0, term, info=info)
-
-    # Guides in turn (:func:`guides`): a rejected flip is tried again from another guide's
-    # switch (up to retry_guides rescue guides; the first guide is always tried), and the
-    # first accepted is kept; with none accepted, the attempt nearest acceptance.
+    Guides in turn (:func:`guides`): a rejected flip is tried again from another guide's
+    switch (up to retry_guides rescue guides; the first guide is always tried), and the
+    first accepted is kept."""
     attempts: list[CalibrationResult] = []
     rescued = 0
     try:
-        for guide in guides(grid, direction, params, config, seed, design):
+        for guide in guides(cal.grid, cal.direction, cal.params, cal.config, seed, cal.design):
             if guide.rescued:
-                if rescued >= config.guide.retry_guides:
+                if rescued >= cal.config.guide.retry_guides:
                     continue
                 rescued += 1
-            res = attempt(guide)
+            res = _attempt(cal, guide)
             attempts.append(res)
             if res.accepted:
                 break
     except GuideTimeout as exc:
         if not attempts:
-            return result(False, str(exc))
+            return attempts, cal.result(False, str(exc))
     except SimulationError as exc:
         if not attempts:
-            return result(False, f"SimulationError during the guide ({exc.kind}): {exc}")
+            return attempts, cal.result(
+                False, f"SimulationError during the guide ({exc.kind}): {exc}")
+    return attempts, None
+
+
+def _choose_attempt(attempts: list[CalibrationResult], min_speed: float) -> CalibrationResult:
+    """The first accepted attempt, else the one nearest acceptance (min_speed in m/s); with
+    several attempts, all of them recorded in its info (and its real primitive's)."""
     chosen = next((r for r in attempts if r.accepted), None)
     if chosen is None:
-        chosen = min(attempts, key=functools.partial(_attempt_rank, min_speed=acc.min_speed))
+        chosen = min(attempts, key=functools.partial(_attempt_rank, min_speed=min_speed))
     if len(attempts) > 1:
         chosen.info["guide_attempts"] = [
             {"reason": r.reason, "accepted": r.accepted, "terminal_error": r.terminal_error,
@@ -1041,8 +961,167 @@ def calibrate_primitive(ideal: Primitive, params: Params | None = None,
         if chosen.real is not None:
             chosen.real.info["calibration"]["guide_attempts"] = json_ready(
                 chosen.info["guide_attempts"])
-    chosen.wall_time_s = time.perf_counter() - t_start
     return chosen
+
+
+def _attempt(cal: _Calibration, guide: GuideOutcome) -> CalibrationResult:
+    """Track, iterate and judge from ``guide``'s switch (steps 2-5)."""
+    info = dict(cal.base_info)
+    scale = cal.design.trajopt.scale
+    try:
+        first = _rollout(cal.ideal, guide, cal.direction, cal.params, cal.config, cal.design)
+    except _TrackingFailed as exc:
+        return cal.result(False, str(exc), None, exc.reached,
+                          scaled_distance(exc.reached, cal.grid, scale), info=info)
+    best, best_k, history = _iterate(cal, guide, first)
+    reached = best.reached
+    dist0 = scaled_distance(reached, cal.grid, scale)
+    term = best.terminal_error
+    info.update(_attempt_info(cal, first, best, best_k, history, dist0))
+    accepted, reason = _verdict(cal, first, best, best_k, len(history) - 1, dist0)
+    info["min_speed"] = best.min_speed
+    info["reason"] = reason
+    dx_b, dy_b, dpsi = best.displacement
+    real = Primitive(direction=cal.direction, kind="real", dt=cal.ideal.dt, tau=best.tau,
+                     dx_b=dx_b, dy_b=dy_b, dpsi=dpsi,
+                     grid_point=tuple(float(v) for v in cal.grid),
+                     info={"calibration": json_ready(info)})
+    return cal.result(accepted, reason, real, reached, dist0, term, info=info)
+
+
+def _iterate(cal: _Calibration, guide: GuideOutcome, first: _Rollout
+             ) -> tuple[_Rollout, int, list[dict[str, Any]]]:
+    """Step 4: (the best rollout, its iteration, the history of every iteration).
+
+    Moves the optimiser's target against the miss of the last rollout (a fixed-point
+    iteration on the terminal state; the guide is deterministic, so every rollout starts
+    from the same switch state and only the reference differs)."""
+    acc, it_cfg, target = cal.config.acceptance, cal.config.iteration, cal.target
+    history: list[dict[str, Any]] = [{"iteration": 0, "reference_target": target.tolist(),
+                                      "terminal_state": first.terminal.tolist(),
+                                      "terminal_error": first.terminal_error}]
+    best, best_k, last = first, 0, first
+    reference_target = target.copy()
+    for k in range(1, it_cfg.count + 1):
+        if _rank(best, acc) <= (False, it_cfg.good_enough):
+            break  # near enough: another re-solve costs more than it can gain
+        shift = it_cfg.gain * (last.terminal - target)
+        candidate, reference, sol, why = _resolve_backtracking(cal, reference_target, shift,
+                                                               last)
+        entry: dict[str, Any] = {"iteration": k, "reference_target": candidate.tolist()}
+        history.append(entry)
+        entry["trajopt"] = {"status": sol.status, "T_opt": sol.T, "cost": sol.cost,
+                            "iterations": sol.iterations, "solve_time_s": sol.solve_time_s}
+        if reference is None:
+            entry["failed"] = f"trajopt: {why}"
+            break
+        reference_target = candidate
+        try:
+            last = _rollout(reference, guide, cal.direction, cal.params, cal.config,
+                            cal.design)
+        except (GuideTimeout, SimulationError, _TrackingFailed) as exc:
+            entry["failed"] = f"rollout: {exc}"
+            break
+        entry.update(terminal_state=last.terminal.tolist(),
+                     terminal_error=last.terminal_error)
+        if _rank(last, acc) < _rank(best, acc):
+            best, best_k = last, k
+    return best, best_k, history
+
+
+def _resolve_backtracking(cal: _Calibration, reference_target: np.ndarray, shift: np.ndarray,
+                          last: _Rollout
+                          ) -> tuple[np.ndarray, Primitive | None, OcpSolution, str]:
+    """(the last target tried, its re-solved reference or None, the solution, why not).
+
+    A shifted target the model cannot reach in steady drift makes the re-solve infeasible:
+    the step is halved until it is feasible (BACKTRACKS times at most)."""
+    for _ in range(BACKTRACKS + 1):
+        candidate = reference_target - shift
+        reference, sol, why = _resolve(cal.ideal, candidate, cal.design, last.reference,
+                                       start=last.reached)
+        if reference is not None:
+            break
+        shift = shift / 2
+    return candidate, reference, sol, why
+
+
+def _reference_info(best: _Rollout, best_k: int, history: list[dict[str, Any]]
+                    ) -> dict[str, Any]:
+    """What the kept rollout tracked: the ideal, or the re-solve of iteration ``best_k``."""
+    if best_k == 0:
+        return {"kind": "ideal"}
+    ref = best.reference.info
+    return {"kind": "re-solved", "iteration": best_k,
+            "target": history[best_k]["reference_target"],
+            **{key: ref[key] for key in ("T_opt", "cost", "status", "N",
+                                         "knots_X", "knots_U", "input_hold")}}
+
+
+def _attempt_info(cal: _Calibration, first: _Rollout, best: _Rollout, best_k: int,
+                  history: list[dict[str, Any]], dist0: float) -> dict[str, Any]:
+    """The diagnostics of one attempt (guide, switch, tracking, iteration), in the order
+    the calibration record lists them (``dist0``: scaled distance of the switch state)."""
+    guide, statuses, grid = best.guide, best.statuses, cal.grid
+    acc, it_cfg, tracking = cal.config.acceptance, cal.config.iteration, cal.config.tracking
+    reached = best.reached
+    err = np.array([(s.e_r, s.e_beta, s.e_V) for s in statuses])
+    reference_info = _reference_info(best, best_k, history)
+    return dict(
+        guide_radius=guide.radius,
+        guide_beta=abs(float(grid[1])) if guide.beta is None else guide.beta,
+        drift_state=None if guide.drift_state is None else guide.drift_state.tolist(),
+        drift_distance=guide.drift_distance,
+        drift_settled=guide.drift_settled,
+        approach=None if guide.approach is None else {
+            "T_opt": guide.approach.info.get("T_opt"), "knots_X": guide.approach.info.get(
+                "knots_X"), "knots_U": guide.approach.info.get("knots_U")},
+        approach_history=guide.approach_history,
+        **({"guide_rescue": guide.rescue} if guide.rescue else {}),
+        reached_gap=(reached - grid).tolist(),
+        switch_time_s=guide.switch_step * guide.sim.control_dt,
+        reached_state=reached.tolist(),
+        distance_from_grid=dist0,
+        terminal_state=best.terminal.tolist(),
+        terminal_error=best.terminal_error,
+        target=cal.target.tolist(),
+        tolerance=acc.tolerance,
+        tracking_rms=np.sqrt(np.mean(err ** 2, axis=0)).tolist(),  # (r, |beta|, V) errors
+        saturation_fraction=[float(np.mean([s.delta_saturated for s in statuses])),
+                             float(np.mean([s.omega_saturated for s in statuses]))],
+        ideal_displacement=list(cal.ideal.displacement),
+        gains=[tracking.k_V, tracking.k_beta, tracking.k_r, tracking.feedforward_advance],
+        iteration={"iterations": it_cfg.count, "gain": it_cfg.gain, "chosen": best_k,
+                   "first_terminal_error": first.terminal_error, "history": history},
+        reference=reference_info,
+    )
+
+
+def _verdict(cal: _Calibration, first: _Rollout, best: _Rollout, best_k: int,
+             resolves: int, dist0: float) -> tuple[bool, str]:
+    """Step 5: (accepted, why) for the kept rollout (``dist0``: scaled distance of its
+    switch state from the grid point; ``resolves``: re-solves tried)."""
+    acc, term, slowest = cal.config.acceptance, best.terminal_error, best.min_speed
+    # A start this far from its grid point is another grid point's primitive: the library
+    # refuses it (its MAX_GRID_GAP), so calibration does not accept it.
+    far = dist0 > MAX_GRID_GAP
+    accepted = term <= acc.tolerance and slowest >= acc.min_speed and not far
+    chosen = (f" (rollout {best_k} of {resolves} re-solves; first rollout "
+              f"{first.terminal_error:.3f})" if cal.config.iteration.count else "")
+    if far:
+        reason = (f"the guide reached a state {dist0:.2f} (scaled) from the grid point, more "
+                  f"than a primitive may start from it ({MAX_GRID_GAP:g}; reached "
+                  f"{np.round(best.reached, 3).tolist()})")
+    elif accepted:
+        reason = f"accepted: terminal error {term:.3f} <= {acc.tolerance:g}{chosen}"
+    elif term > acc.tolerance:
+        reason = (f"terminal error {term:.3f} > tolerance {acc.tolerance:g}{chosen} "
+                  f"(terminal state {np.round(best.terminal, 3).tolist()}, "
+                  f"target {cal.target.tolist()})")
+    else:
+        reason = (f"speed fell to {slowest:.2f} m/s < min_speed {acc.min_speed:g}{chosen} "
+                  f"(terminal error {term:.3f})")
+    return accepted, reason
 
 
 def _attempt_rank(res: CalibrationResult, min_speed: float) -> tuple[bool, bool, float]:
