@@ -66,6 +66,7 @@ from mjdrift.primitives.trajopt import TrajoptConfig, grid_points, load_trajopt_
 
 if TYPE_CHECKING:  # identification (scipy) is imported only when a build identifies the car
     from mjdrift.design.identification import Plan
+    from mjdrift.primitives.primitive import Primitive
 
 __all__ = [
     "STATE_FILE",
@@ -474,15 +475,9 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    cfg = _params.CONFIG_DIR
     params = _car(friction_scale)
     design = _design_model(out, bicycle, friction_scale, params, resume, workers, progress, log)
-    base_trajopt = trajopt_config if trajopt_config is not None else _trajopt_config(params)
-    inputs = BuildInputs(
-        design, trajopt.config_for_design(base_trajopt, design.bike, _written_for()),
-        calibration_config if calibration_config is not None
-        else load_calibration_config(cfg / "calibration.toml"),
-        params, friction_scale)
+    inputs = _build_inputs(design, params, friction_scale, trajopt_config, calibration_config)
     values = inputs.values()
     changed = _stale_calibrations(out, values) if resume else []  # before _ideal_set rewrites it
     ideal_lib = _ideal_set(out, resume, log, inputs)
@@ -493,33 +488,89 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
     base = {**{k: v for k, v in ideal_lib.provenance.items()
                if k.startswith("trajopt_")}, **inputs.provenance()}
     if state and changed:
-        log(f"calibration: {_changes(changed)} since the recorded calibrations: redoing "
-            f"all {len(ideals)}")
-        state = {}
-        with interrupts.deferred():  # the clear and its record in the manifest as one step
-            _atomic_json(state_path, state)
-            for old in (out / "real").glob("*.json"):
-                old.unlink()
-            # Record the inputs now, so a resume after an interruption keeps the new results.
-            lib.write_manifest(out, base, kinds=("ideal",))
+        state = _clear_calibrations(out, base, changed, len(ideals), log)
     settings = settings_sha256(values)
     calibration = inputs.calibration
     iteration = {"iterations": calibration.iteration.count, "gain": calibration.iteration.gain}
+    keys = _ideal_keys(out, ideals)
+    todo = [p for p in ideals if not _calibrated(out, state, keys[id(p)], settings)]
+    log(f"calibration: {len(ideals) - len(todo)} of {len(ideals)} already done, "
+        f"{len(todo)} to run on {workers} worker(s)")
+    by_key = {(p.direction, p.grid_point): keys[id(p)] for p in ideals}
+    on_result = _result_saver(out, state, by_key, {
+        "friction_scale": friction_scale, "settings_sha256": settings, "iteration": iteration})
+    if todo:
+        calibrate_many(todo, workers=workers, on_result=on_result, progress=progress,
+                       params=params, config=calibration,
+                       design=Design(design.bike, inputs.trajopt))
+    entries = [state[keys[id(p)][0]] for p in ideals]
+    table_dir = _write_library(out, base, entries, iteration, table, workers, resume,
+                               progress, log)
+    report = _report(entries, iteration, time.perf_counter() - start, len(ideals) - len(todo),
+                     table_dir, friction_scale, design)
+    _atomic_json(out / REPORT_FILE, report)
+    try:
+        plot_library(out, ideal_lib, out / FIGURE_FILE)
+    except lib.LibraryError:
+        pass
+    return report
+
+
+def _build_inputs(design: DesignModel, params: Params, friction_scale: float,
+                  trajopt_config: TrajoptConfig | None,
+                  calibration_config: CalibrationConfig | None) -> BuildInputs:
+    """The build's inputs: the design model, its trajopt config, the calibration config
+    (default: the config directory's files) and the car (``friction_scale``: x params.toml's
+    tyre friction)."""
+    cfg = _params.CONFIG_DIR
+    base_trajopt = trajopt_config if trajopt_config is not None else _trajopt_config(params)
+    return BuildInputs(
+        design, trajopt.config_for_design(base_trajopt, design.bike, _written_for()),
+        calibration_config if calibration_config is not None
+        else load_calibration_config(cfg / "calibration.toml"),
+        params, friction_scale)
+
+
+def _clear_calibrations(out: Path, base: dict[str, Any], changed: list[str], count: int,
+                        log: Callable[[str], None]) -> dict[str, Any]:
+    """Forget the recorded calibrations (their inputs ``changed``); the new, empty state."""
+    log(f"calibration: {_changes(changed)} since the recorded calibrations: redoing "
+        f"all {count}")
+    state: dict[str, Any] = {}
+    with interrupts.deferred():  # the clear and its record in the manifest as one step
+        _atomic_json(out / STATE_FILE, state)
+        for old in (out / "real").glob("*.json"):
+            old.unlink()
+        # Record the inputs now, so a resume after an interruption keeps the new results.
+        lib.write_manifest(out, base, kinds=("ideal",))
+    return state
+
+
+def _ideal_keys(out: Path, ideals: list[Primitive]) -> dict[int, tuple[str, str]]:
+    """id(ideal) -> (its file name, the sha256 of its file in ``out``)."""
     keys = {}
     for p in ideals:
         rel = lib.primitive_filename(p)  # "ideal/<name>.json"
         keys[id(p)] = (Path(rel).name, _sha(out / rel))
+    return keys
 
-    def done(p) -> bool:
-        name, sha = keys[id(p)]
-        entry = state.get(name, {})
-        return (entry.get("ideal_sha256") == sha and entry.get("settings_sha256") == settings
-                and (not entry.get("accepted") or (out / "real" / name).is_file()))
 
-    todo = [p for p in ideals if not done(p)]
-    log(f"calibration: {len(ideals) - len(todo)} of {len(ideals)} already done, "
-        f"{len(todo)} to run on {workers} worker(s)")
-    by_key = {(p.direction, p.grid_point): keys[id(p)] for p in ideals}
+def _calibrated(out: Path, state: dict[str, Any], key: tuple[str, str], settings: str) -> bool:
+    """Whether the state records a calibration of this ideal file (``key``: name, sha256)
+    with these settings (and, if accepted, its real file is there)."""
+    name, sha = key
+    entry = state.get(name, {})
+    return (entry.get("ideal_sha256") == sha and entry.get("settings_sha256") == settings
+            and (not entry.get("accepted") or (out / "real" / name).is_file()))
+
+
+def _result_saver(out: Path, state: dict[str, Any],
+                  by_key: dict[tuple[str, tuple[float, ...]], tuple[str, str]],
+                  run: dict[str, Any]) -> Callable[[CalibrationResult], None]:
+    """The callback that saves one result: its real file (or removes a stale one) and its
+    entry in ``state`` (``run``: friction_scale, settings_sha256, iteration), written at
+    once."""
+    state_path = out / STATE_FILE
 
     def on_result(res: CalibrationResult) -> None:
         name, sha = by_key[(res.direction, tuple(res.grid_point))]
@@ -536,20 +587,21 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
             "distance_from_grid": res.distance_from_grid,
             "reached_state": None if res.reached_state is None
             else [float(v) for v in res.reached_state],
-            "wall_time_s": res.wall_time_s, "friction_scale": friction_scale,
-            "settings_sha256": settings, "iteration": iteration,
+            "wall_time_s": res.wall_time_s, "friction_scale": run["friction_scale"],
+            "settings_sha256": run["settings_sha256"], "iteration": run["iteration"],
             **_iteration_summary(res.info.get("iteration")),
         }
         _atomic_json(state_path, state)
 
-    if todo:
-        calibrate_many(todo, workers=workers, on_result=on_result, progress=progress,
-                       params=params, config=calibration,
-                       design=Design(design.bike, inputs.trajopt))
-    entries = [state[keys[id(p)][0]] for p in ideals]
+    return on_result
+
+
+def _write_library(out: Path, base: dict[str, Any], entries: list[dict[str, Any]],
+                   iteration: dict[str, Any], table: bool, workers: int, resume: bool,
+                   progress: bool, log: Callable[[str], None]) -> Path | None:
+    """With any primitive accepted, the manifest of the real set and (``table``) the lookup
+    table; the table's directory, or None."""
     accepted = [e for e in entries if e["accepted"]]
-    rejected = [{"direction": e["direction"], "grid_point": e["grid_point"],
-                 "reason": e["reason"]} for e in entries if not e["accepted"]]
     table_dir = None
     if accepted:
         lib.write_manifest(out, {**base, "calibration": {
@@ -559,14 +611,23 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
                 "(resumable)")
             table_dir = build_table(out, kind="real", workers=workers, resume=resume,
                                     progress=progress)
-    wall = time.perf_counter() - start
-    report = {
+    return table_dir
+
+
+def _report(entries: list[dict[str, Any]], iteration: dict[str, Any], wall: float,
+            resumed: int, table_dir: Path | None, friction_scale: float,
+            design: DesignModel) -> dict[str, Any]:
+    """The build's report (``wall``: s since the build started)."""
+    accepted = [e for e in entries if e["accepted"]]
+    rejected = [{"direction": e["direction"], "grid_point": e["grid_point"],
+                 "reason": e["reason"]} for e in entries if not e["accepted"]]
+    return {
         "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "total": len(entries),
         "accepted": len(accepted),
         "rejected": rejected,
         "wall_time_s": wall,
-        "resumed": len(ideals) - len(todo),
+        "resumed": resumed,
         "table": str(table_dir) if table_dir is not None else None,
         "friction_scale": friction_scale,
         "design_model": design.record(),
@@ -580,12 +641,6 @@ def calibrate_library(out: str | Path = lib.DEFAULT_DIR, *, workers: int = 2, re
                               for k in range(iteration["iterations"] + 1)},
         },
     }
-    _atomic_json(out / REPORT_FILE, report)
-    try:
-        plot_library(out, ideal_lib, out / FIGURE_FILE)
-    except lib.LibraryError:
-        pass
-    return report
 
 
 def _iteration_summary(it: dict | None) -> dict[str, Any]:
