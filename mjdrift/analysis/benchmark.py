@@ -254,6 +254,31 @@ def closed_loop(params: Params | None = None, laps: int = 2, *, task_name: str =
 
     params = params if params is not None else load_params()
     task = load_task(task_name)
+    runs, pairs = _repeated_runs(task, laps, params, reference, library, max_time, repeats,
+                                 paired_raw, paired_raw_steps)
+    driver = runs[0][1]
+    result, _, wall = min(runs, key=lambda r: r[2])
+    out = _loop_figures(result, driver, wall, params, task_name, laps, reference)
+    out["all_wall_s"] = [float(r[2]) for r in runs]
+    out["setup_s"] = setup_timing(params)
+    rest = out["loop_wall_s"] - out["reference_s"]
+    out["loop_rtf_without_reference"] = out["sim_s"] / rest if rest > 0 else None
+    if replay:
+        out["physics_replay"] = physics_replay(result, params)
+    if pairs:
+        out["paired"] = _paired_ratios(pairs, params)
+    if raw_rate:
+        add_raw_ratios(out, raw_rate)
+    out["_result"] = result  # for the data-driven measurements; dropped from the JSON
+    out["_driver"] = driver
+    return out
+
+
+def _repeated_runs(task, laps: int, params: Params, reference: str, library: Path | None,
+                   max_time: float | None, repeats: int, paired_raw: Simulator | None,
+                   paired_raw_steps: int) -> tuple[list, list]:
+    """(the runs of :func:`_timed_run`, and with ``paired_raw`` each run bracketed as
+    (raw mj_step/s just before, the run, its physics replay just after))."""
     runs, pairs = [], []
     for _ in range(max(1, repeats)):
         raw_i = mj_step_rate(paired_raw, paired_raw_steps, 1) if paired_raw is not None \
@@ -265,15 +290,20 @@ def closed_loop(params: Params | None = None, laps: int = 2, *, task_name: str =
         runs.append(run)
         if paired_raw is not None:
             pairs.append((raw_i, run, physics_replay(run[0], params, 1)))
-    driver = runs[0][1]
-    result, _, wall = min(runs, key=lambda r: r[2])
+    return runs, pairs
+
+
+def _loop_figures(result, driver, wall: float, params: Params, task_name: str, laps: int,
+                  reference: str) -> dict[str, Any]:
+    """The figures of the fastest run (``wall``: its s) and of the instrumented ``driver``
+    (control step us by mode, reference and predict calls), up to ``predict_calls``."""
     summary = result.summary
     sim_s = float(summary["sim_time_s"])
     loop_wall = float(summary["wall_time_s"])
     physics_steps = int(round(sim_s / params.sim.physics_dt))
     durations = np.array(driver.durations, dtype=float)
     modes = np.array(driver.call_modes)
-    out: dict[str, Any] = {
+    return {
         "task": task_name, "laps": laps, "reference": reference,
         "laps_completed": summary["laps_completed"], "failure": summary["failure"],
         "bounded": summary["bounded"],
@@ -289,32 +319,25 @@ def closed_loop(params: Params | None = None, laps: int = 2, *, task_name: str =
         "reference_calls": len(driver.reference_ns),
         "reference_s": float(sum(driver.reference_ns) / 1e9),
         "predict_calls": len(driver.queries),
-        "all_wall_s": [float(r[2]) for r in runs],
-        "setup_s": setup_timing(params),
     }
-    rest = loop_wall - out["reference_s"]
-    out["loop_rtf_without_reference"] = sim_s / rest if rest > 0 else None
-    if replay:
-        out["physics_replay"] = physics_replay(result, params)
-    if pairs:
-        vs, shares, phys = [], [], []
-        for raw_i, (res_i, _, wall_i), rep_i in pairs:
-            steps_i = int(round(float(res_i.summary["sim_time_s"]) / params.sim.physics_dt))
-            loop_i = float(res_i.summary["wall_time_s"])
-            vs.append(steps_i / wall_i / raw_i)
-            phys.append(rep_i["steps_per_s"] / raw_i)
-            shares.append((loop_i - rep_i["s"]) / rep_i["s"])
-        out["paired"] = {
-            "raw_per_s": [p[0] for p in pairs], "vs_raw": vs, "physics_vs_raw": phys,
-            "stack_share_of_physics": shares, "vs_raw_median": float(np.median(vs)),
-            "physics_vs_raw_median": float(np.median(phys)),
-            "stack_share_of_physics_median": float(np.median(shares)),
-        }
-    if raw_rate:
-        add_raw_ratios(out, raw_rate)
-    out["_result"] = result  # for the data-driven measurements; dropped from the JSON
-    out["_driver"] = driver
-    return out
+
+
+def _paired_ratios(pairs: list, params: Params) -> dict[str, Any]:
+    """Each repeat's ratios against its own raw rate (closed loop and physics replay over
+    raw, the stack's time over the physics'), with their medians."""
+    vs, shares, phys = [], [], []
+    for raw_i, (res_i, _, wall_i), rep_i in pairs:
+        steps_i = int(round(float(res_i.summary["sim_time_s"]) / params.sim.physics_dt))
+        loop_i = float(res_i.summary["wall_time_s"])
+        vs.append(steps_i / wall_i / raw_i)
+        phys.append(rep_i["steps_per_s"] / raw_i)
+        shares.append((loop_i - rep_i["s"]) / rep_i["s"])
+    return {
+        "raw_per_s": [p[0] for p in pairs], "vs_raw": vs, "physics_vs_raw": phys,
+        "stack_share_of_physics": shares, "vs_raw_median": float(np.median(vs)),
+        "physics_vs_raw_median": float(np.median(phys)),
+        "stack_share_of_physics_median": float(np.median(shares)),
+    }
 
 
 def setup_timing(params: Params, repeats: int = 3) -> dict[str, float]:
@@ -639,6 +662,22 @@ def calibration_timing(workers: int = 2, table: bool = True, progress: bool = Tr
 
 # --- all of it -------------------------------------------------------------------------------
 
+class _Stages:
+    """The numbered stage lines of :func:`run_benchmarks` ("[k/n] text (t = s)")."""
+
+    def __init__(self, total: int, say: Say) -> None:
+        self.total, self.say, self.stage = total, say, 0
+        self.started = time.perf_counter()  # s, perf_counter at the start of the run
+
+    def step(self, text: str) -> None:
+        self.stage += 1
+        self.say(f"[{self.stage}/{self.total}] {text} "
+                 f"(t = {time.perf_counter() - self.started:.0f} s)")
+
+    def skip(self, count: int) -> None:
+        self.stage += count
+
+
 def run_benchmarks(params: Params | None = None, *, laps: int = 2, reference: str = "table",
                    profile: bool = True, calibrate: bool = False, calibrate_table: bool = True,
                    workers: int = 2, table_loop: bool = True, table_repeats: int = 3,
@@ -657,22 +696,44 @@ def run_benchmarks(params: Params | None = None, *, laps: int = 2, reference: st
     from mjdrift.primitives.library import LibraryError
 
     params = params if params is not None else load_params()
-    stages = 6 + bool(profile) + bool(calibrate)
-    stage = 0
-    started = time.perf_counter()
-
-    def step(text: str) -> None:
-        nonlocal stage
-        stage += 1
-        say(f"[{stage}/{stages}] {text} (t = {time.perf_counter() - started:.0f} s)")
-
+    stages = _Stages(6 + bool(profile) + bool(calibrate), say)
     sim = Simulator(params)
-    step("raw mj_step")
+    results, rates = _platform_figures(sim, params, raw_steps, control_steps, stages)
+    try:
+        prims = load_primitive_set(None, "linear")
+    except LibraryError as exc:
+        prims = _no_library(results, exc, say)
+    if prims is not None:
+        rates = _data_driven_figures(results, rates, prims, sim, params, stages, laps=laps,
+                                     reference=reference, profile=profile, workers=workers,
+                                     table_loop=table_loop, table_repeats=table_repeats,
+                                     raw_steps=raw_steps, control_steps=control_steps,
+                                     max_time=max_time, say=say)
+    else:
+        stages.skip(4 + bool(profile))
+        rates = _best_platform(sim, params, raw_steps, control_steps, *rates)
+    _record_platform(results, rates, params)
+    if calibrate:
+        stages.step("full calibration of the library into a temporary directory (minutes)")
+        results["calibration_s"] = calibration_timing(workers, calibrate_table, say=say)
+    results["targets"] = targets(results)
+    results["benchmark_wall_s"] = time.perf_counter() - stages.started
+    results["machine"] = _machine()
+    return results
+
+
+_Rates = tuple[float, float, float, float]  # mj_step/s, control steps/s, drift steps/s, s
+
+
+def _platform_figures(sim: Simulator, params: Params, raw_steps: int, control_steps: int,
+                      stages: _Stages) -> tuple[dict[str, Any], _Rates]:
+    """Stages 1-2: the results so far (closed-loop keys None) and the rates (raw mj_step/s,
+    Simulator.step/s, sustained-drift steps/s, the controller's cost in s per call)."""
+    stages.step("raw mj_step")
     raw = mj_step_rate(sim, raw_steps)
-    step("Simulator.step and the sustained-drift controller")
+    stages.step("Simulator.step and the sustained-drift controller")
     ctrl = control_step_rate(sim, control_steps)
     loop, ctl_cost = sustained_drift_rate(sim, params, control_steps)
-    substeps = params.sim.substeps
     results: dict[str, Any] = {
         "mj_step_per_s": raw,
         "control_steps_per_s": ctrl,
@@ -686,115 +747,145 @@ def run_benchmarks(params: Params | None = None, *, laps: int = 2, reference: st
     for key in ("closed_loop_rtf", "closed_loop_vs_raw", "control_step_us", "weights_us",
                 "table_query_us", "online_barycenter_ms"):
         results[key] = None
-    try:
-        prims = load_primitive_set(None, "linear")
-    except LibraryError as exc:
-        say(f"  no usable primitive library ({exc}): the closed-loop figures are skipped")
-        results["skipped"] = f"no usable primitive library: {exc}"
-        prims = None
-    loops: list[dict[str, Any]] = []
-    if prims is not None:
-        from mjdrift.datadriven.reference import PrimitiveSet
+    return results, (raw, ctrl, loop, ctl_cost)
 
-        online = PrimitiveSet(prims.primitives, "online", prims.config)
-        step(f"closed loop: figure8, {laps} laps, reference {reference!r}")
-        if reference in ("online", "table"):
-            # numba compiles the soft-DTW on the first call: not part of any timing here
-            say("  warm-up call of the online reference (numba compilation)")
-            results["online_barycenter_first_call_ms"] = warm_up_reference(online)
-        cl = closed_loop(params, laps, reference=reference, max_time=max_time, paired_raw=sim,
-                         paired_raw_steps=raw_steps)
-        result = cl.pop("_result")
-        driver = cl.pop("_driver")
-        results["closed_loop"] = cl
-        loops.append(cl)
-        say(f"  {cl['sim_s']:.1f} s simulated in {cl['wall_s']:.2f} s (rtf {cl['rtf']:.1f}), "
-            f"{cl['reference_s']:.2f} s of it in {cl['reference_calls']} reference builds; "
-            f"control step median {cl['control_step_us']['median']:.0f} us, p99 "
-            f"{cl['control_step_us']['p99']:.0f} us")
-        table, why = _usable_table(_library_dir(), allow_stale=True)
-        if table_loop and reference != "table":
-            if table is not None:
-                say(f"  again with the lookup table (the real-time reference), best of "
-                    f"{table_repeats}" + (" (the table is stale: timing only)"
-                                          if table.stale else ""))
-                tl = closed_loop(params, laps, reference="table", repeats=table_repeats,
-                                 max_time=max_time, paired_raw=sim,
-                                 paired_raw_steps=raw_steps)
-                tl.pop("_result")
-                tl.pop("_driver")
-                tl["table_stale"] = list(table.stale)
-                results["closed_loop_table"] = tl
-                loops.append(tl)
-                say(f"  {tl['sim_s']:.1f} s simulated in {tl['wall_s']:.2f} s (rtf "
-                    f"{tl['rtf']:.1f}); control step median "
-                    f"{tl['control_step_us']['median']:.0f} us, p99 "
-                    f"{tl['control_step_us']['p99']:.0f} us")
-            else:
-                results["closed_loop_table"] = {"skipped": why}
-        # The load of the machine may have changed: measure again and keep the best rates.
-        step("raw mj_step and Simulator.step again")
-        raw, ctrl, loop, ctl_cost = _best_platform(sim, params, raw_steps, control_steps,
-                                                   raw, ctrl, loop, ctl_cost)
-        for entry in loops:
-            add_raw_ratios(entry, raw)
-        results["closed_loop_rtf"] = cl["rtf"]
-        results["closed_loop_vs_raw"] = cl["vs_raw"]
-        results["control_step_us"] = cl["control_step_us"]
 
-        step("weights, predictions and table queries on the planner's queries of that run")
-        queries: dict[str, list] = {}
-        for direction, state in driver.queries:
-            queries.setdefault(direction, []).append(state)
-        queries_np = {d: np.array(v) for d, v in queries.items()} if queries \
-            else realistic_queries(result)
-        wt = weights_timing(prims, queries_np)
-        wt["source"] = "the planner's predict queries" if queries else "sustained-drift states"
-        results["weights_us"] = wt["weights_us"]["median"]
-        results["predict_us"] = wt["predict_us"]["median"]
-        results["weights"] = wt
-        tq = table_timing(None, queries_np, workers=workers, say=say)
-        results["table_query_us"] = tq["median"]
-        results["table_query"] = tq
+def _no_library(results: dict[str, Any], exc: Exception, say: Say) -> None:
+    """Note in ``results`` that the closed-loop figures are skipped (no usable library)."""
+    say(f"  no usable primitive library ({exc}): the closed-loop figures are skipped")
+    results["skipped"] = f"no usable primitive library: {exc}"
 
-        step("online reference at the switch states of that run")
-        states = switch_states(result.summary) or [("ccw_to_cw", (1.9, -1.0, 1.9))]
-        if reference == "online" and driver.reference_ns:
-            ms = [v / 1e6 for v in driver.reference_ns]
-            ob = {"count": len(ms), "median": float(np.median(ms)), "max": float(max(ms)),
-                  "all": ms, "method": "online",
-                  "source": "timed inside the closed loop (after a warm-up call)"}
-        else:
-            if "online_barycenter_first_call_ms" not in results:
-                results["online_barycenter_first_call_ms"] = warm_up_reference(online)
-            ob = online_barycenter_timing(online, states)
-            ob["source"] = "timed after the run at its switch states (after a warm-up call)"
-        results["online_barycenter_ms"] = {k: ob[k] for k in ("median", "max", "count")}
-        results["online_barycenter"] = ob
-        if profile:
-            step(f"profile of one closed-loop run ({laps} laps, cProfile)")
-            results["profile"] = profile_closed_loop(params, laps, reference=reference,
-                                                     max_time=max_time)
-            if reference != "table" and table is not None:
-                say("  and of one with the lookup table")
-                results["profile_table"] = profile_closed_loop(params, laps, reference="table",
-                                                               max_time=max_time)
+
+def _data_driven_figures(results: dict[str, Any], rates: _Rates, prims, sim: Simulator,
+                         params: Params, stages: _Stages, *, laps: int, reference: str,
+                         profile: bool, workers: int, table_loop: bool, table_repeats: int,
+                         raw_steps: int, control_steps: int, max_time: float | None,
+                         say: Say) -> _Rates:
+    """Stages 3-6 (7 with ``profile``) into ``results``: the closed loops, the platform
+    again, the weights and table queries, the online reference and the profiles. Returns
+    the best rates (as :func:`_platform_figures`)."""
+    from mjdrift.datadriven.reference import PrimitiveSet
+
+    online = PrimitiveSet(prims.primitives, "online", prims.config)
+    stages.step(f"closed loop: figure8, {laps} laps, reference {reference!r}")
+    if reference in ("online", "table"):
+        # numba compiles the soft-DTW on the first call: not part of any timing here
+        say("  warm-up call of the online reference (numba compilation)")
+        results["online_barycenter_first_call_ms"] = warm_up_reference(online)
+    cl = closed_loop(params, laps, reference=reference, max_time=max_time, paired_raw=sim,
+                     paired_raw_steps=raw_steps)
+    result = cl.pop("_result")
+    driver = cl.pop("_driver")
+    results["closed_loop"] = cl
+    loops: list[dict[str, Any]] = [cl]
+    say(f"  {cl['sim_s']:.1f} s simulated in {cl['wall_s']:.2f} s (rtf {cl['rtf']:.1f}), "
+        f"{cl['reference_s']:.2f} s of it in {cl['reference_calls']} reference builds; "
+        f"control step median {cl['control_step_us']['median']:.0f} us, p99 "
+        f"{cl['control_step_us']['p99']:.0f} us")
+    table, why = _usable_table(_library_dir(), allow_stale=True)
+    if table_loop and reference != "table":
+        _table_closed_loop(results, loops, table, why, params, sim, laps=laps,
+                           table_repeats=table_repeats, max_time=max_time,
+                           raw_steps=raw_steps, say=say)
+    # The load of the machine may have changed: measure again and keep the best rates.
+    stages.step("raw mj_step and Simulator.step again")
+    rates = _best_platform(sim, params, raw_steps, control_steps, *rates)
+    for entry in loops:
+        add_raw_ratios(entry, rates[0])
+    results["closed_loop_rtf"] = cl["rtf"]
+    results["closed_loop_vs_raw"] = cl["vs_raw"]
+    results["control_step_us"] = cl["control_step_us"]
+    stages.step("weights, predictions and table queries on the planner's queries of that run")
+    _query_figures(results, prims, driver, result, workers, say)
+    stages.step("online reference at the switch states of that run")
+    _online_figures(results, online, driver, result, reference)
+    if profile:
+        stages.step(f"profile of one closed-loop run ({laps} laps, cProfile)")
+        results["profile"] = profile_closed_loop(params, laps, reference=reference,
+                                                 max_time=max_time)
+        if reference != "table" and table is not None:
+            say("  and of one with the lookup table")
+            results["profile_table"] = profile_closed_loop(params, laps, reference="table",
+                                                           max_time=max_time)
+    return rates
+
+
+def _table_closed_loop(results: dict[str, Any], loops: list[dict[str, Any]], table, why: str,
+                       params: Params, sim: Simulator, *, laps: int, table_repeats: int,
+                       max_time: float | None, raw_steps: int, say: Say) -> None:
+    """The closed loop again with the lookup table (best of ``table_repeats``), into
+    ``results["closed_loop_table"]`` and ``loops``; or why the table is not usable."""
+    if table is None:
+        results["closed_loop_table"] = {"skipped": why}
+        return
+    say(f"  again with the lookup table (the real-time reference), best of "
+        f"{table_repeats}" + (" (the table is stale: timing only)"
+                              if table.stale else ""))
+    tl = closed_loop(params, laps, reference="table", repeats=table_repeats,
+                     max_time=max_time, paired_raw=sim,
+                     paired_raw_steps=raw_steps)
+    tl.pop("_result")
+    tl.pop("_driver")
+    tl["table_stale"] = list(table.stale)
+    results["closed_loop_table"] = tl
+    loops.append(tl)
+    say(f"  {tl['sim_s']:.1f} s simulated in {tl['wall_s']:.2f} s (rtf "
+        f"{tl['rtf']:.1f}); control step median "
+        f"{tl['control_step_us']['median']:.0f} us, p99 "
+        f"{tl['control_step_us']['p99']:.0f} us")
+
+
+def _query_figures(results: dict[str, Any], prims, driver, result, workers: int,
+                   say: Say) -> None:
+    """Weights, predictions and table queries (us) on the planner's queries of the run (or
+    sustained-drift states without any), into ``results``."""
+    queries: dict[str, list] = {}
+    for direction, state in driver.queries:
+        queries.setdefault(direction, []).append(state)
+    queries_np = {d: np.array(v) for d, v in queries.items()} if queries \
+        else realistic_queries(result)
+    wt = weights_timing(prims, queries_np)
+    wt["source"] = "the planner's predict queries" if queries else "sustained-drift states"
+    results["weights_us"] = wt["weights_us"]["median"]
+    results["predict_us"] = wt["predict_us"]["median"]
+    results["weights"] = wt
+    tq = table_timing(None, queries_np, workers=workers, say=say)
+    results["table_query_us"] = tq["median"]
+    results["table_query"] = tq
+
+
+def _online_figures(results: dict[str, Any], online, driver, result, reference: str) -> None:
+    """The online reference's build time (ms): as timed inside the run (``reference``
+    online), else timed after it at the run's switch states; into ``results``."""
+    states = switch_states(result.summary) or [("ccw_to_cw", (1.9, -1.0, 1.9))]
+    if reference == "online" and driver.reference_ns:
+        ms = [v / 1e6 for v in driver.reference_ns]
+        ob = {"count": len(ms), "median": float(np.median(ms)), "max": float(max(ms)),
+              "all": ms, "method": "online",
+              "source": "timed inside the closed loop (after a warm-up call)"}
     else:
-        stage += 4 + bool(profile)
-        raw, ctrl, loop, ctl_cost = _best_platform(sim, params, raw_steps, control_steps,
-                                                   raw, ctrl, loop, ctl_cost)
+        if "online_barycenter_first_call_ms" not in results:
+            results["online_barycenter_first_call_ms"] = warm_up_reference(online)
+        ob = online_barycenter_timing(online, states)
+        ob["source"] = "timed after the run at its switch states (after a warm-up call)"
+    results["online_barycenter_ms"] = {k: ob[k] for k in ("median", "max", "count")}
+    results["online_barycenter"] = ob
+
+
+def _record_platform(results: dict[str, Any], rates: _Rates, params: Params) -> None:
+    """The best platform rates (as :func:`_platform_figures`) into ``results``."""
+    raw, ctrl, loop, ctl_cost = rates
     results["mj_step_per_s"] = raw
     results["control_steps_per_s"] = ctrl
-    results["control_vs_raw"] = ctrl * substeps / raw
+    results["control_vs_raw"] = ctrl * params.sim.substeps / raw
     results["sustained_drift_steps_per_s"] = loop
     results["sustained_drift_rtf"] = loop * params.sim.control_dt
     results["sustained_controller_us"] = ctl_cost * 1e6
-    if calibrate:
-        step("full calibration of the library into a temporary directory (minutes)")
-        results["calibration_s"] = calibration_timing(workers, calibrate_table, say=say)
-    results["targets"] = targets(results)
-    results["benchmark_wall_s"] = time.perf_counter() - started
-    results["machine"] = {
+
+
+def _machine() -> dict[str, Any]:
+    """The versions, processor and load of the machine the figures are of."""
+    return {
         "python": platform.python_version(),
         "mujoco": mujoco.__version__,
         "numpy": np.__version__,
@@ -803,7 +894,6 @@ def run_benchmarks(params: Params | None = None, *, laps: int = 2, reference: st
         "cpus": os.cpu_count(),
         "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
     }
-    return results
 
 
 def _best_platform(sim: Simulator, params: Params, raw_steps: int, control_steps: int,
