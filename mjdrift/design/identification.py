@@ -991,13 +991,7 @@ def fit_tyre(
     :func:`default_starts`) is run, over ``workers`` processes; the lowest cost wins.
     """
     bounds = {**FIT_BOUNDS, **(bounds or {})}
-    if isinstance(steady, tuple) and len(steady) == 2 and isinstance(steady[0], np.ndarray):
-        xs = np.asarray(steady[0], float).reshape(-1, 3)
-        us = np.asarray(steady[1], float).reshape(-1, 2)
-    else:
-        pts = [s for s in steady if s.ok]
-        xs = np.array([s.state for s in pts]).reshape(-1, 3)
-        us = np.array([s.inputs for s in pts]).reshape(-1, 2)
+    xs, us = _steady_arrays(steady)
     if data.n_valid == 0 and len(xs) == 0:
         raise ValueError("fit_tyre: no transient samples and no steady points to fit")
     problem = _Problem(vc, data, xs, us, fit_inertia, steady_weight)
@@ -1010,23 +1004,49 @@ def fit_tyre(
         # transients' V |r| (a drift runs near the friction limit).
         x = xs if len(xs) else data.state
         starts = default_starts(float(np.median(x[:, 2] * np.abs(x[:, 0]))) / vc.gravity)
-    starts = list(starts)
-    jobs = [(problem, st, lo, hi, max_nfev) for st in starts]
-    if workers > 1 and len(jobs) > 1:
-        ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(min(workers, len(jobs))) as pool:
-            runs = pool.starmap(_solve_start, jobs)
-    else:
-        runs = [_solve_start(*job) for job in jobs]
+    runs = _solve_starts(problem, list(starts), lo, hi, max_nfev, workers)
     good = [r for r in runs if "cost" in r]
     if not good:
         raise RuntimeError(f"fit_tyre: every start failed: {runs}")
     best = min(good, key=lambda r: r["cost"])
+    return _fit_result(problem, best, runs, lo, hi, steady_weight)
+
+
+def _steady_arrays(steady: Sequence[SteadyPoint] | tuple[np.ndarray, np.ndarray]
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(states (M, 3) r rad/s, beta rad, V m/s; inputs (M, 2) delta rad, omega rad/s) of the
+    ``ok`` steady points, or of the pair of arrays given."""
+    if isinstance(steady, tuple) and len(steady) == 2 and isinstance(steady[0], np.ndarray):
+        xs = np.asarray(steady[0], float).reshape(-1, 3)
+        us = np.asarray(steady[1], float).reshape(-1, 2)
+    else:
+        pts = [s for s in steady if s.ok]
+        xs = np.array([s.state for s in pts]).reshape(-1, 3)
+        us = np.array([s.inputs for s in pts]).reshape(-1, 2)
+    return xs, us
+
+
+def _solve_starts(problem: _Problem, starts: list[dict[str, float]], lo: np.ndarray,
+                  hi: np.ndarray, max_nfev: int, workers: int) -> list[dict[str, Any]]:
+    """:func:`_solve_start` from every start, in order (over ``workers`` spawned processes
+    when more than one)."""
+    jobs = [(problem, st, lo, hi, max_nfev) for st in starts]
+    if workers > 1 and len(jobs) > 1:
+        ctx = multiprocessing.get_context("spawn")
+        with ctx.Pool(min(workers, len(jobs))) as pool:
+            return pool.starmap(_solve_start, jobs)
+    return [_solve_start(*job) for job in jobs]
+
+
+def _fit_result(problem: _Problem, best: dict[str, Any], runs: list[dict[str, Any]],
+                lo: np.ndarray, hi: np.ndarray, steady_weight: float) -> FitResult:
+    """The :class:`FitResult` of the ``best`` start (validated; ``lo``, ``hi``: the search
+    bounds, log B for B)."""
     z = np.array(best["z"])
     p = problem.params(z)
     p.validate("identification fit")
     r_tr, r_ss, _ = problem.parts(z)
-    at_bounds = [n for n, zi, a, b in zip(names, z, lo, hi, strict=True)
+    at_bounds = [n for n, zi, a, b in zip(problem.names, z, lo, hi, strict=True)
                  if min(zi - a, b - zi) <= 1e-6 * (b - a)]  # fmt: skip
     return FitResult(
         params=p,
@@ -1040,10 +1060,10 @@ def fit_tyre(
         starts=[{k: v for k, v in r.items() if k != "z"} for r in runs],
         scales=dict(zip(CHANNELS, (float(v) for v in problem.scale), strict=True)),
         at_bounds=at_bounds,
-        fit_inertia=fit_inertia,
+        fit_inertia=problem.fit_inertia,
         steady_weight=steady_weight,
-        n_transient=data.n_valid,
-        n_steady=len(xs),
+        n_transient=problem.data.n_valid,
+        n_steady=len(problem.xs),
     )
 
 
@@ -1185,19 +1205,62 @@ def identify(
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    params = plan.params()
-    sim = Simulator(params)
-    vc = vehicle_constants(sim)
-    dt = params.sim.control_dt
-    log(f"vehicle: m={vc.mass:.3f} kg, Iz={vc.yaw_inertia:.5f} kg m^2, lf={vc.lf:.4f} m, "
-        f"lr={vc.lr:.4f} m, r_w={vc.wheel_radius:.3f} m, h_cg={vc.cg_height:.3f} m")
-
+    vc, dt = _plan_vehicle(plan, log)
     if results is None:
         t_sim = time.perf_counter()
         results = collect(plan, workers=workers, progress=progress)
         sim_wall = time.perf_counter() - t_sim
     else:
         sim_wall = 0.0
+    points, grip = _steady_points(plan, results, vc, dt, log)
+    data = transient_data(results, dt)
+    train, val = _split(data)
+    log(f"data: {sum(s.ok for s in points)}/{len(points)} equilibria held, "
+        f"{len(data.segments)} transient runs, {train.n_valid} fit samples, "
+        f"{val.n_valid} validation samples")
+    t_fit = time.perf_counter()
+    fit, alt = _fit_and_alternative(vc, train, points, grip, fit_inertia=fit_inertia,
+                                    steady_weight=steady_weight, starts=starts,
+                                    workers=workers, log=log)
+    fit_wall = time.perf_counter() - t_fit
+    p = fit.params
+    rows = evaluate_equilibria(p, points)
+    rms = {"delta": _rms(rows, "delta"), "omega": _rms(rows, "omega"), "r": _rms(rows, "r")}
+    r2 = {"fit": r2_per_channel(p, train), "validation": r2_per_channel(p, val)}
+    gap = _gap(p, rows, vc)
+    coulomb = _coulomb_reference(p, points, val, vc, rms, gap)
+    report = _report(plan, vc, grip, fit, alt, data, train, val, points, results, rows, rms,
+                     r2, gap, dt)
+    report["runtime_s"] = {"simulation": sim_wall, "fit": fit_wall}
+    report["plan"] = plan.to_dict()
+    _log_report(report, fit, alt, coulomb, log)
+    provenance = _provenance(plan, vc, points, train, val, rms, r2, fit, grip)
+    report["provenance"] = provenance
+    if bicycle_path is not None:
+        _write_bicycle(p, bicycle_path, provenance, report, log)
+    if plot:
+        plot_identification(report, data, p, out_dir / "identification.png")
+    report["runtime_s"]["total"] = time.perf_counter() - t0
+    (out_dir / "identification.json").write_text(json.dumps(json_ready(report), indent=2) + "\n")
+    log(f"wrote {out_dir / 'identification.json'}" + (" and identification.png" if plot else ""))
+    return report
+
+
+def _plan_vehicle(plan: Plan, log: Callable[[str], None]) -> tuple[VehicleConstants, float]:
+    """(the car's constants read from its MuJoCo model, the control period in s), logged."""
+    params = plan.params()
+    sim = Simulator(params)
+    vc = vehicle_constants(sim)
+    dt = params.sim.control_dt
+    log(f"vehicle: m={vc.mass:.3f} kg, Iz={vc.yaw_inertia:.5f} kg m^2, lf={vc.lf:.4f} m, "
+        f"lr={vc.lr:.4f} m, r_w={vc.wheel_radius:.3f} m, h_cg={vc.cg_height:.3f} m")
+    return vc, dt
+
+
+def _steady_points(plan: Plan, results: list[dict[str, Any]], vc: VehicleConstants, dt: float,
+                   log: Callable[[str], None]) -> tuple[list[SteadyPoint], float]:
+    """(the equilibrium runs' steady points, the grip V|r|/g the fit starts from: measured
+    on the held drifts, else the plan's prior)."""
     points = [steady_point(r, vc.max_steer, dt) for r in results if r["kind"] == "equilibrium"]
     for s in points:
         if not s.ok:
@@ -1209,32 +1272,37 @@ def identify(
     else:
         log(f"grip: the held drifts measure V|r|/g = {grip:.3f} (the parameter file says "
             f"{plan.prior_grip:g}); the transients ran and the fit starts at it")
-    data = transient_data(results, dt)
-    train, val = _split(data)
-    log(f"data: {sum(s.ok for s in points)}/{len(points)} equilibria held, "
-        f"{len(data.segments)} transient runs, {train.n_valid} fit samples, "
-        f"{val.n_valid} validation samples")
+    return points, grip
 
-    t_fit = time.perf_counter()
+
+def _fit_and_alternative(vc: VehicleConstants, train: TransientData, points: list[SteadyPoint],
+                         grip: float, *, fit_inertia: bool, steady_weight: float,
+                         starts: Sequence[dict[str, float]] | None, workers: int,
+                         log: Callable[[str], None]) -> tuple[FitResult, FitResult]:
+    """(the fit from ``starts`` (default: :func:`default_starts` of ``grip``), the fit with
+    the other choice about the yaw inertia, refined from the winner)."""
     n_starts = len(starts) if starts is not None else len(default_starts(grip))
     log(f"fitting the tyre from {n_starts} starting points"
         + (" (with a yaw-inertia scale)" if fit_inertia else "") + " ...")
     fit = fit_tyre(vc, train, points, fit_inertia=fit_inertia, steady_weight=steady_weight,
                    starts=starts if starts is not None else default_starts(grip),
                    workers=workers)
-    p = fit.params
     # The other choice about the yaw inertia, refined from the winner: how much would (not)
     # correcting the model's composite inertia change the fit?
     alt_start = {**fit.values, "yaw_inertia_scale": 1.0}
     alt = fit_tyre(vc, train, points, fit_inertia=not fit_inertia,
                    steady_weight=steady_weight, starts=[alt_start])
-    fit_wall = time.perf_counter() - t_fit
-    rows = evaluate_equilibria(p, points)
-    rms = {"delta": _rms(rows, "delta"), "omega": _rms(rows, "omega"), "r": _rms(rows, "r")}
-    r2 = {"fit": r2_per_channel(p, train), "validation": r2_per_channel(p, val)}
-    gap = _gap(p, rows, vc)
-    # A near-Coulomb tyre (stiffest B, flat saturation, same D) as reference: if its equilibria
-    # are as far off as the fit's, the equilibrium error is the model class's, not the fit's.
+    return fit, alt
+
+
+def _coulomb_reference(p: bk.BicycleParams, points: list[SteadyPoint], val: TransientData,
+                       vc: VehicleConstants, rms: dict[str, float | None],
+                       gap: dict[str, Any]) -> bk.BicycleParams:
+    """A near-Coulomb tyre (stiffest B, flat saturation, same D), evaluated into
+    ``gap["coulomb_reference"]`` (and its sentence in the summary); returns it.
+
+    If its equilibria are as far off as the fit's, the equilibrium error is the model
+    class's, not the fit's."""
     coulomb = bicycle_params(vc, FIT_BOUNDS["B"][1], 1.0, p.D, 0.0)
     c_rows = evaluate_equilibria(coulomb, points)
     gap["coulomb_reference"] = {
@@ -1251,7 +1319,17 @@ def identify(
             f"omega {c['omega']:.2f} vs {rms['omega']:.2f} rad/s): with all four wheels "
             "sliding only D matters there, so B, C, E are set by the transients."
         )
-    report: dict[str, Any] = {
+    return coulomb
+
+
+def _report(plan: Plan, vc: VehicleConstants, grip: float, fit: FitResult, alt: FitResult,
+            data: TransientData, train: TransientData, val: TransientData,
+            points: list[SteadyPoint], results: list[dict[str, Any]],
+            rows: list[dict[str, Any]], rms: dict[str, float | None],
+            r2: dict[str, Any], gap: dict[str, Any], dt: float) -> dict[str, Any]:
+    """The identification report up to ``gap`` (``dt``: the control period, s)."""
+    p = fit.params
+    return {
         "vehicle": dataclasses.asdict(vc),
         "grip": {"prior": plan.prior_grip, "measured": grip},  # lateral acceleration / g
         "params": dataclasses.asdict(p),
@@ -1287,10 +1365,16 @@ def identify(
         "r2_by_kind": {"fit": _r2_by_kind(p, train), "validation": _r2_by_kind(p, val)},
         "mirror": _mirror_check(points),
         "gap": gap,
-        "runtime_s": {"simulation": sim_wall, "fit": fit_wall},
-        "plan": plan.to_dict(),
     }
-    log(_table(rows))
+
+
+def _log_report(report: dict[str, Any], fit: FitResult, alt: FitResult,
+                coulomb: bk.BicycleParams, log: Callable[[str], None]) -> None:
+    """The report's lines: equilibria table, RMS errors, R^2, the fits, the near-Coulomb
+    reference, the mirror check and the remaining gap."""
+    rms, r2, gap = report["rms"], report["r2"], report["gap"]
+    c = gap["coulomb_reference"]["rms"]
+    log(_table(report["equilibria"]))
     log(f"RMS error: delta {_fmt(rms['delta'], '.4f')} rad, omega {_fmt(rms['omega'], '.2f')}"
         f" rad/s, r {_fmt(rms['r'], '.3f')} rad/s")
     for split, vals in r2.items():
@@ -1311,21 +1395,17 @@ def identify(
             " rad/s")
     log("remaining gap: " + gap["summary"])
 
-    provenance = _provenance(plan, vc, points, train, val, rms, r2, fit, grip)
-    report["provenance"] = provenance
-    if bicycle_path is not None:
-        bk.save_bicycle(p, bicycle_path, provenance)
-        # save_bicycle writes through mkstemp, which creates the file owner-only (0600); a
-        # shipped config file should be readable like its neighbours.
-        Path(bicycle_path).chmod(0o644)
-        report["bicycle_file"] = str(bicycle_path)
-        log(f"wrote {bicycle_path}")
-    if plot:
-        plot_identification(report, data, p, out_dir / "identification.png")
-    report["runtime_s"]["total"] = time.perf_counter() - t0
-    (out_dir / "identification.json").write_text(json.dumps(json_ready(report), indent=2) + "\n")
-    log(f"wrote {out_dir / 'identification.json'}" + (" and identification.png" if plot else ""))
-    return report
+
+def _write_bicycle(p: bk.BicycleParams, bicycle_path: str | Path, provenance: dict[str, Any],
+                   report: dict[str, Any], log: Callable[[str], None]) -> None:
+    """The fitted model to ``bicycle_path`` (readable like its neighbours), noted in
+    ``report``."""
+    bk.save_bicycle(p, bicycle_path, provenance)
+    # save_bicycle writes through mkstemp, which creates the file owner-only (0600); a
+    # shipped config file should be readable like its neighbours.
+    Path(bicycle_path).chmod(0o644)
+    report["bicycle_file"] = str(bicycle_path)
+    log(f"wrote {bicycle_path}")
 
 
 def _fmt(v: float | None, spec: str) -> str:
