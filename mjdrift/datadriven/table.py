@@ -49,7 +49,7 @@ import numpy as np
 from mjdrift.datadriven import DataDrivenConfig, load_datadriven_config
 from mjdrift.files import atomic_write as _atomic_write
 from mjdrift.params import CONFIG_DIR, ParameterError, build_section, check_schema, read_toml
-from mjdrift.primitives.library import LibraryError, load_library
+from mjdrift.primitives.library import Library, LibraryError, load_library
 from mjdrift.primitives.primitive import COLUMNS, DIRECTIONS, Primitive
 
 __all__ = [
@@ -751,6 +751,18 @@ def load_table(directory: str | Path, library_dir: str | Path | None = None, *,
     :attr:`LookupTable.stale`.
     """
     directory = Path(directory)
+    path, manifest = _read_table_manifest(directory, fix)
+    kind, recorded_sha, grids, files = _manifest_fields(path, manifest, fix)
+    lib = _built_for_library(path, directory, manifest, library_dir, kind, recorded_sha, fix)
+    version = manifest.get("schema_version")
+    arrays = {d: _direction_arrays(directory, files[d], grids[d], version,
+                                   len(lib.primitives(d)), fix) for d in DIRECTIONS}
+    stale = _stale_settings(manifest, config, datadriven)
+    return LookupTable(directory, manifest, arrays, kind, stale)
+
+
+def _read_table_manifest(directory: Path, fix: str) -> tuple[Path, dict[str, Any]]:
+    """(the path of ``directory``'s table.json, its parsed content of a readable schema)."""
     if not directory.is_dir():
         raise TableError(f"lookup table {directory} not found; build it: {fix}")
     path = directory / MANIFEST
@@ -768,6 +780,13 @@ def load_table(directory: str | Path, library_dir: str | Path | None = None, *,
     if version not in _READABLE:
         raise TableError(f"{path}: schema_version {version!r}, this mjdrift reads "
                          f"{' and '.join(map(str, _READABLE))}; rebuild the table: {fix}")
+    return path, manifest
+
+
+def _manifest_fields(path: Path, manifest: dict[str, Any], fix: str
+                     ) -> tuple[str, str, dict[str, Any], dict[str, Any]]:
+    """(library kind, its manifest's sha256, each direction's grid, each direction's file
+    entry), every field the load needs checked present."""
     try:
         kind = manifest["library"]["kind"]
         recorded_sha = manifest["library"]["manifest_sha256"]
@@ -781,8 +800,14 @@ def load_table(directory: str | Path, library_dir: str | Path | None = None, *,
         _ = (scale["r"], scale["beta"], scale["V"])
     except (KeyError, TypeError, ValueError) as exc:
         raise TableError(f"{path}: missing or malformed field ({exc!r}); {fix}") from None
+    return kind, recorded_sha, grids, files
 
-    # The library it was built for.
+
+def _built_for_library(path: Path, directory: Path, manifest: dict[str, Any],
+                       library_dir: str | Path | None, kind: str, recorded_sha: str,
+                       fix: str) -> Library:
+    """The library the table was built for (``library_dir``, default the recorded one),
+    unchanged since (its manifest's sha256) and loading."""
     lib_dir = Path(library_dir) if library_dir is not None else (
         directory / str(manifest["library"].get("directory", "..")))
     lib_manifest = lib_dir / "manifest.json"
@@ -793,39 +818,46 @@ def load_table(directory: str | Path, library_dir: str | Path | None = None, *,
         raise TableError(f"{path}: built for another library: {lib_manifest} has changed "
                          f"since the table was built; {fix}")
     try:
-        lib = load_library(lib_dir, kind)
+        return load_library(lib_dir, kind)
     except LibraryError as exc:
         raise TableError(f"{path}: its library does not load: {exc}") from None
 
-    arrays = {}
-    for d in DIRECTIONS:
-        fpath = directory / files[d]["file"]
-        if not fpath.is_file():
-            raise TableError(f"{fpath}: listed in {MANIFEST} but missing; {fix}")
-        data = fpath.read_bytes()
-        if _sha256(data) != files[d]["sha256"]:
-            raise TableError(f"{fpath}: sha256 does not match {MANIFEST} (truncated or edited "
-                             f"after the build); {fix}")
-        stored = _ENTRY_KEYS if version == 1 else (*_ENTRY_KEYS[:-1], "tau_planes")
-        a = _read_npz(fpath, data, (*stored, *(f"axis_{x}" for x in AXES),
-                                    "library_states"), fix)
-        if version != 1:
-            a["tau"] = _from_planes(fpath, a.pop("tau_planes"), fix)
-        n = [int(v) for v in grids[d]["n"]]
-        n_prims = len(lib.primitives(d))
-        if files[d]["primitives"] != n_prims:
-            raise TableError(f"{fpath}: built on {files[d]['primitives']} primitives, the "
-                             f"library has {n_prims}; {fix}")
-        _check_arrays(fpath, a, int(np.prod(n)), n_prims, fix)
-        for name, axis in zip(AXES, _axes(grids[d]), strict=True):
-            if a[f"axis_{name}"].shape != axis.shape or not np.allclose(a[f"axis_{name}"],
-                                                                       axis, 0, 1e-12):
-                raise TableError(f"{fpath}: axis {name} does not match the grid in "
-                                 f"{MANIFEST}; {fix}")
-        for v in a.values():
-            v.flags.writeable = False  # entries are shared by every query
-        arrays[d] = a
 
+def _direction_arrays(directory: Path, entry: dict[str, Any], grid: dict[str, Any],
+                      version: int, n_prims: int, fix: str) -> dict[str, np.ndarray]:
+    """One direction's arrays (read-only), checked against its file ``entry`` (sha256,
+    primitive count ``n_prims`` of the library) and its ``grid`` (shapes, axes)."""
+    fpath = directory / entry["file"]
+    if not fpath.is_file():
+        raise TableError(f"{fpath}: listed in {MANIFEST} but missing; {fix}")
+    data = fpath.read_bytes()
+    if _sha256(data) != entry["sha256"]:
+        raise TableError(f"{fpath}: sha256 does not match {MANIFEST} (truncated or edited "
+                         f"after the build); {fix}")
+    stored = _ENTRY_KEYS if version == 1 else (*_ENTRY_KEYS[:-1], "tau_planes")
+    a = _read_npz(fpath, data, (*stored, *(f"axis_{x}" for x in AXES),
+                                "library_states"), fix)
+    if version != 1:
+        a["tau"] = _from_planes(fpath, a.pop("tau_planes"), fix)
+    n = [int(v) for v in grid["n"]]
+    if entry["primitives"] != n_prims:
+        raise TableError(f"{fpath}: built on {entry['primitives']} primitives, the "
+                         f"library has {n_prims}; {fix}")
+    _check_arrays(fpath, a, int(np.prod(n)), n_prims, fix)
+    for name, axis in zip(AXES, _axes(grid), strict=True):
+        if a[f"axis_{name}"].shape != axis.shape or not np.allclose(a[f"axis_{name}"],
+                                                                   axis, 0, 1e-12):
+            raise TableError(f"{fpath}: axis {name} does not match the grid in "
+                             f"{MANIFEST}; {fix}")
+    for v in a.values():
+        v.flags.writeable = False  # entries are shared by every query
+    return a
+
+
+def _stale_settings(manifest: dict[str, Any], config: TableConfig | None,
+                    datadriven: DataDrivenConfig | None) -> list[str]:
+    """The settings changed since the build (table.toml/datadriven.toml), or why they could
+    not be read."""
     stale = []
     try:
         tc = config if config is not None else load_table_config()
@@ -834,7 +866,7 @@ def load_table(directory: str | Path, library_dir: str | Path | None = None, *,
             stale.append("table.toml/datadriven.toml")
     except ParameterError as exc:
         stale.append(f"settings unreadable: {exc}")
-    return LookupTable(directory, manifest, arrays, kind, stale)
+    return stale
 
 
 _README = """\
