@@ -367,6 +367,24 @@ def sweep_config_from_dict(data: Mapping[str, Any], source: str = "<memory>",
         raise r.fail("schema_version", f"must be {SCHEMA_VERSION}, got "
                                        f"{data.get('schema_version')!r}")
     sweep = r.keys(data.get("sweep", {}), "[sweep]", SWEEP_KEYS)
+    runs, max_time, common = _sweep_section(r, sweep, source)
+    common.update(_controller_section(r, data))
+    common["max_time_s"] = max_time
+    common.update(_report_sections(r, data))
+    if "case" in data:
+        return _case_sweep(r, data, sweep, runs, common)
+    friction = _friction_ranges(r, data)
+    delay = _delay_range(r, data)
+    noise = _noise_section(r, data)
+    placement = _placement(r, data)
+    return SweepConfig(runs=runs, friction=friction, delay_ms=delay, **noise,
+                       placement=placement, **common)
+
+
+def _sweep_section(r: _Reader, sweep: dict[str, Any], source: str
+                   ) -> tuple[int, float | None, dict[str, Any]]:
+    """([sweep] runs, max_time_s (s or None), the other SweepConfig fields of [sweep]: name,
+    source, seed, tasks, laps, start)."""
     name = r.string(sweep.get("name", Path(source).stem), "[sweep] name")
     runs = r.integer(sweep.get("runs", 1), "[sweep] runs", low=1)
     seed = r.integer(sweep.get("seed", 0), "[sweep] seed")
@@ -379,10 +397,21 @@ def sweep_config_from_dict(data: Mapping[str, Any], source: str = "<memory>",
     max_time = None
     if "max_time_s" in sweep:
         max_time = r.number(sweep["max_time_s"], "[sweep] max_time_s", positive=True)
+    return runs, max_time, dict(name=name, source=source, seed=seed, tasks=tasks, laps=laps,
+                                start=start)
+
+
+def _controller_section(r: _Reader, data: dict[str, Any]) -> dict[str, Any]:
+    """The SweepConfig fields of [controller]: controller, reference."""
     ctl = r.keys(data.get("controller", {}), "[controller]", CONTROLLER_KEYS)
     controller = r.string(ctl.get("name", "planner"), "[controller] name", controller_names())
     reference = r.string(ctl.get("reference", "table"), "[controller] reference",
                          reference_names())
+    return dict(controller=controller, reference=reference)
+
+
+def _report_sections(r: _Reader, data: dict[str, Any]) -> dict[str, Any]:
+    """The SweepConfig fields of [report] and [output]: goal, bins, save_runs."""
     report = r.keys(data.get("report", {}), "[report]", ("goal", "bins"))
     goal = r.number(report.get("goal", 0.98), "[report] goal", low=0.0, high=1.0)
     bins = r.integer(report.get("bins", 5), "[report] bins", low=1)
@@ -390,27 +419,32 @@ def sweep_config_from_dict(data: Mapping[str, Any], source: str = "<memory>",
     save_runs = output.get("save_runs", False)
     if not isinstance(save_runs, bool):
         raise r.fail("[output] save_runs", f"must be true or false, got {save_runs!r}")
-    common = dict(name=name, source=source, seed=seed, tasks=tasks, laps=laps, start=start,
-                  controller=controller, reference=reference, max_time_s=max_time, goal=goal,
-                  bins=bins, save_runs=save_runs)
+    return dict(goal=goal, bins=bins, save_runs=save_runs)
 
-    if "case" in data:
-        given = [k for k in DISTRIBUTION_KEYS if k in data]
-        if given:
-            raise r.fail(given[0], "a sweep of [[case]] runs samples nothing: drop this table "
-                                   "(or the [[case]] tables)")
-        cases = data["case"]
-        if not isinstance(cases, list) or not cases:
-            raise r.fail("[[case]]", "must be a non-empty array of tables")
-        samples = tuple(_case(r, c, i, common) for i, c in enumerate(cases))
-        names = [s.name for s in samples]
-        dup = next((n for n in names if names.count(n) > 1), None)
-        if dup is not None:
-            raise r.fail(f"[[case]] name {dup!r}", "appears twice")
-        if "runs" in sweep and runs != len(samples):
-            raise r.fail("[sweep] runs", f"{runs} but {len(samples)} [[case]] tables")
-        return SweepConfig(runs=len(samples), cases=samples, **common)
 
+def _case_sweep(r: _Reader, data: dict[str, Any], sweep: dict[str, Any], runs: int,
+                common: dict[str, Any]) -> SweepConfig:
+    """A sweep of the [[case]] runs (nothing sampled)."""
+    given = [k for k in DISTRIBUTION_KEYS if k in data]
+    if given:
+        raise r.fail(given[0], "a sweep of [[case]] runs samples nothing: drop this table "
+                               "(or the [[case]] tables)")
+    cases = data["case"]
+    if not isinstance(cases, list) or not cases:
+        raise r.fail("[[case]]", "must be a non-empty array of tables")
+    samples = tuple(_case(r, c, i, common) for i, c in enumerate(cases))
+    names = [s.name for s in samples]
+    dup = next((n for n in names if names.count(n) > 1), None)
+    if dup is not None:
+        raise r.fail(f"[[case]] name {dup!r}", "appears twice")
+    if "runs" in sweep and runs != len(samples):
+        raise r.fail("[sweep] runs", f"{runs} but {len(samples)} [[case]] tables")
+    return SweepConfig(runs=len(samples), cases=samples, **common)
+
+
+def _friction_ranges(r: _Reader, data: dict[str, Any]) -> tuple[FrictionRange, ...]:
+    """The [[friction]] ranges (tyre friction scale, library, weight; default the nominal
+    friction)."""
     friction = data.get("friction", [{"scale": [1.0, 1.0]}])
     if not isinstance(friction, list) or not friction:
         raise r.fail("[[friction]]", "must be a non-empty array of tables")
@@ -425,12 +459,21 @@ def sweep_config_from_dict(data: Mapping[str, Any], source: str = "<memory>",
                                     r.library(table.get("library", NOMINAL), f"{where} library"),
                                     r.number(table.get("weight", 1.0), f"{where} weight",
                                              positive=True)))
-    delay = None
-    if "delay" in data:
-        table = r.keys(data["delay"], "[delay]", ("ms",))
-        if "ms" not in table:
-            raise r.fail("[delay] ms", "missing ([low, high] in ms)")
-        delay = r.range(table["ms"], "[delay] ms", low=0.0, high=MAX_DELAY_MS)
+    return tuple(ranges)
+
+
+def _delay_range(r: _Reader, data: dict[str, Any]) -> Range | None:
+    """The [delay] range (ms), or None."""
+    if "delay" not in data:
+        return None
+    table = r.keys(data["delay"], "[delay]", ("ms",))
+    if "ms" not in table:
+        raise r.fail("[delay] ms", "missing ([low, high] in ms)")
+    return r.range(table["ms"], "[delay] ms", low=0.0, high=MAX_DELAY_MS)
+
+
+def _noise_section(r: _Reader, data: dict[str, Any]) -> dict[str, Any]:
+    """The SweepConfig fields of [noise]: noise_probability, noise_seed (None: drawn)."""
     noise = r.keys(data.get("noise", {}), "[noise]", ("probability", "seed"))
     probability = r.number(noise.get("probability", 0.0), "[noise] probability",
                            low=0.0, high=1.0)
@@ -439,20 +482,22 @@ def sweep_config_from_dict(data: Mapping[str, Any], source: str = "<memory>",
         noise_seed = None
     else:
         noise_seed = r.integer(noise_seed, "[noise] seed (\"drawn\" or an integer)")
-    placement = Placement()
-    if "placement" in data:
-        table = r.keys(data["placement"], "[placement]", ("rotation_deg", "translation_m"))
-        rot = r.range(table.get("rotation_deg", [0.0, 0.0]), "[placement] rotation_deg",
-                      low=-360.0, high=360.0)
-        tr = table.get("translation_m", [[0.0, 0.0], [0.0, 0.0]])
-        if not isinstance(tr, list) or len(tr) != 2:
-            raise r.fail("[placement] translation_m",
-                         f"must be [[xlow, xhigh], [ylow, yhigh]], got {tr!r}")
-        placement = Placement(rot, r.range(tr[0], "[placement] translation_m[0]"),
-                              r.range(tr[1], "[placement] translation_m[1]"))
-    return SweepConfig(runs=runs, friction=tuple(ranges), delay_ms=delay,
-                       noise_probability=probability, noise_seed=noise_seed,
-                       placement=placement, **common)
+    return dict(noise_probability=probability, noise_seed=noise_seed)
+
+
+def _placement(r: _Reader, data: dict[str, Any]) -> Placement:
+    """The [placement] ranges (rotation deg, translation m), default none."""
+    if "placement" not in data:
+        return Placement()
+    table = r.keys(data["placement"], "[placement]", ("rotation_deg", "translation_m"))
+    rot = r.range(table.get("rotation_deg", [0.0, 0.0]), "[placement] rotation_deg",
+                  low=-360.0, high=360.0)
+    tr = table.get("translation_m", [[0.0, 0.0], [0.0, 0.0]])
+    if not isinstance(tr, list) or len(tr) != 2:
+        raise r.fail("[placement] translation_m",
+                     f"must be [[xlow, xhigh], [ylow, yhigh]], got {tr!r}")
+    return Placement(rot, r.range(tr[0], "[placement] translation_m[0]"),
+                     r.range(tr[1], "[placement] translation_m[1]"))
 
 
 def _case(r: _Reader, table: Any, index: int, common: dict) -> Sample:
