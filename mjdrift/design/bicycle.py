@@ -608,9 +608,28 @@ def _solve_canonical(
     ``sign`` (of the requested beta) only mirrors the values quoted in an error message."""
     jac_fn = _jacobian_function(p)
     mu_g = p.D * p.gravity  # point-mass rule of thumb: V^2 / R = mu g when all wheels slide
+    base, dstate, q0, q_bounds = _canonical_unknowns(spec, b, mu_g)
+    unpack, fun, jac = _equilibrium_equations(jac_fn, base, dstate)
+    v0 = q0 if dstate is not None and dstate[2] != 0 else base[2]
+    lo_a, hi_a, margin = _search_box(p, dstate, q_bounds)
+    starts = _starts(p, b, v0, q0, dstate is not None, lo_a, hi_a, margin)
+    res, z = _best_root(fun, jac, starts, lo_a, hi_a, square=dstate is not None)
+    state, u = unpack(z)
+    if dstate is not None and res > EQUILIBRIUM_TOL:
+        raise NoEquilibriumError(
+            f"no drift equilibrium at {request} within |delta| <= {p.max_steer:g} rad, "
+            f"0 <= omega <= {p.omega_max:g} rad/s; closest found: "
+            f"r={sign * state[0]:.4g} rad/s, V={state[2]:.4g} m/s, delta={sign * u[0]:.4g} rad, "
+            f"omega={u[1]:.4g} rad/s with residual {res:.3g} (tolerance {EQUILIBRIUM_TOL:g})"
+        )
+    return (float(state[0]), float(state[1]), float(state[2]), float(u[0]), float(u[1]), res)
 
-    # state = base + dstate * q (q: the free state variable, or none when overdetermined);
-    # q0 / v0: initial guesses of q and of the speed.
+
+def _canonical_unknowns(spec: dict[str, float], b: float, mu_g: float
+                        ) -> tuple[np.ndarray, np.ndarray | None, float, tuple[float, float]]:
+    """(base, dstate, q0, q bounds): state (r rad/s, beta rad, V m/s) = base + dstate * q,
+    q the free state variable (dstate None when the state is fixed: overdetermined); q0 its
+    initial guess (``mu_g``: D g, m/s^2)."""
     q0, q_bounds = 0.0, (-np.inf, np.inf)
     if "V" in spec and "R" in spec:
         base, dstate = np.array([-spec["V"] / spec["R"], b, spec["V"]]), None
@@ -627,7 +646,12 @@ def _solve_canonical(
     else:  # r given, free speed
         base, dstate = np.array([spec["r"], b, 0.0]), np.array([0.0, 0.0, 1.0])
         q0, q_bounds = mu_g / abs(spec["r"]), (1e-3, np.inf)
+    return base, dstate, q0, q_bounds
 
+
+def _equilibrium_equations(jac_fn, base: np.ndarray, dstate: np.ndarray | None):
+    """(unpack, fun, jac) of the unknowns z = (delta rad, omega rad/s[, q]): z to (state,
+    inputs), the state derivative (zero at an equilibrium) and its Jacobian in z."""
     def unpack(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         state = base if dstate is None else base + dstate * z[2]
         return state, z[:2]
@@ -643,7 +667,13 @@ def _solve_canonical(
             return ju
         return np.column_stack([ju, jx @ dstate])
 
-    v0 = q0 if dstate is not None and dstate[2] != 0 else base[2]
+    return unpack, fun, jac
+
+
+def _search_box(p: BicycleParams, dstate: np.ndarray | None, q_bounds: tuple[float, float]
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(lower, upper bounds of z: |delta| <= max_steer, 0 <= omega <= omega_max[, q], the
+    interior margin of a start)."""
     lo = [-p.max_steer, 0.0]
     hi = [p.max_steer, p.omega_max]
     if dstate is not None:
@@ -652,19 +682,32 @@ def _solve_canonical(
     lo_a, hi_a = np.array(lo), np.array(hi)
     # Interior margin: the trust-region solver needs a strictly feasible start.
     margin = 1e-6 * np.where(np.isfinite(hi_a - lo_a), hi_a - lo_a, 1.0)
+    return lo_a, hi_a, margin
 
-    # Drift needs the wheels to spin well above ground speed: in steady sliding the forces are
-    # normal to the velocity when omega Rw ~ V / cos(beta).  Try faster spins and both steering
-    # directions (into the turn: delta < 0 here; countersteer: delta > 0) around it.
+
+def _starts(p: BicycleParams, b: float, v0: float, q0: float, free: bool, lo_a: np.ndarray,
+            hi_a: np.ndarray, margin: np.ndarray) -> list[np.ndarray]:
+    """The starts of the solve, most plausible first (``v0``: guessed speed, m/s; ``free``:
+    z has the free state variable q, started at ``q0``).
+
+    Drift needs the wheels to spin well above ground speed: in steady sliding the forces are
+    normal to the velocity when omega Rw ~ V / cos(beta).  Try faster spins and both steering
+    directions (into the turn: delta < 0 here; countersteer: delta > 0) around it."""
     omega_base = v0 / (p.wheel_radius * math.cos(b))
     starts = []
     for factor in (1.0, 1.3, 1.7, 2.3, 0.8):
         for d0 in (0.0, -0.2, 0.2, -0.6, 0.6):
             z0 = [d0 * p.max_steer, factor * omega_base]
-            if dstate is not None:
+            if free:
                 z0.append(q0)
             starts.append(np.clip(np.array(z0), lo_a + margin, hi_a - margin))
+    return starts
 
+
+def _best_root(fun, jac, starts: list[np.ndarray], lo_a: np.ndarray, hi_a: np.ndarray,
+               square: bool) -> tuple[float, np.ndarray]:
+    """(residual norm, z) of the best least-squares solve over ``starts``; for a ``square``
+    system, the first exact root."""
     best: tuple[float, np.ndarray] | None = None
     for z0 in starts:
         sol = least_squares(fun, z0, jac=jac, bounds=(lo_a, hi_a), method="trf",
@@ -674,16 +717,7 @@ def _solve_canonical(
         res = float(np.linalg.norm(fun(z)))
         if best is None or res < best[0]:
             best = (res, z)
-        if dstate is not None and res <= EQUILIBRIUM_TOL:
+        if square and res <= EQUILIBRIUM_TOL:
             break  # square case: the first exact root from the most plausible start wins
     assert best is not None
-    res, z = best
-    state, u = unpack(z)
-    if dstate is not None and res > EQUILIBRIUM_TOL:
-        raise NoEquilibriumError(
-            f"no drift equilibrium at {request} within |delta| <= {p.max_steer:g} rad, "
-            f"0 <= omega <= {p.omega_max:g} rad/s; closest found: "
-            f"r={sign * state[0]:.4g} rad/s, V={state[2]:.4g} m/s, delta={sign * u[0]:.4g} rad, "
-            f"omega={u[1]:.4g} rad/s with residual {res:.3g} (tolerance {EQUILIBRIUM_TOL:g})"
-        )
-    return (float(state[0]), float(state[1]), float(state[2]), float(u[0]), float(u[1]), res)
+    return best
