@@ -285,111 +285,151 @@ def latest_checkpoint(out: Path) -> tuple[int, Path, Path] | None:
     return max(found) if found else None
 
 
+@dataclasses.dataclass
+class _CallbackRun:
+    """What the training callback records for: the run's directory, task, settings and
+    state (updated in place), the steps to train to and the policies' provenance base."""
+
+    out: Path
+    task: str
+    config: RLConfig
+    total: int  # environment steps, the run's target
+    state: dict
+    progress: bool
+    provenance_base: dict
+    dt: float  # s, the control period (an episode's steps to simulated seconds)
+
+
+class _TrainingCallback:
+    """The training callback's steps (mixed into stable-baselines3's BaseCallback by
+    :func:`_callback`, which imports it only for a training run): the progress bar, the
+    episode rows, the evaluations, the exports and the checkpoints."""
+
+    def __init__(self, run: _CallbackRun) -> None:
+        super().__init__()
+        self.run = run
+
+    def _on_training_start(self) -> None:
+        from tqdm import tqdm
+
+        tr = self.run.config.training
+        self.t0 = time.perf_counter()
+        self.wall0 = self.run.state["wall_time_s"]
+        self.bar = tqdm(total=self.run.total, initial=self.num_timesteps, unit="step",
+                        desc=f"PPO {self.run.task}", disable=not self.run.progress,
+                        dynamic_ncols=True, smoothing=0.05)
+        self.rows: list[dict] = []
+        self.recent: list[float] = []
+        self.last_eval = None
+        self.next_ckpt = (self.num_timesteps // int(tr.checkpoint_every) + 1) \
+            * int(tr.checkpoint_every)
+        self.next_eval = (self.num_timesteps // int(tr.eval_every) + 1) \
+            * int(tr.eval_every)
+
+    def wall(self) -> float:
+        """s of training so far, over every session of the run."""
+        return self.wall0 + time.perf_counter() - self.t0
+
+    def _on_step(self) -> bool:
+        state, dt, tr = self.run.state, self.run.dt, self.run.config.training
+        n = self.training_env.num_envs
+        self.bar.update(n)
+        for done, info in zip(self.locals["dones"], self.locals["infos"], strict=True):
+            if not done or "rl_episode" not in info:
+                continue
+            ep = info["rl_episode"]
+            state["episodes"] += 1
+            row = {"timesteps": self.num_timesteps, "episode": state["episodes"],
+                   "return": ep["return"], "steps": ep["steps"],
+                   "sim_s": ep["steps"] * dt, "end": ep["end"],
+                   "max_e_pos": ep["max_e_pos"], "max_e_slip": ep["max_e_slip"],
+                   "wall_s": self.wall()}
+            row.update({f"term_{k}": v for k, v in ep["terms"].items()})
+            self.rows.append(row)
+            self.recent = (self.recent + [ep["return"]])[-20:]
+            self.bar.set_postfix_str(f"return {np.mean(self.recent):.0f}, "
+                                     f"{ep['steps'] * dt:.1f} s")
+        if self.num_timesteps >= self.next_eval:
+            self.next_eval += int(tr.eval_every)
+            self.evaluate()
+        if self.num_timesteps >= self.next_ckpt:
+            self.next_ckpt += int(tr.checkpoint_every)
+            self.checkpoint()
+        return True
+
+    def flush(self) -> None:
+        """The episode rows so far appended to episodes.csv."""
+        _append_rows(self.run.out / "episodes.csv", EPISODE_COLUMNS, self.rows)
+        self.rows = []
+
+    def evaluate(self) -> tuple[dict, np.ndarray]:
+        """Evaluate the current policy (once per step count), export it if the best yet."""
+        from tqdm import tqdm
+
+        out, state, config = self.run.out, self.run.state, self.run.config
+        if self.last_eval is not None and self.last_eval[0] == self.num_timesteps:
+            return self.last_eval[1:]
+        vecnorm = self.model.get_vec_normalize_env()
+        policy = numpy_policy(self.model, vecnorm, config)
+        row, feats = evaluate_policy(policy, self.run.task, int(config.training.eval_laps))
+        row.update(timesteps=self.num_timesteps, wall_s=self.wall())
+        _append_rows(out / "evals.csv", EVAL_COLUMNS, [row])
+        tqdm.write(f"eval at {self.num_timesteps}: bounded {row['bounded']}, laps "
+                   f"{row['laps_completed']}, max e_pos {_fmt(row['max_e_pos'])} m, "
+                   f"e_slip {_fmt(row['max_e_slip'])} rad"
+                   + (f", {row['failure']}" if row["failure"] else ""), file=sys.stderr)
+        if row["score"] > state.get("best_score", -np.inf):
+            state["best_score"] = row["score"]
+            state["best_timesteps"] = self.num_timesteps
+            self.export("policy", feats, row)
+        self.last_eval = (self.num_timesteps, row, feats)
+        return row, feats
+
+    def export(self, name: str, feats: np.ndarray, row: dict) -> None:
+        """The current policy as ``name``.npz (with its fixture) and ``name``.json."""
+        out = self.run.out
+        vecnorm = self.model.get_vec_normalize_env()
+        provenance = dict(self.run.provenance_base, timesteps=int(self.num_timesteps),
+                          wall_time_s=round(self.wall(), 1),
+                          selected=name, evaluation=json_ready(row),
+                          created=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+        policy = numpy_policy(self.model, vecnorm, self.run.config, provenance)
+        fixture = make_fixture(self.model, vecnorm, feats, seed=int(self.num_timesteps))
+        save_policy(out / f"{name}.npz", policy, fixture)
+        atomic_write(out / f"{name}.json",
+                     (json.dumps(json_ready(provenance), indent=2) + "\n").encode())
+
+    def checkpoint(self) -> None:
+        """Model and VecNormalize at this step count, the state, the learning curve."""
+        out, state = self.run.out, self.run.state
+        self.flush()
+        ckpt = out / "checkpoints"
+        ckpt.mkdir(exist_ok=True)
+        steps = self.num_timesteps
+        self.model.save(ckpt / f"ckpt_{steps}.zip")
+        self.model.get_vec_normalize_env().save(str(ckpt / f"vecnormalize_{steps}.pkl"))
+        state.update(timesteps=steps, wall_time_s=round(self.wall(), 1))
+        atomic_write(out / "state.json", (json.dumps(json_ready(state), indent=2)
+                                          + "\n").encode())
+        plot_learning_curve(out, f"PPO on {self.run.task}")
+
+    def _on_training_end(self) -> None:
+        self.bar.close()
+
+
 def _callback(out: Path, task: str, config: RLConfig, total: int, state: dict,
               progress: bool, provenance_base: dict):
+    """The training callback of a run (stable-baselines3 imported only here)."""
     from stable_baselines3.common.callbacks import BaseCallback
-    from tqdm import tqdm
 
     from mjdrift.params import load_params
 
-    tr = config.training
+    class Callback(_TrainingCallback, BaseCallback):
+        pass
+
     dt = load_params().sim.control_dt
-
-    class Callback(BaseCallback):
-        def _on_training_start(self) -> None:
-            self.t0 = time.perf_counter()
-            self.wall0 = state["wall_time_s"]
-            self.bar = tqdm(total=total, initial=self.num_timesteps, unit="step",
-                            desc=f"PPO {task}", disable=not progress, dynamic_ncols=True,
-                            smoothing=0.05)
-            self.rows: list[dict] = []
-            self.recent: list[float] = []
-            self.last_eval = None
-            self.next_ckpt = (self.num_timesteps // int(tr.checkpoint_every) + 1) \
-                * int(tr.checkpoint_every)
-            self.next_eval = (self.num_timesteps // int(tr.eval_every) + 1) \
-                * int(tr.eval_every)
-
-        def wall(self) -> float:
-            return self.wall0 + time.perf_counter() - self.t0
-
-        def _on_step(self) -> bool:
-            n = self.training_env.num_envs
-            self.bar.update(n)
-            for done, info in zip(self.locals["dones"], self.locals["infos"], strict=True):
-                if not done or "rl_episode" not in info:
-                    continue
-                ep = info["rl_episode"]
-                state["episodes"] += 1
-                row = {"timesteps": self.num_timesteps, "episode": state["episodes"],
-                       "return": ep["return"], "steps": ep["steps"],
-                       "sim_s": ep["steps"] * dt, "end": ep["end"],
-                       "max_e_pos": ep["max_e_pos"], "max_e_slip": ep["max_e_slip"],
-                       "wall_s": self.wall()}
-                row.update({f"term_{k}": v for k, v in ep["terms"].items()})
-                self.rows.append(row)
-                self.recent = (self.recent + [ep["return"]])[-20:]
-                self.bar.set_postfix_str(f"return {np.mean(self.recent):.0f}, "
-                                         f"{ep['steps'] * dt:.1f} s")
-            if self.num_timesteps >= self.next_eval:
-                self.next_eval += int(tr.eval_every)
-                self.evaluate()
-            if self.num_timesteps >= self.next_ckpt:
-                self.next_ckpt += int(tr.checkpoint_every)
-                self.checkpoint()
-            return True
-
-        def flush(self) -> None:
-            _append_rows(out / "episodes.csv", EPISODE_COLUMNS, self.rows)
-            self.rows = []
-
-        def evaluate(self) -> tuple[dict, np.ndarray]:
-            if self.last_eval is not None and self.last_eval[0] == self.num_timesteps:
-                return self.last_eval[1:]
-            vecnorm = self.model.get_vec_normalize_env()
-            policy = numpy_policy(self.model, vecnorm, config)
-            row, feats = evaluate_policy(policy, task, int(tr.eval_laps))
-            row.update(timesteps=self.num_timesteps, wall_s=self.wall())
-            _append_rows(out / "evals.csv", EVAL_COLUMNS, [row])
-            tqdm.write(f"eval at {self.num_timesteps}: bounded {row['bounded']}, laps "
-                       f"{row['laps_completed']}, max e_pos {_fmt(row['max_e_pos'])} m, "
-                       f"e_slip {_fmt(row['max_e_slip'])} rad"
-                       + (f", {row['failure']}" if row["failure"] else ""), file=sys.stderr)
-            if row["score"] > state.get("best_score", -np.inf):
-                state["best_score"] = row["score"]
-                state["best_timesteps"] = self.num_timesteps
-                self.export("policy", feats, row)
-            self.last_eval = (self.num_timesteps, row, feats)
-            return row, feats
-
-        def export(self, name: str, feats: np.ndarray, row: dict) -> None:
-            vecnorm = self.model.get_vec_normalize_env()
-            provenance = dict(provenance_base, timesteps=int(self.num_timesteps),
-                              wall_time_s=round(self.wall(), 1),
-                              selected=name, evaluation=json_ready(row),
-                              created=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
-            policy = numpy_policy(self.model, vecnorm, config, provenance)
-            fixture = make_fixture(self.model, vecnorm, feats, seed=int(self.num_timesteps))
-            save_policy(out / f"{name}.npz", policy, fixture)
-            atomic_write(out / f"{name}.json",
-                         (json.dumps(json_ready(provenance), indent=2) + "\n").encode())
-
-        def checkpoint(self) -> None:
-            self.flush()
-            ckpt = out / "checkpoints"
-            ckpt.mkdir(exist_ok=True)
-            steps = self.num_timesteps
-            self.model.save(ckpt / f"ckpt_{steps}.zip")
-            self.model.get_vec_normalize_env().save(str(ckpt / f"vecnormalize_{steps}.pkl"))
-            state.update(timesteps=steps, wall_time_s=round(self.wall(), 1))
-            atomic_write(out / "state.json", (json.dumps(json_ready(state), indent=2)
-                                              + "\n").encode())
-            plot_learning_curve(out, f"PPO on {task}")
-
-        def _on_training_end(self) -> None:
-            self.bar.close()
-
-    return Callback()
+    return Callback(_CallbackRun(out, task, config, total, state, progress, provenance_base,
+                                 dt))
 
 
 def _fmt(value) -> str:
@@ -417,51 +457,16 @@ def train(task: str, *, timesteps: int | None = None, seed: int = 0, envs: int =
     if resume and not found:
         raise TrainingError(f"--resume: no checkpoint in {out / 'checkpoints'}")
     torch.set_num_threads(1)  # the environments' processes have the other cores
-    ppo = config.ppo
     venv = make_vec_env(task, config, envs, seed)
     state = {"task": task, "seed": seed, "envs": envs, "timesteps": 0, "episodes": 0,
              "wall_time_s": 0.0}
     if found:
-        steps, zip_path, norm_path = found
-        old = json.loads((out / "state.json").read_text()) if (out / "state.json").exists() \
-            else {}
-        if old.get("task", task) != task:
-            raise TrainingError(f"--resume: {out} trains task {old['task']!r}, not {task!r}")
-        if old.get("rl_config_sha256", config.sha256) != config.sha256:
-            print(f"warning: {config.source} changed since the checkpoints were written",
-                  file=sys.stderr)
-        state.update(old)
-        state.update(timesteps=steps, envs=envs, seed=seed)  # this session's
-        state["episodes"] = sum(1 for r in read_csv(out / "episodes.csv")
-                                if int(float(r["timesteps"])) <= steps)
-        _truncate_csv(out / "episodes.csv", steps)
-        _truncate_csv(out / "evals.csv", steps)
-        venv = VecNormalize.load(str(norm_path), venv)
-        venv.training = True
-        model = PPO.load(zip_path, env=venv, device="cpu")
+        venv, model = _resumed_model(out, found, task, config, state, venv, envs, seed,
+                                     (PPO, VecNormalize))
     else:
-        for name in ("episodes.csv", "evals.csv"):
-            (out / name).unlink(missing_ok=True)
-        venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=ppo.clip_obs,
-                            gamma=ppo.gamma)
-        model = PPO("MlpPolicy", venv, learning_rate=ppo.learning_rate,
-                    n_steps=int(ppo.n_steps), batch_size=int(ppo.batch_size),
-                    n_epochs=int(ppo.n_epochs), gamma=ppo.gamma, gae_lambda=ppo.gae_lambda,
-                    clip_range=ppo.clip_range, ent_coef=ppo.ent_coef, vf_coef=ppo.vf_coef,
-                    max_grad_norm=ppo.max_grad_norm, seed=seed, device="cpu", verbose=0,
-                    policy_kwargs={"net_arch": {"pi": ppo.net_arch, "vf": ppo.net_arch},
-                                   "activation_fn": torch.nn.Tanh,
-                                   "log_std_init": ppo.log_std_init})
+        venv, model = _new_model(out, config, venv, seed, (PPO, VecNormalize))
     state["rl_config_sha256"] = config.sha256
-    provenance = {"task": task, "start": "drift", "seed": seed, "envs": envs,
-                  "algorithm": "PPO (stable-baselines3, MlpPolicy)",
-                  "rl_config": str(Path(config.source).name),
-                  "rl_config_sha256": config.sha256,
-                  "rl_settings": json_ready({k: dataclasses.asdict(getattr(config, k))
-                                             for k in ("action", "reward", "episode", "ppo")}),
-                  "observation": list(FEATURES), "versions": library_versions(),
-                  "machine": f"{platform.machine()}, {platform.system()}",
-                  "command_line": command_line}
+    provenance = _policy_provenance(task, seed, envs, config, command_line)
     callback = _callback(out, task, config, total, state, progress, provenance)
     remaining = total - int(model.num_timesteps)
     if remaining > 0:
@@ -478,6 +483,68 @@ def train(task: str, *, timesteps: int | None = None, seed: int = 0, envs: int =
     plot_learning_curve(out, f"PPO on {task}")
     _record_run(out, state)
     return dict(state, final_evaluation=row)
+
+
+def _resumed_model(out: Path, found: tuple[int, Path, Path], task: str, config: RLConfig,
+                   state: dict, venv, envs: int, seed: int, classes: tuple):
+    """(VecNormalize, PPO) loaded from the checkpoint ``found`` (steps, zip, pickle); the
+    run's state (updated in place) and its CSV files cut back to that step count.
+    ``classes``: stable-baselines3's (PPO, VecNormalize), imported by :func:`train`."""
+    PPO, VecNormalize = classes
+    steps, zip_path, norm_path = found
+    old = json.loads((out / "state.json").read_text()) if (out / "state.json").exists() \
+        else {}
+    if old.get("task", task) != task:
+        raise TrainingError(f"--resume: {out} trains task {old['task']!r}, not {task!r}")
+    if old.get("rl_config_sha256", config.sha256) != config.sha256:
+        print(f"warning: {config.source} changed since the checkpoints were written",
+              file=sys.stderr)
+    state.update(old)
+    state.update(timesteps=steps, envs=envs, seed=seed)  # this session's
+    state["episodes"] = sum(1 for r in read_csv(out / "episodes.csv")
+                            if int(float(r["timesteps"])) <= steps)
+    _truncate_csv(out / "episodes.csv", steps)
+    _truncate_csv(out / "evals.csv", steps)
+    venv = VecNormalize.load(str(norm_path), venv)
+    venv.training = True
+    model = PPO.load(zip_path, env=venv, device="cpu")
+    return venv, model
+
+
+def _new_model(out: Path, config: RLConfig, venv, seed: int, classes: tuple):
+    """(VecNormalize, PPO) of a new run (rl.toml [ppo]); the old CSV files removed.
+    ``classes``: stable-baselines3's (PPO, VecNormalize), imported by :func:`train`."""
+    import torch
+
+    PPO, VecNormalize = classes
+    ppo = config.ppo
+    for name in ("episodes.csv", "evals.csv"):
+        (out / name).unlink(missing_ok=True)
+    venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=ppo.clip_obs,
+                        gamma=ppo.gamma)
+    model = PPO("MlpPolicy", venv, learning_rate=ppo.learning_rate,
+                n_steps=int(ppo.n_steps), batch_size=int(ppo.batch_size),
+                n_epochs=int(ppo.n_epochs), gamma=ppo.gamma, gae_lambda=ppo.gae_lambda,
+                clip_range=ppo.clip_range, ent_coef=ppo.ent_coef, vf_coef=ppo.vf_coef,
+                max_grad_norm=ppo.max_grad_norm, seed=seed, device="cpu", verbose=0,
+                policy_kwargs={"net_arch": {"pi": ppo.net_arch, "vf": ppo.net_arch},
+                               "activation_fn": torch.nn.Tanh,
+                               "log_std_init": ppo.log_std_init})
+    return venv, model
+
+
+def _policy_provenance(task: str, seed: int, envs: int, config: RLConfig,
+                       command_line: list[str] | None) -> dict:
+    """The provenance every exported policy of the run starts from."""
+    return {"task": task, "start": "drift", "seed": seed, "envs": envs,
+            "algorithm": "PPO (stable-baselines3, MlpPolicy)",
+            "rl_config": str(Path(config.source).name),
+            "rl_config_sha256": config.sha256,
+            "rl_settings": json_ready({k: dataclasses.asdict(getattr(config, k))
+                                       for k in ("action", "reward", "episode", "ppo")}),
+            "observation": list(FEATURES), "versions": library_versions(),
+            "machine": f"{platform.machine()}, {platform.system()}",
+            "command_line": command_line}
 
 
 def _record_run(out: Path, state: dict) -> None:
