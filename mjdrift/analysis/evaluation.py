@@ -123,10 +123,7 @@ def evaluate(real: Library, ideal: Library, trials: int = 40, seed: int = 0, tab
             "nearest_primitive": PrimitiveSet.from_library(real, "nearest")}
     if table is not None:
         sets["lut_barycenter"] = PrimitiveSet.from_library(real, "table", table=table)
-    boxes = {}
-    for d in DIRECTIONS:
-        P = real.initial_states(d)
-        boxes[d] = np.array([P.min(axis=0), P.max(axis=0)])
+    boxes = _state_boxes(real)
     draws = _draw_trials(trials, seed, boxes)
     results: list[TrialResult] = []
     report: dict = {"trials": trials, "seed": seed, "methods": {},
@@ -135,7 +132,43 @@ def evaluate(real: Library, ideal: Library, trials: int = 40, seed: int = 0, tab
                     "library_calibration": real.provenance.get("calibration"),
                     "noise": noise}
     start_time = time.perf_counter()
-    # One guide per trial, replayed for every method (deterministic): all start alike.
+    guides = _run_guides(draws, trials, params, config, seed, design, noise, progress)
+    for method in METHODS:
+        if method == "lut_barycenter" and table is None:
+            report["methods"][method] = {
+                "error": "no lookup table: build it with `python scripts/calibrate.py`"}
+            continue
+        rows = []
+        for i, (direction, _point) in enumerate(draws):
+            ref = _reference_of(method, direction, ideal, sets, design)
+            row, res = _trial(params, config, design, i, direction, guides[i], method, ref)
+            rows.append(row)
+            if res is None:
+                continue
+            results.append(res)
+            if progress is not None:
+                progress(f"{method} trial {i + 1}/{trials}: success {res.success}, terminal "
+                         f"error {res.terminal_error:.2f}")
+        report["methods"][method] = _method_summary(rows)
+    report["wall_time_s"] = time.perf_counter() - start_time
+    return report, results
+
+
+def _state_boxes(real: Library) -> dict[str, np.ndarray]:
+    """Per direction, the (2, 3) box (low, high) of the real primitives' initial states
+    (r rad/s, beta rad, V m/s)."""
+    boxes = {}
+    for d in DIRECTIONS:
+        P = real.initial_states(d)
+        boxes[d] = np.array([P.min(axis=0), P.max(axis=0)])
+    return boxes
+
+
+def _run_guides(draws: list[tuple[str, np.ndarray]], trials: int, params: Params,
+                config: CalibrationConfig, seed: int, design: Design, noise: bool,
+                progress: Callable[[str], None] | None) -> dict[int, GuideOutcome | str]:
+    """One guide per trial (or why it failed), replayed for every method (deterministic):
+    all methods start alike."""
     guides: dict[int, GuideOutcome | str] = {}
     for i, (direction, point) in enumerate(draws):
         try:
@@ -145,48 +178,51 @@ def evaluate(real: Library, ideal: Library, trials: int = 40, seed: int = 0, tab
             guides[i] = f"guide: {exc}"
         if progress is not None:
             progress(f"guide {i + 1}/{trials}")
-    for method in METHODS:
-        if method == "lut_barycenter" and table is None:
-            report["methods"][method] = {
-                "error": "no lookup table: build it with `python scripts/calibrate.py`"}
-            continue
-        rows = []
-        for i, (direction, _point) in enumerate(draws):
-            if method == "ideal_primitive":
-                def ref(s, d=direction):
-                    return _nearest_ideal(ideal, d, s, design)
-            else:
-                def ref(s, d=direction, m=method):
-                    return sets[m].reference(d, s)
-            guide = guides[i]
-            if isinstance(guide, str):
-                rows.append({"trial": i, "error": guide})  # reported, not dropped
-                continue
-            try:
-                res = _track(params, config, design, i, direction, guide, method, ref,
-                             params.planner.handover_e_slip)
-            except (SimulationError, GuideTimeout) as exc:
-                rows.append({"trial": i, "error": str(exc)})  # reported, not dropped
-                continue
-            results.append(res)
-            rows.append({"trial": i, "direction": direction, "start": res.start.tolist(),
-                         "success": res.success, "terminal_error": res.terminal_error,
-                         "tracking_rmse": res.tracking_rmse})
-            if progress is not None:
-                progress(f"{method} trial {i + 1}/{trials}: success {res.success}, terminal "
-                         f"error {res.terminal_error:.2f}")
-        ok = [r for r in rows if "error" not in r]
-        report["methods"][method] = {
-            "failed_trials": len(rows) - len(ok),
-            "success_rate": float(np.mean([r["success"] for r in ok])) if ok else None,
-            "mean_terminal_error": float(np.mean([r["terminal_error"] for r in ok]))
-            if ok else None,
-            "mean_tracking_rmse": float(np.mean([r["tracking_rmse"] for r in ok]))
-            if ok else None,
-            "trials": rows,
-        }
-    report["wall_time_s"] = time.perf_counter() - start_time
-    return report, results
+    return guides
+
+
+def _reference_of(method: str, direction: str, ideal: Library,
+                  sets: dict[str, PrimitiveSet], design: Design
+                  ) -> Callable[[np.ndarray], Primitive]:
+    """The reference ``method`` gives a start state (r, beta, V) in ``direction``."""
+    if method == "ideal_primitive":
+        def ref(s, d=direction):
+            return _nearest_ideal(ideal, d, s, design)
+    else:
+        def ref(s, d=direction, m=method):
+            return sets[m].reference(d, s)
+    return ref
+
+
+def _trial(params: Params, config: CalibrationConfig, design: Design, i: int, direction: str,
+           guide: GuideOutcome | str, method: str,
+           ref: Callable[[np.ndarray], Primitive]) -> tuple[dict, TrialResult | None]:
+    """(the report's row, the result or None) of trial ``i`` of ``method``: a failed guide
+    or run is reported, not dropped."""
+    if isinstance(guide, str):
+        return {"trial": i, "error": guide}, None
+    try:
+        res = _track(params, config, design, i, direction, guide, method, ref,
+                     params.planner.handover_e_slip)
+    except (SimulationError, GuideTimeout) as exc:
+        return {"trial": i, "error": str(exc)}, None
+    return {"trial": i, "direction": direction, "start": res.start.tolist(),
+            "success": res.success, "terminal_error": res.terminal_error,
+            "tracking_rmse": res.tracking_rmse}, res
+
+
+def _method_summary(rows: list[dict]) -> dict:
+    """A method's success rate and mean errors over its trials that ran, and every row."""
+    ok = [r for r in rows if "error" not in r]
+    return {
+        "failed_trials": len(rows) - len(ok),
+        "success_rate": float(np.mean([r["success"] for r in ok])) if ok else None,
+        "mean_terminal_error": float(np.mean([r["terminal_error"] for r in ok]))
+        if ok else None,
+        "mean_tracking_rmse": float(np.mean([r["tracking_rmse"] for r in ok]))
+        if ok else None,
+        "trials": rows,
+    }
 
 
 def plot_average_example(real: Library, path, direction: str = "ccw_to_cw") -> None:
