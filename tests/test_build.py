@@ -291,7 +291,7 @@ def test_a_design_model_from_a_bicycle_file(tmp_path, quick, other_bicycle):
 
 def test_identification_inside_the_build(tmp_path, quick, other_bicycle, monkeypatch):
     """F != 1 without a file: the design model is identified on the perturbed car (here a
-    stand-in for identify(), which takes a minute; its own tests are elsewhere)."""
+    stand-in for identify_car(), which takes a minute; its own tests are elsewhere)."""
     calls = []
 
     def fake_identify(plan, out_dir, *, bicycle_path, **kwargs):
@@ -300,9 +300,9 @@ def test_identification_inside_the_build(tmp_path, quick, other_bicycle, monkeyp
         shutil.copy(other_bicycle, bicycle_path)
         return {}
 
-    from mjdrift.design import identification
+    from mjdrift.primitives import experiments
 
-    monkeypatch.setattr(identification, "identify", fake_identify)
+    monkeypatch.setattr(experiments, "identify_car", fake_identify)
     report, log = _rerun(tmp_path, quick, friction_scale=1.2)
     assert len(calls) == 1 and calls[0].friction_scale == 1.2
     assert calls[0].params().tyre.friction == pytest.approx(

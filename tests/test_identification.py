@@ -13,6 +13,7 @@ import pytest
 from mjdrift.design import bicycle as bk
 from mjdrift.design import identification as ident
 from mjdrift.params import BICYCLE_FILE
+from mjdrift.primitives import experiments
 from mjdrift.sim.simulator import Simulator
 
 
@@ -132,9 +133,9 @@ def test_dry_run_writes_no_model_file(tmp_path):
     shipped = _sha(BICYCLE_FILE)
     target = tmp_path / "never.toml"
     plan = ident.tiny_plan()
-    results = ident.collect(plan, workers=1, progress=False)
-    main_args = dict(workers=1, bicycle_path=None, progress=False, plot=False,
-                     results=results, log=lambda _msg: None)
+    results = experiments.collect(plan, workers=1, progress=False)
+    main_args = dict(workers=1, bicycle_path=None, plot=False, results=results,
+                     log=lambda _msg: None)
     report = ident.identify(plan, tmp_path, **main_args)
     assert not target.exists() and "bicycle_file" not in report
     assert (tmp_path / "identification.json").exists()

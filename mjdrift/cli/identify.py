@@ -46,10 +46,10 @@ from mjdrift.design.identification import (
     DEFAULT_BETAS,
     DEFAULT_RADII,
     default_plan,
-    identify,
     tiny_plan,
 )
 from mjdrift.params import BICYCLE_FILE
+from mjdrift.primitives.experiments import identify_car
 from mjdrift.resources import is_installed_copy, user_data_dir
 
 PROG = "identify.py"  # the name in messages when not run as `mjdrift identify`
@@ -180,10 +180,10 @@ def _identify(args: argparse.Namespace, plan, out: Path) -> None:
         print(text.replace(staged, str(out)), flush=True)
 
     try:
-        identify(plan, staging, workers=args.workers,
-                 bicycle_path=None if args.dry_run else args.bicycle_out,
-                 fit_inertia=args.fit_inertia, steady_weight=args.steady_weight,
-                 progress=not args.no_progress and sys.stderr.isatty(), log=log)
+        identify_car(plan, staging, workers=args.workers,
+                     bicycle_path=None if args.dry_run else args.bicycle_out,
+                     fit_inertia=args.fit_inertia, steady_weight=args.steady_weight,
+                     progress=not args.no_progress and sys.stderr.isatty(), log=log)
         with interrupts.deferred():
             for name in ("identification.png", "identification.json"):  # the report last
                 if (staging / name).is_file():

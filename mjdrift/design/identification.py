@@ -6,11 +6,12 @@ design model.  The pipeline:
 1. **Vehicle constants from the compiled model** (:func:`vehicle_constants`): mass, composite
    yaw inertia about the vertical axis through the CoM, CoM-to-axle distances, wheel radius;
    limits and gravity from ``params.toml``.  Nothing here is fitted.
-2. **Experiments in MuJoCo** (:func:`collect`): steady drifts held by the sustained-drift
-   controller over a (|beta|, R, direction) grid, and transients (input steps from a steady
-   drift, closed-loop drifts with Ornstein-Uhlenbeck input perturbations, open-loop
-   brake-and-flip manoeuvres).  The logged model inputs are the *actual* steering angle and
-   wheel speed (the actuators lag and delay the commands).  Runs are spread over processes.
+2. **Experiments in MuJoCo** (:func:`mjdrift.primitives.experiments.collect`, kept there
+   because they drive the car with a controller of :mod:`mjdrift.control`): steady drifts
+   held by the sustained-drift controller over a (|beta|, R, direction) grid, and transients
+   (input steps from a steady drift, closed-loop drifts with Ornstein-Uhlenbeck input
+   perturbations, open-loop brake-and-flip manoeuvres).  The logged model inputs are the
+   *actual* steering angle and wheel speed (the actuators lag and delay the commands).
 3. **Fit** (:func:`fit_tyre`) of the tyre parameters B, C, D, E (and optionally a yaw-inertia
    scale) by ``scipy.optimize.least_squares``: equation error of eq. rbV on the transients
    plus the steady-state residual at the measured equilibria, from several starting points.
@@ -42,12 +43,11 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.signal import savgol_filter
 
-from mjdrift.control.sustained import SustainedDriftController
 from mjdrift.design import bicycle as bk
 from mjdrift.files import json_ready
 from mjdrift.geometry import Circle
 from mjdrift.params import PARAMS_FILE, Params, load_params
-from mjdrift.sim.simulator import CAR_FILE, CHASSIS, SCENE_FILE, SimulationError, Simulator
+from mjdrift.sim.simulator import CAR_FILE, CHASSIS, SCENE_FILE, Simulator
 
 __all__ = [
     "SLIP_EPS",
@@ -61,8 +61,6 @@ __all__ = [
     "default_plan",
     "tiny_plan",
     "scaled_friction",
-    "run_experiment",
-    "collect",
     "SteadyPoint",
     "steady_point",
     "TransientData",
@@ -381,247 +379,6 @@ def tiny_plan(params_path: str | None = None, friction_scale: float = 1.0) -> Pl
     trans = (TransientSpec("step", 1.0, 1.0, "ccw", channel="omega", size=25.0, settle=2.0,
                            duration=1.5),)
     return Plan(eqs, trans, params_path, friction_scale)
-
-
-# --------------------------------------------------------------------------------------------
-# Running experiments (in worker processes)
-# --------------------------------------------------------------------------------------------
-
-# One simulator per process, parameter file and friction scale.
-_SIMS: dict[tuple[str | None, float], Simulator] = {}
-
-
-def _simulator(params_path: str | None, friction_scale: float = 1.0) -> Simulator:
-    key = (params_path, friction_scale)
-    sim = _SIMS.get(key)
-    if sim is None:
-        sim = Simulator(scaled_friction(load_params(params_path), friction_scale))
-        _SIMS[key] = sim
-    return sim
-
-
-def _start_drift(sim: Simulator, beta: float, radius: float, direction: str, grip: float
-                 ) -> SustainedDriftController:  # fmt: skip
-    """Reset ``sim`` straight into a drift on a circle centred at the origin; return the
-    controller that holds it.  Speed from the point-mass rule V^2 / R = grip g, ``grip`` the
-    lateral acceleration / g the caller believes the car has (the controller adapts it)."""
-    p = sim.params
-    circle = Circle((0.0, 0.0), radius, direction)
-    ctl = SustainedDriftController(p, circle, beta, sim.wheel_radius)
-    s = circle.beta_sign
-    beta0 = circle.beta_ref(beta)
-    mu = grip
-    v = math.sqrt(mu * p.sim.gravity * radius)
-    chi = -s * math.pi / 2  # velocity direction at (R, 0): tangent in the circle's sense
-    w = ctl.feedforward_omega(v)
-    sim.reset((radius, 0.0, chi - beta0), (v * math.cos(chi), v * math.sin(chi), -s * v / radius),
-              wheel_speed=w, command=(-s * p.sustained.steer_ff, w))
-    ctl.reset(alat=mu * p.sim.gravity)
-    return ctl
-
-
-class _Logger:
-    """Per-control-step log: time, reduced state, actual and commanded inputs, circle errors."""
-
-    def __init__(self, sim: Simulator):
-        self.sim = sim
-        self.rows: list[list[float]] = []
-
-    def log(self, command: tuple[float, float], errors: tuple[float, float, float]) -> None:
-        ph = self.sim.physics
-        r, beta, v = self.sim.reduced_state()
-        self.rows.append([self.sim.time, r, beta, v, float(ph.steer_angles().mean()),
-                          float(ph.wheel_speeds().mean()), command[0], command[1], *errors])
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        a = np.array(self.rows, dtype=float).reshape(-1, 11)
-        return {"t": a[:, 0], "state": a[:, 1:4], "inputs": a[:, 4:6], "command": a[:, 6:8],
-                "errors": a[:, 8:11]}
-
-
-def run_experiment(spec: EquilibriumSpec | TransientSpec, params_path: str | None = None,
-                   friction_scale: float = 1.0, grip: float | None = None) -> dict[str, Any]:
-    """Run one experiment in this process's simulator (``params_path``, tyre friction times
-    ``friction_scale``), its drifts started at lateral acceleration ``grip`` g (None: the
-    parameter file's friction); returns a picklable result dict with ``name``, ``spec``,
-    ``kind``, the log arrays (see :class:`_Logger`) and ``stopped`` (why a run ended early,
-    or None)."""
-    sim = _simulator(params_path, friction_scale)
-    if grip is None:
-        grip = load_params(params_path).tyre.friction
-    if isinstance(spec, EquilibriumSpec):
-        out = _run_equilibrium(sim, spec, grip)
-    else:
-        out = _run_transient(sim, spec, grip)
-    out.update(name=spec.name, spec=dataclasses.asdict(spec),
-               kind="equilibrium" if isinstance(spec, EquilibriumSpec) else spec.kind)
-    return out
-
-
-def _errors(ctl: SustainedDriftController) -> tuple[float, float, float]:
-    st = ctl.status
-    return (st.e_slip, st.e_pos, st.e_dir)
-
-
-def _run_equilibrium(sim: Simulator, spec: EquilibriumSpec, grip: float) -> dict[str, Any]:
-    ctl = _start_drift(sim, spec.beta, spec.radius, spec.direction, grip)
-    log = _Logger(sim)
-    stopped = None
-    try:
-        for _ in range(int(round(spec.duration / sim.control_dt))):
-            cmd = ctl(sim.measured)
-            sim.step(*cmd)
-            log.log(cmd, _errors(ctl))
-    except SimulationError as exc:
-        stopped = f"simulation failed: {exc}"
-    return {**log.arrays(), "stopped": stopped}
-
-
-def _ou_step(x: float, tau: float, sd: float, dt: float, rng: np.random.Generator) -> float:
-    # Exact discretisation of dx = -x/tau dt + sd sqrt(2/tau) dW: stationary std is sd.
-    a = math.exp(-dt / tau)
-    return a * x + sd * math.sqrt(1.0 - a * a) * rng.standard_normal()
-
-
-def _run_transient(sim: Simulator, spec: TransientSpec, grip: float) -> dict[str, Any]:
-    dt = sim.control_dt
-    ctl = _start_drift(sim, spec.beta, spec.radius, spec.direction, grip)
-    rng = np.random.default_rng(spec.seed)
-    log = _Logger(sim)
-    n_settle = int(round(spec.settle / dt))
-    n_pre = int(round(spec.pre / dt))
-    n_run = int(round(spec.duration / dt))
-    recent: list[tuple[float, float]] = []
-    stopped = None
-
-    def advance(cmd: tuple[float, float], record: bool) -> bool:
-        sim.step(*cmd)
-        if record:
-            log.log(cmd, _errors(ctl))
-        _r, beta, v = sim.reduced_state()
-        return v >= V_MIN and abs(beta) <= BETA_MAX
-
-    try:
-        for k in range(n_settle):
-            cmd = ctl(sim.measured)
-            recent = (recent + [cmd])[-50:]
-            advance(cmd, record=k >= n_settle - n_pre)
-        if spec.kind == "step":
-            delta0, omega0 = np.mean(recent, axis=0)
-            into = -float(Circle((0, 0), 1.0, spec.direction).beta_sign)  # +1 ccw: left turn
-            if spec.channel == "delta":
-                cmd = (delta0 + into * spec.size, omega0)
-            else:
-                cmd = (delta0, omega0 + spec.size)
-            for _ in range(n_run):
-                if not advance(cmd, True):
-                    stopped = "left the drift region"
-                    break
-        elif spec.kind == "ou":
-            ed = ew = 0.0
-            n_retarget = max(1, int(round(spec.retarget / dt)))
-            for k in range(n_run):
-                if k and k % n_retarget == 0:
-                    # A new target forces a transient between drifts; same centre.
-                    beta_ref = float(rng.uniform(0.7, 1.2))
-                    radius = float(rng.uniform(0.8, 1.5))
-                    ctl.set_target(Circle((0.0, 0.0), radius, spec.direction), beta_ref)
-                ed = _ou_step(ed, spec.tau, spec.sd_delta, dt, rng)
-                ew = _ou_step(ew, spec.tau, spec.sd_omega, dt, rng)
-                d, w = ctl(sim.measured)
-                if not advance((d + ed, w + ew), True):
-                    stopped = "left the drift region"
-                    break
-        else:  # flip
-            stopped = _run_flip(sim, spec, ctl, rng, advance, grip)
-    except SimulationError as exc:
-        stopped = f"simulation failed: {exc}"
-    return {**log.arrays(), "stopped": stopped}
-
-
-def _run_flip(sim: Simulator, spec: TransientSpec, ctl: SustainedDriftController,
-              rng: np.random.Generator, advance: Callable[[tuple[float, float], bool], bool],
-              grip: float) -> str | None:  # fmt: skip
-    """Inertia-drift-like manoeuvre (the shape of the paper's optimal primitives): near-lock
-    braking while the yaw rate reverses, a throttle burst with steering towards the new turn,
-    then the sustained controller on a circle of the other direction through the car."""
-    dt = sim.control_dt
-    # Steering sign of the new turn (+1 left); the new sideslip has the opposite sign.
-    into_new = float(Circle((0, 0), 1.0, spec.direction).beta_sign)
-    t_brake = float(rng.uniform(0.1, 0.35))
-    t_throttle = float(rng.uniform(0.3, 0.8))
-    brake = (into_new * float(rng.uniform(-0.2, 0.45)), float(rng.uniform(0.0, 30.0)))
-    throttle = (into_new * float(rng.uniform(-0.1, 0.35)), float(rng.uniform(60.0, 130.0)))
-    n_total = int(round(spec.duration / dt))
-    k = 0
-    for phase, (cmd, seconds) in enumerate(((brake, t_brake), (throttle, t_throttle))):
-        for _ in range(int(round(seconds / dt))):
-            if k >= n_total or not advance(cmd, True):
-                return "left the drift region"
-            k += 1
-            # Hand over once the sideslip has built up the other way (as the entry does).
-            if phase == 1 and -into_new * sim.reduced_state()[1] >= FLIP_HANDOVER_BETA:
-                break
-    new_dir = "cw" if spec.direction == "ccw" else "ccw"
-    x, y, psi, xd, yd, _ = sim.full_state()
-    v = math.hypot(xd, yd)
-    radius = float(np.clip(v * v / (grip * sim.params.sim.gravity), 0.6, 1.5))
-    chi = math.atan2(yd, xd)
-    side = 1.0 if new_dir == "ccw" else -1.0  # ccw circle centre lies left of the velocity
-    centre = (x - side * radius * math.sin(chi), y + side * radius * math.cos(chi))
-    ctl.set_target(Circle(centre, radius, new_dir), spec.beta)
-    ctl.reset()
-    while k < n_total:
-        if not advance(ctl(sim.measured), True):
-            return "left the drift region"
-        k += 1
-    return None
-
-
-def collect(plan: Plan, workers: int = 2, progress: bool = True) -> list[dict[str, Any]]:
-    """Run every experiment of ``plan`` (longest first, over ``workers`` processes) and return
-    the results in plan order.  ``workers`` <= 1 runs in this process.
-
-    The equilibria run first, started at the plan's :attr:`Plan.prior_grip`; the transients
-    then start at the grip those equilibria measured (:func:`measured_grip`), so a car with
-    less or more grip than its parameter file says is driven at its own speeds."""
-    from tqdm import tqdm
-
-    params = plan.params()
-    results: dict[int, dict[str, Any]] = {}
-    n_eq = len(plan.equilibria)
-    bar = tqdm(total=len(plan.specs), desc="MuJoCo experiments", unit="run",
-               disable=not progress)
-    pool = None
-    try:
-        if workers > 1:
-            # spawn: a fresh interpreter per worker, no forked MuJoCo/CasADi state.
-            pool = multiprocessing.get_context("spawn").Pool(workers)
-        stages = ((0, plan.equilibria), (n_eq, plan.transients))
-        grip = plan.prior_grip
-        for offset, specs in stages:
-            if offset:  # the transients: at the grip the equilibria measured
-                points = [steady_point(results[i], params.steering.max_angle,
-                                       params.sim.control_dt) for i in range(n_eq)]
-                grip = measured_grip(points, params.sim.gravity) or plan.prior_grip
-            order = sorted(range(len(specs)), key=lambda k: -specs[k].sim_seconds)
-            jobs = [(offset + k, specs[k], plan.params_path, plan.friction_scale, grip)
-                    for k in order]
-            done = map(_run_indexed, jobs) if pool is None else pool.imap_unordered(
-                _run_indexed, jobs)
-            for i, res in done:
-                results[i] = res
-                bar.update()
-    finally:
-        if pool is not None:
-            pool.terminate()
-        bar.close()
-    return [results[i] for i in sorted(results)]
-
-
-def _run_indexed(job: tuple[int, Any, str | None, float, float]) -> tuple[int, dict[str, Any]]:
-    i, spec, path, friction_scale, grip = job
-    return i, run_experiment(spec, path, friction_scale, grip)
 
 
 def measured_grip(points: Sequence[SteadyPoint], gravity: float) -> float | None:
@@ -1194,24 +951,20 @@ def identify(
     fit_inertia: bool = False,
     steady_weight: float = 1.0,
     starts: Sequence[dict[str, float]] | None = None,
-    progress: bool = True,
     plot: bool = True,
-    results: list[dict[str, Any]] | None = None,
+    results: list[dict[str, Any]],
+    simulation_s: float = 0.0,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """Run ``plan`` in MuJoCo, fit the tyre, evaluate, write ``identification.json`` (and
-    ``identification.png``) into ``out_dir``, and the fitted model to ``bicycle_path`` (skipped
-    when None).  ``results`` reuses experiments already run.  Returns the report (the json)."""
-    t0 = time.perf_counter()
+    """Fit the tyre to ``results`` (``plan``'s experiments, run by
+    :func:`mjdrift.primitives.experiments.collect` in ``simulation_s`` s), evaluate, write
+    ``identification.json`` (and ``identification.png``) into ``out_dir``, and the fitted model
+    to ``bicycle_path`` (skipped when None).  Returns the report (the json)."""
+    t0 = time.perf_counter() - simulation_s
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     vc, dt = _plan_vehicle(plan, log)
-    if results is None:
-        t_sim = time.perf_counter()
-        results = collect(plan, workers=workers, progress=progress)
-        sim_wall = time.perf_counter() - t_sim
-    else:
-        sim_wall = 0.0
+    sim_wall = simulation_s
     points, grip = _steady_points(plan, results, vc, dt, log)
     data = transient_data(results, dt)
     train, val = _split(data)

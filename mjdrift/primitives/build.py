@@ -3,8 +3,8 @@ optimisation) -> calibration on the MuJoCo car -> library on disk -> lookup tabl
 
 **Design model.** The packaged ``bicycle.toml``; or ``bicycle`` (a file written by ``mjdrift
 identify``); or, for a car with ``friction_scale`` != 1 and no file, the model identified on
-that car in this build (:func:`mjdrift.design.identification.identify` on the perturbed car, into
-``<out>/identification/``, reused on resume while the car and the plan are the same). The
+that car in this build (:func:`mjdrift.primitives.experiments.identify_car` on the perturbed
+car, into ``<out>/identification/``, reused on resume while the car and the plan are the same). The
 friction scale changes only the MuJoCo car (params.toml tyre friction times F): nothing
 multiplies the design model or the calibration settings by it.
 
@@ -390,10 +390,10 @@ def _identified_design(out: Path, friction_scale: float, params: Params, resume:
     log(f"design model: identifying the car with {friction_scale:g} x the tyre friction "
         f"(mjdrift identify's plan; about a minute on 2 cores) into {where}")
     record_path.unlink(missing_ok=True)
-    from mjdrift.design import identification
+    from mjdrift.primitives import experiments
 
-    identification.identify(plan, where, workers=workers, bicycle_path=bicycle_path,
-                            progress=progress, log=lambda text: log("  " + text))
+    experiments.identify_car(plan, where, workers=workers, bicycle_path=bicycle_path,
+                             progress=progress, log=lambda text: log("  " + text))
     sha = file_sha256(bicycle_path)
     _atomic_json(record_path, {"identified_on": identified_on, "bicycle_sha256": sha})
     return DesignModel(load_bicycle(bicycle_path), IDENTIFIED, str(bicycle_path), sha,
