@@ -17,7 +17,8 @@ import importlib
 
 __all__ = ["load", "run", "controllers", "Episode", "Summary", "StartState"]
 
-_LAZY = {"load": ("mjdrift.sim.env", "load"), "StartState": ("mjdrift.sim.env", "StartState"),
+_LAZY = {"load": ("mjdrift.control.environment", "load"),
+         "StartState": ("mjdrift.sim.car", "StartState"),
          "run": ("mjdrift.analysis.runner", "run"),
          "Episode": ("mjdrift.analysis.runner", "Episode"),
          "Summary": ("mjdrift.analysis.runner", "Summary")}
@@ -41,7 +42,8 @@ def _register_gymnasium() -> None:
         return
     for env_id, task in GYM_IDS.items():
         if env_id not in gymnasium.registry:
-            gymnasium.register(env_id, entry_point="mjdrift.sim.gym:DriftEnv",
+            gymnasium.register(env_id,
+                               entry_point="mjdrift.control.environment:gym_environment",
                                kwargs={"task": task})
 
 

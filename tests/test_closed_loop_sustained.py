@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from mjdrift.analysis.runner import run_episode
-from mjdrift.sim.env import LapCounter
+from mjdrift.sim.recorder import LapCounter
 from mjdrift.tasks import load_task
 
 LAPS = 3

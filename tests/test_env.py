@@ -13,7 +13,9 @@ from gymnasium.utils.env_checker import check_env
 
 import mjdrift
 from mjdrift.control.sustained import SustainedDriftController
-from mjdrift.sim.env import STATE_SIZE, DriftTask, StartState
+from mjdrift.sim.car import StartState
+from mjdrift.sim.env import DriftTask
+from mjdrift.sim.recorder import STATE_SIZE, Recorder
 from mjdrift.sim.gym import OBSERVATION, flatten
 from mjdrift.sim.physics import CarPhysics
 
@@ -59,14 +61,16 @@ def test_specs_name_units_and_limits():
 
 def test_observation_is_the_estimate_under_noise_and_the_log_the_truth():
     env = mjdrift.load("circle", start="drift", noise=True, seed=1)
+    task: DriftTask = env.task
+    task.recorder = Recorder(task.task)
     ts = env.reset()
     for _ in range(20):
         ts = env.step([0.1, 100.0])
-    task: DriftTask = env.task
-    assert not np.allclose(ts.observation["state"][:2], task.true[:2], atol=1e-6)
-    assert np.allclose(ts.observation["state"][:2], task.true[:2], atol=0.05)
-    log = task.log()
-    assert np.array_equal(np.array(task.record.states[-STATE_SIZE:][:2]),
+    true = task.sensor.true
+    assert not np.allclose(ts.observation["state"][:2], true[:2], atol=1e-6)
+    assert np.allclose(ts.observation["state"][:2], true[:2], atol=0.05)
+    log = task.recorder.log()
+    assert np.array_equal(np.array(task.recorder.record.states[-STATE_SIZE:][:2]),
                           [log["x"][-1], log["y"][-1]])
 
 

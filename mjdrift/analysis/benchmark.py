@@ -146,8 +146,8 @@ _clock_ns = time.perf_counter_ns
 
 
 class TimedDriver:
-    """Wraps a driver of :mod:`mjdrift.control.driver` and records the wall time (ns) of every call
-    and the mode it was made in; everything else is the wrapped driver's.
+    """Wraps a driver (:class:`mjdrift.control.controllers.Driver`) and records the wall time
+    (ns) of every call and the mode it was made in; everything else is the wrapped driver's.
 
     A planner's primitive set (``driver.primitives``) is instrumented too: the queries of
     ``predict`` are recorded (``queries``: (direction, reduced state)) and the calls of

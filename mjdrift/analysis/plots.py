@@ -1,6 +1,6 @@
 """Figures of an episode: the driven path over the target circles, and the errors over time.
 
-Inputs are a task and an episode log (the columns of :data:`mjdrift.sim.env.LOG_COLUMNS`:
+Inputs are a task and an episode log (the columns of :data:`mjdrift.sim.recorder.LOG_COLUMNS`:
 world-frame positions in m, errors in m and rad, time in s). Colours follow the paper's
 figures: target circles grey, entry thin dark grey, sustained drift blue, inertia drift red.
 """

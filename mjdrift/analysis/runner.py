@@ -1,8 +1,9 @@
 """One run API: ``run(env, controller, laps=N) -> Episode``, for any controller.
 
 The loop is the environment's: ``timestep = env.reset()``, then ``env.step(controller(
-timestep))`` until the episode ends (laps done, failure, time limit). A controller that plans
-its own switches has them passed to the task (:meth:`mjdrift.sim.env.DriftTask.report`). The
+timestep))`` until the episode ends (laps done, failure, time limit), with a
+:class:`~mjdrift.sim.recorder.Recorder` attached to the task. A controller that plans its own
+switches has them passed to the task (:meth:`mjdrift.sim.env.DriftTask.report`). The
 :class:`Episode` holds the log (the true state, errors against the circle targeted at each
 sample), the controller's events, the summary (:class:`Summary`, the content of
 ``summary.json``) and what a video needs; :meth:`Episode.save` writes the outputs.
@@ -32,10 +33,11 @@ from tqdm import tqdm
 
 from mjdrift import interrupts
 from mjdrift.analysis.metrics import off_circle, summarize
-from mjdrift.control.driver import ModeEvent
+from mjdrift.control.controllers import ModeEvent
 from mjdrift.control.entry import EntryError
 from mjdrift.files import atomic_path, atomic_write, file_sha256, json_ready, package_version
-from mjdrift.sim.env import LOG_COLUMNS, DriftTask
+from mjdrift.sim.env import DriftTask, recorder_for
+from mjdrift.sim.recorder import LOG_COLUMNS
 from mjdrift.tasks import Task
 
 LOG_FORMAT_VERSION = 1
@@ -114,7 +116,7 @@ class RunInterrupted(KeyboardInterrupt):
 
 @dataclass
 class Episode:
-    """One run: log columns (:data:`mjdrift.sim.env.LOG_COLUMNS`), the controller's events, the
+    """One run: log columns (:data:`mjdrift.sim.recorder.LOG_COLUMNS`), the controller's events, the
     summary, and the MuJoCo qpos at the video rate (``frames`` rows at ``frame_times`` s) for
     rendering without a second simulation."""
 
@@ -216,7 +218,7 @@ def run_config(drift_task: DriftTask, physics, command_line: Sequence[str] | Non
         "actuator_delay_s": {"steering": params.steering.delay if delay is None else delay,
                              "drive": params.drive.delay if delay is None else delay},
         "noise": drift_task.noise,
-        "seed": drift_task.seed,
+        "seed": drift_task.sensor.seed,
         "max_time_s": drift_task.max_time,
         "library": None,
         "params_file": params.source,
@@ -272,7 +274,7 @@ def run(env, controller, *, laps: int | None = None, max_time: float | None = No
         task.max_time = max_time
     elif task.max_time is None:
         task.max_time = task.settings.episode.max_time(task.laps, len(task.task.circles))
-    task.record_frames = record_frames
+    task.recorder = recorder_for(task.task, task.settings, record_frames)
 
     physics = env.physics
     clock = [time.perf_counter()]  # the wall time counts from the start of the first step
@@ -283,7 +285,7 @@ def run(env, controller, *, laps: int | None = None, max_time: float | None = No
         with interrupts.deferred():
             signum = _loop(env, task, controller, progress, clock)
     except KeyboardInterrupt as exc:  # without a command's handling: a plain Ctrl-C
-        if not hasattr(task, "record"):
+        if task.recorder.record is None:
             raise  # interrupted before the episode existed: nothing to summarise
         signum = getattr(exc, "signum", None) or interrupts.take()
         _interrupted(task, physics, signum)
@@ -306,7 +308,7 @@ def _loop(env, task: DriftTask, controller, progress: bool, clock: list[float]) 
         if callable(reset):
             reset(env)
     except Exception as exc:  # e.g. a drift start that never settles, a controller's reset
-        if not hasattr(task, "record"):
+        if task.recorder.record is None:
             raise  # the episode never began: no summary to write
         task.fail(f"start failed: {type(exc).__name__}: {exc}")
         return interrupts.take()
@@ -349,7 +351,7 @@ def _loop(env, task: DriftTask, controller, progress: bool, clock: list[float]) 
             if t - shown >= 0.5:
                 bar.update(round(t - shown, 2))
                 shown = t
-                lap = task.record.laps[-1]
+                lap = task.recorder.record.laps[-1]
                 bar.set_postfix_str(f"{task.mode}, lap {lap}/{task.laps}" if lap else task.mode)
     finally:
         bar.close()
@@ -366,13 +368,14 @@ def _episode(env, controller, wall: float, command_line,
     """The Episode of the task's records; ``interrupted``: False, or the signal (None for a
     plain KeyboardInterrupt) that stopped the run."""
     task: DriftTask = env.task
-    task.record.truncate()  # an exception mid-step may have left one list a sample longer
-    log = task.log()
+    rec = task.recorder.record
+    rec.truncate()  # an exception mid-step may have left one list a sample longer
+    log = task.recorder.log()
     config = run_config(task, env.physics, command_line,
                         dict(getattr(controller, "config", None)
                              or {"controller": type(controller).__name__}))
     summary = summarize(log, task=task.task.name, laps_requested=task.laps,
-                        laps_completed=task.counter.completed, failure=task.failure,
+                        laps_completed=task.recorder.laps.completed, failure=task.failure,
                         wall_time=wall, config=config, settings=task.settings)
     events = list(getattr(controller, "events", []) or [])
     transitions = getattr(controller, "transitions", None)
@@ -388,7 +391,6 @@ def _episode(env, controller, wall: float, command_line,
                       interrupted=None if interrupted is False else {
                           "signal": interrupts.signal_name(interrupted), "during": "the run",
                           "sim_time_s": summary["sim_time_s"]})
-    rec = task.record
     frames = np.array(rec.frames) if rec.frames else np.zeros((0, env.physics.raw_model.nq))
     return Episode(task.task, log, events, summary, env.physics.raw_model,
                    np.array(rec.frame_times), frames,
@@ -404,9 +406,10 @@ def run_episode(task: Task, laps: int, *, params=None, perturbation=None, noise:
                 start: str = "rest") -> Episode:
     """:func:`run` on a new environment of ``task`` with the project's controller
     ``controller`` (``library``, ``reference`` for the planner), or with ``driver`` (a driver
-    object of :mod:`mjdrift.control.driver`, recorded under the ``controller`` name)."""
+    object of :mod:`mjdrift.control.controllers`' driver interface, recorded under the
+    ``controller`` name)."""
     from mjdrift.control.controllers import DriverController, make
-    from mjdrift.sim.env import make_environment
+    from mjdrift.control.environment import make_environment
     from mjdrift.sim.physics import Perturbation
 
     perturbation = perturbation if perturbation is not None else Perturbation()

@@ -270,10 +270,10 @@ def run_sample(sample: Sample, save_dir: str | None = None) -> Row:
     try:
         import mjdrift.control.controllers as controllers
         from mjdrift.analysis.runner import run
+        from mjdrift.control.environment import make_environment
         from mjdrift.control.planner_variants import variant_overlay
         from mjdrift.params import load_params
         from mjdrift.run_settings import load_metrics_config
-        from mjdrift.sim.env import make_environment
         from mjdrift.sim.physics import Perturbation
         from mjdrift.tasks import load_task
 

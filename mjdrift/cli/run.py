@@ -216,10 +216,10 @@ def _main(argv: list[str], prog: str) -> int:
 
     from mjdrift.cli.overrides import build_overlay, merge_overlays
     from mjdrift.control import controllers
+    from mjdrift.control.environment import make_environment
     from mjdrift.control.planner_variants import planner_overlay
     from mjdrift.params import ParameterError, load_params
     from mjdrift.run_settings import load_metrics_config
-    from mjdrift.sim.env import make_environment
     from mjdrift.sim.physics import Perturbation
     from mjdrift.tasks import TaskError, load_task
 

@@ -1,6 +1,6 @@
 """Baselines for consecutive drift without the primitive planner (issue 7, paper section V).
 
-Two drivers with the interface of :mod:`mjdrift.control.driver` (``__call__(state, t) -> (delta,
+Two drivers (:class:`mjdrift.control.controllers.Driver`: ``__call__(state, t) -> (delta,
 omega)``, ``mode``, ``target_index``, ``events``, ``transitions``, ``busy``):
 
 - ``no_planner`` (:class:`NoPlannerDriver`): the entry manoeuvre, then the sustained-drift
@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mjdrift.control.driver import ModeEvent
+from mjdrift.control.controllers import ModeEvent
 from mjdrift.control.entry import EntryManoeuvre
 from mjdrift.control.model_inversion import InversionGains, ModelInversionController
 from mjdrift.control.settle import SettleMonitor

@@ -1,28 +1,31 @@
-"""Controllers as plug-ins: anything that maps a dm_env ``TimeStep`` to an action.
+"""The controller contract, and the project's controllers as plug-ins.
 
-A controller is any callable ``controller(timestep) -> (delta, omega)`` (rad, rad/s), with an
-optional ``reset(env)`` called at the start of each episode. The observation it gets is
-:class:`mjdrift.sim.env.DriftTask`'s (``state``, ``reduced``, ``errors``, ``target``, ...).
+A controller (:class:`Controller`) is any callable ``controller(timestep) -> (delta, omega)``:
+front wheel angle (rad, + left) and wheel speed (rad/s) from a dm_env ``TimeStep`` whose
+observation is :class:`mjdrift.sim.env.DriftTask`'s (``state``, ``reduced``, ``errors``,
+``target``, ...), with an optional ``reset(env)`` called at the start of each episode.
 
-A controller that plans its own switches may also expose ``mode`` ("entry", "sustained",
-"inertia"), ``target_index`` (its target circle), ``busy`` (a transition still being judged)
-and ``events`` (:class:`~mjdrift.control.driver.ModeEvent`);
-:func:`mjdrift.analysis.runner.run` passes them to the task, so the log, laps and metrics
-follow them. The project's controllers are built by :func:`make`::
+A controller that plans its own switches (:class:`SwitchingController`) also exposes ``mode``
+("entry", "sustained", "inertia"), ``target_index`` (its target circle), ``busy`` (a transition
+still being judged) and ``events`` (:class:`ModeEvent`); :func:`mjdrift.analysis.runner.run`
+passes them to the task, so the log, laps and metrics follow them. The project's controllers
+are built by :func:`make`::
 
     controller = mjdrift.controllers.make("planner", reference="table")
+
+Inside, most of them are *drivers* (:class:`Driver`, ``driver(measured_state, t)``) behind the
+:class:`DriverController` adapter; that interface is the project's own, not the contract.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
-from mjdrift.control.driver import Driver, ModeEvent
-from mjdrift.control.single_circle import SingleCircleDriver
 from mjdrift.params import Params
 from mjdrift.tasks import Task
 
@@ -38,16 +41,58 @@ CONTROLLERS = {
 DRIVERS = ("planner", "no_planner", "model_inversion")
 
 
-class Controller(Protocol):
-    """What :func:`mjdrift.analysis.runner.run` drives the environment with (module docstring)."""
+@dataclass(frozen=True)
+class ModeEvent:
+    """A switch of a controller: at time ``t`` (s) it entered ``mode`` on circle ``target``,
+    for ``reason``; ``data`` holds what it predicted or measured there (JSON-ready)."""
 
-    def __call__(self, timestep) -> Any: ...
+    t: float
+    mode: str
+    target: int
+    reason: str
+    data: dict = field(default_factory=dict)
+
+
+class Controller(Protocol):
+    """What :func:`mjdrift.analysis.runner.run` drives the environment with: ``(delta,
+    omega)`` (rad, rad/s) for a ``TimeStep``; ``reset(env)``, if it has one, is called at
+    each episode's start (after ``env.reset()``)."""
+
+    def __call__(self, timestep) -> Sequence[float]: ...
+
+
+class SwitchingController(Controller, Protocol):
+    """A controller that plans its own switches: the run passes its mode, target and whether
+    a transition is still being judged to the task before every step."""
+
+    mode: str  # "entry", "sustained" or "inertia"
+    target_index: int  # index into task.circles of the circle it targets
+    busy: bool
+    events: list[ModeEvent]
+
+
+class Driver(Protocol):
+    """The project's controllers inside :class:`DriverController` (internal):
+    ``driver(measured_state, t) -> (delta, omega)`` on the world-frame full state (x, y, psi,
+    xdot, ydot, psidot) it sees, SI units, t in s, with the attributes of
+    :class:`SwitchingController` (``busy`` optional)."""
+
+    mode: str
+    target_index: int
+    events: list[ModeEvent]
+
+    def __call__(self, state: np.ndarray, t: float) -> tuple[float, float]: ...
+
+    def begin_in_drift(self, state: np.ndarray, t: float,
+                       command: tuple[float, float]) -> None:
+        """Start in the settled sustained drift on circle 0 the car is in (the environment's
+        ``start="drift"``), holding ``command``, instead of with the entry from rest."""
 
 
 class DriverController:
-    """A project driver (``driver(measured_state, t) -> (delta, omega)``, with mode, target
-    and events) as a controller; the driver is built for the environment's task at
-    :meth:`reset` by ``build(task, params, wheel_radius, settle_filter)``."""
+    """A :class:`Driver` as a :class:`SwitchingController`; the driver is built for the
+    environment's task at :meth:`reset` by ``build(task, params, wheel_radius,
+    settle_filter)``."""
 
     def __init__(self, name: str, build: Callable[..., Driver], config: dict | None = None):
         self.name = name
@@ -60,7 +105,8 @@ class DriverController:
         self.driver = self._build(task.task, task.params, env.physics.wheel_radius,
                                   task.settings.window.settle_filter)
         if task.start == "drift":  # already drifting on circle 0: no entry
-            self.driver.begin_in_drift(task.measured, env.physics.time_s, task.command)
+            self.driver.begin_in_drift(task.sensor.measured, env.physics.time_s,
+                                       task.car.command)
 
     def __call__(self, timestep) -> tuple[float, float]:
         obs = timestep.observation
@@ -129,6 +175,8 @@ def make_driver(task: Task, params: Params, wheel_radius: float,
 
         return make_baseline_driver(controller, task, params, wheel_radius, settle_filter)
     if len(task.circles) == 1:
+        from mjdrift.control.single_circle import SingleCircleDriver
+
         return SingleCircleDriver(task, params, wheel_radius, settle_filter)
     from mjdrift.control.planner import PlannerDriver
     from mjdrift.control.tracking import load_tracking_gains
@@ -164,7 +212,7 @@ def make(name: str = "planner", *, library: str | Path | None = None,
     library = Path(library) if library is not None else None
     if name == "sustained":
         def build(task, params, wheel_radius, settle_filter):
-            from mjdrift.tasks import Task
+            from mjdrift.control.single_circle import SingleCircleDriver
 
             single = Task(f"{task.name}[0]", task.radius, task.circles[:1], task.beta_ref,
                           task.start)

@@ -1,6 +1,6 @@
 """The primitive-based planner: the finite-state machine of the paper's Fig. 4.
 
-Modes (the driver interface of :mod:`mjdrift.control.driver`):
+Modes (the driver interface of :class:`mjdrift.control.controllers.Driver`):
 
 - ``entry``: the guide manoeuvre from rest onto circle 0, until the drift there has settled;
 - ``sustained`` on circle k: the sustained-drift controller. Once the car has done ``dwell``
@@ -34,7 +34,7 @@ import math
 
 import numpy as np
 
-from mjdrift.control.driver import ModeEvent
+from mjdrift.control.controllers import ModeEvent
 from mjdrift.control.entry import EntryManoeuvre
 from mjdrift.control.settle import SettleMonitor
 from mjdrift.control.tracking import PrimitiveTracker, TrackingGains

@@ -1,11 +1,11 @@
 """Entry manoeuvre from rest, then sustained drift on a task's only circle (a driver: see
-:mod:`mjdrift.control.driver`)."""
+:class:`mjdrift.control.controllers.Driver`)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from mjdrift.control.driver import ModeEvent
+from mjdrift.control.controllers import ModeEvent
 from mjdrift.control.entry import EntryManoeuvre
 from mjdrift.control.settle import SettleMonitor
 from mjdrift.geometry import lateral_acceleration

@@ -46,7 +46,7 @@ class RLController:
                               f"(delta {c[0]:g} +- {h[0]:g}, omega {c[1]:g} +- {h[1]:g}) "
                               f"exceeds this car's limits (|delta| <= {max_angle:g}, "
                               f"omega in [0, {omega_max:g}])")
-        self.command = tuple(float(v) for v in env.task.command)
+        self.command = tuple(float(v) for v in env.task.car.command)
 
     def __call__(self, timestep) -> tuple[float, float]:
         obs = timestep.observation

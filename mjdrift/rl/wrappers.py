@@ -60,7 +60,7 @@ class DriftRLEnv(gymnasium.Wrapper):
         _, info = self.env.reset(seed=seed, options=options)
         obs = info["observation"]
         task = self.drift_task
-        self._command = tuple(float(v) for v in task.command)
+        self._command = tuple(float(v) for v in task.car.command)
         f = mirror_sign(obs)
         self._action = to_action(self._command, f, self._center, self._half)
         ep = self.config.episode

@@ -323,3 +323,55 @@ class PoseKalmanFilter:
         if not (math.isfinite(a) and math.isfinite(b) and math.isfinite(c)):
             raise ValueError(f"{name} is not finite: {(a, b, c)!r}")
         return a, b, c
+
+
+
+class Sensor:
+    """What is known of the car: :attr:`state`, the true full state (x, y, psi, xdot, ydot,
+    psidot) of the last sample (world frame, CoM, floats), and what a controller sees of it,
+    :attr:`measured`: the true state, or with ``noise`` the Kalman estimate (:attr:`estimate`,
+    else None) from poses with motion-capture noise (the paper's car). The noise is drawn
+    from a generator seeded with ``seed`` (:meth:`reseed` restarts it).
+    """
+
+    def __init__(self, params: EstimationParams, dt: float, noise: bool = False,
+                 seed: int = 0) -> None:
+        self.params, self.dt, self.noise = params, dt, noise
+        self.state: Sequence[float] = ()
+        self.estimate: np.ndarray | None = None
+        self._true: np.ndarray | None = None
+        self.reseed(seed)
+
+    def reseed(self, seed: int) -> None:
+        """A new noise generator seeded with ``seed`` and a new filter."""
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        if self.noise:
+            self._noise = PoseNoise(self.params, self.rng)
+            self._filter = PoseKalmanFilter(self.params, self.dt)
+
+    def reset(self, state: Sequence[float]) -> None:
+        """Start from the known true full state ``state`` (the episode's start)."""
+        self.state, self._true = state, None
+        if self.noise:
+            self._filter.reset(state[:3], state[3:])
+            self.estimate = np.array(state)
+
+    def update(self, state: Sequence[float]) -> None:
+        """Sense the true full state ``state`` of a new sample."""
+        self.state, self._true = state, None
+        if self.noise:
+            noisy_pose = self._noise.measure(state[:3])
+            self.estimate = np.asarray(self._filter.update(noisy_pose), dtype=float)
+
+    @property
+    def true(self) -> np.ndarray:
+        """:attr:`state` as an array, made when first read (the step loop uses the floats)."""
+        if self._true is None:
+            self._true = np.array(self.state)
+        return self._true
+
+    @property
+    def measured(self) -> np.ndarray:
+        """The full state a controller sees: :attr:`true`, or :attr:`estimate` under noise."""
+        return self.true if self.estimate is None else self.estimate

@@ -1,5 +1,6 @@
-"""gymnasium view of the drift environment (:func:`mjdrift.load`): ``gymnasium.make(
-"mjdrift/Figure8-v0")``, registered by ``import mjdrift``.
+"""gymnasium view of a drift environment (:func:`mjdrift.load`): ``gymnasium.make(
+"mjdrift/Figure8-v0")``, registered by ``import mjdrift``
+(:func:`mjdrift.control.environment.gym_environment` builds it).
 
 Spaces (float32 ``Box``):
 
@@ -18,9 +19,8 @@ from __future__ import annotations
 
 import gymnasium
 import numpy as np
+from dm_control.rl import control
 from gymnasium import spaces
-
-from mjdrift.sim.env import load
 
 OBSERVATION = (("state", 6), ("reduced", 3), ("errors", 3), ("target", 4),
                ("target_index", 1), ("time", 1))
@@ -33,17 +33,16 @@ def flatten(observation) -> np.ndarray:
 
 
 class DriftEnv(gymnasium.Env):
-    """The drift task ``task`` as a gymnasium environment; ``kwargs`` as :func:`mjdrift.load`
-    (``time_limit`` defaults to 60 s so an episode always ends)."""
+    """The drift environment ``env`` (its task a :class:`mjdrift.sim.env.DriftTask`) as a
+    gymnasium environment."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
-    def __init__(self, task: str = "figure8", render_mode: str | None = None,
-                 time_limit: float | None = 60.0, **kwargs):
+    def __init__(self, env: control.Environment, render_mode: str | None = None):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
-        self.env = load(task, time_limit=time_limit, **kwargs)
+        self.env = env
         spec = self.env.action_spec()
         self.action_space = spaces.Box(spec.minimum.astype(np.float32),
                                        spec.maximum.astype(np.float32), dtype=np.float32)

@@ -2,9 +2,9 @@
 identification, evaluation, benchmarks): ``reset(pose, velocity)``, ``step(delta, omega)``,
 read state; a failure raises instead of ending an episode.
 
-Every step goes through :class:`mjdrift.sim.env.DriftTask` and ``control.Environment`` (the same
-saturation, checks and sensing as a closed-loop run), with the episode log switched off.
-Frames and units: :mod:`mjdrift.sim.physics`.
+Every step goes through the environment of :func:`mjdrift.sim.env.make_environment` (the
+same saturation, checks and sensing as a closed-loop run), without a recorder (no log) or a
+target schedule. Frames and units: :mod:`mjdrift.sim.physics`.
 """
 
 from __future__ import annotations
@@ -13,11 +13,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from dm_control.rl import control
 
 from mjdrift.params import Params, load_params
 from mjdrift.run_settings import load_metrics_config
-from mjdrift.sim.env import NOMINAL, DriftTask, StartState
+from mjdrift.sim.car import StartState
+from mjdrift.sim.env import NOMINAL, make_environment
 from mjdrift.sim.physics import (  # noqa: F401  (the platform's names, for the offline tools)
     CAR_FILE,
     CHASSIS,
@@ -50,14 +50,13 @@ class Simulator:
                  noise: bool = False, seed: int = 0, scene: Path = SCENE_FILE):
         self.params = params if params is not None else load_params()
         self.perturbation = perturbation
-        self.physics = CarPhysics.build(self.params, perturbation, scene)
+        self.env = make_environment(load_task("circle"), perturbation, noise=noise, seed=seed,
+                                    start=StartState((0.0, 0.0, 0.0)), params=self.params,
+                                    settings=load_metrics_config(), scene=scene)
+        self.physics: CarPhysics = self.env.physics
         self.model = self.physics.raw_model
         self.data = self.physics.raw_data
-        self.task = DriftTask(load_task("circle"), self.params, load_metrics_config(),
-                              noise=noise, seed=seed, start=StartState((0.0, 0.0, 0.0)))
-        self.task.logging = False
-        self.env = control.Environment(self.physics, self.task,
-                                       n_sub_steps=self.params.sim.substeps, legacy_step=False)
+        self.task = self.env.task
         self.substeps = self.params.sim.substeps
         self.control_dt = self.params.sim.control_dt
         self.noise, self.seed = noise, seed
@@ -70,12 +69,12 @@ class Simulator:
     @property
     def measured(self) -> np.ndarray:
         """The full state the controller sees (true, or the Kalman estimate under noise)."""
-        return self.task.measured
+        return self.task.sensor.measured
 
     @property
     def command(self) -> np.ndarray:
         """The command held now, (delta, omega) after saturation."""
-        return np.array(self.task.command)
+        return np.array(self.task.car.command)
 
     @property
     def wheel_radius(self) -> float:
@@ -93,10 +92,10 @@ class Simulator:
         """
         self.task.start = StartState(tuple(pose), tuple(velocity), wheel_speed, command)
         self.env.reset()
-        return self.task.true
+        return self.task.sensor.true
 
     def _check_command(self, delta: float, omega: float) -> tuple[float, float]:
-        return self.task.saturate(delta, omega)
+        return self.task.car.saturate(delta, omega)
 
     def step(self, delta: float, omega: float) -> StepResult:
         """Hold (delta, omega) for one control period; return the new states."""
@@ -106,13 +105,13 @@ class Simulator:
         """:meth:`step` without the :class:`StepResult`: the new true full state (the
         controller's view is ``measured``). Raises ValueError for a non-finite command and
         :class:`SimulationError` when the simulation fails."""
-        self.task.saturate(delta, omega)  # ValueError naming a non-finite command
+        self.task.car.saturate(delta, omega)  # ValueError naming a non-finite command
         if self.task.error is not None:  # failed before: the state is not to be stepped on
             raise self.task.error
         self.env.step((delta, omega))
         if self.task.error is not None:
             raise self.task.error
-        return self.task.true
+        return self.task.sensor.true
 
     # --- convenience reads ---------------------------------------------------------------
     def full_state(self) -> np.ndarray:
