@@ -15,9 +15,9 @@ import mjdrift
 from mjdrift.control.sustained import SustainedDriftController
 from mjdrift.sim.car import StartState
 from mjdrift.sim.env import DriftTask
-from mjdrift.sim.recorder import STATE_SIZE, Recorder
 from mjdrift.sim.gym import OBSERVATION, flatten
 from mjdrift.sim.physics import CarPhysics
+from mjdrift.sim.recorder import STATE_SIZE, Recorder
 
 TASKS = ("circle", "figure8", "three_circle", "olympic_rings")
 

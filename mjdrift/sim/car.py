@@ -60,6 +60,7 @@ class Car:
         # tilt); _check_motion decides and words the error when one fires.
         self._max_speed_squared = self._max_speed ** 2 * (1.0 - _PRETEST_MARGIN)
         self._min_tilt_cosine = math.cos(self._max_tilt) + _PRETEST_MARGIN
+        self._steering, self._drive = physics.steering_id, physics.drive_id
         self.command: tuple[float, float] = (0.0, 0.0)
         self.state: tuple[float, ...] = ()
 
@@ -109,7 +110,8 @@ class Car:
         self._warnings = data.warning.number.copy()
         self._warning_counts = data.warning.number  # a view into mjData
         self._warnings_bytes = self._warnings.tobytes()
-        self._qpos, self._qvel = data.qpos, data.qvel  # views into mjData, like the warnings
+        # Views into mjData, like the warnings: one attribute read a step instead of a new view.
+        self._qpos, self._qvel, self._ctrl = data.qpos, data.qvel, data.ctrl
         self.command = command
         self.state = self.physics.com_state(data.qpos.tolist(), data.qvel.tolist())
 
@@ -126,10 +128,9 @@ class Car:
             omega = 0.0
         elif omega > omega_max:
             omega = omega_max
-        physics = self.physics
-        ctrl = physics.raw_data.ctrl
-        ctrl[physics.steering_id] = delta
-        ctrl[physics.drive_id] = omega
+        ctrl = self._ctrl
+        ctrl[self._steering] = delta
+        ctrl[self._drive] = omega
         self.command = (delta, omega)
 
     def step(self) -> tuple[float, ...]:

@@ -143,8 +143,11 @@ class DriftTask(control.Task):
         self.sensor.reseed(seed)
 
     def initialize_episode(self, physics: CarPhysics) -> None:
-        if self.recorder is not None:
-            self.recorder.begin()
+        recorder = self.recorder  # attached before the reset, kept for the episode
+        if recorder is not None:
+            recorder.begin()
+        self._record = recorder.sample if recorder is not None else None
+        self._laps = recorder.laps if recorder is not None else None
         self.failure: str | None = None
         self.error: SimulationError | None = None  # the simulation's failure, if that ended it
         self.finished = False  # the requested laps are done
@@ -191,19 +194,18 @@ class DriftTask(control.Task):
         if not (math.isfinite(delta) and math.isfinite(omega)):
             self.fail(f"controller gave a non-finite command (delta={delta}, omega={omega})")
             delta, omega = self.car.command  # hold the last one for the final step
-        data, sensor, schedule, recorder = physics.raw_data, self.sensor, self._schedule, \
-            self.recorder
+        data = physics.raw_data
         t = data.time
+        schedule = self._schedule
         if not self._reported and schedule is not None:
-            estimate = sensor.estimate
-            schedule.update(sensor.state if estimate is None else estimate, t)
+            estimate = self.sensor.estimate
+            schedule.update(self.sensor.state if estimate is None else estimate, t)
             self.mode, self.target = schedule.mode, schedule.target
         self._reported = False
-        laps = None
-        if recorder is not None:
-            recorder.sample(data, sensor.state, delta, omega, self.mode, self.target)
-            laps = recorder.laps
+        if self._record is not None:
+            self._record(data, self.sensor.state, delta, omega, self.mode, self.target)
         if self.failure is None and not self.finished:
+            laps = self._laps
             # The last lap ends as the final inertia drift starts: run on until its hand-over
             # has been judged, so every transition of the run has an outcome.
             if self.laps is not None and laps is not None and laps.completed >= self.laps \
