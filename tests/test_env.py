@@ -108,6 +108,28 @@ def test_drift_start_is_a_settled_sustained_drift_on_circle_0():
     assert np.array_equal(again["state"], obs["state"])
 
 
+def test_a_task_records_only_with_a_recorder():
+    env = mjdrift.load("circle")
+    task: DriftTask = env.task
+    assert task.recorder is None  # load without laps: nothing to count, nothing kept
+    env.reset()
+    env.step([0.0, 10.0])
+    task.recorder = Recorder(task.task)
+    env.reset()
+    for _ in range(3):
+        env.step([0.0, 10.0])
+    assert len(task.recorder.record.times) == 3
+    assert task.recorder.log()["t"].tolist() == task.recorder.record.times
+    assert mjdrift.load("circle", laps=2).task.recorder is not None  # laps are counted
+
+
+def test_the_simulation_alone_has_no_drift_start():
+    from mjdrift.sim.env import make_environment
+
+    with pytest.raises(ValueError, match="drift start"):
+        make_environment("circle", start="drift")
+
+
 def test_explicit_start_state():
     env = mjdrift.load("circle", start=StartState((0.5, -0.2, 1.0), (0.3, 0.4, 0.0)))
     state = env.reset().observation["state"]

@@ -10,7 +10,7 @@ import pytest
 from scipy.linalg import solve_discrete_are
 
 from mjdrift.params import EstimationParams, load_params
-from mjdrift.sim.estimation import PoseKalmanFilter, PoseNoise, wrap_angle
+from mjdrift.sim.estimation import PoseKalmanFilter, PoseNoise, Sensor, wrap_angle
 
 DT = 0.01  # s, control period
 SETTLE = 2.0  # s, discarded before error statistics
@@ -261,3 +261,27 @@ def test_turn_coupling_is_validated(est: EstimationParams) -> None:
 
     with pytest.raises(ParameterError, match="turn_coupling"):
         dataclasses.replace(est, turn_coupling=1.5).validate("[estimation]")
+
+
+def test_the_sensor_sees_the_truth_or_a_reproducible_estimate():
+    params = load_params()
+    start = (0.5, -0.2, 1.0, 1.0, 0.5, 2.0)
+    exact = Sensor(params.estimation, params.sim.control_dt)
+    exact.reset(start)
+    assert exact.estimate is None and exact.measured.tolist() == list(start)
+
+    def run(sensor: Sensor) -> list[list[float]]:
+        sensor.reset(start)
+        out = [sensor.measured.tolist()]
+        for k in range(1, 5):
+            sensor.update((0.5 + 0.01 * k, -0.2, 1.0, 1.0, 0.5, 2.0))
+            out.append(sensor.measured.tolist())
+        return out
+
+    noisy = Sensor(params.estimation, params.sim.control_dt, noise=True, seed=4)
+    first = run(noisy)
+    assert first[0] == list(start)  # the known start, then estimates from noisy poses
+    assert first[-1] != [0.54, -0.2, 1.0, 1.0, 0.5, 2.0]
+    noisy.reseed(4)
+    assert run(noisy) == first
+    assert noisy.true.tolist() == [0.54, -0.2, 1.0, 1.0, 0.5, 2.0]  # the truth is kept

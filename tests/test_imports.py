@@ -97,3 +97,17 @@ def test_one_orchestrator(graph):
     build = graph["mjdrift.primitives.build"]
     assert {"mjdrift.primitives.trajopt", "mjdrift.primitives.calibration",
             "mjdrift.primitives.library", "mjdrift.datadriven.table"} <= build
+
+
+def test_the_simulation_imports_only_the_core():
+    """mjdrift.sim (anywhere in a module, functions included) imports nothing of the layers
+    above it: the control layer reaches the task through the interfaces sim defines."""
+    above = ("control", "design", "primitives", "datadriven", "rl", "analysis", "cli")
+    for path in sorted((PACKAGE / "sim").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            for name in names:
+                parts = name.split(".")
+                assert not (parts[0] == "mjdrift" and len(parts) > 1 and parts[1] in above), \
+                    f"{path.name} imports {name}"
