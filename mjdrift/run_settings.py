@@ -2,7 +2,8 @@
 lap-to-lap growth), how long it may run, the environment's own target schedule and reward,
 and how its video is rendered. Validated like ``params.toml``; SI units (m, s, rad).
 
-Read by the environment (:mod:`mjdrift.sim.env`: targets, reward, video rate), the judgement
+Read by the environment (:mod:`mjdrift.sim.env`: reward, video rate; the target schedule of
+:mod:`mjdrift.control.schedule`), the judgement
 (:mod:`mjdrift.analysis.metrics`) and the renderer (:mod:`mjdrift.sim.render`).
 """
 
@@ -108,7 +109,8 @@ class GrowthConfig:
 class TargetsConfig:
     """The environment's own target schedule, for controllers that do not name their target:
     after ``dwell`` revolutions on a circle, the target passes to the next circle when the car
-    goes through the tangency point within ``gate`` m (:class:`mjdrift.env.DriftTask`)."""
+    goes through the tangency point within ``gate`` m
+    (:class:`mjdrift.control.schedule.TargetSchedule`)."""
 
     dwell: float  # revolutions
     gate: float  # m

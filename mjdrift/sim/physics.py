@@ -194,8 +194,8 @@ class CarPhysics(dm_mujoco.Physics):
 
     Reads are of the current state; positions and velocities are of the CoM, world frame.
     ``step`` is a plain ``mj_step`` of the compiled model (no dm_control "legacy" step and no
-    exception on MuJoCo warnings: :class:`mjdrift.sim.env.DriftTask` checks the state after every
-    control step and ends the episode with the reason).
+    exception on MuJoCo warnings: :class:`mjdrift.sim.car.Car` checks the state after every
+    control step and :class:`mjdrift.sim.env.DriftTask` ends the episode with the reason).
     """
 
     @classmethod
