@@ -405,9 +405,8 @@ def run_episode(task: Task, laps: int, *, params=None, perturbation=None, noise:
                 reference: str = "table", controller: str = "planner",
                 start: str = "rest") -> Episode:
     """:func:`run` on a new environment of ``task`` with the project's controller
-    ``controller`` (``library``, ``reference`` for the planner), or with ``driver`` (a driver
-    object of :mod:`mjdrift.control.controllers`' driver interface, recorded under the
-    ``controller`` name)."""
+    ``controller`` (``library``, ``reference`` for the planner), or with ``driver`` (a
+    :class:`~mjdrift.control.controllers.Driver`, recorded under the ``controller`` name)."""
     from mjdrift.control.controllers import DriverController, make
     from mjdrift.control.environment import make_environment
     from mjdrift.sim.physics import Perturbation
