@@ -13,9 +13,11 @@ from gymnasium.utils.env_checker import check_env
 
 import mjdrift
 from mjdrift.control.sustained import SustainedDriftController
-from mjdrift.sim.env import STATE_SIZE, DriftTask, StartState
+from mjdrift.sim.car import StartState
+from mjdrift.sim.env import DriftTask
 from mjdrift.sim.gym import OBSERVATION, flatten
 from mjdrift.sim.physics import CarPhysics
+from mjdrift.sim.recorder import STATE_SIZE, Recorder
 
 TASKS = ("circle", "figure8", "three_circle", "olympic_rings")
 
@@ -59,14 +61,16 @@ def test_specs_name_units_and_limits():
 
 def test_observation_is_the_estimate_under_noise_and_the_log_the_truth():
     env = mjdrift.load("circle", start="drift", noise=True, seed=1)
+    task: DriftTask = env.task
+    task.recorder = Recorder(task.task)
     ts = env.reset()
     for _ in range(20):
         ts = env.step([0.1, 100.0])
-    task: DriftTask = env.task
-    assert not np.allclose(ts.observation["state"][:2], task.true[:2], atol=1e-6)
-    assert np.allclose(ts.observation["state"][:2], task.true[:2], atol=0.05)
-    log = task.log()
-    assert np.array_equal(np.array(task.record.states[-STATE_SIZE:][:2]),
+    true = task.sensor.true
+    assert not np.allclose(ts.observation["state"][:2], true[:2], atol=1e-6)
+    assert np.allclose(ts.observation["state"][:2], true[:2], atol=0.05)
+    log = task.recorder.log()
+    assert np.array_equal(np.array(task.recorder.record.states[-STATE_SIZE:][:2]),
                           [log["x"][-1], log["y"][-1]])
 
 
@@ -102,6 +106,28 @@ def test_drift_start_is_a_settled_sustained_drift_on_circle_0():
     assert obs["reduced"][1] < 0 and obs["target_index"] == 0  # ccw drift, beta < 0
     again = env.reset().observation  # cached: the same state every episode
     assert np.array_equal(again["state"], obs["state"])
+
+
+def test_a_task_records_only_with_a_recorder():
+    env = mjdrift.load("circle")
+    task: DriftTask = env.task
+    assert task.recorder is None  # load without laps: nothing to count, nothing kept
+    env.reset()
+    env.step([0.0, 10.0])
+    task.recorder = Recorder(task.task)
+    env.reset()
+    for _ in range(3):
+        env.step([0.0, 10.0])
+    assert len(task.recorder.record.times) == 3
+    assert task.recorder.log()["t"].tolist() == task.recorder.record.times
+    assert mjdrift.load("circle", laps=2).task.recorder is not None  # laps are counted
+
+
+def test_the_simulation_alone_has_no_drift_start():
+    from mjdrift.sim.env import make_environment
+
+    with pytest.raises(ValueError, match="drift start"):
+        make_environment("circle", start="drift")
 
 
 def test_explicit_start_state():
