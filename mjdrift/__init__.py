@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import importlib
 
+from mjdrift.tasks import GYM_IDS
+
 __all__ = ["load", "run", "controllers", "Episode", "Summary", "StartState"]
 
 _LAZY = {"load": ("mjdrift.control.environment", "load"),
@@ -22,8 +24,6 @@ _LAZY = {"load": ("mjdrift.control.environment", "load"),
          "run": ("mjdrift.analysis.runner", "run"),
          "Episode": ("mjdrift.analysis.runner", "Episode"),
          "Summary": ("mjdrift.analysis.runner", "Summary")}
-GYM_IDS = {"mjdrift/Circle-v0": "circle", "mjdrift/Figure8-v0": "figure8",
-           "mjdrift/ThreeCircle-v0": "three_circle", "mjdrift/OlympicRings-v0": "olympic_rings"}
 
 
 def __getattr__(name: str):

@@ -353,6 +353,11 @@ def task_from_dict(data: dict[str, Any], source: str = "<memory>") -> Task:
     return Task(name.strip(), radius, tuple(circles), beta_ref, start, source, description)
 
 
+# The gymnasium id of each built-in task (registered by ``import mjdrift``).
+GYM_IDS = {"mjdrift/Circle-v0": "circle", "mjdrift/Figure8-v0": "figure8",
+           "mjdrift/ThreeCircle-v0": "three_circle", "mjdrift/OlympicRings-v0": "olympic_rings"}
+
+
 def builtin_names() -> list[str]:
     """Names of the built-in tasks (files in ``mjdrift/config/tasks``)."""
     return sorted(p.stem for p in TASK_DIR.glob("*.toml"))

@@ -61,6 +61,7 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
+    from mjdrift.analysis.policy_evaluation import evaluate_policy
     from mjdrift.params import ParameterError
     from mjdrift.rl.config import load_rl_config
     from mjdrift.rl.training import TrainingError, train
@@ -69,7 +70,8 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     try:
         config = load_rl_config()
         result = train(args.task, timesteps=args.timesteps, seed=args.seed, envs=args.envs,
-                       out=out, resume=args.resume, config=config, progress=not args.quiet,
+                       out=out, evaluate=evaluate_policy, resume=args.resume,
+                       config=config, progress=not args.quiet,
                        command_line=[prog, *argv])
     except (TrainingError, ParameterError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)

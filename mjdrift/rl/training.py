@@ -28,6 +28,7 @@ import platform
 import re
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,10 @@ from mjdrift.rl.config import RLConfig, load_rl_config
 from mjdrift.rl.policy import NumpyPolicy, save_policy
 from mjdrift.rl.reward import TERMS
 from mjdrift.rl.spaces import FEATURES
+
+# (policy, task name, laps) -> (the evaluation row: bounded, laps_completed, max_e_pos,
+# max_e_slip, max_e_dir, rms_e_pos, failure, score; the observations the policy met)
+PolicyEvaluator = Callable[[NumpyPolicy, str, int], tuple[dict, np.ndarray]]
 
 EPISODE_COLUMNS = ("timesteps", "episode", "return", "steps", "sim_s", "end", "max_e_pos",
                    "max_e_slip", *(f"term_{t}" for t in TERMS), "wall_s")
@@ -134,53 +139,6 @@ def make_fixture(model, vecnorm, features: np.ndarray, seed: int = 0,
     noisy = picks + rng.normal(0.0, 3.0, picks.shape) * spread
     obs = np.vstack([picks, noisy]).astype(np.float32).astype(np.float64)
     return obs, sb3_actions(model, vecnorm, obs)
-
-
-# --- evaluation ------------------------------------------------------------------------------
-
-class _RecordingController:
-    """The RL controller, keeping the observations it computed (for the fixture)."""
-
-    def __init__(self, policy: NumpyPolicy):
-        from mjdrift.rl.controller import RLController
-
-        self.inner = RLController(policy)
-        self.config = self.inner.config
-        self.features: list[np.ndarray] = []
-
-    def reset(self, env) -> None:
-        self.inner.reset(env)
-
-    def __call__(self, timestep):
-        from mjdrift.rl.spaces import features
-
-        self.features.append(features(timestep.observation, self.inner.command))
-        return self.inner(timestep)
-
-
-def evaluate_policy(policy: NumpyPolicy, task: str, laps: int) -> tuple[dict, np.ndarray]:
-    """``laps`` laps of ``task`` from the drift start with the numpy policy through
-    :func:`mjdrift.run`; (the evaluation row, the observations met)."""
-    import mjdrift
-
-    controller = _RecordingController(policy)
-    env = mjdrift.load(task, start="drift")
-    # A revolution of a 1 m circle takes about 3.3 s: a policy that
-    # circles elsewhere is stopped well before the default time limit.
-    max_time = 10.0 + 6.0 * laps * len(env.task.task.circles)
-    episode = mjdrift.run(env, controller, laps=laps, max_time=max_time)
-    s = episode.summary
-    settled = s.settled or {}
-    e_pos, e_slip = settled.get("max_abs_e_pos"), settled.get("max_abs_e_slip")
-    ok = e_pos is not None and e_slip is not None and np.isfinite(e_pos) and np.isfinite(e_slip)
-    # Bounded runs first, then more laps, then the smaller settled errors against the targets.
-    score = (2.0 if s.bounded else 0.0) + s.laps_completed / laps \
-        - (e_pos / TARGET_E_POS + e_slip / TARGET_E_SLIP if ok and s.bounded else 0.0) / 100.0
-    row = {"bounded": bool(s.bounded),
-           "laps_completed": s.laps_completed, "max_e_pos": e_pos, "max_e_slip": e_slip,
-           "max_e_dir": settled.get("max_abs_e_dir"), "rms_e_pos": settled.get("rms_e_pos"),
-           "failure": s.failure, "score": score}
-    return row, np.array(controller.features)
 
 
 # --- the CSV logs ----------------------------------------------------------------------------
@@ -298,6 +256,7 @@ class _CallbackRun:
     progress: bool
     provenance_base: dict
     dt: float  # s, the control period (an episode's steps to simulated seconds)
+    evaluate: PolicyEvaluator  # scores the exported policy (the runner's, given by the caller)
 
 
 class _TrainingCallback:
@@ -371,7 +330,8 @@ class _TrainingCallback:
             return self.last_eval[1:]
         vecnorm = self.model.get_vec_normalize_env()
         policy = numpy_policy(self.model, vecnorm, config)
-        row, feats = evaluate_policy(policy, self.run.task, int(config.training.eval_laps))
+        row, feats = self.run.evaluate(policy, self.run.task,
+                                       int(config.training.eval_laps))
         row.update(timesteps=self.num_timesteps, wall_s=self.wall())
         _append_rows(out / "evals.csv", EVAL_COLUMNS, [row])
         tqdm.write(f"eval at {self.num_timesteps}: bounded {row['bounded']}, laps "
@@ -418,7 +378,7 @@ class _TrainingCallback:
 
 
 def _callback(out: Path, task: str, config: RLConfig, total: int, state: dict,
-              progress: bool, provenance_base: dict):
+              progress: bool, provenance_base: dict, evaluate: PolicyEvaluator):
     """The training callback of a run (stable-baselines3 imported only here)."""
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -429,7 +389,7 @@ def _callback(out: Path, task: str, config: RLConfig, total: int, state: dict,
 
     dt = load_params().sim.control_dt
     return Callback(_CallbackRun(out, task, config, total, state, progress, provenance_base,
-                                 dt))
+                                 dt, evaluate))
 
 
 def _fmt(value) -> str:
@@ -437,10 +397,13 @@ def _fmt(value) -> str:
 
 
 def train(task: str, *, timesteps: int | None = None, seed: int = 0, envs: int = 2,
-          out: Path, resume: bool = False, config: RLConfig | None = None,
-          progress: bool = True, command_line: list[str] | None = None) -> dict:
-    """Train PPO on ``task`` to ``timesteps`` environment steps in total (module docstring);
-    returns the final state (steps, wall time, best evaluation)."""
+          out: Path, evaluate: PolicyEvaluator, resume: bool = False,
+          config: RLConfig | None = None, progress: bool = True,
+          command_line: list[str] | None = None) -> dict:
+    """Train PPO on ``task`` to ``timesteps`` environment steps in total (module docstring),
+    scoring the exported policy every evaluation with ``evaluate`` (e.g.
+    :func:`mjdrift.analysis.policy_evaluation.evaluate_policy`); returns the final state
+    (steps, wall time, best evaluation)."""
     _sb3()
     import torch
     from stable_baselines3 import PPO
@@ -467,7 +430,7 @@ def train(task: str, *, timesteps: int | None = None, seed: int = 0, envs: int =
         venv, model = _new_model(out, config, venv, seed, (PPO, VecNormalize))
     state["rl_config_sha256"] = config.sha256
     provenance = _policy_provenance(task, seed, envs, config, command_line)
-    callback = _callback(out, task, config, total, state, progress, provenance)
+    callback = _callback(out, task, config, total, state, progress, provenance, evaluate)
     remaining = total - int(model.num_timesteps)
     if remaining > 0:
         model.learn(total_timesteps=remaining, callback=callback, reset_num_timesteps=False)

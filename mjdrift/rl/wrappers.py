@@ -22,9 +22,9 @@ from gymnasium import spaces
 from mjdrift.rl.config import RLConfig, load_rl_config
 from mjdrift.rl.reward import lost, reward_terms
 from mjdrift.rl.spaces import FEATURES, features, mirror_sign, to_action, to_command
+from mjdrift.tasks import GYM_IDS
 
-GYM_IDS = {"circle": "mjdrift/Circle-v0", "figure8": "mjdrift/Figure8-v0",
-           "three_circle": "mjdrift/ThreeCircle-v0", "olympic_rings": "mjdrift/OlympicRings-v0"}
+GYM_ID_OF_TASK = {task: env_id for env_id, task in GYM_IDS.items()}
 
 
 class DriftRLEnv(gymnasium.Wrapper):
@@ -32,12 +32,11 @@ class DriftRLEnv(gymnasium.Wrapper):
 
     def __init__(self, task: str = "circle", config: RLConfig | None = None,
                  seed: int | None = None, **kwargs):
-        import mjdrift  # noqa: F401  (registers the gymnasium ids)
-
-        if task not in GYM_IDS:
-            raise ValueError(f"unknown task {task!r} (known: {', '.join(GYM_IDS)})")
+        # The ids are registered: importing this module imported the mjdrift package.
+        if task not in GYM_ID_OF_TASK:
+            raise ValueError(f"unknown task {task!r} (known: {', '.join(GYM_ID_OF_TASK)})")
         self.config = config if config is not None else load_rl_config()
-        env = gymnasium.make(GYM_IDS[task], start="drift",
+        env = gymnasium.make(GYM_ID_OF_TASK[task], start="drift",
                              time_limit=self.config.episode.time_limit, **kwargs)
         super().__init__(env)
         self.task_name = task
