@@ -111,3 +111,51 @@ def test_the_simulation_imports_only_the_core():
                 parts = name.split(".")
                 assert not (parts[0] == "mjdrift" and len(parts) > 1 and parts[1] in above), \
                     f"{path.name} imports {name}"
+
+
+# The layers, lowest first (docs/architecture.md); a module may import its own layer or lower.
+LAYERS = {"core": 0, "sim": 1, "design": 1, "control": 2, "primitives": 2, "datadriven": 2,
+          "rl": 2, "analysis": 3, "cli": 4}
+
+
+def _layer(dotted: str) -> int:
+    """The layer of a module ``mjdrift.X...``; the package's top (its public API) is above all,
+    the top-level modules (params, tasks, geometry, ...) are the core."""
+    parts = dotted.split(".")
+    if len(parts) == 1:
+        return len(LAYERS)
+    return LAYERS.get(parts[1], LAYERS["core"])
+
+
+def _mjdrift_imports(path: Path) -> set[str]:
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            found.update(a.name for a in node.names if a.name.split(".")[0] == "mjdrift")
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "mjdrift":
+            found.update(f"mjdrift.{a.name}" if node.module == "mjdrift" else node.module
+                         for a in node.names)
+    return found
+
+
+def test_every_import_points_down_the_layers():
+    """Across the package (imports inside functions too): cli -> analysis -> control,
+    primitives, datadriven, rl -> sim, design -> core; sim never imports design."""
+    wrong = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(PACKAGE.parent).with_suffix("")
+        me = ".".join(rel.parts).removesuffix(".__init__")
+        if me == "mjdrift":
+            continue  # the public API names what lies below it
+        for name in _mjdrift_imports(path):
+            if _layer(name) > _layer(me) or (me.startswith("mjdrift.sim")
+                                               and name.startswith("mjdrift.design")):
+                wrong.append(f"{me} imports {name}")
+    assert not wrong, wrong
+
+
+def test_the_layer_rule_catches_an_upward_import(tmp_path):
+    bad = tmp_path / "x.py"
+    bad.write_text("def f():\n    from mjdrift.analysis.runner import run\n")
+    assert _layer("mjdrift.analysis.runner") > _layer("mjdrift.sim.env")
+    assert "mjdrift.analysis.runner" in _mjdrift_imports(bad)
