@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 from scipy.linalg import solve_discrete_are
 
+from mjdrift.geometry import wrap_angle
 from mjdrift.params import EstimationParams, load_params
-from mjdrift.sim.estimation import PoseKalmanFilter, PoseNoise, Sensor, wrap_angle
+from mjdrift.sim.estimation import PoseKalmanFilter, PoseNoise, Sensor
 
 DT = 0.01  # s, control period
 SETTLE = 2.0  # s, discarded before error statistics

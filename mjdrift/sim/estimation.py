@@ -16,9 +16,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from mjdrift.geometry import wrap_angle
 from mjdrift.params import EstimationParams
-
-TWO_PI = 2.0 * math.pi
 
 # Floors for the measurement std when the configured noise is 0 (noise-free simulation):
 # R = 0 would make the innovation covariance singular whenever the predicted position
@@ -29,14 +28,6 @@ YAW_STD_FLOOR = 1e-6  # rad
 # Initial velocity uncertainty used by reset() when none is given: large compared with the
 # car's speeds (a few m/s, a few rad/s) so the first measurements dominate.
 DEFAULT_VELOCITY_STD = (5.0, 5.0, 10.0)  # m/s, m/s, rad/s
-
-
-def wrap_angle(angle: float) -> float:
-    """Wrap an angle (rad) to (-pi, pi]."""
-    # pi - ((pi - a) mod 2pi) maps onto (-pi, pi], so +pi stays +pi and -pi becomes +pi.
-    wrapped = math.pi - (math.pi - angle) % TWO_PI
-    # An input just above pi can round to exactly -pi (e.g. pi + 4e-16): fold it back to pi.
-    return wrapped + TWO_PI if wrapped <= -math.pi else wrapped
 
 
 class PoseNoise:
