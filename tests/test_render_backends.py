@@ -92,7 +92,10 @@ def test_backend_renders_frames(backend, tmp_path):
     assert imageio_ffmpeg.count_frames_and_secs(str(video))[0] == 4
 
 
-def test_unavailable_backend_message_names_the_fix():
+def test_unavailable_backend_message_names_the_fix(monkeypatch):
+    # The fix depends on PYOPENGL_PLATFORM, which importing MuJoCo's GL stack may have set in
+    # this test process: judge the message without it, then with a contradicting value.
+    monkeypatch.delenv("PYOPENGL_PLATFORM", raising=False)
     missing = render.unavailable("osmesa", "NullFunctionError: OSMesaCreateContextExt: the "
                                  "library it belongs to was not found on this machine.")
     assert "(MUJOCO_GL=osmesa)" in str(missing) and "apt-get install libosmesa6" in str(missing)
@@ -100,6 +103,9 @@ def test_unavailable_backend_message_names_the_fix():
     none = str(render.no_backend_error({"egl": "no EGL device", "osmesa": "no libOSMesa"}))
     assert "MUJOCO_GL=egl: no EGL device; MUJOCO_GL=osmesa: no libOSMesa" in none
     assert "libosmesa6" in none and "libegl-mesa0" in none
+    monkeypatch.setenv("PYOPENGL_PLATFORM", "egl")
+    assert "PYOPENGL_PLATFORM=egl contradicts MUJOCO_GL=osmesa" in str(
+        render.unavailable("osmesa", "no context"))
 
 
 # Backends that cannot render whatever is installed here: OSMesa under a contradicting
