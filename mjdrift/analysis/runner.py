@@ -218,6 +218,7 @@ def run_config(drift_task: DriftTask, physics, command_line: Sequence[str] | Non
         "actuator_delay_s": {"steering": params.steering.delay if delay is None else delay,
                              "drive": params.drive.delay if delay is None else delay},
         "noise": drift_task.noise,
+        "sensing": drift_task.sensor.profile.to_dict(),
         "seed": drift_task.sensor.seed,
         "max_time_s": drift_task.max_time,
         "library": None,

@@ -3,7 +3,8 @@
 Usage::
 
     mjdrift run TASK [--laps N] [--friction-scale F] [--delay-ms D] [--noise]
-                     [--seed S] [--start rest|drift] [--library DIR] [--out DIR] [--video]
+                     [--sensing ideal|degraded|mocap|...] [--seed S] [--start rest|drift]
+                     [--library DIR] [--out DIR] [--video]
                      [--camera track|top] [--max-time S] [--quiet] [--overwrite]
                      [--controller planner|sustained|no_planner|model_inversion]
                      [--set SECTION.KEY=VALUE ...] [--params FILE]
@@ -75,7 +76,12 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     p.add_argument("--delay-ms", type=float, default=None, metavar="D",
                    help="transport delay of both actuators in ms (default: params.toml)")
     p.add_argument("--noise", action="store_true",
-                   help="noisy motion-capture pose + Kalman filter for the controller")
+                   help="noisy pose + Kalman filter for the controller: --sensing degraded")
+    p.add_argument("--sensing", default=None, metavar="PROFILE",
+                   help="what the controller is told, a profile of config/sensing.toml: ideal "
+                        "(the true state, default), mocap (motion capture: 1 mm, 5 ms late, "
+                        "1 %% dropped frames), degraded (5 mm / 0.01 rad, the stress test); "
+                        "docs/sensing.md")
     p.add_argument("--seed", type=int, default=0, help="random seed of the noise (default 0)")
     p.add_argument("--reference", choices=REFERENCE_METHODS,
                    default="table",
@@ -132,6 +138,16 @@ def check_options(args: argparse.Namespace) -> None:
                                           and 0 <= args.delay_ms <= 500):
         raise UsageError(f"--delay-ms must be between 0 and 500 ms, got {args.delay_ms}")
     check_seed(args.seed)
+    if args.sensing is not None:
+        from mjdrift.sensing import SensingError, profile
+
+        try:
+            chosen = profile(args.sensing)
+        except SensingError as exc:
+            raise UsageError(f"--sensing: {exc}") from None
+        if args.noise and chosen.name != "degraded":
+            raise UsageError(f"--noise is --sensing degraded: it contradicts --sensing "
+                             f"{args.sensing}")
     if args.library is not None:
         check_input_dir(args.library, "--library")
 
@@ -257,7 +273,8 @@ def _main(argv: list[str], prog: str) -> int:
         delay = None if args.delay_ms is None else args.delay_ms / 1000.0
         perturbation = Perturbation(friction_scale=args.friction_scale, delay=delay)
         env = make_environment(task, perturbation, noise=args.noise, seed=args.seed,
-                               start=args.start, params=params, settings=settings)
+                               start=args.start, params=params, settings=settings,
+                               sensing=args.sensing)
     except (TaskError, ParameterError, ValueError, UsageError) as exc:
         # LibraryError is a ValueError
         print(f"{prog}: error: {exc}", file=sys.stderr)

@@ -13,6 +13,7 @@ from mjdrift.control.drift_start import SettledDriftStart
 from mjdrift.control.schedule import target_schedule
 from mjdrift.params import Params, load_params
 from mjdrift.run_settings import MetricsConfig, load_metrics_config
+from mjdrift.sensing import SensingProfile
 from mjdrift.sim import env as sim_env
 from mjdrift.sim.car import StartState
 from mjdrift.sim.gym import DriftEnv
@@ -24,33 +25,34 @@ def load(task: str | Task = "figure8", *, friction_scale: float = 1.0,
          delay_ms: float | None = None, noise: bool = False, seed: int | None = None,
          start: str | StartState = "rest", time_limit: float | None = None,
          laps: int | None = None, params: Params | None = None,
-         settings: MetricsConfig | None = None,
-         record_frames: bool = False) -> control.Environment:
+         settings: MetricsConfig | None = None, record_frames: bool = False,
+         sensing: str | SensingProfile | None = None) -> control.Environment:
     """The drift environment of ``task`` (a built-in name, a task file or a
     :class:`~mjdrift.tasks.Task`) on the car of ``params`` (default: the packaged
     ``params.toml``).
 
     ``friction_scale`` multiplies the tyre friction; ``delay_ms`` replaces both actuators'
-    transport delay; ``noise`` gives the controller a Kalman estimate from noisy poses
-    (``seed``: its generator, None = 0); ``start`` "rest" or "drift" (see
-    :class:`~mjdrift.sim.env.DriftTask`); ``time_limit`` (s) ends an episode (None:
-    unlimited); ``laps`` ends it when done. ``record_frames`` records qpos at the video
-    rate (``metrics.toml [video] fps``) when the environment is stepped directly
-    (:func:`mjdrift.run` attaches its own recorder).
+    transport delay; ``sensing`` names a profile of ``config/sensing.toml`` (ideal: the true
+    state, the default; mocap, degraded: a Kalman estimate from noisy, late, dropped poses;
+    ``seed``: the noise's generator, None = 0), ``noise=True`` is ``sensing="degraded"``;
+    ``start`` "rest" or "drift" (see :class:`~mjdrift.sim.env.DriftTask`); ``time_limit``
+    (s) ends an episode (None: unlimited); ``laps`` ends it when done. ``record_frames``
+    records qpos at the video rate (``metrics.toml [video] fps``) when the environment is
+    stepped directly (:func:`mjdrift.run` attaches its own recorder).
     """
     perturbation = Perturbation(friction_scale=friction_scale,
                                 delay=None if delay_ms is None else delay_ms / 1000.0)
     return make_environment(task, perturbation, noise=noise, seed=seed, start=start,
                             time_limit=time_limit, laps=laps, params=params,
-                            settings=settings, record_frames=record_frames)
+                            settings=settings, record_frames=record_frames, sensing=sensing)
 
 
 def make_environment(task: str | Task, perturbation: Perturbation = sim_env.NOMINAL, *,
                      noise: bool = False, seed: int | None = None,
                      start: str | StartState = "rest", time_limit: float | None = None,
                      laps: int | None = None, params: Params | None = None,
-                     settings: MetricsConfig | None = None,
-                     record_frames: bool = False) -> control.Environment:
+                     settings: MetricsConfig | None = None, record_frames: bool = False,
+                     sensing: str | SensingProfile | None = None) -> control.Environment:
     """:func:`load` with the platform perturbation given as a
     :class:`~mjdrift.sim.physics.Perturbation` (delay in s)."""
     task = task if isinstance(task, Task) else load_task(task)
@@ -59,7 +61,7 @@ def make_environment(task: str | Task, perturbation: Perturbation = sim_env.NOMI
     return sim_env.make_environment(
         task, perturbation, noise=noise, seed=seed, start=start, time_limit=time_limit,
         laps=laps, params=params, settings=settings, record_frames=record_frames,
-        schedule=target_schedule(task, params, settings),
+        sensing=sensing, schedule=target_schedule(task, params, settings),
         drift_start=SettledDriftStart(task, params, settings))
 
 

@@ -46,6 +46,7 @@ from dm_env import specs
 from mjdrift.geometry import drift_errors_on, wrap_angle
 from mjdrift.params import Params, load_params
 from mjdrift.run_settings import MetricsConfig, load_metrics_config
+from mjdrift.sensing import SensingProfile
 from mjdrift.sim.car import Car, StartState
 from mjdrift.sim.estimation import Sensor
 from mjdrift.sim.physics import SCENE_FILE, CarPhysics, Perturbation, SimulationError
@@ -127,13 +128,15 @@ class DriftTask(control.Task):
     def __init__(self, task: Task, params: Params, settings: MetricsConfig, *,
                  noise: bool = False, seed: int = 0, start: str | StartState = "rest",
                  laps: int | None = None, max_time: float | None = None,
+                 sensing: str | SensingProfile | None = None,
                  schedule: ScheduleFactory | None = None,
                  drift_start: DriftStart | None = None, recorder: Recorder | None = None):
         super().__init__()
         check_episode(start, laps, max_time, drift_start is not None)
         self.task, self.params, self.settings = task, params, settings
-        self.noise, self.start, self.laps, self.max_time = noise, start, laps, max_time
-        self.sensor = Sensor(params.estimation, params.sim.control_dt, noise, seed)
+        self.sensor = Sensor(params.estimation, params.sim.control_dt, noise, seed, sensing)
+        self.noise, self.start, self.laps, self.max_time = self.sensor.noise, start, laps, \
+            max_time
         self.schedule, self.drift_start, self.recorder = schedule, drift_start, recorder
         self.car: Car | None = None
         self._errors_on, self._target_rows, self._target_indices = per_target(task)
@@ -279,6 +282,7 @@ def make_environment(task: str | Task, perturbation: Perturbation = NOMINAL, *,
                      start: str | StartState = "rest", time_limit: float | None = None,
                      laps: int | None = None, params: Params | None = None,
                      settings: MetricsConfig | None = None,
+                     sensing: str | SensingProfile | None = None,
                      schedule: ScheduleFactory | None = None,
                      drift_start: DriftStart | None = None, record_frames: bool = False,
                      scene: Path = SCENE_FILE) -> control.Environment:
@@ -298,7 +302,8 @@ def make_environment(task: str | Task, perturbation: Perturbation = NOMINAL, *,
     physics = CarPhysics.build(params, perturbation, scene)
     drift_task = DriftTask(task, params, settings, noise=noise,
                            seed=0 if seed is None else seed, start=start, laps=laps,
-                           max_time=time_limit, schedule=schedule, drift_start=drift_start,
+                           max_time=time_limit, sensing=sensing, schedule=schedule,
+                           drift_start=drift_start,
                            recorder=recorder_for(task, settings, record_frames)
                            if laps is not None or record_frames else None)
     # The task's time limit judges the episode (a failure with its reason); the

@@ -11,6 +11,8 @@ body x axis measured from world x, counter-clockwise) in rad, velocities in m/s 
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 import math
 from collections.abc import Sequence
 
@@ -295,6 +297,15 @@ class PoseKalmanFilter:
         apsi.correct(wrap_angle(zpsi - apsi.predict()))
         return self.state
 
+    def predict(self) -> np.ndarray:
+        """One period with no measurement (a dropped or not yet captured frame): propagate
+        the estimate and grow its covariance; returns the state. Needs an initialised filter."""
+        if not self._initialised:
+            raise RuntimeError("predict() before the filter was initialised (reset or update)")
+        self._xy.predict(self._psi.v)
+        self._psi.predict()
+        return self.state
+
     @property
     def state(self) -> np.ndarray:
         """Current estimate (x, y, psi_wrapped, xdot, ydot, psidot) in m, rad, m/s, rad/s."""
@@ -329,17 +340,45 @@ class PoseKalmanFilter:
 class Sensor:
     """What is known of the car: :attr:`state`, the true full state (x, y, psi, xdot, ydot,
     psidot) of the last sample (world frame, CoM, floats), and what a controller sees of it,
-    :attr:`measured`: the true state, or with ``noise`` the Kalman estimate (:attr:`estimate`,
-    else None) from poses with motion-capture noise (the paper's car). The noise is drawn
-    from a generator seeded with ``seed`` (:meth:`reseed` restarts it).
+    :attr:`measured`: the true state, or under a pose ``profile``
+    (:class:`mjdrift.sensing.SensingProfile`; ``noise`` without one: ``degraded``) the
+    Kalman estimate (:attr:`estimate`, else None) from noisy poses. The noise is drawn from a
+    generator seeded with ``seed`` (:meth:`reseed` restarts it), three normals per captured
+    frame, dropped or not; the dropped frames from a second generator seeded with
+    ``[seed, 1]``, so the pose noise of a seed is the same with or without drops.
+
+    A pose profile's frames arrive at ``rate_hz`` from the episode's start (the capture clock
+    starts with the episode: at the control rate one frame arrives with each control step),
+    each the pose the car had ``latency_ms`` before it arrived (interpolated linearly between
+    the two control samples around that time; before the start, the start pose). At each
+    control step the filter is corrected with the newest frame that arrived, as if it were
+    current (no delay compensation: the estimate lags by the latency). A step with no new
+    frame (dropped, or the capture slower than the control) only predicts.
     """
 
     def __init__(self, params: EstimationParams, dt: float, noise: bool = False,
-                 seed: int = 0) -> None:
-        self.params, self.dt, self.noise = params, dt, noise
+                 seed: int = 0, profile=None) -> None:
+        from mjdrift.sensing import resolve
+
+        self.profile = resolve(profile, noise)
+        self.params, self.dt, self.noise = params, dt, self.profile.estimated
+        if self.noise:
+            # The filter's measurement noise is the profile's (params.toml keeps the process
+            # noise); the former --noise is params.toml's values exactly.
+            self.params = dataclasses.replace(params, pos_noise_std=self.profile.pos_noise_std,
+                                              yaw_noise_std=self.profile.yaw_noise_std)
+            rate, latency = self.profile.rate_hz, self.profile.latency_ms / 1000.0
+            # Every step a fresh frame of the current pose: the original loop, bit for bit.
+            self._direct = latency == 0.0 and self.profile.drop_probability == 0.0 \
+                and abs(rate * dt - 1.0) < 1e-9
+            self._latency, self._period = latency, 1.0 / rate
+            # Samples kept for the latency: the oldest frame needed is latency + a capture
+            # period old, two samples around it.
+            self._keep = int(math.ceil((latency + self._period) / dt)) + 2
         self.state: Sequence[float] = ()
         self.estimate: np.ndarray | None = None
         self._true: np.ndarray | None = None
+        self.frames = self.dropped = 0  # frames captured / lost in the episode
         self.reseed(seed)
 
     def reseed(self, seed: int) -> None:
@@ -349,6 +388,7 @@ class Sensor:
         if self.noise:
             self._noise = PoseNoise(self.params, self.rng)
             self._filter = PoseKalmanFilter(self.params, self.dt)
+            self._drops = np.random.default_rng([seed, 1])
 
     def reset(self, state: Sequence[float]) -> None:
         """Start from the known true full state ``state`` (the episode's start)."""
@@ -356,13 +396,61 @@ class Sensor:
         if self.noise:
             self._filter.reset(state[:3], state[3:])
             self.estimate = np.array(state)
+            self._step, self._last_frame = 0, 0  # frame 0: the known start
+            self._poses = collections.deque([(0.0, tuple(state[:3]))], maxlen=self._keep)
+            self.frames = self.dropped = 0
 
     def update(self, state: Sequence[float]) -> None:
         """Sense the true full state ``state`` of a new sample."""
         self.state, self._true = state, None
-        if self.noise:
+        if not self.noise:
+            return
+        if self._direct:
+            self.frames += 1
             noisy_pose = self._noise.measure(state[:3])
             self.estimate = np.asarray(self._filter.update(noisy_pose), dtype=float)
+            return
+        self._step += 1
+        t = self._step * self.dt
+        self._poses.append((t, tuple(state[:3])))
+        # The newest frame that has arrived: frame k arrives at k * period, captured
+        # latency before.
+        k = int(math.floor(t / self._period + 1e-9))
+        pose = None
+        if k > self._last_frame:
+            for _ in range(k - self._last_frame - 1):  # frames between control steps: unused
+                self._capture(None)
+            self._last_frame = k
+            pose = self._capture(self._pose_at(k * self._period - self._latency))
+        self.estimate = np.asarray(self._filter.update(pose) if pose is not None
+                                   else self._filter.predict(), dtype=float)
+
+    def _capture(self, true_pose: tuple[float, float, float] | None) -> np.ndarray | None:
+        """One captured frame of ``true_pose`` (None: one the controller never reads): the
+        noisy pose, or None if dropped. Draws the noise and the drop of every frame."""
+        self.frames += 1
+        noisy = self._noise.measure(true_pose if true_pose is not None else (0.0, 0.0, 0.0))
+        if self._drops.random() < self.profile.drop_probability:
+            self.dropped += 1
+            return None
+        return noisy if true_pose is not None else None
+
+    def _pose_at(self, tc: float) -> tuple[float, float, float]:
+        """The true pose at time ``tc`` (s since the episode's start), linear between the
+        control samples around it (yaw unwrapped between them); the oldest kept before it."""
+        poses = self._poses
+        t1, p1 = poses[-1]
+        if tc >= t1 - 1e-9:
+            return p1
+        for i in range(len(poses) - 2, -1, -1):
+            t0, p0 = poses[i]
+            if t0 <= tc + 1e-9:
+                t1, p1 = poses[i + 1]
+                a = (tc - t0) / (t1 - t0)
+                dpsi = wrap_angle(p1[2] - p0[2])
+                return (p0[0] + a * (p1[0] - p0[0]), p0[1] + a * (p1[1] - p0[1]),
+                        wrap_angle(p0[2] + a * dpsi))
+        return poses[0][1]
 
     @property
     def true(self) -> np.ndarray:
