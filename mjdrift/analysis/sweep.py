@@ -291,7 +291,7 @@ def run_sample(sample: Sample, save_dir: str | None = None) -> Row:
         delay = None if sample.delay_ms is None else sample.delay_ms / 1000.0
         env = make_environment(task, Perturbation(sample.friction_scale, delay),
                                noise=sample.noise, seed=sample.seed, start=sample.start,
-                               params=params, settings=settings)
+                               params=params, settings=settings, sensing=sample.sensing)
         episode = run(env, controller, laps=sample.laps, max_time=sample.max_time_s,
                       command_line=["mjdrift", "sweep", f"sample {sample.index}"])
         metrics = RunMetrics.from_summary(episode.summary)
@@ -587,7 +587,10 @@ def breakdowns(config: SweepConfig, rows: Sequence[Row]) -> list[Breakdown]:
                 subset = [r for r in rows if r.params.noise == flag]
                 out.append(Breakdown(f"{key}|noise={label}", f"{title}, pose noise {label}",
                                      tuple(make(subset))))
-    if 0.0 < config.noise_probability < 1.0:
+    if len(config.sensing) > 1:
+        out.append(Breakdown("sensing", "sensing profile", tuple(_categories(
+            rows, lambda s: s.sensing, dict.fromkeys(n for n, _ in config.sensing)))))
+    elif 0.0 < config.noise_probability < 1.0:
         out.append(Breakdown("noise", "pose noise", tuple(
             bin_stat(label, [r for r in rows if r.params.noise == flag])
             for label, flag in (("off", False), ("on", True)))))
@@ -644,7 +647,11 @@ def _describe(config: SweepConfig) -> list[str]:
     d = config.delay_ms
     lines.append(f"Sampled: friction scale {fr}; actuator delay "
                  + ("params.toml's" if d is None else f"U[{d.low}, {d.high}] ms")
-                 + f"; pose noise with probability {config.noise_probability} (seed "
+                 + ("; sensing profiles " + ", ".join(f"{n} (weight {w:g})"
+                                                      for n, w in config.sensing)
+                    if config.sensing else
+                    f"; pose noise with probability {config.noise_probability}")
+                 + " (seed "
                  + ("drawn per sample" if config.noise_seed is None else str(config.noise_seed))
                  + ")" + ("" if config.placement == type(config.placement)() else
                           f"; placement {config.placement}") + ".")
@@ -696,7 +703,8 @@ def report_markdown(config: SweepConfig, rows: Sequence[Row],
             lib = Path(p.library).name if Path(p.library).is_absolute() else p.library
             place = "-" if not (p.rotation_deg or any(p.translation_m)) else \
                 f"{p.rotation_deg:.0f} deg, ({p.translation_m[0]:.2f}, {p.translation_m[1]:.2f})"
-            noise = f"on ({p.seed})" if p.noise else "off"
+            noise = "off" if not p.noise else f"on ({p.seed})" if p.sensing == "degraded" \
+                else f"{p.sensing} ({p.seed})"
             lines.append(f"| {r.name} | {Path(p.task).name} | {p.friction_scale:.3f} | {lib} | "
                          f"{_num(p.delay_ms, '.1f')} | {noise} | "
                          f"{p.start} | {place} | {r.reason} |")

@@ -16,8 +16,13 @@ describes either a distribution to sample or a fixed list of named runs:
   of this range relative to the others; default 1).
 - ``[delay]``: ``ms = [low, high]``, both actuators' transport delay, uniform (no table:
   ``params.toml``'s delays).
-- ``[noise]``: ``probability`` of pose noise (motion-capture noise and the Kalman filter) per
-  run, and ``seed``: "drawn" (from the sample's generator) or a fixed integer.
+- ``[noise]``: ``probability`` of pose noise (the ``degraded`` sensing profile: noisy poses
+  and the Kalman filter) per run, and ``seed``: "drawn" (from the sample's generator) or a
+  fixed integer.
+- ``[sensing]`` (instead of ``[noise]``): ``profiles``, a table of sensing profiles
+  (``config/sensing.toml``) and their weights (the chance of each relative to the others),
+  e.g. ``{ideal = 1, mocap = 1}``, or ``profile = "mocap"`` for one; ``seed`` as ``[noise]``'s
+  (a profile other than ``ideal`` gets the noise seed).
 - ``[placement]`` (optional): ``rotation_deg = [low, high]`` and
   ``translation_m = [[xlow, xhigh], [ylow, yhigh]]``: the task rotated about the world origin
   and then moved, uniformly (:meth:`mjdrift.tasks.Task.transform`).
@@ -27,13 +32,15 @@ describes either a distribution to sample or a fixed list of named runs:
   log and figures).
 - ``[[case]]`` (instead of the distributions): a fixed run per table with ``name`` and any of
   ``task``, ``laps``, ``controller``, ``reference``, ``library``, ``friction_scale``,
-  ``delay_ms``, ``noise``, ``seed``, ``start``, ``rotation_deg``, ``translation_m``,
-  ``max_time_s`` (the rest from ``[sweep]`` / ``[controller]``; nominal platform).
+  ``delay_ms``, ``noise``, ``sensing`` (a profile name; ``noise = true`` is ``degraded``),
+  ``seed``, ``start``, ``rotation_deg``, ``translation_m``, ``max_time_s`` (the rest from
+  ``[sweep]`` / ``[controller]``; nominal platform).
 
 Sample ``i`` of a distribution depends only on ``(seed, i)``: it is drawn from
 ``numpy.random.default_rng([seed, i])``, one uniform number per parameter in a fixed order
 (so a sweep resumes or extends with the same samples, and changing one distribution leaves
-the other parameters of every sample as they were).
+the other parameters of every sample as they were); a ``[sensing]`` section's profile is
+drawn after all of them (a sweep without one samples exactly as before).
 """
 
 from __future__ import annotations
@@ -124,13 +131,14 @@ class Sample:
     library: str  # "nominal", a shipped library folder's name, or an absolute path
     friction_scale: float
     delay_ms: float | None  # None: params.toml's delays
-    noise: bool
+    noise: bool  # the controller sees an estimate (sensing is not "ideal")
     seed: int
     start: str
     rotation_deg: float = 0.0
     translation_m: tuple[float, float] = (0.0, 0.0)
     max_time_s: float | None = None  # None: metrics.toml's time limit
     planner: str = "tuned"  # the planner variant (mjdrift.control.planner_variants.variant_overlay)
+    sensing: str = "ideal"  # the sensing profile (mjdrift.sensing; noise alone: degraded)
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -141,6 +149,8 @@ class Sample:
     def from_dict(cls, data: Mapping[str, Any]) -> Sample:
         data = dict(data)
         data["translation_m"] = tuple(data.get("translation_m", (0.0, 0.0)))
+        # Rows written before the sensing profiles: noise was the degraded profile.
+        data.setdefault("sensing", "degraded" if data.get("noise") else "ideal")
         return cls(**data)
 
 
@@ -161,6 +171,7 @@ class SweepConfig:
     delay_ms: Range | None = None
     noise_probability: float = 0.0
     noise_seed: int | None = None  # None: drawn per sample
+    sensing: tuple[tuple[str, float], ...] = ()  # [sensing] profiles and weights (): [noise]
     placement: Placement = Placement()
     max_time_s: float | None = None
     goal: float = 0.98
@@ -206,6 +217,10 @@ class SweepConfig:
         task = self.tasks[_pick(u["task"], [1.0] * len(self.tasks))]
         friction = self.friction[_pick(u["friction_range"], [r.weight for r in self.friction])]
         noise = u["noise"] < self.noise_probability
+        sensing = "degraded" if noise else "ideal"
+        if self.sensing:  # drawn last: a sweep without [sensing] samples as before
+            sensing = self.sensing[_pick(float(rng.random()), [w for _, w in self.sensing])][0]
+            noise = sensing != "ideal"
         p = self.placement
         return Sample(
             index=index, name=f"s{index:05d}", task=task, laps=self.laps,
@@ -214,6 +229,7 @@ class SweepConfig:
             delay_ms=None if self.delay_ms is None else self.delay_ms.at(u["delay"]),
             noise=noise,
             seed=(drawn_seed if self.noise_seed is None else self.noise_seed) if noise else 0,
+            sensing=sensing,
             start=self.start[_pick(u["start"], [1.0] * len(self.start))],
             rotation_deg=p.rotation_deg.at(u["rotation"]),
             translation_m=(p.translation_x_m.at(u["translation_x"]),
@@ -318,6 +334,9 @@ class _Reader:
                                    f"({', '.join(builtin_names())}) nor a task file")
         return str(path.resolve())
 
+    def sensing(self, value: Any, where: str) -> str:
+        return self.string(value, where, _profile_names())
+
     def library(self, value: Any, where: str) -> str:
         name = self.string(value, where)
         if name == NOMINAL:
@@ -336,11 +355,11 @@ class _Reader:
 SWEEP_KEYS = ("name", "runs", "seed", "tasks", "laps", "start", "max_time_s")
 CONTROLLER_KEYS = ("name", "reference")
 CASE_KEYS = ("name", "task", "laps", "controller", "reference", "library", "friction_scale",
-             "delay_ms", "noise", "seed", "start", "rotation_deg", "translation_m",
+             "delay_ms", "noise", "sensing", "seed", "start", "rotation_deg", "translation_m",
              "max_time_s")
-TOP_KEYS = ("schema_version", "sweep", "controller", "friction", "delay", "noise",
+TOP_KEYS = ("schema_version", "sweep", "controller", "friction", "delay", "noise", "sensing",
             "placement", "report", "output", "case")
-DISTRIBUTION_KEYS = ("friction", "delay", "noise", "placement")
+DISTRIBUTION_KEYS = ("friction", "delay", "noise", "sensing", "placement")
 
 
 def load_sweep_config(path: str | Path | None = None) -> SweepConfig:
@@ -377,7 +396,7 @@ def sweep_config_from_dict(data: Mapping[str, Any], source: str = "<memory>",
         return _case_sweep(r, data, sweep, runs, common)
     friction = _friction_ranges(r, data)
     delay = _delay_range(r, data)
-    noise = _noise_section(r, data)
+    noise = _sensing_section(r, data) if "sensing" in data else _noise_section(r, data)
     placement = _placement(r, data)
     return SweepConfig(runs=runs, friction=friction, delay_ms=delay, **noise,
                        placement=placement, **common)
@@ -487,6 +506,38 @@ def _noise_section(r: _Reader, data: dict[str, Any]) -> dict[str, Any]:
     return dict(noise_probability=probability, noise_seed=noise_seed)
 
 
+def _sensing_section(r: _Reader, data: dict[str, Any]) -> dict[str, Any]:
+    """The SweepConfig fields of [sensing]: sensing (profiles and weights), noise_probability
+    (the weight of the profiles other than ideal), noise_seed."""
+    if "noise" in data:
+        raise r.fail("[noise]", "give either [noise] (the degraded profile) or [sensing]")
+    table = r.keys(data["sensing"], "[sensing]", ("profile", "profiles", "seed"))
+    if ("profile" in table) == ("profiles" in table):
+        raise r.fail("[sensing]", "give one of profile (a name) or profiles (name = weight)")
+    if "profile" in table:
+        weights = {r.sensing(table["profile"], "[sensing] profile"): 1.0}
+    else:
+        profiles = r.keys(table["profiles"], "[sensing] profiles", _profile_names())
+        if not profiles:
+            raise r.fail("[sensing] profiles", "must name at least one profile")
+        weights = {name: r.number(w, f"[sensing] profiles.{name}", positive=True)
+                   for name, w in profiles.items()}
+    total = sum(weights.values())
+    seed = table.get("seed", "drawn")
+    seed = None if seed == "drawn" else r.integer(seed, "[sensing] seed (\"drawn\" or an integer)")
+    return dict(sensing=tuple(weights.items()), noise_seed=seed,
+                noise_probability=sum(w for n, w in weights.items() if n != "ideal") / total)
+
+
+def _profile_names() -> tuple[str, ...]:
+    from mjdrift.sensing import SensingError, profile_names
+
+    try:
+        return profile_names()
+    except SensingError as exc:
+        raise SweepConfigError(str(exc)) from None
+
+
 def _placement(r: _Reader, data: dict[str, Any]) -> Placement:
     """The [placement] ranges (rotation deg, translation m), default none."""
     if "placement" not in data:
@@ -513,6 +564,13 @@ def _case(r: _Reader, table: Any, index: int, common: dict) -> Sample:
     noise = table.get("noise", False)
     if not isinstance(noise, bool):
         raise r.fail(f"{where} noise", f"must be true or false, got {noise!r}")
+    sensing = "degraded" if noise else "ideal"
+    if "sensing" in table:
+        sensing = r.sensing(table["sensing"], f"{where} sensing")
+        if noise and sensing != "degraded":
+            raise r.fail(f"{where} noise", f"noise = true is sensing \"degraded\": it "
+                                           f"contradicts sensing {sensing!r}")
+        noise = sensing != "ideal"
     tr = table.get("translation_m", [0.0, 0.0])
     if not isinstance(tr, list) or len(tr) != 2:
         raise r.fail(f"{where} translation_m", f"must be [x, y] in m, got {tr!r}")
@@ -531,7 +589,7 @@ def _case(r: _Reader, table: Any, index: int, common: dict) -> Sample:
                                 positive=True),
         delay_ms=None if delay is None else r.number(delay, f"{where} delay_ms", low=0.0,
                                                      high=MAX_DELAY_MS),
-        noise=noise, seed=r.integer(table.get("seed", 0), f"{where} seed"),
+        noise=noise, sensing=sensing, seed=r.integer(table.get("seed", 0), f"{where} seed"),
         start=r.string(table.get("start", common["start"][0]), f"{where} start", STARTS),
         rotation_deg=r.number(table.get("rotation_deg", 0.0), f"{where} rotation_deg",
                               low=-360.0, high=360.0),
