@@ -4,7 +4,11 @@ A profile is either ``true_state`` (the simulator's true state, no estimation) o
 planar pose (x, y, psi) measured at ``rate_hz``, ``latency_ms`` late, with Gaussian noise of
 std ``pos_noise_std`` (m per axis) and ``yaw_noise_std`` (rad), each frame lost with
 ``drop_probability``; the controller then sees the Kalman estimate
-(:class:`mjdrift.sim.estimation.Sensor`). The file is validated on load: a missing or unknown
+(:class:`mjdrift.sim.estimation.Sensor`). A pose profile may add a chassis IMU (all of
+``IMU_KEYS``): a gyro with white noise of density ``gyro_noise_density`` (rad/s/sqrt(Hz)) and
+a bias random walk of ``gyro_bias_walk`` (rad/s/sqrt(s)), whose yaw rate the filter fuses, and
+an accelerometer likewise (m/s^2/sqrt(Hz), m/s^2/sqrt(s)), read but not fused. The file is
+validated on load: a missing or unknown
 key, a wrong type or an out-of-range value raises :class:`SensingError`, one line naming the
 file and the key. The sources of the values are in the file's comments and docs/sensing.md.
 """
@@ -24,9 +28,12 @@ SCHEMA_VERSION = 1
 KINDS = ("true_state", "pose")
 IDEAL, DEGRADED = "ideal", "degraded"  # no sensing; the former --noise
 POSE_KEYS = ("pos_noise_std", "yaw_noise_std", "rate_hz", "latency_ms", "drop_probability")
-# Plausible bounds (inclusive) of the pose keys.
+IMU_KEYS = ("gyro_noise_density", "gyro_bias_walk", "accel_noise_density", "accel_bias_walk")
+# Plausible bounds (inclusive) of the pose and IMU keys.
 LIMITS = {"pos_noise_std": (0.0, 1.0), "yaw_noise_std": (0.0, 1.0), "rate_hz": (1.0, 10_000.0),
-          "latency_ms": (0.0, 500.0), "drop_probability": (0.0, 0.99)}
+          "latency_ms": (0.0, 500.0), "drop_probability": (0.0, 0.99),
+          "gyro_noise_density": (0.0, 1.0), "gyro_bias_walk": (0.0, 1.0),
+          "accel_noise_density": (0.0, 10.0), "accel_bias_walk": (0.0, 10.0)}
 
 
 class SensingError(ValueError):
@@ -45,6 +52,11 @@ class SensingProfile:
     rate_hz: float = 0.0
     latency_ms: float = 0.0
     drop_probability: float = 0.0
+    imu: bool = False  # a chassis IMU (the IMU_KEYS given)
+    gyro_noise_density: float = 0.0
+    gyro_bias_walk: float = 0.0
+    accel_noise_density: float = 0.0
+    accel_bias_walk: float = 0.0
 
     @property
     def estimated(self) -> bool:
@@ -54,9 +66,8 @@ class SensingProfile:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready values (summary.json's ``config.sensing``)."""
         out = asdict(self)
-        if not self.estimated:
-            for key in POSE_KEYS:
-                del out[key]
+        for key in (() if self.estimated else POSE_KEYS) + (() if self.imu else IMU_KEYS):
+            del out[key]
         return out
 
 
@@ -98,7 +109,7 @@ def profiles_from_dict(data: dict[str, Any], source: str = "<memory>"
         kind = table.get("kind")
         if kind not in KINDS:
             raise fail(f"{where} kind", f"must be one of {', '.join(KINDS)}, got {kind!r}")
-        allowed = ("kind", "description", *(POSE_KEYS if kind == "pose" else ()))
+        allowed = ("kind", "description", *(POSE_KEYS + IMU_KEYS if kind == "pose" else ()))
         extra = sorted(set(table) - set(allowed))
         if extra:
             raise fail(f"{where} {extra[0]}", f"unknown key for kind {kind!r} "
@@ -107,10 +118,13 @@ def profiles_from_dict(data: dict[str, Any], source: str = "<memory>"
         if not isinstance(description, str):
             raise fail(f"{where} description", f"must be a string, got {description!r}")
         values: dict[str, float] = {}
+        imu = kind == "pose" and any(key in table for key in IMU_KEYS)
         if kind == "pose":
-            for key in POSE_KEYS:
+            for key in POSE_KEYS + (IMU_KEYS if imu else ()):
                 if key not in table:
-                    raise fail(f"{where} {key}", "missing")
+                    raise fail(f"{where} {key}", "missing" + (
+                        " (an IMU needs all of " + ", ".join(IMU_KEYS) + ")"
+                        if key in IMU_KEYS else ""))
                 value, (low, high) = table[key], LIMITS[key]
                 if isinstance(value, bool) or not isinstance(value, int | float) \
                         or not math.isfinite(value) or not low <= value <= high:
@@ -118,7 +132,7 @@ def profiles_from_dict(data: dict[str, Any], source: str = "<memory>"
                                                  f"got {value!r}")
                 values[key] = float(value)
         profiles[name] = SensingProfile(name=name, kind=kind, description=description,
-                                        **values)
+                                        imu=imu, **values)
     for required in (IDEAL, DEGRADED):
         if required not in profiles:
             raise fail(f"[profile.{required}]", "missing (the default and the former --noise)")

@@ -226,3 +226,44 @@ def test_sensing_is_recorded_in_the_summary(tmp_path):
     assert cfg["noise"] is True and cfg["seed"] == 4
     assert cfg["sensing"] == profile("mocap").to_dict()
     assert cfg["sensing"]["name"] == "mocap" and cfg["sensing"]["latency_ms"] == 5.0
+
+
+def test_an_imu_profile_needs_every_imu_key(tmp_path):
+    path = tmp_path / "sensing.toml"
+    path.write_text("\n".join([
+        "schema_version = 1", "[profile.ideal]", 'kind = "true_state"', "[profile.degraded]",
+        'kind = "true_state"', "[profile.x]", 'kind = "pose"', "pos_noise_std = 0.001",
+        "yaw_noise_std = 0.01", "rate_hz = 100", "latency_ms = 0", "drop_probability = 0",
+        "gyro_noise_density = 2.4e-4"]) + "\n")
+    with pytest.raises(SensingError, match=r"\[profile.x\] gyro_bias_walk: missing \(an IMU"):
+        load_sensing(path)
+    imu = profile("mocap_imu")
+    assert imu.imu and imu.gyro_noise_density > 0 and "gyro_noise_density" in imu.to_dict()
+    assert "gyro_noise_density" not in profile("mocap").to_dict()
+
+
+def test_a_rate_measurement_pulls_the_yaw_rate(est):
+    kf = PoseKalmanFilter(est, DT)
+    kf.reset((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    kf.predict()
+    state = kf.correct_yaw_rate(2.0, 1e-3)
+    assert state[5] == pytest.approx(2.0, abs=1e-3)
+    assert kf.std[5] < 2e-3 and np.all(np.isfinite(kf.std))
+
+
+def test_the_imu_profile_fuses_the_chassis_gyro():
+    """The physics gets MuJoCo gyro + accelerometer sensors (through MjSpec) only for an IMU
+    profile; the estimate's yaw rate follows the gyro."""
+    from mjdrift.control.environment import load
+
+    env = load("circle", sensing="mocap_imu", seed=1)
+    model = env.physics.raw_model
+    assert model.sensor("imu_gyro").dim[0] == 3 and model.sensor("imu_accel").dim[0] == 3
+    assert load("circle", sensing="mocap").physics.raw_model.nsensor == model.nsensor - 2
+    env.reset()
+    sensor = env.task.sensor
+    for _ in range(150):
+        env.step([0.3, 40.0])
+    assert sensor.imu is not None and sensor.imu.shape == (6,)
+    assert abs(sensor.imu[5] - 9.81) < 1.0  # the accelerometer feels gravity
+    assert sensor.estimate[5] == pytest.approx(sensor.state[5], abs=0.1)

@@ -46,7 +46,7 @@ from dm_env import specs
 from mjdrift.geometry import drift_errors_on, wrap_angle
 from mjdrift.params import Params, load_params
 from mjdrift.run_settings import MetricsConfig, load_metrics_config
-from mjdrift.sensing import SensingProfile
+from mjdrift.sensing import SensingProfile, resolve
 from mjdrift.sim.car import Car, StartState
 from mjdrift.sim.estimation import Sensor
 from mjdrift.sim.physics import SCENE_FILE, CarPhysics, Perturbation, SimulationError
@@ -165,6 +165,7 @@ class DriftTask(control.Task):
         else:
             car.place(self.start if isinstance(self.start, StartState)
                       else StartState(self.task.start))
+        self.sensor.attach(physics)
         self.sensor.reset(car.state)
         # Bound once: they run every control step.
         self._hold, self._checked, self._sense = car.hold, car.checked_state, self.sensor.update
@@ -299,7 +300,8 @@ def make_environment(task: str | Task, perturbation: Perturbation = NOMINAL, *,
     settings = settings if settings is not None else load_metrics_config()
     if time_limit is not None and not (math.isfinite(time_limit) and time_limit > 0):
         raise ValueError(f"time_limit must be a positive number of seconds, got {time_limit!r}")
-    physics = CarPhysics.build(params, perturbation, scene)
+    sensing = resolve(sensing, noise)
+    physics = CarPhysics.build(params, perturbation, scene, imu=sensing.imu)
     drift_task = DriftTask(task, params, settings, noise=noise,
                            seed=0 if seed is None else seed, start=start, laps=laps,
                            max_time=time_limit, sensing=sensing, schedule=schedule,

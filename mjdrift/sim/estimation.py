@@ -128,6 +128,20 @@ class _Axis:
         self.p12 = a * (p12 - k2 * p11) + k1 * k2 * r
         self.p22 = p22 - 2.0 * k2 * p12 + k2 * k2 * (p11 + r)
 
+    def correct_rate(self, innovation: float, var: float) -> None:
+        """Correct with a measured rate (measured minus estimated rate) of variance ``var``."""
+        p11, p12, p22 = self.p11, self.p12, self.p22
+        s = p22 + var
+        k1 = p12 / s
+        k2 = p22 / s
+        self.p += k1 * innovation
+        self.v += k2 * innovation
+        # Joseph form with H = [0, 1], written out.
+        b = 1.0 - k2
+        self.p11 = p11 - 2.0 * k1 * p12 + k1 * k1 * (p22 + var)
+        self.p12 = b * (p12 - k1 * p22) + k1 * k2 * var
+        self.p22 = b * b * p22 + k2 * k2 * var
+
 
 class _Planar:
     """Kalman filter of the planar position: state (x, y, xdot, ydot), position measured.
@@ -306,6 +320,14 @@ class PoseKalmanFilter:
         self._psi.predict()
         return self.state
 
+    def correct_yaw_rate(self, rate: float, std: float) -> np.ndarray:
+        """Correct the yaw and yaw rate with a measured yaw rate (rad/s; a gyro) of noise
+        ``std`` (rad/s), after this step's :meth:`update` or :meth:`predict`."""
+        if not (math.isfinite(rate) and std > 0.0):
+            raise ValueError(f"a yaw rate needs a finite value and std > 0, got {rate}, {std}")
+        self._psi.correct_rate(rate - self._psi.v, std * std)
+        return self.state
+
     @property
     def state(self) -> np.ndarray:
         """Current estimate (x, y, psi_wrapped, xdot, ydot, psidot) in m, rad, m/s, rad/s."""
@@ -370,7 +392,7 @@ class Sensor:
             rate, latency = self.profile.rate_hz, self.profile.latency_ms / 1000.0
             # Every step a fresh frame of the current pose: the original loop, bit for bit.
             self._direct = latency == 0.0 and self.profile.drop_probability == 0.0 \
-                and abs(rate * dt - 1.0) < 1e-9
+                and abs(rate * dt - 1.0) < 1e-9 and not self.profile.imu
             self._latency, self._period = latency, 1.0 / rate
             # Samples kept for the latency: the oldest frame needed is latency + a capture
             # period old, two samples around it.
@@ -379,6 +401,8 @@ class Sensor:
         self.estimate: np.ndarray | None = None
         self._true: np.ndarray | None = None
         self.frames = self.dropped = 0  # frames captured / lost in the episode
+        self.imu: np.ndarray | None = None  # last IMU reading: gyro (rad/s), accel (m/s^2)
+        self._imu_adr: tuple[int, int] | None = None
         self.reseed(seed)
 
     def reseed(self, seed: int) -> None:
@@ -389,6 +413,22 @@ class Sensor:
             self._noise = PoseNoise(self.params, self.rng)
             self._filter = PoseKalmanFilter(self.params, self.dt)
             self._drops = np.random.default_rng([seed, 1])
+            self._imu_rng = np.random.default_rng([seed, 2])
+
+    def attach(self, physics) -> None:
+        """Read the IMU of ``physics`` (a :class:`~mjdrift.sim.physics.CarPhysics` built with
+        ``imu=True``) from now on; without an IMU profile nothing happens."""
+        if not (self.noise and self.profile.imu):
+            return
+        from mjdrift.sim.physics import IMU_ACCEL, IMU_GYRO
+
+        model = physics.raw_model
+        try:
+            adr = (int(model.sensor(IMU_GYRO).adr[0]), int(model.sensor(IMU_ACCEL).adr[0]))
+        except KeyError:
+            raise ValueError(f"sensing profile {self.profile.name!r} needs the chassis IMU: "
+                             f"build the physics with imu=True") from None
+        self._imu_data, self._imu_adr = physics.raw_data, adr
 
     def reset(self, state: Sequence[float]) -> None:
         """Start from the known true full state ``state`` (the episode's start)."""
@@ -399,6 +439,16 @@ class Sensor:
             self._step, self._last_frame = 0, 0  # frame 0: the known start
             self._poses = collections.deque([(0.0, tuple(state[:3]))], maxlen=self._keep)
             self.frames = self.dropped = 0
+            if self.profile.imu:
+                # White noise per sample std density / sqrt(dt); the biases start at 0 (the
+                # gyro and accelerometer calibrated at rest) and walk.
+                p, dt = self.profile, self.dt
+                self._imu_std = np.array([p.gyro_noise_density] * 3
+                                         + [p.accel_noise_density] * 3) / math.sqrt(dt)
+                self._imu_walk = np.array([p.gyro_bias_walk] * 3
+                                          + [p.accel_bias_walk] * 3) * math.sqrt(dt)
+                self._imu_bias = np.zeros(6)
+                self.imu = None
 
     def update(self, state: Sequence[float]) -> None:
         """Sense the true full state ``state`` of a new sample."""
@@ -424,6 +474,23 @@ class Sensor:
             pose = self._capture(self._pose_at(k * self._period - self._latency))
         self.estimate = np.asarray(self._filter.update(pose) if pose is not None
                                    else self._filter.predict(), dtype=float)
+        if self.profile.imu:
+            self.estimate = np.asarray(self._filter.correct_yaw_rate(
+                float(self._read_imu()[2]), float(self._imu_std[2])), dtype=float)
+
+    def _read_imu(self) -> np.ndarray:
+        """The IMU's noisy reading (gyro xyz rad/s, accelerometer xyz m/s^2, chassis frame):
+        MuJoCo's sensors (computed at the start of the last physics step) plus white noise
+        and the walking biases."""
+        if self._imu_adr is None:
+            raise RuntimeError("an IMU profile needs Sensor.attach(physics) before the run")
+        g, a = self._imu_adr
+        d = self._imu_data.sensordata
+        rng = self._imu_rng
+        self._imu_bias += self._imu_walk * rng.standard_normal(6)
+        true = np.concatenate((d[g:g + 3], d[a:a + 3]))
+        self.imu = true + self._imu_bias + self._imu_std * rng.standard_normal(6)
+        return self.imu
 
     def _capture(self, true_pose: tuple[float, float, float] | None) -> np.ndarray | None:
         """One captured frame of ``true_pose`` (None: one the controller never reads): the

@@ -43,6 +43,7 @@ CAR_FILE = MODELS_DIR / "rc_car.xml"
 
 ROOT_JOINT = "root"
 CHASSIS = "chassis"
+IMU_SITE, IMU_GYRO, IMU_ACCEL = "imu", "imu_gyro", "imu_accel"  # added by add_imu
 STEERING = "steering"
 DRIVE = "drive"
 TYRE_PREFIX = "tyre_"
@@ -90,10 +91,14 @@ class Perturbation:
 
 
 def build_model(
-    params: Params, perturbation: Perturbation = Perturbation(), scene: Path = SCENE_FILE
+    params: Params, perturbation: Perturbation = Perturbation(), scene: Path = SCENE_FILE,
+    imu: bool = False,
 ) -> mujoco.MjModel:
-    """Compile the scene with the parameter file's actuator and tyre values applied."""
+    """Compile the scene with the parameter file's actuator and tyre values applied; with
+    ``imu`` a chassis IMU (:func:`add_imu`)."""
     spec = mujoco.MjSpec.from_file(str(scene))
+    if imu:
+        add_imu(spec)
     spec.option.timestep = params.sim.physics_dt
     spec.option.gravity = [0.0, 0.0, -params.sim.gravity]
     dt = params.sim.physics_dt
@@ -130,6 +135,23 @@ def build_model(
     return spec.compile()
 
 
+def add_imu(spec: mujoco.MjSpec) -> None:
+    """A chassis IMU: a ``gyro`` (``IMU_GYRO``: angular velocity, rad/s) and an
+    ``accelerometer`` (``IMU_ACCEL``: specific force, m/s^2) at the car's ``IMU_SITE`` (the
+    chassis' IMU mount, 2 cm above the chassis frame's origin; added there if the model has
+    none), in the site's (the chassis) frame. Added to the spec, never to the model files
+    (the primitive library records their hashes); sensors do not change the dynamics."""
+    if spec.site(IMU_SITE) is None:
+        chassis = spec.body(CHASSIS)
+        if chassis is None:
+            raise ValueError(f"the model has no body named {CHASSIS!r} for the IMU")
+        chassis.add_site(name=IMU_SITE, pos=[0.0, 0.0, 0.0])
+    for name, kind in ((IMU_GYRO, mujoco.mjtSensor.mjSENS_GYRO),
+                       (IMU_ACCEL, mujoco.mjtSensor.mjSENS_ACCELEROMETER)):
+        spec.add_sensor(name=name, type=kind, objtype=mujoco.mjtObj.mjOBJ_SITE,
+                        objname=IMU_SITE)
+
+
 def _scene_signature(scene: Path) -> tuple:
     """Name, modification time and size of every file next to ``scene`` (the scene and the
     files it includes): a changed file makes :func:`settled_platform` compile again."""
@@ -156,15 +178,16 @@ def _settle(model: mujoco.MjModel) -> tuple[np.ndarray, tuple[float, float, floa
 
 @functools.lru_cache(maxsize=8)
 def _compiled_platform(params: Params, perturbation: Perturbation, scene: Path,
-                       signature: tuple) -> tuple[mujoco.MjModel, np.ndarray, tuple]:
+                       signature: tuple, imu: bool = False
+                       ) -> tuple[mujoco.MjModel, np.ndarray, tuple]:
     """The compiled, settled platform: (model, rest qpos, CoM offset). ``signature``
     (:func:`_scene_signature`) only keys the cache."""
-    model = build_model(params, perturbation, scene)
+    model = build_model(params, perturbation, scene, imu)
     return (model, *_settle(model))
 
 
-def settled_platform(params: Params, perturbation: Perturbation,
-                     scene: Path) -> tuple[mujoco.MjModel, np.ndarray, tuple]:
+def settled_platform(params: Params, perturbation: Perturbation, scene: Path,
+                     imu: bool = False) -> tuple[mujoco.MjModel, np.ndarray, tuple]:
     """:func:`build_model` and the settle of a platform, once per process.
 
     Compiling the scene (~17 ms) and settling it (~12 ms) cost as much as ~250 control steps
@@ -174,6 +197,8 @@ def settled_platform(params: Params, perturbation: Perturbation,
     rest configuration is exactly what a fresh compile and settle would give."""
     scene = Path(scene).resolve()
     key = (params, perturbation, scene, _scene_signature(scene))
+    if imu:
+        key += (True,)
     try:
         hash(key)
     except TypeError:  # parameters that cannot key a cache (a mutable field): no cache
@@ -200,9 +225,10 @@ class CarPhysics(dm_mujoco.Physics):
 
     @classmethod
     def build(cls, params: Params, perturbation: Perturbation = Perturbation(),
-              scene: Path = SCENE_FILE) -> CarPhysics:
-        """The platform of ``params`` with ``perturbation`` applied, settled at rest."""
-        model, rest_qpos, com_offset = settled_platform(params, perturbation, scene)
+              scene: Path = SCENE_FILE, imu: bool = False) -> CarPhysics:
+        """The platform of ``params`` with ``perturbation`` applied, settled at rest; with
+        ``imu`` the chassis IMU's sensors (:func:`add_imu`)."""
+        model, rest_qpos, com_offset = settled_platform(params, perturbation, scene, imu)
         physics = cls.from_model(wrapper.MjModel(model))
         physics.params, physics.perturbation = params, perturbation
         physics.rest_qpos, physics.com_offset = rest_qpos, com_offset
