@@ -11,6 +11,8 @@ body x axis measured from world x, counter-clockwise) in rad, velocities in m/s 
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 import math
 from collections.abc import Sequence
 
@@ -116,6 +118,20 @@ class _Axis:
         self.p11 = a * a * p11 + k1 * k1 * r
         self.p12 = a * (p12 - k2 * p11) + k1 * k2 * r
         self.p22 = p22 - 2.0 * k2 * p12 + k2 * k2 * (p11 + r)
+
+    def correct_rate(self, innovation: float, var: float) -> None:
+        """Correct with a measured rate (measured minus estimated rate) of variance ``var``."""
+        p11, p12, p22 = self.p11, self.p12, self.p22
+        s = p22 + var
+        k1 = p12 / s
+        k2 = p22 / s
+        self.p += k1 * innovation
+        self.v += k2 * innovation
+        # Joseph form with H = [0, 1], written out.
+        b = 1.0 - k2
+        self.p11 = p11 - 2.0 * k1 * p12 + k1 * k1 * (p22 + var)
+        self.p12 = b * (p12 - k1 * p22) + k1 * k2 * var
+        self.p22 = b * b * p22 + k2 * k2 * var
 
 
 class _Planar:
@@ -286,6 +302,23 @@ class PoseKalmanFilter:
         apsi.correct(wrap_angle(zpsi - apsi.predict()))
         return self.state
 
+    def predict(self) -> np.ndarray:
+        """One period with no measurement (a dropped or not yet captured frame): propagate
+        the estimate and grow its covariance; returns the state. Needs an initialised filter."""
+        if not self._initialised:
+            raise RuntimeError("predict() before the filter was initialised (reset or update)")
+        self._xy.predict(self._psi.v)
+        self._psi.predict()
+        return self.state
+
+    def correct_yaw_rate(self, rate: float, std: float) -> np.ndarray:
+        """Correct the yaw and yaw rate with a measured yaw rate (rad/s; a gyro) of noise
+        ``std`` (rad/s), after this step's :meth:`update` or :meth:`predict`."""
+        if not (math.isfinite(rate) and std > 0.0):
+            raise ValueError(f"a yaw rate needs a finite value and std > 0, got {rate}, {std}")
+        self._psi.correct_rate(rate - self._psi.v, std * std)
+        return self.state
+
     @property
     def state(self) -> np.ndarray:
         """Current estimate (x, y, psi_wrapped, xdot, ydot, psidot) in m, rad, m/s, rad/s."""
@@ -320,17 +353,47 @@ class PoseKalmanFilter:
 class Sensor:
     """What is known of the car: :attr:`state`, the true full state (x, y, psi, xdot, ydot,
     psidot) of the last sample (world frame, CoM, floats), and what a controller sees of it,
-    :attr:`measured`: the true state, or with ``noise`` the Kalman estimate (:attr:`estimate`,
-    else None) from poses with motion-capture noise (the paper's car). The noise is drawn
-    from a generator seeded with ``seed`` (:meth:`reseed` restarts it).
+    :attr:`measured`: the true state, or under a pose ``profile``
+    (:class:`mjdrift.sensing.SensingProfile`; ``noise`` without one: ``degraded``) the
+    Kalman estimate (:attr:`estimate`, else None) from noisy poses. The noise is drawn from a
+    generator seeded with ``seed`` (:meth:`reseed` restarts it), three normals per captured
+    frame, dropped or not; the dropped frames from a second generator seeded with
+    ``[seed, 1]``, so the pose noise of a seed is the same with or without drops.
+
+    A pose profile's frames arrive at ``rate_hz`` from the episode's start (the capture clock
+    starts with the episode: at the control rate one frame arrives with each control step),
+    each the pose the car had ``latency_ms`` before it arrived (interpolated linearly between
+    the two control samples around that time; before the start, the start pose). At each
+    control step the filter is corrected with the newest frame that arrived, as if it were
+    current (no delay compensation: the estimate lags by the latency). A step with no new
+    frame (dropped, or the capture slower than the control) only predicts.
     """
 
     def __init__(self, params: EstimationParams, dt: float, noise: bool = False,
-                 seed: int = 0) -> None:
-        self.params, self.dt, self.noise = params, dt, noise
+                 seed: int = 0, profile=None) -> None:
+        from mjdrift.sensing import resolve
+
+        self.profile = resolve(profile, noise)
+        self.params, self.dt, self.noise = params, dt, self.profile.estimated
+        if self.noise:
+            # The filter's measurement noise is the profile's (params.toml keeps the process
+            # noise); the former --noise is params.toml's values exactly.
+            self.params = dataclasses.replace(params, pos_noise_std=self.profile.pos_noise_std,
+                                              yaw_noise_std=self.profile.yaw_noise_std)
+            rate, latency = self.profile.rate_hz, self.profile.latency_ms / 1000.0
+            # Every step a fresh frame of the current pose: the original loop, bit for bit.
+            self._direct = latency == 0.0 and self.profile.drop_probability == 0.0 \
+                and abs(rate * dt - 1.0) < 1e-9 and not self.profile.imu
+            self._latency, self._period = latency, 1.0 / rate
+            # Samples kept for the latency: the oldest frame needed is latency + a capture
+            # period old, two samples around it.
+            self._keep = int(math.ceil((latency + self._period) / dt)) + 2
         self.state: Sequence[float] = ()
         self.estimate: np.ndarray | None = None
         self._true: np.ndarray | None = None
+        self.frames = self.dropped = 0  # frames captured / lost in the episode
+        self.imu: np.ndarray | None = None  # last IMU reading: gyro (rad/s), accel (m/s^2)
+        self._imu_adr: tuple[int, int] | None = None
         self.reseed(seed)
 
     def reseed(self, seed: int) -> None:
@@ -340,6 +403,23 @@ class Sensor:
         if self.noise:
             self._noise = PoseNoise(self.params, self.rng)
             self._filter = PoseKalmanFilter(self.params, self.dt)
+            self._drops = np.random.default_rng([seed, 1])
+            self._imu_rng = np.random.default_rng([seed, 2])
+
+    def attach(self, physics) -> None:
+        """Read the IMU of ``physics`` (a :class:`~mjdrift.sim.physics.CarPhysics` built with
+        ``imu=True``) from now on; without an IMU profile nothing happens."""
+        if not (self.noise and self.profile.imu):
+            return
+        from mjdrift.sim.physics import IMU_ACCEL, IMU_GYRO
+
+        model = physics.raw_model
+        try:
+            adr = (int(model.sensor(IMU_GYRO).adr[0]), int(model.sensor(IMU_ACCEL).adr[0]))
+        except KeyError:
+            raise ValueError(f"sensing profile {self.profile.name!r} needs the chassis IMU: "
+                             f"build the physics with imu=True") from None
+        self._imu_data, self._imu_adr = physics.raw_data, adr
 
     def reset(self, state: Sequence[float]) -> None:
         """Start from the known true full state ``state`` (the episode's start)."""
@@ -347,13 +427,88 @@ class Sensor:
         if self.noise:
             self._filter.reset(state[:3], state[3:])
             self.estimate = np.array(state)
+            self._step, self._last_frame = 0, 0  # frame 0: the known start
+            self._poses = collections.deque([(0.0, tuple(state[:3]))], maxlen=self._keep)
+            self.frames = self.dropped = 0
+            if self.profile.imu:
+                # White noise per sample std density / sqrt(dt); the biases start at 0 (the
+                # gyro and accelerometer calibrated at rest) and walk.
+                p, dt = self.profile, self.dt
+                self._imu_std = np.array([p.gyro_noise_density] * 3
+                                         + [p.accel_noise_density] * 3) / math.sqrt(dt)
+                self._imu_walk = np.array([p.gyro_bias_walk] * 3
+                                          + [p.accel_bias_walk] * 3) * math.sqrt(dt)
+                self._imu_bias = np.zeros(6)
+                self.imu = None
 
     def update(self, state: Sequence[float]) -> None:
         """Sense the true full state ``state`` of a new sample."""
         self.state, self._true = state, None
-        if self.noise:
+        if not self.noise:
+            return
+        if self._direct:
+            self.frames += 1
             noisy_pose = self._noise.measure(state[:3])
             self.estimate = np.asarray(self._filter.update(noisy_pose), dtype=float)
+            return
+        self._step += 1
+        t = self._step * self.dt
+        self._poses.append((t, tuple(state[:3])))
+        # The newest frame that has arrived: frame k arrives at k * period, captured
+        # latency before.
+        k = int(math.floor(t / self._period + 1e-9))
+        pose = None
+        if k > self._last_frame:
+            for _ in range(k - self._last_frame - 1):  # frames between control steps: unused
+                self._capture(None)
+            self._last_frame = k
+            pose = self._capture(self._pose_at(k * self._period - self._latency))
+        self.estimate = np.asarray(self._filter.update(pose) if pose is not None
+                                   else self._filter.predict(), dtype=float)
+        if self.profile.imu:
+            self.estimate = np.asarray(self._filter.correct_yaw_rate(
+                float(self._read_imu()[2]), float(self._imu_std[2])), dtype=float)
+
+    def _read_imu(self) -> np.ndarray:
+        """The IMU's noisy reading (gyro xyz rad/s, accelerometer xyz m/s^2, chassis frame):
+        MuJoCo's sensors (computed at the start of the last physics step) plus white noise
+        and the walking biases."""
+        if self._imu_adr is None:
+            raise RuntimeError("an IMU profile needs Sensor.attach(physics) before the run")
+        g, a = self._imu_adr
+        d = self._imu_data.sensordata
+        rng = self._imu_rng
+        self._imu_bias += self._imu_walk * rng.standard_normal(6)
+        true = np.concatenate((d[g:g + 3], d[a:a + 3]))
+        self.imu = true + self._imu_bias + self._imu_std * rng.standard_normal(6)
+        return self.imu
+
+    def _capture(self, true_pose: tuple[float, float, float] | None) -> np.ndarray | None:
+        """One captured frame of ``true_pose`` (None: one the controller never reads): the
+        noisy pose, or None if dropped. Draws the noise and the drop of every frame."""
+        self.frames += 1
+        noisy = self._noise.measure(true_pose if true_pose is not None else (0.0, 0.0, 0.0))
+        if self._drops.random() < self.profile.drop_probability:
+            self.dropped += 1
+            return None
+        return noisy if true_pose is not None else None
+
+    def _pose_at(self, tc: float) -> tuple[float, float, float]:
+        """The true pose at time ``tc`` (s since the episode's start), linear between the
+        control samples around it (yaw unwrapped between them); the oldest kept before it."""
+        poses = self._poses
+        t1, p1 = poses[-1]
+        if tc >= t1 - 1e-9:
+            return p1
+        for i in range(len(poses) - 2, -1, -1):
+            t0, p0 = poses[i]
+            if t0 <= tc + 1e-9:
+                t1, p1 = poses[i + 1]
+                a = (tc - t0) / (t1 - t0)
+                dpsi = wrap_angle(p1[2] - p0[2])
+                return (p0[0] + a * (p1[0] - p0[0]), p0[1] + a * (p1[1] - p0[1]),
+                        wrap_angle(p0[2] + a * dpsi))
+        return poses[0][1]
 
     @property
     def true(self) -> np.ndarray:
