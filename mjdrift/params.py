@@ -107,17 +107,13 @@ class DriveParams:
 @dataclass(frozen=True)
 class EstimationParams:
     # |value| <= these (a plausible bound, checked by build_section)
-    LIMITS: ClassVar[dict[str, float]] = {"pos_noise_std": 1.0, "yaw_noise_std": 1.0,
-                                          "accel_psd": 1e4, "yaw_accel_psd": 1e5}
+    LIMITS: ClassVar[dict[str, float]] = {"accel_psd": 1e4, "yaw_accel_psd": 1e5}
 
-    pos_noise_std: float  # m
-    yaw_noise_std: float  # rad
     accel_psd: float  # (m/s^2)^2 s
     yaw_accel_psd: float  # (rad/s^2)^2 s
     turn_coupling: float  # velocity turns at this times the yaw rate (0 constant velocity)
 
     def validate(self, where: str) -> None:
-        _non_negative(self, where, "pos_noise_std", "yaw_noise_std")
         if not 0.0 <= self.turn_coupling <= 1.0:
             raise ParameterError(f"{where}.turn_coupling: must be in [0, 1], got "
                                  f"{self.turn_coupling}")

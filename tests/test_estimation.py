@@ -11,6 +11,7 @@ from scipy.linalg import solve_discrete_are
 
 from mjdrift.geometry import wrap_angle
 from mjdrift.params import EstimationParams, load_params
+from mjdrift.sensing import profile
 from mjdrift.sim.estimation import PoseKalmanFilter, PoseNoise, Sensor
 
 DT = 0.01  # s, control period
@@ -26,6 +27,8 @@ YAW_RATE = SPEED / RADIUS
 # the configured params.toml values are about 40x larger (see the configured-params test).
 TUNED_ACCEL_PSD = 1.0  # (m/s^2)^2 s
 TUNED_YAW_ACCEL_PSD = 10.0  # (rad/s^2)^2 s
+# The capture the filter's tests measure with: the degraded profile (5 mm / 0.01 rad per step).
+CAPTURE = profile("degraded")
 
 
 @pytest.fixture(scope="module")
@@ -43,8 +46,8 @@ def circle_pose(t: float) -> tuple[np.ndarray, np.ndarray]:
 
 def circle_errors(params: EstimationParams, seed: int) -> dict[str, float]:
     """RMS estimate errors after settling, and those of raw finite differencing."""
-    kf = PoseKalmanFilter(params, DT)
-    noise = PoseNoise(params, np.random.default_rng(seed))
+    kf = PoseKalmanFilter(params, DT, CAPTURE)
+    noise = PoseNoise(CAPTURE, np.random.default_rng(seed))
     speed_err, rate_err, vec_err, fd_speed_err, fd_rate_err = [], [], [], [], []
     prev = None
     for k in range(int(round(DURATION / DT)) + 1):
@@ -97,8 +100,8 @@ def test_circle_with_tuned_psds_meets_targets(est: EstimationParams) -> None:
 def test_yaw_wrapping_gives_no_jump(est: EstimationParams) -> None:
     # Spin at constant yaw rate through many +-pi crossings: the wrapped measurement jumps by
     # 2 pi every half turn, the estimate must not.
-    kf = PoseKalmanFilter(est, DT)
-    noise = PoseNoise(est, np.random.default_rng(3))
+    kf = PoseKalmanFilter(est, DT, CAPTURE)
+    noise = PoseNoise(CAPTURE, np.random.default_rng(3))
     rate = 4.0  # rad/s: 20 rad in 5 s, crossing +-pi once per turn (4 times)
     psi0 = math.pi - 0.05
     kf.reset((0.0, 0.0, psi0), (0.0, 0.0, rate))
@@ -123,8 +126,8 @@ def test_yaw_estimate_is_invariant_to_a_heading_offset(est: EstimationParams) ->
     # the yaw-rate estimates must coincide, the yaw estimates differ by exactly pi.
     states = []
     for offset in (0.0, math.pi):
-        kf = PoseKalmanFilter(est, DT)
-        noise = PoseNoise(est, np.random.default_rng(5))
+        kf = PoseKalmanFilter(est, DT, CAPTURE)
+        noise = PoseNoise(CAPTURE, np.random.default_rng(5))
         run = [kf.update(noise.measure((0.0, 0.0, offset))) for _ in range(300)]
         states.append(np.array(run))
     near_zero, near_pi = states
@@ -138,8 +141,8 @@ def test_yaw_estimate_is_invariant_to_a_heading_offset(est: EstimationParams) ->
 
 def test_deterministic_for_a_seed(est: EstimationParams) -> None:
     def run(seed: int) -> np.ndarray:
-        kf = PoseKalmanFilter(est, DT)
-        noise = PoseNoise(est, np.random.default_rng(seed))
+        kf = PoseKalmanFilter(est, DT, CAPTURE)
+        noise = PoseNoise(CAPTURE, np.random.default_rng(seed))
         return np.array([kf.update(noise.measure(circle_pose(k * DT)[0])) for k in range(200)])
 
     assert np.array_equal(run(7), run(7))
@@ -151,7 +154,7 @@ def test_deterministic_for_a_seed(est: EstimationParams) -> None:
 def test_non_finite_measurement_raises_and_keeps_state(
     est: EstimationParams, bad: float, index: int
 ) -> None:
-    kf = PoseKalmanFilter(est, DT)
+    kf = PoseKalmanFilter(est, DT, CAPTURE)
     kf.reset((0.1, 0.2, 0.3), (1.0, 0.0, 0.5))
     kf.update((0.11, 0.2, 0.305))
     before = kf.state
@@ -164,7 +167,7 @@ def test_non_finite_measurement_raises_and_keeps_state(
 
 
 def test_non_finite_or_malformed_inputs_raise(est: EstimationParams) -> None:
-    kf = PoseKalmanFilter(est, DT)
+    kf = PoseKalmanFilter(est, DT, CAPTURE)
     with pytest.raises(ValueError, match="not finite"):
         kf.update((math.nan, 0.0, 0.0))  # also before any reset
     assert not kf.initialised
@@ -173,7 +176,7 @@ def test_non_finite_or_malformed_inputs_raise(est: EstimationParams) -> None:
     with pytest.raises(ValueError, match="three finite numbers"):
         kf.update((0.0, 0.0))
     with pytest.raises(ValueError, match="dt"):
-        PoseKalmanFilter(est, 0.0)
+        PoseKalmanFilter(est, 0.0, CAPTURE)
 
 
 @pytest.mark.parametrize("zero_std", [True, False])
@@ -182,12 +185,12 @@ def test_noise_free_constant_velocity_converges_exactly(
 ) -> None:
     # With a zero std the filter uses the floor R; with the configured R it is simply slower.
     # Either way exact constant-velocity data fits the model, so the error decays to zero.
-    exact = dataclasses.replace(est, pos_noise_std=0.0, yaw_noise_std=0.0)
-    params = exact if zero_std else est
+    exact = dataclasses.replace(CAPTURE, pos_noise_std=0.0, yaw_noise_std=0.0)
+    assumed = exact if zero_std else CAPTURE  # the measurement noise the filter assumes
     vel = np.array([0.7, -0.3, 2.5])  # m/s, m/s, rad/s; yaw crosses +pi at ~0.06 s
     start = np.array([0.3, -0.2, 3.0])
     capture = PoseNoise(exact, np.random.default_rng(0))  # zero noise, wraps the yaw
-    kf = PoseKalmanFilter(params, DT)
+    kf = PoseKalmanFilter(est, DT, assumed)
     for k in range(300):
         s = kf.update(capture.measure(start + vel * (k * DT)))
     truth = start + vel * (299 * DT)
@@ -198,7 +201,7 @@ def test_noise_free_constant_velocity_converges_exactly(
 
 
 def test_first_update_initialises_at_measurement(est: EstimationParams) -> None:
-    kf = PoseKalmanFilter(est, DT)
+    kf = PoseKalmanFilter(est, DT, CAPTURE)
     s = kf.update((1.0, 2.0, -3.0))
     assert kf.initialised
     np.testing.assert_array_equal(s, [1.0, 2.0, -3.0, 0.0, 0.0, 0.0])
@@ -207,14 +210,15 @@ def test_first_update_initialises_at_measurement(est: EstimationParams) -> None:
 def test_covariance_converges_to_riccati_solution(est: EstimationParams) -> None:
     # The explicit 2x2 algebra must reproduce the textbook filter: its posterior covariance
     # converges to the one from the discrete algebraic Riccati equation.
-    kf = PoseKalmanFilter(est, DT)
+    kf = PoseKalmanFilter(est, DT, CAPTURE)
     kf.reset((0.0, 0.0, 0.0))
     for _ in range(500):
         kf.update((0.0, 0.0, 0.0))
     f = np.array([[1.0, DT], [0.0, 1.0]])
     h = np.array([[1.0, 0.0]])
     expected = []
-    for psd, std in ((est.accel_psd, est.pos_noise_std), (est.yaw_accel_psd, est.yaw_noise_std)):
+    for psd, std in ((est.accel_psd, CAPTURE.pos_noise_std),
+                     (est.yaw_accel_psd, CAPTURE.yaw_noise_std)):
         q = psd * np.array([[DT**3 / 3, DT**2 / 2], [DT**2 / 2, DT]])
         prior = solve_discrete_are(f.T, h.T, q, np.array([[std**2]]))
         gain = prior @ h.T / (prior[0, 0] + std**2)
@@ -225,7 +229,7 @@ def test_covariance_converges_to_riccati_solution(est: EstimationParams) -> None
 
 
 def test_pose_noise_statistics(est: EstimationParams) -> None:
-    noise = PoseNoise(est, np.random.default_rng(11))
+    noise = PoseNoise(CAPTURE, np.random.default_rng(11))
     samples = np.array([noise.measure((0.5, -0.5, 0.2)) for _ in range(20000)])
     err = samples - np.array([0.5, -0.5, 0.2])
     np.testing.assert_allclose(err.std(axis=0), noise.std, rtol=0.05)

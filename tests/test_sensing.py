@@ -34,10 +34,10 @@ def test_the_packaged_profiles_load():
     assert mocap.pos_noise_std < profiles["degraded"].pos_noise_std
 
 
-def test_degraded_is_the_former_noise(est):
+def test_degraded_is_the_former_noise():
     d = profile("degraded")
-    # the former --noise: params.toml's capture noise at every control step, nothing else
-    assert (d.pos_noise_std, d.yaw_noise_std) == (est.pos_noise_std, est.yaw_noise_std)
+    # the former --noise: 5 mm / 0.01 rad at every control step, nothing else
+    assert (d.pos_noise_std, d.yaw_noise_std) == (0.005, 0.01)
     assert (d.rate_hz * DT, d.latency_ms, d.drop_probability) == (1.0, 0.0, 0.0)
     assert resolve(None, True) == d and resolve(None, False).name == "ideal"
 
@@ -87,7 +87,9 @@ def test_degraded_gives_the_former_noise_stream(est):
     every step, bit for bit."""
     sensor = Sensor(est, DT, seed=7, profile="degraded")
     truth, estimates = _drive(sensor)
-    noise, kf = PoseNoise(est, np.random.default_rng(7)), PoseKalmanFilter(est, DT)
+    degraded = profile("degraded")
+    noise = PoseNoise(degraded, np.random.default_rng(7))
+    kf = PoseKalmanFilter(est, DT, degraded)
     kf.reset(truth[0][:3], truth[0][3:])
     for n in range(1, len(truth)):
         assert np.array_equal(kf.update(noise.measure(truth[n][:3])), estimates[n])
@@ -138,14 +140,14 @@ def test_dropped_frames_are_predicted_through(est):
 
 
 def test_predict_only_moves_the_estimate_and_grows_its_uncertainty(est):
-    kf = PoseKalmanFilter(est, DT)
+    kf = PoseKalmanFilter(est, DT, profile("degraded"))
     kf.reset((0.0, 0.0, 0.0), (1.0, 0.0, 0.5))
     before = kf.std.copy()
     state = kf.predict()
     assert state[0] == pytest.approx(0.01) and state[2] == pytest.approx(0.005)
     assert np.all(kf.std[:3] > before[:3])
     with pytest.raises(RuntimeError):
-        PoseKalmanFilter(est, DT).predict()
+        PoseKalmanFilter(est, DT, profile("degraded")).predict()
 
 
 def test_the_same_seed_gives_the_same_mocap_stream(est):
@@ -243,7 +245,7 @@ def test_an_imu_profile_needs_every_imu_key(tmp_path):
 
 
 def test_a_rate_measurement_pulls_the_yaw_rate(est):
-    kf = PoseKalmanFilter(est, DT)
+    kf = PoseKalmanFilter(est, DT, profile("degraded"))
     kf.reset((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
     kf.predict()
     state = kf.correct_yaw_rate(2.0, 1e-3)

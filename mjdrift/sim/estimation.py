@@ -12,7 +12,6 @@ body x axis measured from world x, counter-clockwise) in rad, velocities in m/s 
 from __future__ import annotations
 
 import collections
-import dataclasses
 import math
 from collections.abc import Sequence
 
@@ -36,13 +35,14 @@ class PoseNoise:
     """Motion-capture measurement noise for a world-frame pose (x, y, psi) in (m, m, rad).
 
     Independent zero-mean Gaussian noise with std ``pos_noise_std`` on x and y and
-    ``yaw_noise_std`` on psi, drawn from the generator passed in, so a seeded generator gives
-    a reproducible sequence.
+    ``yaw_noise_std`` on psi of ``capture`` (a pose profile of ``sensing.toml``,
+    :class:`mjdrift.sensing.SensingProfile`), drawn from the generator passed in, so a seeded
+    generator gives a reproducible sequence.
     """
 
-    def __init__(self, params: EstimationParams, rng: np.random.Generator) -> None:
+    def __init__(self, capture, rng: np.random.Generator) -> None:
         self._std = np.array(
-            [params.pos_noise_std, params.pos_noise_std, params.yaw_noise_std], dtype=float
+            [capture.pos_noise_std, capture.pos_noise_std, capture.yaw_noise_std], dtype=float
         )
         self._rng = rng
 
@@ -233,8 +233,8 @@ class PoseKalmanFilter:
     turns at ``turn_coupling`` times the estimated yaw rate (a coordinated turn; 0 gives
     two independent constant-velocity filters), driven by white acceleration of PSD
     ``accel_psd`` ((m/s^2)^2 s) per axis; both discretised over the control period ``dt``
-    (s). Measurement variances are ``pos_noise_std**2`` and ``yaw_noise_std**2`` (floored
-    when 0).
+    (s). Measurement variances are the squares of ``capture``'s ``pos_noise_std`` and
+    ``yaw_noise_std`` (the pose profile the poses come from; floored when 0).
 
     Yaw is tracked unwrapped internally and every yaw innovation is wrapped to (-pi, pi], so
     a measurement that jumps from +pi to -pi is seen as the small step it is. :attr:`state`
@@ -245,15 +245,15 @@ class PoseKalmanFilter:
     rest with the default (large) velocity uncertainty.
     """
 
-    def __init__(self, params: EstimationParams, dt: float) -> None:
+    def __init__(self, params: EstimationParams, dt: float, capture) -> None:
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be a positive finite period in s, got {dt!r}")
         for name in ("accel_psd", "yaw_accel_psd"):
             value = getattr(params, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"EstimationParams.{name} must be > 0 and finite, got {value}")
-        pos_std = max(params.pos_noise_std, POS_STD_FLOOR)
-        yaw_std = max(params.yaw_noise_std, YAW_STD_FLOOR)
+        pos_std = max(capture.pos_noise_std, POS_STD_FLOOR)
+        yaw_std = max(capture.yaw_noise_std, YAW_STD_FLOOR)
         self.params = params
         self.dt = float(dt)
         self._xy = (_Planar(self.dt, params.accel_psd, pos_std**2, params.turn_coupling)
@@ -376,10 +376,7 @@ class Sensor:
         self.profile = resolve(profile, noise)
         self.params, self.dt, self.noise = params, dt, self.profile.estimated
         if self.noise:
-            # The filter's measurement noise is the profile's (params.toml keeps the process
-            # noise); the former --noise is params.toml's values exactly.
-            self.params = dataclasses.replace(params, pos_noise_std=self.profile.pos_noise_std,
-                                              yaw_noise_std=self.profile.yaw_noise_std)
+            # The measurement noise is the profile's, the filter's process noise params.toml's.
             rate, latency = self.profile.rate_hz, self.profile.latency_ms / 1000.0
             # Every step a fresh frame of the current pose: the original loop, bit for bit.
             self._direct = latency == 0.0 and self.profile.drop_probability == 0.0 \
@@ -401,8 +398,8 @@ class Sensor:
         self.seed = seed
         self.rng = np.random.default_rng(seed)
         if self.noise:
-            self._noise = PoseNoise(self.params, self.rng)
-            self._filter = PoseKalmanFilter(self.params, self.dt)
+            self._noise = PoseNoise(self.profile, self.rng)
+            self._filter = PoseKalmanFilter(self.params, self.dt, self.profile)
             self._drops = np.random.default_rng([seed, 1])
             self._imu_rng = np.random.default_rng([seed, 2])
 
