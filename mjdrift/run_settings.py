@@ -86,17 +86,22 @@ class VideoConfig:
 
 @dataclass(frozen=True)
 class GrowthConfig:
-    """No lap-to-lap growth: last <= limit * first + slack, per error; slacks in m, rad, rad."""
+    """No lap-to-lap growth, judged on a trend (:func:`mjdrift.analysis.metrics.growth`): the
+    Theil-Sen line through each comparable lap's ``percentile`` of |e| (settled samples) may
+    rise from its first to its last lap by at most ``(limit - 1) x`` its start level plus the
+    slack; slacks in m, rad, rad; ``percentile`` in % (50-100)."""
 
     limit: float
     slack_e_pos: float
     slack_e_slip: float
     slack_e_dir: float
+    percentile: float = 90.0
 
     def validate(self, where: str) -> None:
         _check(self, where, lambda v: v >= 1, "must be >= 1", "limit")
         _check(self, where, lambda v: v >= 0, "must be >= 0", "slack_e_pos", "slack_e_slip",
                "slack_e_dir")
+        _check(self, where, lambda v: 50 <= v <= 100, "must be in [50, 100] (%)", "percentile")
         _at_most(self, where, {"limit": 100.0, "slack_e_pos": 10.0, "slack_e_slip": math.pi,
                                "slack_e_dir": math.pi})
 

@@ -2,10 +2,10 @@
 clockwise and on a moved (rotated + translated) circle.
 
 Bounds on the settled window (after the entry settled): |e_pos| <= 0.05 m, |e_slip| <= 0.05
-rad, |e_dir| <= 0.10 rad; the entry settles within 15 s; no lap-to-lap growth: the last lap's
-maximum of each error is at most 1.2 x the first settled lap's plus an absolute slack (5 mm,
-0.01 rad, 0.01 rad) - a ratio alone is meaningless when the first lap's maximum is only a
-few millimetres (noise-level wobble doubles it without any growth).
+rad, |e_dir| <= 0.10 rad; the entry settles within 15 s; no lap-to-lap growth: the summary's
+trend of each error's per-lap p90 (metrics.toml [growth]) ends at most 1.2 x where it starts
+plus an absolute slack (5 mm, 0.01 rad, 0.01 rad) - a ratio alone is meaningless when the
+first lap's level is only a few millimetres (noise-level wobble doubles it without any growth).
 """
 
 import math
@@ -68,7 +68,9 @@ def test_no_lap_to_lap_growth(episode):
     g = result.summary["growth"]
     assert g is not None and g["last_lap"] == LAPS
     for name, slack in GROWTH_SLACK.items():
-        first, last = g[name]["first"], g[name]["last"]
+        # The summary's growth is the fitted trend of the laps' p90 (it was the first and last
+        # laps' maxima): its start and end take the place of those two maxima.
+        first, last = g[name]["start"], g[name]["end"]
         assert last <= GROWTH_RATIO * first + slack, (
             f"{task.name}: {name} grew from {first:.4f} (lap {g['first_lap']}) to {last:.4f}")
 

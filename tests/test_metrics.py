@@ -105,14 +105,16 @@ def test_per_lap_maxima_and_growth(settings):
     assert all(r["complete"] for r in laps)
     g = s["growth"]
     assert (g["first_lap"], g["last_lap"]) == (1, 3)
-    assert g["e_pos"]["ratio"] == pytest.approx(0.5)
-    assert g["e_slip"]["ratio"] == pytest.approx(4.0)
-    assert g["e_dir"]["ratio"] == pytest.approx(0.4)
-    # Judged with metrics.toml [growth]: last <= 1.2 first + slack. e_slip 0.04 against
-    # 1.2 x 0.01 + 0.02 = 0.032 grew; e_pos and e_dir shrank.
+    # The growth rule changed from two laps' maxima to the trend of each lap's p90 of |e|:
+    # one poked sample per lap leaves every lap's p90 at 0, so there is no trend (the old
+    # rule's ratios 0.5 / 4.0 / 0.4 were those single samples) and no ratio (start 0).
+    assert [g["e_slip"]["per_lap"], g["e_slip"]["rise"]] == [[0.0, 0.0, 0.0], 0.0]
+    assert [g[n]["ratio"] for n in ("e_pos", "e_slip", "e_dir")] == [None, None, None]
+    # Judged with metrics.toml [growth]: rise <= 0.2 x start + slack. The old rule had e_slip
+    # grow (0.04 against 1.2 x 0.01 + 0.02); a single sample per lap is no longer growth.
     assert (g["limit"], g["slack"]) == (1.2, {"e_pos": 0.02, "e_slip": 0.02, "e_dir": 0.03})
-    assert [g[n]["within"] for n in ("e_pos", "e_slip", "e_dir")] == [True, False, True]
-    assert g["within"] is False
+    assert [g[n]["within"] for n in ("e_pos", "e_slip", "e_dir")] == [True, True, True]
+    assert g["within"] is True
     assert s["settled"]["max_abs_e_pos"] == pytest.approx(0.03)
     assert s["settled"]["rms_e_pos"] == pytest.approx(
         np.sqrt((0.02**2 + 0.03**2 + 0.01**2) / (9.0 / DT)), rel=1e-3)
@@ -126,13 +128,16 @@ def test_growth_compares_laps_with_the_same_hand_overs(settings):
                 ("inertia", 1.0), ("sustained", 3.0), ("inertia", 1.0), ("sustained", 3.0)]
     # Laps close at the start of the 2nd and 4th inertia drifts (back to the first circle).
     log = make_log(segments, lap_times=(8.99, 16.99))
-    poke(log, "e_dir", 8.0, 0.01)   # lap 1: only the landing on circle 1 (at 6 s)
-    poke(log, "e_dir", 12.0, 0.05)  # lap 2: landings on circle 0 (10 s) and 1 (14 s)
-    poke(log, "e_dir", 20.0, 0.06)  # lap 3
+    # Whole laps at one level: the growth's statistic is each lap's p90 of |e| (it was the
+    # lap's maximum, which a single poked sample set).
+    log["e_dir"][log["lap"] == 1] = 0.01  # lap 1: only the landing on circle 1 (at 6 s)
+    log["e_dir"][log["lap"] == 2] = 0.05  # lap 2: landings on circle 0 (10 s) and 1 (14 s)
+    log["e_dir"][log["lap"] == 3] = 0.06  # lap 3
     s = summary_of(log, settings, laps_completed=3)
     assert [r["handovers"] for r in s["per_lap"]] == [1, 2, 2]
     g = s["growth"]
     assert (g["first_lap"], g["last_lap"]) == (2, 3)
+    assert g["laps"] == [2, 3]
     assert g["e_dir"]["ratio"] == pytest.approx(1.2)
 
 
@@ -212,12 +217,16 @@ def test_growth_slack_is_the_resolution_of_a_lap_maximum():
     from mjdrift.run_settings import GrowthConfig
 
     def lap(n, e_dir):
+        # The rule reads the lap's p90 of |e| (it read the maximum): both given the same values.
         return {"lap": n, "complete": True, "settled_samples": 10, "handovers": 2,
-                "max_abs_e_pos": 0.1, "max_abs_e_slip": 0.19, "max_abs_e_dir": e_dir}
+                "max_abs_e_pos": 0.1, "max_abs_e_slip": 0.19, "max_abs_e_dir": e_dir,
+                "p90_abs_e_pos": 0.1, "p90_abs_e_slip": 0.19, "p90_abs_e_dir": e_dir}
 
     laps = [lap(1, 0.047), lap(2, 0.05), lap(3, 0.061)]
     judged = growth(laps, GrowthConfig(1.2, 0.02, 0.02, 0.03))
+    # Theil-Sen through 0.047, 0.05, 0.061: slope 0.007 per lap, start 0.047, end 0.061.
     assert judged["e_dir"]["ratio"] == pytest.approx(0.061 / 0.047)
+    assert judged["e_dir"]["rise"] == pytest.approx(0.014)
     assert judged["e_dir"]["within"] and judged["within"]
     strict = growth(laps, GrowthConfig(1.2, 0.0, 0.0, 0.0))
     assert not strict["e_dir"]["within"] and not strict["within"]

@@ -103,10 +103,21 @@ def error_maxima(log: Mapping[str, np.ndarray], mask: np.ndarray) -> dict[str, f
     return {f"max_abs_{name}": _max_abs(np.asarray(log[name])[mask]) for name in ERRORS}
 
 
+def _percentile_abs(values: np.ndarray, q: float) -> float | None:
+    return float(np.percentile(np.abs(values), q)) if values.size else None
+
+
+def statistic_key(name: str, percentile: float) -> str:
+    """The per-lap record's key of the robust statistic of error ``name``: ``p90_abs_e_dir``."""
+    return f"p{percentile:g}_abs_{name}"
+
+
 def per_lap(log: Mapping[str, np.ndarray], mask: np.ndarray, laps_completed: int,
-            bounds: BoundsConfig) -> list[dict[str, Any]]:
+            bounds: BoundsConfig, percentile: float = GrowthConfig.percentile
+            ) -> list[dict[str, Any]]:
     """Settled maxima of every lap in the log, complete or not (a lap cut short by a failure
-    or the time limit has ``complete`` false)."""
+    or the time limit has ``complete`` false), and the ``percentile`` (%) of each |e| over the
+    lap's settled samples (:func:`statistic_key`, m or rad), the statistic of :func:`growth`."""
     lap = np.asarray(log["lap"]).astype(int)
     mode = np.asarray(log["mode"])
     # Sample i is the first of a sustained drift handed over from an inertia drift.
@@ -115,10 +126,12 @@ def per_lap(log: Mapping[str, np.ndarray], mask: np.ndarray, laps_completed: int
     records = []
     for k in range(1, int(lap.max(initial=0)) + 1):
         sel = mask & (lap == k)
-        rec: dict[str, Any] = {"lap": k, **error_maxima(log, sel),
-                               "complete": k <= laps_completed,
-                               "settled_samples": int(sel.sum()),
-                               "handovers": int(np.sum(handover & (lap == k)))}
+        rec: dict[str, Any] = {"lap": k, **error_maxima(log, sel)}
+        for name in ERRORS:
+            rec[statistic_key(name, percentile)] = _percentile_abs(
+                np.asarray(log[name])[sel], percentile)
+        rec.update({"complete": k <= laps_completed, "settled_samples": int(sel.sum()),
+                    "handovers": int(np.sum(handover & (lap == k)))})
         rec["bounded"] = _within(rec, bounds)
         records.append(rec)
     return records
@@ -130,36 +143,79 @@ def _within(maxima: Mapping[str, Any], bounds: BoundsConfig) -> bool:
                for n in ERRORS)
 
 
+def theil_sen(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """(slope, intercept) of the Theil-Sen line through (x, y): the median of the pairwise
+    slopes, and the median of y - slope x. At least two points with distinct x."""
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    i, j = np.triu_indices(x.size, k=1)
+    slope = float(np.median((y[j] - y[i]) / (x[j] - x[i])))
+    return slope, float(np.median(y - slope * x))
+
+
+GROWTH_RULE = ("Theil-Sen trend of each complete comparable lap's p{q:g} of |e| (settled "
+               "samples): the fitted rise from the first to the last of those laps <= "
+               "(limit - 1) x the fitted start + slack")
+
+
 def growth(laps: list[dict[str, Any]], config: GrowthConfig | None = None
            ) -> dict[str, Any] | None:
-    """Last complete lap's maxima over the first comparable settled lap's, per error.
+    """Lap-to-lap growth as a trend over the run, per error.
 
-    Comparable: a complete lap with as many hand-overs from inertia drift as the last one.
-    On several circles lap 1 starts at the entry, so it lacks the landing on the first circle
-    (the 8-shape's lap 1 has one hand-over, every later lap two) and its maxima miss that
-    landing's after-effects; it is compared only on a single circle (no hand-overs at all).
-    A ratio near (or below) 1 means no lap-to-lap growth. None with fewer than two complete
-    laps; a ratio is None when the first lap's maximum is 0.
+    The statistic of a lap is the ``config.percentile`` (90 %) of |e| over its settled samples
+    (m or rad; :func:`per_lap`): unlike the lap's maximum, which one noisy spike sets (with
+    pose noise the e_dir maxima of one run scatter 0.08-0.47 rad with no trend), it moves only
+    when a tenth of the lap or more gets worse, as a drift that diverges does. The laps compared
+    are the complete laps with as many hand-overs from inertia drift as the last one: on
+    several circles lap 1 starts at the entry and lacks the landing on the first circle (the
+    8-shape's lap 1 has one hand-over, every later lap two), so it is compared only on a
+    single circle (no hand-overs at all); when fewer than two laps are alike, every complete
+    lap is. Through the laps' statistics goes a Theil-Sen line (the median of the pairwise
+    slopes, m or rad per lap; one outlying lap does not tilt it); ``start`` and ``end`` are
+    the line at the first and last compared lap, ``rise`` = end - start (slope x laps
+    spanned) the growth over the run, and ``ratio`` = end / start (None unless start > 0).
 
-    With ``config``, each error is also judged: ``within`` is last <= limit * first + slack
-    (the slack is the resolution below which a per-lap maximum does not show growth: the
-    maxima of laps that do the same scatter by a few hundredths), and ``out["within"]`` is
-    True when every error is.
+    With ``config`` each error is judged: ``within`` is rise <= (limit - 1) x max(start, 0)
+    + slack, i.e. the fitted last lap <= limit x the fitted first lap + slack (the issue's
+    "last lap no worse than the first settled lap plus 20 %", on the trend instead of two
+    single laps; the slack is the resolution of the statistic: laps that do the same scatter
+    by about that much). ``out["within"]`` is True when every error is.
+
+    Few laps: None with fewer than two complete laps. With two compared laps the line passes
+    through both, so the rule is exactly last <= limit x first + slack on the statistic (no
+    trend test, a single noisy lap can still decide it); with three, the median of three
+    slopes (still a weak test); with four (the 8-shape's 5 laps give laps 2-5) an outlying
+    middle lap leaves the slope alone but an outlying last lap still moves it half-way; from
+    five compared laps on one outlying lap cannot set it.
     """
+    q = config.percentile if config is not None else GrowthConfig.percentile
     done = [rec for rec in laps if rec["complete"] and rec["settled_samples"] > 0]
     if len(done) < 2:
         return None
     last = done[-1]
-    alike = [rec for rec in done[:-1] if rec.get("handovers") == last.get("handovers")]
-    first = alike[0] if alike else done[0]
-    out: dict[str, Any] = {"first_lap": first["lap"], "last_lap": last["lap"],
-                           "rule": "last complete lap over the first complete lap with as "
-                                   "many hand-overs"}
+    used = [rec for rec in done if rec.get("handovers") == last.get("handovers")]
+    if len(used) < 2:
+        used = done
+    x = np.array([rec["lap"] for rec in used], dtype=float)
+    out: dict[str, Any] = {"rule": GROWTH_RULE.format(q=q), "statistic": f"p{q:g}_abs",
+                           "laps": [rec["lap"] for rec in used],
+                           "first_lap": used[0]["lap"], "last_lap": last["lap"]}
     for name in ERRORS:
-        a, b = first[f"max_abs_{name}"], last[f"max_abs_{name}"]
-        out[name] = {"first": a, "last": b, "ratio": (b / a) if a else None}
-        if config is not None and a is not None and b is not None:
-            out[name]["within"] = bool(b <= config.limit * a + config.slack(name))
+        values = [rec.get(statistic_key(name, q)) for rec in used]
+        rec: dict[str, Any] = {"per_lap": values}
+        if any(v is None for v in values):
+            out[name] = {**rec, "slope_per_lap": None, "start": None, "end": None,
+                         "rise": None, "ratio": None}
+            continue
+        slope, intercept = theil_sen(x, np.array(values))
+        start, end = intercept + slope * x[0], intercept + slope * x[-1]
+        rise = end - start
+        rec.update({"slope_per_lap": slope, "start": start, "end": end, "rise": rise,
+                    "ratio": end / start if start > 0 else None})
+        if config is not None:
+            allowance = (config.limit - 1.0) * max(start, 0.0) + config.slack(name)
+            rec["allowance"] = allowance
+            rec["within"] = bool(rise <= allowance)
+        out[name] = rec
     if config is not None:
         out["limit"] = config.limit
         out["slack"] = {name: config.slack(name) for name in ERRORS}
@@ -265,7 +321,7 @@ def summarize(log: Mapping[str, np.ndarray], *, task: str, laps_requested: int,
     e_pos = np.asarray(log["e_pos"], dtype=float)[mask]
     settled["rms_e_pos"] = float(np.sqrt(np.mean(e_pos ** 2))) if e_pos.size else None
     settled["window"] = window
-    laps = per_lap(log, mask, laps_completed, settings.bounds)
+    laps = per_lap(log, mask, laps_completed, settings.bounds, settings.growth.percentile)
     attempted, succeeded = transitions(mode)
     bounded = (failure is None and mask.any() and _within(settled, settings.bounds)
                and all(rec["bounded"] for rec in laps))

@@ -57,7 +57,7 @@ class Summary:
     entry_time_s: float | None
     settled: dict  # maxima and rms of the errors in the settled window, and the window
     per_lap: list  # per lap: maxima and whether within the bounds
-    growth: dict | None  # last complete lap against the first comparable one
+    growth: dict | None  # the trend over the comparable laps (analysis.metrics.growth)
     landing: dict  # per transition: errors at the landing and their maxima just after it
     bounds: dict  # the divergence bounds (metrics.toml [bounds])
     bounded: bool  # no failure, settled errors and every lap within the bounds

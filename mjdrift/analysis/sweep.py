@@ -20,7 +20,8 @@ another config or seed. :func:`write_report` writes
 failures) and the figures ``success.png`` and ``landing.png``.
 
 Success (:func:`judge`): the run is ``bounded`` AND its lap-to-lap growth is within the limit
-(``summary["growth"]["within"]``; runs of one lap have no growth to judge) AND every
+(``summary["growth"]["within"]``, the trend rule of :func:`mjdrift.analysis.metrics.growth`;
+runs of one lap have no growth to judge) AND every
 transition (inertia drift) settled AND the car stayed in the task's box
 (``summary["confined"]["within_box"]``).
 """
@@ -51,8 +52,9 @@ REPORT = "report.md"
 Z95 = 1.959963984540054  # two-sided 95 % standard normal quantile
 SUCCESS_RULE = (
     "the run is bounded (no failure, settled errors and every lap within metrics.toml "
-    "[bounds]) AND its lap-to-lap growth is within the limit (summary growth.within: last "
-    "complete lap <= limit x the first comparable lap + slack, metrics.toml [growth]; a "
+    "[bounds]) AND its lap-to-lap growth is within the limit (summary growth.within: per "
+    "error, the Theil-Sen trend of the comparable laps' p90 of |e| rises from the first to "
+    "the last of them by at most (limit - 1) x its start + slack, metrics.toml [growth]; a "
     "one-lap run has no growth to judge) AND every transition (inertia drift) settled on "
     "the next circle AND the car stayed inside the task's box (confined.within_box: the "
     "circles' bounding box grown by 0.5 m). A run that stopped early (time limit, "
@@ -81,7 +83,7 @@ class RunMetrics:
     max_e_slip_rad: float | None
     max_e_dir_rad: float | None
     rms_e_pos_m: float | None
-    growth_e_pos: float | None  # last / first comparable lap maxima
+    growth_e_pos: float | None  # growth ratio: the fitted trend's last / first comparable lap
     growth_e_slip: float | None
     growth_e_dir: float | None
     landing_e_pos_max_m: float | None  # |e_pos| at each landing (summary "landing")

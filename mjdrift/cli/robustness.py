@@ -58,7 +58,7 @@ def row(name: str, result) -> dict:
         "max_e_pos_m": m.max_e_pos_m, "max_e_slip_rad": m.max_e_slip_rad,
         "max_e_dir_rad": m.max_e_dir_rad,
         "growth": {"e_pos": m.growth_e_pos, "e_slip": m.growth_e_slip, "e_dir": m.growth_e_dir},
-        # last <= limit * first + slack for every error (metrics.toml [growth])
+        # the trend of the laps' p90 within (limit - 1) x start + slack, every error ([growth])
         "growth_within": m.growth_within,
         "within_box": m.within_box,
         "max_distance_to_circles_m": m.max_distance_to_circles_m,
