@@ -185,7 +185,8 @@ def report(summary: dict, out: Path) -> str:
         within = g.get("within")
         judged = "" if within is None else (
             "; within the growth limit" if within else "; GROWS beyond the growth limit")
-        lines.append(f"last/first lap max: {ratios}{judged}")
+        lines.append(f"lap-to-lap trend of the per-lap {g.get('statistic', 'errors')} "
+                     f"(end/start): {ratios}{judged}")
     land = summary["landing"]
     if land["count"]:
         lines.append(
