@@ -707,14 +707,19 @@ def test_every_command_reports_bad_input_in_one_line(capsys, command, argv, frag
 def test_an_interrupt_that_c_code_drops_still_ends_the_command():
     """C code that calls back into Python (CasADi building a solver) may print and drop the
     Interrupted its handler raised; the watchdog then ends the command with 128 + signal."""
+    # "ready" is printed inside the dropping block: the parent signals as soon as it reads
+    # the line, and an Interrupted raised while print() returned would end the child with a
+    # traceback (exit 1) instead of reaching the watchdog.
     code = textwrap.dedent("""
         import sys, time
         from mjdrift import interrupts
         with interrupts.handling_signals("dropper"):
-            print("ready", flush=True)
-            t0 = time.monotonic()
+            t0, ready = time.monotonic(), False
             while time.monotonic() - t0 < 60:
                 try:
+                    if not ready:
+                        ready = True
+                        print("ready", flush=True)
                     time.sleep(0.05)
                 except interrupts.Interrupted:
                     pass  # dropped, as a C callback layer would
