@@ -13,7 +13,11 @@ bicycle.toml`` (:func:`mjdrift.resources.user_data_dir`).
 Both are checked before any work: --out as every command's output folder (an earlier run's
 outputs are refused unless ``--overwrite``; locked while written), --bicycle-out a writable
 file name. The report and figure appear whole or not at all (written in a hidden staging
-folder, then moved into place); SIGINT / SIGTERM stop it (exit 130 / 143, one line).
+folder, then moved into place), and with the bicycle file as one set: the model is written
+under a hidden name beside ``--bicycle-out`` and moved into place with the report and figure
+(the report last) where no signal cuts in, so an interrupted run leaves the earlier model and
+report or the new ones, never a new model without its report. SIGINT / SIGTERM stop it
+(exit 130 / 143, one line).
 
 ``--friction-scale F`` identifies a car whose tyre friction is F times params.toml's (only the
 MuJoCo car changes; the fit is not told F); F is recorded in the report (``plan``) and in the
@@ -130,8 +134,8 @@ def check_options(args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    return main_guarded(_main, argv, prog, "; no report written (a bicycle model file is "
-                        "replaced whole or not at all)")
+    return main_guarded(_main, argv, prog, "; nothing written (the bicycle model file "
+                        "and its report are replaced together or not at all)")
 
 
 def _main(argv: list[str] | None, prog: str) -> int:
@@ -171,26 +175,41 @@ def _main(argv: list[str] | None, prog: str) -> int:
 
 
 def _identify(args: argparse.Namespace, plan, out: Path) -> None:
-    """identify() into a hidden staging folder of ``out``, its files then moved into place
-    (each with os.replace), so that an interruption never leaves half a report."""
-    staging = out / f".identify.{secrets.token_hex(4)}.partial"
+    """identify() into hidden staging names (the report and figure in a staging folder of
+    ``out``, the bicycle file beside ``--bicycle-out``), all of them then moved into place
+    (each with os.replace) in one deferred block, the report last: an interruption leaves
+    the earlier set of files or the new one, never a new model without its report."""
+    token = secrets.token_hex(4)
+    staging = out / f".identify.{token}.partial"
     staged = str(staging)
+    bicycle = None if args.dry_run else Path(args.bicycle_out)
+    staged_bicycle = None if bicycle is None else \
+        bicycle.parent / f".{bicycle.name}.{token}.partial"
 
     def log(text: str) -> None:
-        print(text.replace(staged, str(out)), flush=True)
+        text = text.replace(staged, str(out))
+        if staged_bicycle is not None:
+            text = text.replace(str(staged_bicycle), str(bicycle))
+        print(text, flush=True)
 
     try:
-        identify_car(plan, staging, workers=args.workers,
-                     bicycle_path=None if args.dry_run else args.bicycle_out,
-                     fit_inertia=args.fit_inertia, steady_weight=args.steady_weight,
+        if staged_bicycle is not None:
+            staged_bicycle.parent.mkdir(parents=True, exist_ok=True)
+        identify_car(plan, staging, workers=args.workers, bicycle_path=staged_bicycle,
+                     bicycle_record=bicycle, fit_inertia=args.fit_inertia,
+                     steady_weight=args.steady_weight,
                      progress=not args.no_progress and sys.stderr.isatty(), log=log)
+        moves = [] if staged_bicycle is None else [(staged_bicycle, bicycle)]
+        moves += [(staging / name, out / name)  # the report last
+                  for name in ("identification.png", "identification.json")]
         with interrupts.deferred():
-            for name in ("identification.png", "identification.json"):  # the report last
-                if (staging / name).is_file():
-                    os.replace(staging / name, out / name)
+            for source, target in moves:
+                if source.is_file():
+                    os.replace(source, target)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-
+        if staged_bicycle is not None:
+            staged_bicycle.unlink(missing_ok=True)
 
 if __name__ == "__main__":
     sys.exit(main(prog="python -m mjdrift.cli.identify"))

@@ -948,6 +948,7 @@ def identify(
     *,
     workers: int = 2,
     bicycle_path: str | Path | None = None,
+    bicycle_record: str | Path | None = None,
     fit_inertia: bool = False,
     steady_weight: float = 1.0,
     starts: Sequence[dict[str, float]] | None = None,
@@ -959,7 +960,9 @@ def identify(
     """Fit the tyre to ``results`` (``plan``'s experiments, run by
     :func:`mjdrift.primitives.experiments.collect` in ``simulation_s`` s), evaluate, write
     ``identification.json`` (and ``identification.png``) into ``out_dir``, and the fitted model
-    to ``bicycle_path`` (skipped when None).  Returns the report (the json)."""
+    to ``bicycle_path`` (skipped when None; ``bicycle_record``, default ``bicycle_path``, is
+    the name the report records: where a caller moves a staged file).  Returns the report (the
+    json)."""
     t0 = time.perf_counter() - simulation_s
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -990,7 +993,7 @@ def identify(
     provenance = _provenance(plan, vc, points, train, val, rms, r2, fit, grip)
     report["provenance"] = provenance
     if bicycle_path is not None:
-        _write_bicycle(p, bicycle_path, provenance, report, log)
+        _write_bicycle(p, bicycle_path, provenance, report, log, bicycle_record)
     if plot:
         plot_identification(report, data, p, out_dir / "identification.png")
     report["runtime_s"]["total"] = time.perf_counter() - t0
@@ -1150,15 +1153,16 @@ def _log_report(report: dict[str, Any], fit: FitResult, alt: FitResult,
 
 
 def _write_bicycle(p: bk.BicycleParams, bicycle_path: str | Path, provenance: dict[str, Any],
-                   report: dict[str, Any], log: Callable[[str], None]) -> None:
+                   report: dict[str, Any], log: Callable[[str], None],
+                   record: str | Path | None = None) -> None:
     """The fitted model to ``bicycle_path`` (readable like its neighbours), noted in
-    ``report``."""
+    ``report`` as ``record`` (default ``bicycle_path``)."""
     bk.save_bicycle(p, bicycle_path, provenance)
     # save_bicycle writes through mkstemp, which creates the file owner-only (0600); a
     # shipped config file should be readable like its neighbours.
     Path(bicycle_path).chmod(0o644)
-    report["bicycle_file"] = str(bicycle_path)
-    log(f"wrote {bicycle_path}")
+    report["bicycle_file"] = str(record if record is not None else bicycle_path)
+    log(f"wrote {report['bicycle_file']}")
 
 
 def _fmt(v: float | None, spec: str) -> str:
