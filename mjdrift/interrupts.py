@@ -172,7 +172,17 @@ _spawnv_passfds = multiprocessing.util.spawnv_passfds
 def _spawnv_ignoring_sigint(*args, **kwargs):
     """multiprocessing's spawn with SIGINT ignored across the fork and exec: the new
     interpreter keeps it ignored (Python installs its KeyboardInterrupt handler only over the
-    default disposition). A SIGINT arriving within these microseconds is lost."""
+    default disposition). A SIGINT arriving within these microseconds is lost. From another
+    thread (Dask's nanny starts its worker processes in its event loop's thread), where the
+    disposition cannot be changed, SIGINT is blocked in that thread across the fork and exec
+    instead, as multiprocessing's resource tracker does: the new interpreter inherits the
+    mask and never receives it."""
+    if threading.current_thread() is not threading.main_thread():
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            return _spawnv_passfds(*args, **kwargs)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         return _spawnv_passfds(*args, **kwargs)

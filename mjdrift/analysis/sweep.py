@@ -42,7 +42,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mjdrift.analysis.sweep_config import NOMINAL, Sample, SweepConfig
+from mjdrift import interrupts
+from mjdrift.analysis.sweep_config import (
+    NOMINAL,
+    Sample,
+    SweepConfig,
+    merge_overrides,
+    overrides_text,
+)
 from mjdrift.files import atomic_write, json_ready, package_version
 
 RESULTS = "results.jsonl"
@@ -287,8 +294,10 @@ def run_sample(sample: Sample, save_dir: str | None = None) -> Row:
             ("controller", sample.controller, sample.library, sample.reference),
             lambda: controllers.make(sample.controller, library=library,
                                      reference=sample.reference, preload=True))
-        params = _cached(("params", sample.planner), lambda: load_params(
-            overlay=variant_overlay(sample.planner)))
+        params = _cached(
+            ("params", sample.planner, json.dumps(sample.overrides, sort_keys=True)),
+            lambda: load_params(overlay=merge_overrides(variant_overlay(sample.planner),
+                                                        sample.overrides)))
         settings = _cached(("metrics",), load_metrics_config)
         delay = None if sample.delay_ms is None else sample.delay_ms / 1000.0
         env = make_environment(task, Perturbation(sample.friction_scale, delay),
@@ -339,7 +348,8 @@ def check_resumable(existing: dict[int, Row], samples: Sequence[Sample], path: P
         if row is not None and row.params != sample:
             raise SweepError(f"{path}: row {sample.index} was drawn from another config or "
                              f"seed ({row.params.name}: {row.params.to_dict()} here, "
-                             f"{sample.to_dict()} now); use another --out")
+                             f"{sample.to_dict()} now); use another --out (or --overwrite "
+                             f"to start afresh)")
 
 
 def cores() -> int:
@@ -422,6 +432,7 @@ def _run_sweep(config: SweepConfig, out: Path, samples: Sequence[Sample] | None,
     pending = [s for s in samples if s.index not in existing or existing[s.index].metrics is None]
     started = datetime.datetime.now().isoformat(timespec="seconds")
     t0 = time.perf_counter()
+    _record_session(out / MANIFEST, config, None)  # which sweep the folder holds, from now
     rows = {s.index: existing[s.index] for s in samples
             if s.index in existing and existing[s.index].metrics is not None}
     n_workers, where = 0, scheduler or "LocalCluster"
@@ -451,27 +462,65 @@ def _run_sweep(config: SweepConfig, out: Path, samples: Sequence[Sample] | None,
                 ok = sum(r.success for r in rows.values())
                 bar.set_postfix_str(f"{ok}/{len(rows)} ok")
         finally:
-            bar.close()
-            client.close()
-            if cluster is not None:
-                cluster.close()
+            # The workers are stopped whatever ends the loop: no signal cuts the shutdown
+            # short (one that arrives meanwhile is raised once it is done).
+            with interrupts.deferred():
+                bar.close()
+                client.close()
+                if cluster is not None:
+                    cluster.close()
     session = Session(started, where, n_workers, len(pending), len(samples) - len(pending),
                       time.perf_counter() - t0)
     _record_session(out / MANIFEST, config, session)
     return SweepOutcome([rows[s.index] for s in samples], session)
 
 
-def _record_session(path: Path, config: SweepConfig, session: Session) -> None:
-    """``sweep.json``: the config (as read), versions, and every session's throughput."""
+def _record_session(path: Path, config: SweepConfig, session: Session | None) -> None:
+    """``sweep.json``: the config (as read), versions, and every session's throughput
+    (``session`` None: the config alone, written as a session starts)."""
     try:
         manifest = json.loads(path.read_text()) if path.is_file() else {}
     except ValueError:
         manifest = {}
     sessions = list(manifest.get("sessions", [])) if isinstance(manifest, dict) else []
-    sessions.append(dataclasses.asdict(session) | {"runs_per_minute": session.runs_per_minute})
+    if session is not None:
+        sessions.append(dataclasses.asdict(session)
+                        | {"runs_per_minute": session.runs_per_minute})
     manifest = {"config": config.to_dict(), "mjdrift_version": package_version("mjdrift"),
                 "dask_version": package_version("dask"), "sessions": sessions}
     atomic_write(path, (json.dumps(json_ready(manifest), indent=2) + "\n").encode())
+
+
+# Fields of a sweep file that do not change which samples it draws (a folder holding the same
+# sweep with other values of these is resumed: --runs extends it, the report is redrawn).
+NOT_IDENTITY = ("runs", "source", "goal", "bins", "save_runs")
+
+
+def sweep_difference(config: SweepConfig, recorded: Any) -> str | None:
+    """The first field by which the sweep recorded in a folder (sweep.json's ``config``)
+    is another sweep than ``config`` (its samples differ; :data:`NOT_IDENTITY` aside), or
+    None for the same sweep. A field the recorded one lacks (an earlier version's) counts
+    with its default."""
+    if not isinstance(recorded, dict):
+        return "config"
+    defaults = SweepConfig(name="", source="", runs=1, seed=0, tasks=(), laps=1, start=(),
+                           controller="", reference="").to_dict()
+    for key, value in config.to_dict().items():
+        if key in NOT_IDENTITY:
+            continue
+        old = recorded.get(key, defaults.get(key))
+        if key == "cases":
+            try:
+                old = [Sample.from_dict(c).to_dict() for c in old or ()]
+            except (TypeError, ValueError, KeyError, AttributeError):
+                return key
+        if _normal(old) != _normal(value):
+            return key
+    return None
+
+
+def _normal(value: Any) -> Any:
+    return json.loads(json.dumps(json_ready(value)))
 
 
 # --- statistics -------------------------------------------------------------------------------
@@ -638,7 +687,12 @@ def _verdict(stat: BinStat, goal: float) -> str:
 
 def _describe(config: SweepConfig) -> list[str]:
     if config.fixed:
-        return [f"Fixed runs ([[case]]): {', '.join(c.name for c in config.cases)}."]
+        lines = [f"Fixed runs ([[case]]): {', '.join(c.name for c in config.cases)}."]
+        changed = [c for c in config.cases if c.overrides]
+        if changed:
+            lines.append("Parameter overrides: " + "; ".join(
+                f"{c.name}: {c.overrides_text()}" for c in changed) + ".")
+        return lines
     tasks = ", ".join(Path(t).name for t in config.tasks)
     lines = [f"Tasks {tasks}, {config.laps} laps, controller {config.controller} "
              f"({config.reference} reference), start {' / '.join(config.start)}"
@@ -657,6 +711,9 @@ def _describe(config: SweepConfig) -> list[str]:
                  + ("drawn per sample" if config.noise_seed is None else str(config.noise_seed))
                  + ")" + ("" if config.placement == type(config.placement)() else
                           f"; placement {config.placement}") + ".")
+    if config.params:
+        lines.append(f"Parameter overrides ([params], every run): "
+                     f"{overrides_text(config.params)}.")
     return lines
 
 

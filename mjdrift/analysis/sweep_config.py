@@ -30,11 +30,24 @@ describes either a distribution to sample or a fixed list of named runs:
   (equal-width bins per sampled range in the report).
 - ``[output]``: ``save_runs`` (also write each run's folder, ``DIR/<name>/``: summary.json,
   log and figures).
+- ``[params]`` (optional): parameter overrides applied to every run, ``SECTION.KEY = value``
+  (TOML dotted keys, or ``[params.SECTION]`` tables), the same names and values as
+  ``mjdrift run --set SECTION.KEY=VALUE`` (:mod:`mjdrift.cli.overrides`): a section or key
+  ``params.toml`` does not have, or a value it refuses, is an error naming it. E.g.::
+
+      [params]
+      planner.dwell = 0.5
+      tyre.friction = 0.3
+
+  They are part of every sample (``Sample.overrides``, so of every row of results.jsonl) and
+  listed in report.md.
 - ``[[case]]`` (instead of the distributions): a fixed run per table with ``name`` and any of
   ``task``, ``laps``, ``controller``, ``reference``, ``library``, ``friction_scale``,
   ``delay_ms``, ``noise``, ``sensing`` (a profile name; ``noise = true`` is ``degraded``),
-  ``seed``, ``start``, ``rotation_deg``, ``translation_m``, ``max_time_s`` (the rest from
-  ``[sweep]`` / ``[controller]``; nominal platform).
+  ``seed``, ``start``, ``rotation_deg``, ``translation_m``, ``max_time_s``, ``params`` (the
+  case's own overrides, ``params.planner.dwell = 0.5`` or ``params = {planner = {dwell =
+  0.5}}``, on top of the file's ``[params]``; a later value wins) (the rest from ``[sweep]`` /
+  ``[controller]``; nominal platform).
 
 Sample ``i`` of a distribution depends only on ``(seed, i)``: it is drawn from
 ``numpy.random.default_rng([seed, i])``, one uniform number per parameter in a fixed order
@@ -139,11 +152,19 @@ class Sample:
     max_time_s: float | None = None  # None: metrics.toml's time limit
     planner: str = "tuned"  # the planner variant (mjdrift.control.planner_variants.variant_overlay)
     sensing: str = "ideal"  # the sensing profile (mjdrift.sensing; noise alone: degraded)
+    # params.toml overrides ({section: {key: value}}: the sweep file's [params] and the case's)
+    overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    __hash__ = None  # holds a dict
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
         out["translation_m"] = list(self.translation_m)
         return out
+
+    def overrides_text(self) -> str:
+        """``planner.dwell=0.5, tyre.friction=0.3`` (empty without overrides)."""
+        return overrides_text(self.overrides)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Sample:
@@ -151,7 +172,16 @@ class Sample:
         data["translation_m"] = tuple(data.get("translation_m", (0.0, 0.0)))
         # Rows written before the sensing profiles: noise was the degraded profile.
         data.setdefault("sensing", "degraded" if data.get("noise") else "ideal")
+        data["overrides"] = {k: dict(v) for k, v in (data.get("overrides") or {}).items()}
         return cls(**data)
+
+
+def overrides_text(overrides: Mapping[str, Mapping[str, Any]]) -> str:
+    """``planner.dwell=0.5, tyre.friction=0.3`` for an overlay (empty for none)."""
+    import json
+
+    return ", ".join(f"{section}.{key}={json.dumps(value)}"
+                     for section, table in overrides.items() for key, value in table.items())
 
 
 @dataclass(frozen=True)
@@ -178,6 +208,9 @@ class SweepConfig:
     bins: int = 5
     save_runs: bool = False
     cases: tuple[Sample, ...] = field(default=())
+    params: dict[str, dict[str, Any]] = field(default_factory=dict)  # [params] overrides
+
+    __hash__ = None  # holds a dict
 
     @property
     def fixed(self) -> bool:
@@ -234,13 +267,26 @@ class SweepConfig:
             rotation_deg=p.rotation_deg.at(u["rotation"]),
             translation_m=(p.translation_x_m.at(u["translation_x"]),
                            p.translation_y_m.at(u["translation_y"])),
-            max_time_s=self.max_time_s)
+            max_time_s=self.max_time_s, overrides=_copy(self.params))
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready description (the sweep's manifest)."""
         out = asdict(self)
         out["cases"] = [c.to_dict() for c in self.cases]
         return out
+
+
+def merge_overrides(*overlays: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The overlays merged key by key, a later one winning (as ``--params`` and ``--set``)."""
+    merged: dict[str, dict[str, Any]] = {}
+    for overlay in overlays:
+        for section, table in overlay.items():
+            merged.setdefault(section, {}).update(table)
+    return merged
+
+
+def _copy(overlay: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    return {section: dict(table) for section, table in overlay.items()}
 
 
 def _replace(config: SweepConfig, **changes: Any) -> SweepConfig:
@@ -356,9 +402,9 @@ SWEEP_KEYS = ("name", "runs", "seed", "tasks", "laps", "start", "max_time_s")
 CONTROLLER_KEYS = ("name", "reference")
 CASE_KEYS = ("name", "task", "laps", "controller", "reference", "library", "friction_scale",
              "delay_ms", "noise", "sensing", "seed", "start", "rotation_deg", "translation_m",
-             "max_time_s")
+             "max_time_s", "params")
 TOP_KEYS = ("schema_version", "sweep", "controller", "friction", "delay", "noise", "sensing",
-            "placement", "report", "output", "case")
+            "placement", "report", "output", "params", "case")
 DISTRIBUTION_KEYS = ("friction", "delay", "noise", "sensing", "placement")
 
 
@@ -392,6 +438,7 @@ def sweep_config_from_dict(data: Mapping[str, Any], source: str = "<memory>",
     common.update(_controller_section(r, data))
     common["max_time_s"] = max_time
     common.update(_report_sections(r, data))
+    common["params"] = _params(r, data.get("params", {}), "[params]")
     if "case" in data:
         return _case_sweep(r, data, sweep, runs, common)
     friction = _friction_ranges(r, data)
@@ -461,6 +508,28 @@ def _case_sweep(r: _Reader, data: dict[str, Any], sweep: dict[str, Any], runs: i
     if "runs" in sweep and runs != len(samples):
         raise r.fail("[sweep] runs", f"{runs} but {len(samples)} [[case]] tables")
     return SweepConfig(runs=len(samples), cases=samples, **common)
+
+
+def _params(r: _Reader, table: Any, where: str,
+            base: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, dict[str, Any]]:
+    """A [params] table of parameter overrides (``SECTION.KEY = value``) merged onto
+    ``base``: names checked as ``--set``'s, the values by loading params.toml with them."""
+    from mjdrift.params import ParameterError, check_overlay, load_params
+
+    if not isinstance(table, dict):
+        raise r.fail(where, "expected a table of SECTION.KEY = value overrides, got "
+                            f"{type(table).__name__}")
+    try:
+        check_overlay(table, f"{r.source}: {where}")
+        overlay = merge_overrides(base or {}, table)
+        if table:
+            load_params(overlay=overlay)
+    except ParameterError as exc:
+        text = str(exc)
+        if not text.startswith(r.source):
+            text = f"{r.source}: {where}: {text}"
+        raise SweepConfigError(text) from None
+    return overlay
 
 
 def _friction_ranges(r: _Reader, data: dict[str, Any]) -> tuple[FrictionRange, ...]:
@@ -575,6 +644,7 @@ def _case(r: _Reader, table: Any, index: int, common: dict) -> Sample:
     if not isinstance(tr, list) or len(tr) != 2:
         raise r.fail(f"{where} translation_m", f"must be [x, y] in m, got {tr!r}")
     max_time = table.get("max_time_s", common["max_time_s"])
+    overrides = _params(r, table.get("params", {}), f"{where} params", common["params"])
     return Sample(
         index=index, name=name,
         task=r.task(table["task"], f"{where} task") if "task" in table
@@ -596,4 +666,5 @@ def _case(r: _Reader, table: Any, index: int, common: dict) -> Sample:
         translation_m=(r.number(tr[0], f"{where} translation_m[0]"),
                        r.number(tr[1], f"{where} translation_m[1]")),
         max_time_s=None if max_time is None else r.number(max_time, f"{where} max_time_s",
-                                                          positive=True))
+                                                          positive=True),
+        overrides=overrides)

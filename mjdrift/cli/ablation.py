@@ -1,6 +1,6 @@
 """The planner's additions measured: each switched off from "tuned", each switched on from "paper".
 
-    mjdrift ablation [--out DIR] [--variants NAME ...] [--cases NAME ...]
+    mjdrift ablation [--out DIR] [--overwrite] [--variants NAME ...] [--cases NAME ...]
                      [--scheduler ADDRESS | --workers N] [--quiet]
 
 (``python scripts/ablation.py ...`` is the same.) Every ``[[case]]`` of
@@ -12,7 +12,10 @@ machinery (:mod:`mjdrift.analysis.sweep`, Dask): rows in ``DIR/results.jsonl`` (
 ``runs/ablation``), finished rows reused. Per variant, ``DIR/ablation.md`` and
 ``DIR/ablation.json`` give the bounded runs, the mean and worst landing |e_pos| (m, at the
 hand-over after each transition), the mean and worst off-circle p99 (m, the path after the
-entry) and the transitions that settled. Exit status 0, or 2 for bad input (one line).
+entry) and the transitions that settled. ``DIR`` follows ``mjdrift sweep``'s rules
+(:class:`mjdrift.cli.sweep.SweepFolder`: checked first, locked while written, ``--overwrite``
+to start afresh); SIGINT / SIGTERM stop it with exit 130 / 143 and one line (the finished rows
+are kept). Exit status 0, or 2 for bad input (one line).
 """
 
 from __future__ import annotations
@@ -24,8 +27,17 @@ import statistics
 import sys
 from pathlib import Path
 
+from mjdrift import interrupts
 from mjdrift.analysis.sweep_config import SWEEPS_DIR, SweepConfig, load_sweep_config
-from mjdrift.cli import OneLineParser, UsageError, add_cluster_options, check_cluster_options
+from mjdrift.cli import (
+    OneLineParser,
+    UsageError,
+    add_cluster_options,
+    check_cluster_options,
+    guard,
+    main_guarded,
+)
+from mjdrift.files import atomic_write
 
 PROG = "ablation.py"  # the name in messages when not run as `mjdrift ablation`
 CONFIG = SWEEPS_DIR / "ablation.toml"
@@ -118,8 +130,11 @@ def markdown(records: list[dict]) -> str:
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     parser = OneLineParser(prog=prog, description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("runs/ablation"), metavar="DIR",
-                        help="output folder (default runs/ablation)")
+    parser.add_argument("--out", type=guard.path_arg, default=Path("runs/ablation"),
+                        metavar="DIR", help="output folder (default runs/ablation); its finished "
+                                            "runs are reused")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="delete the outputs in --out first and run everything afresh")
     parser.add_argument("--variants", nargs="+", metavar="NAME", default=None,
                         help="only these planner variants (default: the 18 of the ablation; "
                              "any 'tuned-A-B' or 'paper+A+B' is accepted, e.g. tuned paper "
@@ -131,6 +146,11 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
+    return main_guarded(_main, argv, prog, "; nothing written")
+
+
+def _main(argv: list[str] | None, prog: str) -> int:
+    from mjdrift.cli.sweep import SweepFolder, interrupted
     from mjdrift.control.planner_variants import variant_overlay
 
     config = load_config()
@@ -147,6 +167,8 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
             except ValueError as exc:
                 raise UsageError(f"--variants: {exc}") from None
         check_cluster_options(args)
+        folder = SweepFolder(args.out, config, overwrite=args.overwrite)
+        folder.check()
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
@@ -164,19 +186,24 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
                   f"landing {land}, {result.wall_time_s:.0f} s", flush=True)
 
     try:
-        outcome = run_sweep(config, args.out, samples=todo, scheduler=args.scheduler,
-                            workers=args.workers, progress=not args.quiet, on_row=announce)
-    except SweepError as exc:
+        with folder:  # created, locked; with --overwrite the earlier outputs deleted
+            outcome = run_sweep(config, args.out, samples=todo, scheduler=args.scheduler,
+                                workers=args.workers, progress=not args.quiet,
+                                on_row=announce)
+            records = summarise(outcome.rows)
+            table = markdown(records)
+            with interrupts.deferred():  # the table's two files together
+                atomic_write(args.out / "ablation.json", (json.dumps(
+                    {"variants": records, "runs": [r.to_dict() for r in outcome.rows]},
+                    indent=2) + "\n").encode())
+                atomic_write(args.out / "ablation.md", table.encode())
+    except (UsageError, SweepError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
-    records = summarise(outcome.rows)
-    (args.out / "ablation.json").write_text(json.dumps(
-        {"variants": records, "runs": [r.to_dict() for r in outcome.rows]}, indent=2) + "\n")
-    table = markdown(records)
-    (args.out / "ablation.md").write_text(table)
+    except KeyboardInterrupt as exc:
+        return interrupted(prog, args.out, exc)
     print(table, end="")
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main(prog="python -m mjdrift.cli.ablation"))

@@ -92,15 +92,23 @@ OUTPUTS: dict[str, tuple[str, ...]] = {
     "identify": ("identification.json", "identification.png"),
     "calibrate": ("manifest.json", "README.md", "calibration_state.json",
                   "calibration_report.json", "calibration.png", "ideal/", "real/", "table/"),
+    # sweep, robustness and ablation (one machinery; the runs' folders are named by the rows,
+    # see mjdrift.cli.sweep.SweepFolder)
+    "sweep": ("results.jsonl", "sweep.json", "sweep.lock", "report.md", "success.png",
+              "landing.png", "robustness.json", "robustness.md", "ablation.json",
+              "ablation.md"),
 }
 SUB_OUTPUTS: dict[str, tuple[str, ...]] = {"compare": (*RUN_FILES, "error.txt"),
-                                           "calibrate": ("*",)}
+                                           "calibrate": ("*",), "sweep": ("*",)}
 SIGNATURES: dict[str, tuple[str, ...]] = {
     "run": ("summary.json",), "compare": ("comparison.json",),
     "evaluate": ("inertia_report.json",), "identify": ("identification.json",),
     "calibrate": ("manifest.json", "calibration_state.json"),
+    "sweep": ("sweep.json", "results.jsonl"),
 }
-RESUMABLE = ("calibrate",)  # its folder is continued (a library build resumes)
+# Their folder is continued (a library build resumes; a sweep resumes the same sweep, see
+# mjdrift.cli.sweep.SweepFolder).
+RESUMABLE = ("calibrate", "sweep")
 
 
 class OutputFolder:

@@ -1,7 +1,7 @@
 """Run the consecutive-drift target and robustness runs of the planner and tabulate them.
 
-    mjdrift robustness [--out DIR] [--only NAME ...] [--scheduler ADDRESS | --workers N]
-                       [--quiet]
+    mjdrift robustness [--out DIR] [--overwrite] [--only NAME ...]
+                       [--scheduler ADDRESS | --workers N] [--quiet]
 
 (``python scripts/robustness.py ...`` is the same.) The runs are a fixed sweep,
 ``mjdrift/config/sweeps/robustness.toml`` (one ``[[case]]`` per run: the 8-shape 20 laps,
@@ -14,8 +14,11 @@ directory); runs that already have a row are reused (delete the row, or the file
 them), a run that raised before it had a summary (e.g. no lookup table) is tried again. The
 table, one row per run (bounded, laps, transitions, settled error maxima, last/first-lap
 growth, confined space, entry time), goes to ``DIR/robustness.json`` and
-``DIR/robustness.md``. Exit status 0 when every run was bounded, 1 otherwise, 2 for bad input
-(one line).
+``DIR/robustness.md``. ``DIR`` follows ``mjdrift sweep``'s rules
+(:class:`mjdrift.cli.sweep.SweepFolder`): checked before any work, locked while written,
+another sweep's or command's outputs refused, ``--overwrite`` to start afresh; SIGINT / SIGTERM
+stop it with exit 130 / 143 and one line (the finished rows are kept). Exit status 0 when every
+run was bounded, 1 otherwise, 2 for bad input (one line).
 """
 
 from __future__ import annotations
@@ -25,8 +28,17 @@ import json
 import sys
 from pathlib import Path
 
+from mjdrift import interrupts
 from mjdrift.analysis.sweep_config import SWEEPS_DIR, SweepConfig, load_sweep_config
-from mjdrift.cli import OneLineParser, UsageError, add_cluster_options, check_cluster_options
+from mjdrift.cli import (
+    OneLineParser,
+    UsageError,
+    add_cluster_options,
+    check_cluster_options,
+    guard,
+    main_guarded,
+)
+from mjdrift.files import atomic_write
 
 PROG = "robustness.py"  # the name in messages when not run as `mjdrift robustness`
 CONFIG = SWEEPS_DIR / "robustness.toml"
@@ -92,8 +104,11 @@ def markdown(rows: list[dict]) -> str:
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     parser = OneLineParser(prog=prog, description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("runs/robustness"), metavar="DIR",
-                        help="output folder (default runs/robustness)")
+    parser.add_argument("--out", type=guard.path_arg, default=Path("runs/robustness"),
+                        metavar="DIR", help="output folder (default runs/robustness); its finished "
+                                            "runs are reused")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="delete the outputs in --out first and run everything afresh")
     parser.add_argument("--only", nargs="+", metavar="NAME", choices=run_names(),
                         help="run only these (default: all)")
     add_cluster_options(parser)
@@ -101,15 +116,23 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
+    return main_guarded(_main, argv, prog, "; nothing written")
+
+
+def _main(argv: list[str] | None, prog: str) -> int:
+    from mjdrift.cli.sweep import SweepFolder, interrupted
+
+    config = load_config()
     try:
         args = build_parser(prog).parse_args(argv)
         check_cluster_options(args)
+        folder = SweepFolder(args.out, config, overwrite=args.overwrite)
+        folder.check()
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     from mjdrift.analysis.sweep import SweepError, run_sweep
 
-    config = load_config()
     names = args.only or [case.name for case in config.cases]
     samples = [case for name in names for case in config.cases if case.name == name]
 
@@ -121,21 +144,26 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
                   + f", {result.wall_time_s:.0f} s", flush=True)
 
     try:
-        outcome = run_sweep(config, args.out, samples=samples, scheduler=args.scheduler,
-                            workers=args.workers, progress=not args.quiet, on_row=announce)
-    except SweepError as exc:
+        with folder:  # created, locked; with --overwrite the earlier outputs deleted
+            outcome = run_sweep(config, args.out, samples=samples, scheduler=args.scheduler,
+                                workers=args.workers, progress=not args.quiet,
+                                on_row=announce)
+            rows = [row(r.name, r) for r in outcome.rows]
+            table = markdown(rows)
+            with interrupts.deferred():  # the table's two files together
+                atomic_write(args.out / "robustness.json",
+                             (json.dumps(rows, indent=2) + "\n").encode())
+                atomic_write(args.out / "robustness.md", table.encode())
+    except (UsageError, SweepError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as exc:
+        return interrupted(prog, args.out, exc)
     if outcome.session.skipped:
         print(f"reused {outcome.session.skipped} finished runs from {args.out / 'results.jsonl'}",
               flush=True)
-    rows = [row(r.name, r) for r in outcome.rows]
-    (args.out / "robustness.json").write_text(json.dumps(rows, indent=2) + "\n")
-    table = markdown(rows)
-    (args.out / "robustness.md").write_text(table)
     print(table, end="")
     return 0 if all(r["bounded"] for r in rows) else 1
-
 
 if __name__ == "__main__":
     sys.exit(main(prog="python -m mjdrift.cli.robustness"))
