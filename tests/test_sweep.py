@@ -2,6 +2,7 @@
 rows, the Wilson interval and config errors. Short runs only: figure8, 1 lap, from a
 settled drift (no entry), the nearest-primitive reference."""
 
+import contextlib
 import json
 
 import psutil
@@ -311,3 +312,183 @@ def test_a_second_sweep_on_a_busy_folder_is_refused(tmp_path):
         with pytest.raises(SweepError, match="another sweep is running"):
             run_sweep(config, tmp_path, scheduler="tcp://127.0.0.1:1")
     assert not (tmp_path / RESULTS).exists()
+
+
+# --- the command's conventions: interrupts, the output folder, [params] --------------------
+
+def _alive(pids):
+    out = []
+    for pid in pids:
+        try:
+            p = psutil.Process(pid)
+            if p.status() != psutil.STATUS_ZOMBIE:
+                out.append(pid)
+        except psutil.NoSuchProcess:
+            continue
+    return out
+
+
+@pytest.mark.parametrize("signum", ["SIGINT", "SIGTERM"])
+def test_an_interrupted_sweep_stops_its_workers_and_resumes(tmp_path, signum):
+    """Two runs on one worker, signalled once the first row is in: exit 130 / 143 with one
+    line, the Dask processes gone, the finished row kept; meanwhile a second sweep on the
+    folder is refused (SIGTERM); the same command again finishes the sweep (SIGINT)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    (tmp_path / "small.toml").write_text(SMALL)
+    out = tmp_path / "out"
+    argv = [sys.executable, "-m", "mjdrift.cli.sweep", "--config", str(tmp_path / "small.toml"),
+            "--runs", "2", "--out", str(out), "--workers", "1", "--quiet"]
+    proc = subprocess.Popen(argv, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    workers: set[int] = set()
+    while not ((out / RESULTS).is_file() and (out / RESULTS).read_text().count("\n") >= 1):
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "no row within 120 s"
+        if (out / ".mjdrift.lock").exists():
+            with contextlib.suppress(psutil.NoSuchProcess):
+                workers |= {p.pid for p in psutil.Process(proc.pid).children(recursive=True)}
+        time.sleep(0.05)
+    workers |= {p.pid for p in psutil.Process(proc.pid).children(recursive=True)}
+    if signum == "SIGTERM":
+        second = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+        assert second.returncode == 2, second.stderr
+        assert second.stderr.count("\n") == 1
+        assert "is in use by another mjdrift process" in second.stderr
+    t0 = time.monotonic()
+    proc.send_signal(getattr(signal, signum))
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == {"SIGINT": 130, "SIGTERM": 143}[signum], err
+    assert time.monotonic() - t0 < 20
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert f"interrupted by {signum}: 1 finished run(s) saved in {out / RESULTS}; run the same " \
+           "command again to resume" in lines[0]
+    assert workers and not _alive(workers), "Dask processes left behind"
+    assert not (out / ".mjdrift.lock").exists()
+    assert sorted(ResultsFile(out / RESULTS).read()) == [0]
+    if signum == "SIGINT":
+        again = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+        assert again.returncode in (0, 1), again.stderr
+        assert sorted(ResultsFile(out / RESULTS).read()) == [0, 1]
+        assert json.loads((out / "sweep.json").read_text())["sessions"][-1]["skipped"] == 1
+
+
+def _manifest(folder, config):
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "sweep.json").write_text(json.dumps({"config": config.to_dict(), "sessions": []}))
+
+
+def test_another_sweeps_folder_is_refused_the_same_one_resumed(tmp_path, capsys):
+    from mjdrift.cli.sweep import SweepFolder, main
+
+    (tmp_path / "small.toml").write_text(SMALL)
+    config = load_sweep_config(tmp_path / "small.toml")
+    out = tmp_path / "out"
+    _manifest(out, config.with_overrides(seed=9))
+    assert main(["--config", str(tmp_path / "small.toml"), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "holds the outputs of another sweep (`small` from " in err
+    assert "its seed differs); pass --overwrite to replace them" in err
+    # The same sweep (more runs, another goal, an earlier version's manifest) is resumed.
+    recorded = config.to_dict()
+    del recorded["params"]
+    (out / "sweep.json").write_text(json.dumps({"config": recorded}))
+    SweepFolder(out, config.with_overrides(runs=20)).check()
+    # Another command's folder is refused with --overwrite too; a sweep's is refused by run.
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "summary.json").write_text("{}")
+    assert main(["--config", str(tmp_path / "small.toml"), "--out", str(tmp_path / "run"),
+                 "--overwrite", "--quiet"]) == 2
+    assert "holds the outputs of `run` (summary.json)" in capsys.readouterr().err
+    from mjdrift.cli import guard
+
+    with pytest.raises(guard.UsageError, match="holds the outputs of `sweep`"):
+        guard.OutputFolder("run", out).check()
+
+
+def test_overwrite_deletes_the_sweeps_outputs_and_nothing_else(tmp_path):
+    from mjdrift.analysis.sweep import error_row
+    from mjdrift.cli.sweep import SweepFolder
+
+    config = sweep_config_from_dict(_config(), base=tmp_path)
+    out = tmp_path / "out"
+    _manifest(out, config.with_overrides(seed=9))
+    results = ResultsFile(out / RESULTS)
+    for sample in config.samples(2):
+        results.append(error_row(sample, "error: x"))
+        (out / sample.name).mkdir()
+        (out / sample.name / "summary.json").write_text("{}")
+    for name in ("report.md", "success.png", "notes.txt"):
+        (out / name).write_text("x")
+    (out / "mine").mkdir()
+    with pytest.raises(Exception, match="another sweep"):
+        SweepFolder(out, config).check()
+    folder = SweepFolder(out, config, overwrite=True)
+    folder.check()
+    with folder:
+        assert sorted(p.name for p in out.iterdir()) == [".mjdrift.lock", "mine", "notes.txt"]
+    assert not (out / ".mjdrift.lock").exists()
+
+
+def test_params_overrides_apply_to_every_run_and_each_case(tmp_path):
+    config = sweep_config_from_dict(_config(params={"planner": {"dwell": 0.5}}), base=tmp_path)
+    assert config.params == {"planner": {"dwell": 0.5}}
+    assert all(s.overrides == {"planner": {"dwell": 0.5}} for s in config.samples(3))
+    row = Row.from_dict(json.loads(_row_json(config.sample(0))))  # recorded, read back
+    assert row.params.overrides == {"planner": {"dwell": 0.5}} and row.params == config.sample(0)
+    report = report_markdown(config, [row])
+    assert "Parameter overrides ([params], every run): planner.dwell=0.5." in report
+    cases = sweep_config_from_dict({
+        "schema_version": 1, "sweep": {"tasks": ["figure8"]},
+        "params": {"planner": {"dwell": 0.5}},
+        "case": [{"name": "a", "params": {"planner": {"dwell": 0.7}, "tyre": {"friction": 0.3}}},
+                 {"name": "b"}]}, base=tmp_path)
+    assert [c.overrides for c in cases.cases] == [
+        {"planner": {"dwell": 0.7}, "tyre": {"friction": 0.3}}, {"planner": {"dwell": 0.5}}]
+    assert "a: planner.dwell=0.7, tyre.friction=0.3; b: planner.dwell=0.5" in report_markdown(
+        cases, [])
+
+
+def _row_json(sample):
+    from mjdrift.analysis.sweep import error_row
+
+    return error_row(sample, "error: x").to_json()
+
+
+def test_a_run_loads_params_with_the_overrides(monkeypatch):
+    import mjdrift.params
+    from mjdrift.analysis.sweep import run_sample
+
+    seen = []
+
+    def load_params(path=None, *, overlay=None):
+        seen.append(overlay)
+        raise RuntimeError("stop here")
+
+    config = sweep_config_from_dict(_config(params={"planner": {"dwell": 0.25}}))
+    monkeypatch.setattr(mjdrift.params, "load_params", load_params)
+    row = run_sample(config.sample(0))
+    assert "stop here" in row.failure
+    assert seen == [{"planner": {"dwell": 0.25}}]
+
+
+@pytest.mark.parametrize("params, fragment", [
+    ({"planner": {"dwel": 0.5}}, "[params]: unknown key planner.dwel (known keys of [planner]"),
+    ({"plannr": {"dwell": 0.5}}, "[params]: unknown section [plannr]"),
+    ({"planner": {"dwell": -1}}, "dwell: must be >= 0, got -1.0 (overridden: planner.dwell=-1)"),
+])
+def test_bad_params_are_one_line_before_any_run(tmp_path, capsys, params, fragment):
+    from mjdrift.cli.sweep import main
+
+    (section, table), = params.items()
+    (key, value), = table.items()
+    (tmp_path / "p.toml").write_text(SMALL + f"[params]\n{section}.{key} = {value}\n")
+    out = tmp_path / "out"
+    assert main(["--config", str(tmp_path / "p.toml"), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and fragment in err, err
+    assert not out.exists()
