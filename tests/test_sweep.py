@@ -316,16 +316,32 @@ def test_a_second_sweep_on_a_busy_folder_is_refused(tmp_path):
 
 # --- the command's conventions: interrupts, the output folder, [params] --------------------
 
-def _alive(pids):
-    out = []
-    for pid in pids:
-        try:
-            p = psutil.Process(pid)
-            if p.status() != psutil.STATUS_ZOMBIE:
-                out.append(pid)
-        except psutil.NoSuchProcess:
-            continue
+def _children(pid):
+    """The pids of ``pid``'s descendants but multiprocessing's resource tracker (it ends on
+    its own once its parent has gone)."""
+    out = set()
+    with contextlib.suppress(psutil.NoSuchProcess):
+        for p in psutil.Process(pid).children(recursive=True):
+            with contextlib.suppress(psutil.NoSuchProcess, psutil.ZombieProcess):
+                if "resource_tracker" not in " ".join(p.cmdline()):
+                    out.add(p.pid)
     return out
+
+
+def _alive(pids, within=5.0):
+    """The ``pids`` still running after ``within`` s (zombies aside)."""
+    import time
+
+    end = time.monotonic() + within
+    while True:
+        alive = []
+        for pid in pids:
+            with contextlib.suppress(psutil.NoSuchProcess):
+                if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
+                    alive.append(pid)
+        if not alive or time.monotonic() > end:
+            return alive
+        time.sleep(0.1)
 
 
 @pytest.mark.parametrize("signum", ["SIGINT", "SIGTERM"])
@@ -348,11 +364,9 @@ def test_an_interrupted_sweep_stops_its_workers_and_resumes(tmp_path, signum):
     while not ((out / RESULTS).is_file() and (out / RESULTS).read_text().count("\n") >= 1):
         assert proc.poll() is None, proc.communicate()
         assert time.monotonic() < deadline, "no row within 120 s"
-        if (out / ".mjdrift.lock").exists():
-            with contextlib.suppress(psutil.NoSuchProcess):
-                workers |= {p.pid for p in psutil.Process(proc.pid).children(recursive=True)}
+        workers |= _children(proc.pid)
         time.sleep(0.05)
-    workers |= {p.pid for p in psutil.Process(proc.pid).children(recursive=True)}
+    workers |= _children(proc.pid)
     if signum == "SIGTERM":
         second = subprocess.run(argv, capture_output=True, text=True, timeout=120)
         assert second.returncode == 2, second.stderr

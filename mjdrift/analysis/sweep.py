@@ -439,7 +439,10 @@ def _run_sweep(config: SweepConfig, out: Path, samples: Sequence[Sample] | None,
     if pending:
         from distributed import as_completed
 
-        client, cluster, n_workers = _connect(scheduler, workers)
+        # The cluster is started whole (a signal meanwhile is raised once it is up), so that
+        # the finally below can stop it: no worker is left behind.
+        with interrupts.deferred():
+            client, cluster, n_workers = _connect(scheduler, workers)
         save_dir = str(out.resolve()) if config.save_runs else None
         bar = tqdm(total=len(samples), initial=len(rows), unit="run", desc=config.name,
                    disable=not progress, smoothing=0.05)
@@ -454,8 +457,9 @@ def _run_sweep(config: SweepConfig, out: Path, samples: Sequence[Sample] | None,
                 else:
                     row = future.result()
                 future.release()
-                results.append(row)
-                rows[row.index] = row
+                with interrupts.deferred():  # the row's line whole
+                    results.append(row)
+                    rows[row.index] = row
                 if on_row is not None:
                     on_row(row)
                 bar.update(1)
