@@ -473,21 +473,17 @@ def _row_json(sample):
     return error_row(sample, "error: x").to_json()
 
 
-def test_a_run_loads_params_with_the_overrides(monkeypatch):
-    import mjdrift.params
-    from mjdrift.analysis.sweep import run_sample
+def test_a_run_loads_params_with_the_overrides():
+    import dataclasses
 
-    seen = []
-
-    def load_params(path=None, *, overlay=None):
-        seen.append(overlay)
-        raise RuntimeError("stop here")
+    from mjdrift.analysis.sweep import sample_params
 
     config = sweep_config_from_dict(_config(params={"planner": {"dwell": 0.25}}))
-    monkeypatch.setattr(mjdrift.params, "load_params", load_params)
-    row = run_sample(config.sample(0))
-    assert "stop here" in row.failure
-    assert seen == [{"planner": {"dwell": 0.25}}]
+    params = sample_params(config.sample(0))
+    assert params.planner.dwell == 0.25 and params.overrides == (("planner", "dwell", 0.25),)
+    # A planner variant's overlay first, then the overrides (they win).
+    variant = dataclasses.replace(config.sample(0), planner="paper")
+    assert sample_params(variant).planner.dwell == 0.25
 
 
 @pytest.mark.parametrize("params, fragment", [

@@ -271,6 +271,16 @@ def library_dir(library: str) -> Path | None:
     return shipped_library_dir() / library
 
 
+def sample_params(sample: Sample):
+    """The platform parameters of a sample's run: params.toml with its planner variant's
+    overlay and then its overrides (the sweep file's [params], the case's)."""
+    from mjdrift.control.planner_variants import variant_overlay
+    from mjdrift.params import load_params
+
+    return load_params(overlay=merge_overrides(variant_overlay(sample.planner),
+                                               sample.overrides))
+
+
 def run_sample(sample: Sample, save_dir: str | None = None) -> Row:
     """Run one sample in this process (a Dask task) and judge it; never raises: an error is
     the row's failure. With ``save_dir`` the run's folder ``save_dir/<name>/`` is written
@@ -280,8 +290,6 @@ def run_sample(sample: Sample, save_dir: str | None = None) -> Row:
         import mjdrift.control.controllers as controllers
         from mjdrift.analysis.runner import run
         from mjdrift.control.environment import make_environment
-        from mjdrift.control.planner_variants import variant_overlay
-        from mjdrift.params import load_params
         from mjdrift.run_settings import load_metrics_config
         from mjdrift.sim.physics import Perturbation
         from mjdrift.tasks import load_task
@@ -296,8 +304,7 @@ def run_sample(sample: Sample, save_dir: str | None = None) -> Row:
                                      reference=sample.reference, preload=True))
         params = _cached(
             ("params", sample.planner, json.dumps(sample.overrides, sort_keys=True)),
-            lambda: load_params(overlay=merge_overrides(variant_overlay(sample.planner),
-                                                        sample.overrides)))
+            lambda: sample_params(sample))
         settings = _cached(("metrics",), load_metrics_config)
         delay = None if sample.delay_ms is None else sample.delay_ms / 1000.0
         env = make_environment(task, Perturbation(sample.friction_scale, delay),
