@@ -49,6 +49,8 @@ def test_tiny_identification_of_a_perturbed_car(tmp_path):
     assert report["provenance"]["friction_scale"] == 0.8
     _, prov = bk.load_bicycle_file(out_file)
     assert prov["friction_scale"] == 0.8 and prov["grip_measured"] == grip["measured"]
+    assert report["bicycle_file"] == str(out_file)  # the final name, not the staged one
+    assert _hidden(tmp_path, tmp_path / "run") == []
 
 
 def _fake_identify(interrupt_after_model=False):
