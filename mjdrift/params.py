@@ -273,6 +273,22 @@ class PlannerParams:
 
 
 @dataclass(frozen=True)
+class DelayCompensationParams:
+    """Prediction of the state over the actuators' transport delay (params.toml
+    [delay_compensation], :mod:`mjdrift.control.delay`)."""
+
+    # |value| <= these (a plausible bound, checked by build_section)
+    LIMITS: ClassVar[dict[str, float]] = {"tuned_delay": 0.5}
+
+    enabled: bool  # the drivers see the state predicted over the delay
+    tuned_delay: float  # s, the delay the controllers and the library were tuned with
+    bicycle: bool  # predict with the bicycle design model and the commands sent (else kinematic)
+
+    def validate(self, where: str) -> None:
+        _non_negative(self, where, "tuned_delay")
+
+
+@dataclass(frozen=True)
 class Params:
     """All platform parameters (``params.toml``).
 
@@ -290,6 +306,7 @@ class Params:
     entry: EntryParams
     settle: SettleParams
     planner: PlannerParams
+    delay_compensation: DelayCompensationParams
     source: str = "<memory>"
     overrides: tuple[tuple[str, str, Any], ...] = ()
 
@@ -315,6 +332,7 @@ _SECTIONS = {
     "entry": EntryParams,
     "settle": SettleParams,
     "planner": PlannerParams,
+    "delay_compensation": DelayCompensationParams,
 }
 
 T = TypeVar("T")

@@ -99,18 +99,30 @@ class DriverController:
         self._build = build
         self.config = dict(config or {})  # recorded in the run's summary
         self.driver: Driver | None = None
+        # params.toml [delay_compensation]: the driver sees the state predicted over the
+        # actuators' delay (mjdrift.control.delay), None when it is off.
+        self.predictor = None
 
     def reset(self, env) -> None:
         task = env.task
         self.driver = self._build(task.task, task.params, env.physics.wheel_radius,
                                   task.settings.window.settle_filter)
+        self.predictor = None
+        if task.params.delay_compensation.enabled:
+            from mjdrift.control.delay import DelayPredictor
+
+            self.predictor = DelayPredictor.for_environment(env, task.params, task.car.command)
         if task.start == "drift":  # already drifting on circle 0: no entry
             self.driver.begin_in_drift(task.sensor.measured, env.physics.time_s,
                                        task.car.command)
 
     def __call__(self, timestep) -> tuple[float, float]:
         obs = timestep.observation
-        return self.driver(obs["state"], float(obs["time"]))
+        if self.predictor is None:
+            return self.driver(obs["state"], float(obs["time"]))
+        command = self.driver(self.predictor.predict(obs["state"]), float(obs["time"]))
+        self.predictor.push(command)
+        return command
 
     # What the driver reports (mode, target, events, its transitions and references).
     @property
