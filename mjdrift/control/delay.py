@@ -27,6 +27,7 @@ Units SI; states are the world-frame full state (x, y, psi, xdot, ydot, psidot).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from collections.abc import Sequence
@@ -64,7 +65,7 @@ class DelayPredictor:
 
     def __init__(self, delay: tuple[float, float], dt: float, horizon: float,
                  command: Sequence[float] = (0.0, 0.0), *, bicycle=None,
-                 time_constants: tuple[float, float] = (0.0, 0.0), substeps: int = 2):
+                 time_constants: tuple[float, float] = (0.0, 0.0), substeps: int = 1):
         if dt <= 0:
             raise ValueError(f"control period must be positive, got {dt}")
         self.dt = dt
@@ -73,6 +74,7 @@ class DelayPredictor:
         self.horizon = self.steps * dt
         self.bicycle = bicycle
         self.substeps = max(1, int(substeps))
+        self._advance = None  # the compiled bicycle integrator, built at first use
         self._decay = tuple(math.exp(-dt / tau) if tau > 0 else 0.0 for tau in time_constants)
         n = max(self.delay_steps) + 1
         command = (float(command[0]), float(command[1]))
@@ -118,29 +120,15 @@ class DelayPredictor:
         return self._bicycle_advance(np.asarray(state, dtype=np.float64))
 
     def _bicycle_advance(self, X: np.ndarray) -> np.ndarray:
-        from mjdrift.design.bicycle import full_dynamics
-
-        p = self.bicycle
-        steer, drive = self.pending(0), self.pending(1)
-        a = list(self.actuators)
-        h = self.dt / self.substeps
-        decay = [d ** (1.0 / self.substeps) for d in self._decay]
-        for k in range(self.steps):
-            target = (steer[k], drive[k])
-            for _ in range(self.substeps):
-                nxt = [t + (ai - t) * d for ai, t, d in zip(a, target, decay, strict=True)]
-                mid = [0.5 * (ai + bi) for ai, bi in zip(a, nxt, strict=True)]
-                u0, um, u1 = np.array(a), np.array(mid), np.array(nxt)
-                if math.hypot(X[3], X[4]) < 0.05:  # the tyre model needs motion
-                    X = X + h * np.array([X[3], X[4], X[5], 0.0, 0.0, 0.0])
-                else:
-                    k1 = np.asarray(full_dynamics(X, u0, p), dtype=np.float64)
-                    k2 = np.asarray(full_dynamics(X + 0.5 * h * k1, um, p), dtype=np.float64)
-                    k3 = np.asarray(full_dynamics(X + 0.5 * h * k2, um, p), dtype=np.float64)
-                    k4 = np.asarray(full_dynamics(X + h * k3, u1, p), dtype=np.float64)
-                    X = X + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-                a = nxt
-        return X
+        if self._advance is None:
+            self._advance = _bicycle_integrator(self.bicycle, self.steps, self.substeps,
+                                                self.dt, self._decay)
+        # one flat input: a CasADi call costs mostly its argument conversion
+        out = self._advance(X.tolist() + self.actuators + self.pending(0) + self.pending(1))
+        out = np.asarray(out, dtype=np.float64).reshape(6)
+        if not np.all(np.isfinite(out)):  # outside the model's reach: the kinematic advance
+            return kinematic_advance(X, self.horizon)
+        return out
 
     def push(self, command: Sequence[float]) -> None:
         """Record the command sent this step; the actuator estimate moves one step on with
@@ -151,3 +139,35 @@ class DelayPredictor:
             n = self.delay_steps[i]
             arriving = self.sent[len(self.sent) - 1 - n][i]
             self.actuators[i] = arriving + (self.actuators[i] - arriving) * self._decay[i]
+
+
+@functools.lru_cache(maxsize=8)
+def _bicycle_integrator(p, steps: int, substeps: int, dt: float, decay: tuple[float, float]):
+    """A CasADi function ``[X, actuators, steer[steps], drive[steps]] -> X`` (one flat
+    input vector) that integrates
+    :func:`~mjdrift.design.bicycle.full_dynamics` (RK4, ``substeps`` per control step) while
+    the actuators (delta, omega) follow the commands through their first-order lags (exact
+    per sub-step, ``decay`` per control step)."""
+    import casadi as ca
+
+    from mjdrift.design.bicycle import full_dynamics
+
+    z = ca.SX.sym("z", 8 + 2 * steps)
+    X0, a0, steer, drive = z[:6], z[6:8], z[8:8 + steps], z[8 + steps:]
+    h = dt / substeps
+    d = [di ** (1.0 / substeps) for di in decay]
+    dm = [di ** (0.5 / substeps) for di in decay]  # the lag's value half a sub-step on
+    X, a = X0, [a0[0], a0[1]]
+    for k in range(steps):
+        target = (steer[k], drive[k])
+        for _ in range(substeps):
+            mid = [t + (ai - t) * m for ai, t, m in zip(a, target, dm, strict=True)]
+            nxt = [t + (ai - t) * di for ai, t, di in zip(a, target, d, strict=True)]
+            u0, um, u1 = ca.vertcat(*a), ca.vertcat(*mid), ca.vertcat(*nxt)
+            k1 = full_dynamics(X, u0, p)
+            k2 = full_dynamics(X + 0.5 * h * k1, um, p)
+            k3 = full_dynamics(X + 0.5 * h * k2, um, p)
+            k4 = full_dynamics(X + h * k3, u1, p)
+            X = X + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+            a = nxt
+    return ca.Function("delay_advance", [z], [X])
