@@ -96,3 +96,17 @@ def test_setting_is_validated():
     assert p.delay_compensation.enabled
     with pytest.raises(ParameterError, match="tuned_delay"):
         load_params(overlay={"delay_compensation": {"tuned_delay": -0.01}})
+
+
+def test_closed_loop_at_40_ms_lands_near_the_circles():
+    # 8-shape, 2 laps (4 flips) at 40 ms: measured 0.22-0.29 m per landing without the
+    # prediction, 0.01-0.06 m with the bicycle one (20 laps: mean 0.19 -> 0.03 m).
+    from mjdrift.analysis.runner import run_episode
+    from mjdrift.tasks import load_task
+
+    params = load_params(overlay={"delay_compensation": {"enabled": True, "bicycle": True}})
+    summary = run_episode(load_task("figure8"), 2, params=params,
+                          perturbation=Perturbation(delay=0.04)).summary
+    assert summary["failure"] is None and summary["bounded"]
+    assert summary["transitions_succeeded"] == len(summary["transitions"]) >= 3
+    assert summary["landing"]["mean_e_pos"] <= 0.08, summary["landing"]

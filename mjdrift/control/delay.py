@@ -87,9 +87,11 @@ class DelayPredictor:
                         ) -> DelayPredictor:
         """The predictor for the environment ``env`` runs in: its physics' delay (the
         perturbation's, else ``params.toml``'s) and ``params``' [delay_compensation]."""
+        # the platform the physics was built from (a real car: its identified delay)
+        platform = getattr(env.physics, "params", None) or params
         perturbation = getattr(env.physics, "perturbation", None)
         override = None if perturbation is None else perturbation.delay
-        delay = ((params.steering.delay, params.drive.delay) if override is None
+        delay = ((platform.steering.delay, platform.drive.delay) if override is None
                  else (override, override))
         dc = params.delay_compensation
         horizon = max(0.0, max(delay) - dc.tuned_delay)
@@ -99,7 +101,8 @@ class DelayPredictor:
 
             bicycle = load_bicycle()
         return cls(delay, params.sim.control_dt, horizon, command, bicycle=bicycle,
-                   time_constants=(params.steering.time_constant, params.drive.time_constant))
+                   time_constants=(platform.steering.time_constant,
+                                   platform.drive.time_constant))
 
     def pending(self, actuator: int) -> list[float]:
         """The commands of one actuator (0 steering, 1 drive) that reach it over the next
