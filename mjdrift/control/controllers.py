@@ -92,7 +92,9 @@ class Driver(Protocol):
 class DriverController:
     """A :class:`Driver` as a :class:`SwitchingController`; the driver is built for the
     environment's task at :meth:`reset` by ``build(task, params, wheel_radius,
-    settle_filter)``."""
+    settle_filter)``. With ``params.toml [delay_compensation] enabled`` the driver is handed
+    the measured state predicted over the environment's actuator delay
+    (:class:`mjdrift.control.delay.DelayPredictor`) instead of the measured state."""
 
     def __init__(self, name: str, build: Callable[..., Driver], config: dict | None = None):
         self.name = name
