@@ -203,6 +203,15 @@ def test_wilson_interval_against_a_hand_computation():
     # 196 of 200 (the 98 % goal): centre 0.989604 / 1.019207 = 0.970954, half width
     # 1.923027 * sqrt(0.0196 / 200 + 3.841459 / 160000) = 1.923027 * 0.011046 = 0.021241
     assert wilson(196, 200) == pytest.approx((0.949713, 0.992196), abs=1e-6)
+
+
+def test_wilson_interval_always_holds_the_rate():
+    """At 0 or n successes rounding once put a bound a few ulp past the rate (0 of 7: low
+    2.8e-17), and the sweep's figure refused the negative error bar."""
+    for n in range(1, 300):
+        for s in range(n + 1):
+            low, high = wilson(s, n)
+            assert 0.0 <= low <= s / n <= high <= 1.0, (s, n, low, high)
     assert wilson(0, 0) == (0.0, 1.0)
 
 
