@@ -408,6 +408,17 @@ def check_schema(data: dict[str, Any], path: Path) -> None:
         )
 
 
+def merge_overlays(*overlays: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The overlays (``{section: {key: value}}``) merged key by key, a later one winning (new
+    dicts; inputs untouched): ``--params`` then ``--set``, a sweep's ``[params]`` then a
+    case's."""
+    merged: dict[str, dict[str, Any]] = {}
+    for overlay in overlays:
+        for name, table in overlay.items():
+            merged.setdefault(name, {}).update(table)
+    return merged
+
+
 def check_overlay(overlay: Any, where: str, sections: Mapping[str, type] | None = None) -> None:
     """Check that ``overlay`` is ``{section: {key: value}}`` naming only sections of
     ``sections`` (name -> dataclass; default: those of ``params.toml``) and keys of their

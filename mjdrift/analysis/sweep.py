@@ -47,7 +47,6 @@ from mjdrift.analysis.sweep_config import (
     NOMINAL,
     Sample,
     SweepConfig,
-    merge_overrides,
     overrides_text,
 )
 from mjdrift.files import atomic_write, json_ready, package_version
@@ -275,9 +274,9 @@ def sample_params(sample: Sample):
     """The platform parameters of a sample's run: params.toml with its planner variant's
     overlay and then its overrides (the sweep file's [params], the case's)."""
     from mjdrift.control.planner_variants import variant_overlay
-    from mjdrift.params import load_params
+    from mjdrift.params import load_params, merge_overlays
 
-    return load_params(overlay=merge_overrides(variant_overlay(sample.planner),
+    return load_params(overlay=merge_overlays(variant_overlay(sample.planner),
                                                sample.overrides))
 
 

@@ -276,15 +276,6 @@ class SweepConfig:
         return out
 
 
-def merge_overrides(*overlays: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
-    """The overlays merged key by key, a later one winning (as ``--params`` and ``--set``)."""
-    merged: dict[str, dict[str, Any]] = {}
-    for overlay in overlays:
-        for section, table in overlay.items():
-            merged.setdefault(section, {}).update(table)
-    return merged
-
-
 def _copy(overlay: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
     return {section: dict(table) for section, table in overlay.items()}
 
@@ -514,14 +505,14 @@ def _params(r: _Reader, table: Any, where: str,
             base: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, dict[str, Any]]:
     """A [params] table of parameter overrides (``SECTION.KEY = value``) merged onto
     ``base``: names checked as ``--set``'s, the values by loading params.toml with them."""
-    from mjdrift.params import ParameterError, check_overlay, load_params
+    from mjdrift.params import ParameterError, check_overlay, load_params, merge_overlays
 
     if not isinstance(table, dict):
         raise r.fail(where, "expected a table of SECTION.KEY = value overrides, got "
                             f"{type(table).__name__}")
     try:
         check_overlay(table, f"{r.source}: {where}")
-        overlay = merge_overrides(base or {}, table)
+        overlay = merge_overlays(base or {}, table)
         if table:
             load_params(overlay=overlay)
     except ParameterError as exc:

@@ -28,11 +28,17 @@ from __future__ import annotations
 
 import re
 import tomllib
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from mjdrift.params import SCHEMA_VERSION, ParameterError, check_overlay, read_toml
+from mjdrift.params import (
+    SCHEMA_VERSION,
+    ParameterError,
+    check_overlay,
+    merge_overlays,
+    read_toml,
+)
 
 __all__ = ["build_overlay", "merge_overlays", "parse_assignment", "read_overlay"]
 
@@ -82,15 +88,6 @@ def read_overlay(path: str | Path) -> dict[str, dict[str, Any]]:
                                  f"{SCHEMA_VERSION} (or leave it out of an overlay)")
     check_overlay(data, str(path))
     return {name: dict(table) for name, table in data.items()}
-
-
-def merge_overlays(*overlays: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
-    """The overlays merged key by key, a later one winning (new dicts; inputs untouched)."""
-    merged: dict[str, dict[str, Any]] = {}
-    for overlay in overlays:
-        for name, table in overlay.items():
-            merged.setdefault(name, {}).update(table)
-    return merged
 
 
 def build_overlay(params_file: str | Path | None,
