@@ -113,7 +113,10 @@ class DriverController:
         if task.params.delay_compensation.enabled:
             from mjdrift.control.delay import DelayPredictor
 
-            self.predictor = DelayPredictor.for_environment(env, task.params, task.car.command)
+            predictor = DelayPredictor.for_environment(env, task.params, task.car.command)
+            # A zero horizon (the delay the drivers were tuned at) predicts the identity: keep
+            # the 100 Hz step free of it.
+            self.predictor = predictor if predictor.steps else None
         if task.start == "drift":  # already drifting on circle 0: no entry
             self.driver.begin_in_drift(task.sensor.measured, env.physics.time_s,
                                        task.car.command)
