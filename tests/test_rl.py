@@ -77,6 +77,47 @@ def test_export_matches_stable_baselines3(tmp_path):
     venv.close()
 
 
+def test_batched_environments_step_as_one_process_does():
+    """Three training environments in two worker processes give, bit for bit, what the same
+    three give stepped in this process: observations, rewards, episode ends and the
+    finished episodes' last observations (the actions end some episodes on purpose)."""
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from mjdrift.rl.training import _env_factory
+    from mjdrift.rl.vec_env import BatchedVecEnv
+    from mjdrift.rl.wrappers import DriftRLEnv
+
+    fns = [_env_factory("circle", CONFIG, seed) for seed in (0, 1000, 2000)]
+    batched, local = BatchedVecEnv(fns, processes=2), DummyVecEnv(fns)
+    try:
+        for venv in (batched, local):
+            venv.seed(5)
+        np.testing.assert_array_equal(batched.reset(), local.reset())
+        rng = np.random.default_rng(0)
+        ends = 0
+        for step in range(200):
+            actions = rng.uniform(-1, 1, (3, 2)).astype(np.float32)
+            if step % 100 > 20:
+                actions[:] = (0.0, 1.0)  # straight at full wheel speed: off the circle, ended
+            a, b = batched.step(actions), local.step(actions)
+            for x, y in zip(a[:3], b[:3], strict=True):
+                np.testing.assert_array_equal(x, y)
+            for info_a, info_b, done in zip(a[3], b[3], a[2], strict=True):
+                assert info_a["TimeLimit.truncated"] == info_b["TimeLimit.truncated"]
+                if done:
+                    ends += 1
+                    np.testing.assert_array_equal(info_a["terminal_observation"],
+                                                  info_b["terminal_observation"])
+        assert ends > 0
+        assert batched.get_attr("task_name") == ["circle"] * 3
+        assert batched.get_attr("task_name", indices=[2]) == ["circle"]
+        assert batched.env_is_wrapped(DriftRLEnv) == [True] * 3
+    finally:
+        batched.close()
+        local.close()
+
+
 # --- the controller --------------------------------------------------------------------------
 
 def test_make_rl_drives_a_short_episode_from_the_drift_start():

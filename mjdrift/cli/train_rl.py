@@ -1,6 +1,7 @@
 """Train the deep-RL drift baseline: PPO (stable-baselines3) on the gymnasium environment.
 
-    python scripts/train_rl.py TASK [--timesteps N] [--seed S] [--envs K] [--out DIR] [--resume]
+    python scripts/train_rl.py TASK [--timesteps N] [--seed S] [--envs K] [--processes P]
+                                    [--eval-every N] [--out DIR] [--resume]
 
 (also ``python -m mjdrift.cli.train_rl``). TASK is a built-in task name (circle, figure8,
 three_circle, olympic_rings); every episode starts in the settled sustained drift on its first
@@ -16,6 +17,7 @@ policy.npz to use it: ``mjdrift.controllers.make("rl", policy="DIR/policy.npz")`
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -33,7 +35,12 @@ def build_parser(prog: str = PROG) -> OneLineParser:
                         "with --resume, the total to reach")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
     p.add_argument("--envs", type=int, default=2, metavar="K",
-                   help="parallel environments, one process each (default 2)")
+                   help="training environments (default 2)")
+    p.add_argument("--processes", type=int, default=None, metavar="P",
+                   help="worker processes the environments are shared between (default: "
+                        "one per core, at most K)")
+    p.add_argument("--eval-every", type=int, default=None, metavar="N",
+                   help="steps between evaluations (default: rl.toml [training] eval_every)")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="output folder (default runs/train_rl-TASK)")
     p.add_argument("--resume", action="store_true",
@@ -49,6 +56,11 @@ def _check(args) -> None:
         raise UsageError(f"--timesteps must be >= 1, got {args.timesteps}")
     if not 1 <= args.envs <= 64:
         raise UsageError(f"--envs must be between 1 and 64, got {args.envs}")
+    if args.processes is not None and not 1 <= args.processes <= args.envs:
+        raise UsageError(f"--processes must be between 1 and --envs ({args.envs}), "
+                         f"got {args.processes}")
+    if args.eval_every is not None and args.eval_every < 1:
+        raise UsageError(f"--eval-every must be >= 1, got {args.eval_every}")
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         raise UsageError(f"--out: {args.out} exists and is not a directory")
 
@@ -69,7 +81,11 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
     out = args.out if args.out is not None else Path("runs") / f"train_rl-{args.task}"
     try:
         config = load_rl_config()
+        if args.eval_every is not None:
+            config = dataclasses.replace(config, training=dataclasses.replace(
+                config.training, eval_every=args.eval_every))
         result = train(args.task, timesteps=args.timesteps, seed=args.seed, envs=args.envs,
+                       processes=args.processes,
                        out=out, evaluate=evaluate_policy, resume=args.resume,
                        config=config, progress=not args.quiet,
                        command_line=[prog, *argv])

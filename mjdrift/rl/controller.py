@@ -13,30 +13,41 @@ from __future__ import annotations
 from pathlib import Path
 
 from mjdrift.files import file_sha256
-from mjdrift.rl.policy import DEFAULT_POLICY, NumpyPolicy, PolicyError, load_policy
+from mjdrift.rl.policy import DEFAULT_POLICY, NumpyPolicy, PolicyError, load_policy, policy_for_task
 from mjdrift.rl.spaces import features, mirror_sign, to_command
 
 
 class RLController:
-    """The numpy policy of ``policy`` (a file, default the shipped ``rl_circle.npz``, or a
-    :class:`~mjdrift.rl.policy.NumpyPolicy`) as ``controller(timestep) -> (delta, omega)``."""
+    """The numpy policy of ``policy`` (a file or a :class:`~mjdrift.rl.policy.NumpyPolicy`;
+    default: the shipped policy trained for the episode's task,
+    :func:`~mjdrift.rl.policy.policy_for_task`, chosen at each reset) as
+    ``controller(timestep) -> (delta, omega)``."""
 
     def __init__(self, policy: str | Path | NumpyPolicy | None = None):
+        self._per_task = policy is None
+        self._use(policy if policy is not None else DEFAULT_POLICY)
+        self.command: tuple[float, float] = (0.0, 0.0)
+
+    def _use(self, policy: str | Path | NumpyPolicy) -> None:
         if isinstance(policy, NumpyPolicy):
             self.policy = policy
             path = policy.source
         else:
-            path = str(Path(policy) if policy is not None else DEFAULT_POLICY)
-            self.policy = load_policy(path)
+            path = str(policy)
+            if getattr(self, "policy", None) is None or self.policy.source != path:
+                self.policy = load_policy(path)
         prov = self.policy.provenance
         self.config = {"controller": "rl", "policy": path,
                        "policy_sha256": file_sha256(path) if path else None,
                        "policy_task": prov.get("task"),
                        "policy_timesteps": prov.get("timesteps")}
-        self.command: tuple[float, float] = (0.0, 0.0)
 
     def reset(self, env) -> None:
-        """Check the action map against the environment's limits; start from its command."""
+        """Pick the task's policy (unless one was given); check its action map against the
+        environment's limits; start from the environment's command."""
+        if self._per_task:
+            task = env.task.task
+            self._use(policy_for_task(task.name, len(task.circles)))
         spec = env.action_spec()
         c, h = self.policy.action_center, self.policy.action_half_range
         max_angle, omega_max = float(spec.maximum[0]), float(spec.maximum[1])

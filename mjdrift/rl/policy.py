@@ -33,6 +33,7 @@ FORMAT = "mjdrift-rl-policy"
 FORMAT_VERSION = 1
 POLICY_DIR = Path(__file__).resolve().parent.parent / "policies"
 DEFAULT_POLICY = POLICY_DIR / "rl_circle.npz"
+MULTI_CIRCLE_POLICY = POLICY_DIR / "rl_figure8.npz"  # the one trained through the flips
 ACTIVATIONS = {"tanh": np.tanh, "relu": lambda x: np.maximum(x, 0.0)}
 
 
@@ -77,6 +78,16 @@ class NumpyPolicy:
         return np.clip(h, -1.0, 1.0)
 
 
+def policy_for_task(name: str, circles: int) -> Path:
+    """The shipped policy trained for the task ``name`` (``rl_<name>.npz``), else the one
+    trained on the 8-shape for a task of several circles, else the one-circle policy."""
+    own = POLICY_DIR / f"rl_{name}.npz"
+    if own.is_file():
+        return own
+    return MULTI_CIRCLE_POLICY if circles > 1 and MULTI_CIRCLE_POLICY.is_file() \
+        else DEFAULT_POLICY
+
+
 def _fail(path: Path, why: str) -> PolicyError:
     return PolicyError(f"policy file {path}: {why}")
 
@@ -87,7 +98,7 @@ def load_policy(path: str | Path | None = None) -> NumpyPolicy:
     path = Path(path) if path is not None else DEFAULT_POLICY
     if not path.is_file():
         hint = (" (the shipped policy is missing: reinstall mjdrift or train one with "
-                "scripts/train_rl.py)" if path == DEFAULT_POLICY else "")
+                "scripts/train_rl.py)" if path.parent == POLICY_DIR else "")
         raise _fail(path, f"not found{hint}")
     try:
         with np.load(path, allow_pickle=False) as data:

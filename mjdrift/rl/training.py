@@ -81,13 +81,26 @@ def _env_factory(task: str, config: RLConfig, seed: int):
     return make
 
 
-def make_vec_env(task: str, config: RLConfig, envs: int, seed: int):
-    """``envs`` training environments (SubprocVecEnv across processes for more than one),
+def default_processes(envs: int) -> int:
+    """Worker processes for ``envs`` environments: one per core, at most one per environment."""
+    import os
+
+    return max(1, min(envs, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                      else (os.cpu_count() or 1)))
+
+
+def make_vec_env(task: str, config: RLConfig, envs: int, seed: int,
+                 processes: int | None = None):
+    """``envs`` training environments stepped in ``processes`` worker processes (default: one
+    per core; :class:`mjdrift.rl.vec_env.BatchedVecEnv`, in this process for one environment),
     with VecMonitor (episode returns of the raw handcrafted reward)."""
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
+
+    from mjdrift.rl.vec_env import BatchedVecEnv
 
     fns = [_env_factory(task, config, seed + 1000 * k) for k in range(envs)]
-    venv = SubprocVecEnv(fns, start_method="spawn") if envs > 1 else DummyVecEnv(fns)
+    processes = default_processes(envs) if processes is None else processes
+    venv = BatchedVecEnv(fns, processes) if envs > 1 else DummyVecEnv(fns)
     return VecMonitor(venv)
 
 
@@ -397,7 +410,7 @@ def _fmt(value) -> str:
 
 
 def train(task: str, *, timesteps: int | None = None, seed: int = 0, envs: int = 2,
-          out: Path, evaluate: PolicyEvaluator, resume: bool = False,
+          processes: int | None = None, out: Path, evaluate: PolicyEvaluator, resume: bool = False,
           config: RLConfig | None = None, progress: bool = True,
           command_line: list[str] | None = None) -> dict:
     """Train PPO on ``task`` to ``timesteps`` environment steps in total (module docstring),
@@ -420,7 +433,7 @@ def train(task: str, *, timesteps: int | None = None, seed: int = 0, envs: int =
     if resume and not found:
         raise TrainingError(f"--resume: no checkpoint in {out / 'checkpoints'}")
     torch.set_num_threads(1)  # the environments' processes have the other cores
-    venv = make_vec_env(task, config, envs, seed)
+    venv = make_vec_env(task, config, envs, seed, processes)
     state = {"task": task, "seed": seed, "envs": envs, "timesteps": 0, "episodes": 0,
              "wall_time_s": 0.0}
     if found:
