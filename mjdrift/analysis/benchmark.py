@@ -682,7 +682,8 @@ def run_benchmarks(params: Params | None = None, *, laps: int = 2, reference: st
                    profile: bool = True, calibrate: bool = False, calibrate_table: bool = True,
                    workers: int = 2, table_loop: bool = True, table_repeats: int = 3,
                    raw_steps: int = 20000, control_steps: int = 2000,
-                   max_time: float | None = None, say: Say = _quiet) -> dict:
+                   max_time: float | None = None, rl_training: bool = False,
+                   say: Say = _quiet) -> dict:
     """All figures of one run, as a JSON-ready dict; ``say`` gets a line per stage.
 
     The closed loop is run with the planner's ``reference`` method (the headline keys), and,
@@ -691,12 +692,14 @@ def run_benchmarks(params: Params | None = None, *, laps: int = 2, reference: st
     whole run (measured at the start and again after the closed loops), so the ratios are
     conservative when other processes load the machine. ``raw_steps``, ``control_steps`` and
     ``max_time`` (s, of every closed-loop run; default: the episode's own limit) shorten the
-    measurements (tests)."""
+    measurements (tests). ``rl_training`` (needs the ``rl`` extra) adds ``rl_training``: PPO
+    training steps per second on the 8-shape with 16 environments, batched into one worker
+    per core against one process per environment, and their ratio."""
     from mjdrift.control.controllers import load_primitive_set
     from mjdrift.primitives.library import LibraryError
 
     params = params if params is not None else load_params()
-    stages = _Stages(6 + bool(profile) + bool(calibrate), say)
+    stages = _Stages(6 + bool(profile) + bool(calibrate) + bool(rl_training), say)
     sim = Simulator(params)
     results, rates = _platform_figures(sim, params, raw_steps, control_steps, stages)
     try:
@@ -716,10 +719,29 @@ def run_benchmarks(params: Params | None = None, *, laps: int = 2, reference: st
     if calibrate:
         stages.step("full calibration of the library into a temporary directory (minutes)")
         results["calibration_s"] = calibration_timing(workers, calibrate_table, say=say)
+    if rl_training:
+        stages.step("PPO training throughput, batched and one process per environment")
+        results["rl_training"] = rl_training_figures()
     results["targets"] = targets(results)
     results["benchmark_wall_s"] = time.perf_counter() - stages.started
     results["machine"] = _machine()
     return results
+
+
+def rl_training_figures(task: str = "figure8", envs: int = 16) -> dict:
+    """PPO training throughput with the batched workers and with one process per environment
+    (alternated twice, the best of each), and their ratio."""
+    from mjdrift.rl.training import training_throughput
+
+    runs = {"batched": [], "one_per_process": []}
+    for _ in range(2):
+        runs["batched"].append(training_throughput(task, envs, batched=True))
+        runs["one_per_process"].append(training_throughput(task, envs, batched=False))
+    best = {k: max(r["steps_per_s"] for r in v) for k, v in runs.items()}
+    return {"task": task, "envs": envs, "batched_steps_per_s": best["batched"],
+            "one_per_process_steps_per_s": best["one_per_process"],
+            "batched_vs_one_per_process": best["batched"] / best["one_per_process"],
+            "runs": runs}
 
 
 _Rates = tuple[float, float, float, float]  # mj_step/s, control steps/s, drift steps/s, s

@@ -54,6 +54,9 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
                         help="with --calibrate: do not time the lookup-table build")
     parser.add_argument("--workers", type=int, default=2,
                         help="processes for calibration and table builds (default 2)")
+    parser.add_argument("--rl-training", action="store_true",
+                        help="also time PPO training on the 8-shape, batched environments "
+                             "against one process per environment (needs the rl extra)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     return parser
 
@@ -69,6 +72,13 @@ def _main(argv: list[str] | None, prog: str) -> int:
         check_workers(args.workers)
         out = guard.OutputFile(args.out, overwrite=args.overwrite)
         out.check()
+        if args.rl_training:
+            from mjdrift.rl.training import TrainingError, require_rl_extra
+
+            try:
+                require_rl_extra()
+            except TrainingError as exc:
+                raise UsageError(f"--rl-training: {exc}") from None
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -82,7 +92,8 @@ def _main(argv: list[str] | None, prog: str) -> int:
             results = run_benchmarks(laps=args.laps, reference=args.reference,
                                      profile=not args.no_profile, calibrate=args.calibrate,
                                      calibrate_table=not args.no_table, workers=args.workers,
-                                     table_loop=not args.no_table_loop, say=say)
+                                     table_loop=not args.no_table_loop,
+                                     rl_training=args.rl_training, say=say)
             atomic_write(args.out, (json.dumps(json_ready(results), indent=2,
                                                allow_nan=False) + "\n").encode())
     except UsageError as exc:  # the folder is in use by another process
@@ -102,7 +113,7 @@ def report(results: dict, out: Path) -> None:
 
     for key, value in results.items():
         if isinstance(value, float) or (isinstance(value, dict) and key in (
-                "control_step_us", "online_barycenter_ms", "calibration_s")):
+                "control_step_us", "online_barycenter_ms", "calibration_s", "rl_training")):
             print(f"{key:>32}: {show(value)}")
     setup = (results.get("closed_loop") or {}).get("setup_s")
     if setup:

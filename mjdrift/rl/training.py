@@ -55,7 +55,9 @@ class TrainingError(RuntimeError):
     """Training cannot start or go on (the message says why)."""
 
 
-def _sb3():
+def require_rl_extra():
+    """Raise :class:`TrainingError` (saying what to install) unless torch and
+    stable-baselines3 import."""
     try:
         import stable_baselines3  # noqa: F401
         import torch  # noqa: F401
@@ -90,18 +92,54 @@ def default_processes(envs: int) -> int:
 
 
 def make_vec_env(task: str, config: RLConfig, envs: int, seed: int,
-                 processes: int | None = None):
+                 processes: int | None = None, batched: bool = True):
     """``envs`` training environments stepped in ``processes`` worker processes (default: one
     per core; :class:`mjdrift.rl.vec_env.BatchedVecEnv`, in this process for one environment),
-    with VecMonitor (episode returns of the raw handcrafted reward)."""
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
+    with VecMonitor (episode returns of the raw handcrafted reward). ``batched=False``:
+    stable-baselines3's SubprocVecEnv, one process per environment (the benchmark's
+    comparison)."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
     from mjdrift.rl.vec_env import BatchedVecEnv
 
     fns = [_env_factory(task, config, seed + 1000 * k) for k in range(envs)]
     processes = default_processes(envs) if processes is None else processes
-    venv = BatchedVecEnv(fns, processes) if envs > 1 else DummyVecEnv(fns)
+    if envs == 1:
+        venv = DummyVecEnv(fns)
+    elif batched:
+        venv = BatchedVecEnv(fns, processes)
+    else:
+        venv = SubprocVecEnv(fns, start_method="spawn")
     return VecMonitor(venv)
+
+
+def training_throughput(task: str = "figure8", envs: int = 16, rollouts: int = 2,
+                        batched: bool = True, seed: int = 0,
+                        config: RLConfig | None = None) -> dict:
+    """Environment steps per second of PPO training (rollouts and updates, no evaluation) on
+    ``task`` with ``envs`` environments: ``rollouts`` rollouts of rl.toml's ``n_steps`` per
+    environment, timed after one rollout of warm-up."""
+    require_rl_extra()
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    config = config if config is not None else load_rl_config()
+    torch.set_num_threads(1)
+    venv = make_vec_env(task, config, envs, seed, batched=batched)
+    try:
+        venv, model = _new_model(None, config, venv, seed, (PPO, VecNormalize))
+        per_rollout = int(config.ppo.n_steps) * envs
+        model.learn(per_rollout)
+        start = time.perf_counter()
+        model.learn(per_rollout * rollouts, reset_num_timesteps=False)
+        wall = time.perf_counter() - start
+    finally:
+        venv.close()
+    return {"envs": envs, "vec_env": "BatchedVecEnv" if batched else "SubprocVecEnv",
+            "processes": default_processes(envs) if batched else envs,
+            "steps": per_rollout * rollouts, "wall_s": wall,
+            "steps_per_s": per_rollout * rollouts / wall}
 
 
 # --- export ----------------------------------------------------------------------------------
@@ -417,7 +455,7 @@ def train(task: str, *, timesteps: int | None = None, seed: int = 0, envs: int =
     scoring the exported policy every evaluation with ``evaluate`` (e.g.
     :func:`mjdrift.analysis.policy_evaluation.evaluate_policy`); returns the final state
     (steps, wall time, best evaluation)."""
-    _sb3()
+    require_rl_extra()
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
@@ -487,14 +525,14 @@ def _resumed_model(out: Path, found: tuple[int, Path, Path], task: str, config: 
     return venv, model
 
 
-def _new_model(out: Path, config: RLConfig, venv, seed: int, classes: tuple):
+def _new_model(out: Path | None, config: RLConfig, venv, seed: int, classes: tuple):
     """(VecNormalize, PPO) of a new run (rl.toml [ppo]); the old CSV files removed.
     ``classes``: stable-baselines3's (PPO, VecNormalize), imported by :func:`train`."""
     import torch
 
     PPO, VecNormalize = classes
     ppo = config.ppo
-    for name in ("episodes.csv", "evals.csv"):
+    for name in ("episodes.csv", "evals.csv") if out is not None else ():
         (out / name).unlink(missing_ok=True)
     venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=ppo.clip_obs,
                         gamma=ppo.gamma)
