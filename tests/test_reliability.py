@@ -454,6 +454,24 @@ def test_check_refuses_files_the_os_refuses(library, capsys, tmp_path):
     _check_refuses(library, capsys, Path(REAL).name, "a link out of the library")
 
 
+def test_a_truncated_table_is_refused_by_check_and_by_a_run(library, capsys, tmp_path):
+    """The shipped table beside a copy of the library, one of its files cut to 100 bytes:
+    `calibrate --check` and a run on that library each say so in one line naming the file
+    (exit 2) instead of passing or building a new table for minutes."""
+    shutil.copytree(SHIPPED / "table", library / "table")
+    assert calibrate.main(["--check", str(library)]) == 0
+    assert "table table/ matches" in capsys.readouterr().out
+    damaged = library / "table" / "ccw_to_cw.npz"
+    damaged.write_bytes(damaged.read_bytes()[:100])
+    _check_refuses(library, capsys, str(damaged), "sha256", "calibrate")
+    assert run.main(["figure8", "--laps", "1", "--library", str(library),
+                     "--out", str(tmp_path / "out")]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith("run_task.py: error: the library's lookup table is unusable"), line
+    assert str(damaged) in line and "--rebuild-table" in line
+    assert not (tmp_path / "out").exists()
+
+
 def test_fuzz_gross_damage_is_always_refused(library, capsys):
     """Seeded random damage: one sample of one column, or one scalar, set to +-1e6."""
     rng = random.Random(16)

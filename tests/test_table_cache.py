@@ -91,12 +91,30 @@ def test_built_into_the_cache_at_first_use_then_loaded(lib, tmp_path, monkeypatc
     beside = load_table(lib / "table", config=CONFIG)
     for d in ("ccw_to_cw", "cw_to_ccw"):
         np.testing.assert_allclose(table.arrays[d]["tau"], beside.arrays[d]["tau"], atol=1e-9)
-    # Found again without building (the library's table removed: the cache serves).
+    # A damaged table beside the library is refused, naming the file and the way out...
     (lib / "table" / "table.json").unlink()
     _no_build(monkeypatch)
-    again = tc.table_for(lib, config=CONFIG)
+    with pytest.raises(TableError, match=r"table\.json is missing.*--rebuild-table"):
+        tc.table_for(lib, config=CONFIG)
+    capsys.readouterr()
+    # ... and on request the cached table serves instead (found again without building).
+    again = tc.table_for(lib, config=CONFIG, rebuild=True)
     assert again.directory == cache
     assert "not using" in capsys.readouterr().err  # why the library's own table is skipped
+
+
+def test_a_truncated_table_file_is_refused_not_rebuilt(lib, monkeypatch):
+    """A direction's file cut to 100 bytes: a one-line TableError naming that file (its
+    sha256 no longer the recorded one), no build into the cache."""
+    build_table(lib, "real", workers=1, config=CONFIG, progress=False)
+    damaged = lib / "table" / "cw_to_ccw.npz"
+    damaged.write_bytes(damaged.read_bytes()[:100])
+    _no_build(monkeypatch)
+    with pytest.raises(TableError) as err:
+        tc.table_for(lib, progress=False, config=CONFIG)
+    message = str(err.value)
+    assert str(damaged) in message and "sha256" in message and "\n" not in message
+    assert "--rebuild-table" in message
 
 
 def test_an_interrupted_cache_build_resumes_at_the_next_use(lib, tmp_path, monkeypatch):
@@ -120,10 +138,12 @@ def test_an_interrupted_cache_build_resumes_at_the_next_use(lib, tmp_path, monke
     assert len(calls) == 54 - 20 and table.directory == cache
 
 
-def test_a_table_of_another_library_is_skipped(lib, tmp_path):
+def test_a_table_of_another_library_is_refused_unless_rebuilt(lib, tmp_path):
     build_table(lib, "real", workers=1, config=CONFIG, progress=False)
     lb.write_manifest(lib, {"builder": "rebuilt library"})  # its table is now the old one's
-    table = tc.table_for(lib, progress=False, config=CONFIG, workers=1)
+    with pytest.raises(TableError, match="--rebuild-table"):
+        tc.table_for(lib, progress=False, config=CONFIG, workers=1)
+    table = tc.table_for(lib, progress=False, config=CONFIG, workers=1, rebuild=True)
     assert table.directory == tmp_path / "cache" / "tables" / _key(lib)
 
 

@@ -103,8 +103,9 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
                         "project's additions, config/planner_variants.toml) or paper (every "
                         "addition off); --set still overrides single values")
     p.add_argument("--policy", type=guard.path_arg, default=None, metavar="FILE",
-                   help="the rl controller's policy (.npz; default: the shipped "
-                        "mjdrift/policies/rl_circle.npz)")
+                   help="the rl controller's policy (.npz; default: the shipped policy "
+                        "trained for the task, mjdrift/policies/rl_<task>.npz, else "
+                        "rl_figure8.npz for several circles, else rl_circle.npz)")
     p.add_argument("--start", choices=START_MODES, default="rest",
                    help="rest: at the task's start pose at rest, with the entry manoeuvre "
                         "(default); drift: already in a settled sustained drift on the first "
@@ -117,6 +118,9 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
                    help="a TOML overlay on params.toml ([section] tables of keys to change)")
     p.add_argument("--library", type=guard.path_arg, default=None, metavar="DIR",
                    help="primitive library folder (used by the inertia-drift planner)")
+    p.add_argument("--rebuild-table", action="store_true",
+                   help="when the library's lookup table is damaged, build a replacement "
+                        "into the user cache (minutes) instead of refusing")
     p.add_argument("--out", type=guard.path_arg, default=None, metavar="DIR",
                    help="output folder (default: runs/<timestamp>-<task>)")
     p.add_argument("--overwrite", action="store_true",
@@ -265,7 +269,8 @@ def _main(argv: list[str], prog: str) -> int:
         else:
             controller = controllers.make(args.controller, library=args.library,
                                           reference=args.reference,
-                                          preload=len(task.circles) > 1)
+                                          preload=len(task.circles) > 1,
+                                          rebuild_table=args.rebuild_table)
         # The variant first, so that --params and --set override its values.
         params = load_params(overlay=merge_overlays(
             planner_overlay(args.planner), build_overlay(args.params, args.assignments)))

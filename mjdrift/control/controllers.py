@@ -155,11 +155,13 @@ class DriverController:
         return list(getattr(self.driver, "references", []))
 
 
-def load_primitive_set(library: Path | None = None, reference: str = "table"):
+def load_primitive_set(library: Path | None = None, reference: str = "table",
+                       rebuild_table: bool = False):
     """The calibrated (real) primitives of ``library`` (default: the shipped ``primitives/``)
     for the planner, averaged by ``reference``; for ``"table"`` the library's lookup table,
     else its cached one, built at first use (minutes, announced:
-    :func:`~mjdrift.datadriven.table_cache.table_for`). Raises
+    :func:`~mjdrift.datadriven.table_cache.table_for`; a damaged table of the library is
+    refused unless ``rebuild_table``). Raises
     :class:`~mjdrift.primitives.library.LibraryError` naming the fix."""
     from mjdrift.datadriven.reference import PrimitiveSet
     from mjdrift.primitives.library import DEFAULT_DIR, load_library
@@ -170,7 +172,7 @@ def load_primitive_set(library: Path | None = None, reference: str = "table"):
     if reference == "table":
         from mjdrift.datadriven.table_cache import table_for
 
-        table = table_for(library)
+        table = table_for(library, rebuild=rebuild_table)
     return PrimitiveSet.from_library(primitives, reference, table=table)
 
 
@@ -206,19 +208,21 @@ def make_driver(task: Task, params: Params, wheel_radius: float,
 
 def make(name: str = "planner", *, library: str | Path | None = None,
          reference: str = "table", preload: bool = False,
-         policy: str | Path | None = None) -> DriverController:
+         policy: str | Path | None = None, rebuild_table: bool = False) -> DriverController:
     """The project's controller ``name`` (one of :data:`CONTROLLERS`).
 
     ``planner``: the primitive planner with the real primitives of ``library`` (default: the
     shipped library) averaged by ``reference`` (see ``mjdrift.datadriven.REFERENCE_METHODS``);
     on a one-circle task it is the entry and sustained drift. The library is loaded at the
     first multi-circle episode, or now with ``preload``. Raises ValueError for an unknown
-    name and :class:`~mjdrift.primitives.library.LibraryError` for an unusable library.
+    name and :class:`~mjdrift.primitives.library.LibraryError` for an unusable library (a
+    damaged lookup table too, unless ``rebuild_table``: then one is built into the user cache).
 
-    ``rl``: the trained PPO policy of ``policy`` (a ``.npz`` file; default the shipped
-    ``mjdrift/policies/rl_circle.npz``) run with numpy (:class:`mjdrift.rl.controller.
-    RLController`); for ``start="drift"`` environments (it has no entry from rest). Raises
-    :class:`~mjdrift.rl.policy.PolicyError` (a ValueError) naming an unusable policy file.
+    ``rl``: the trained PPO policy of ``policy`` (a ``.npz`` file; default the shipped policy
+    trained for the episode's task, :func:`mjdrift.rl.policy.policy_for_task`) run with
+    numpy (:class:`mjdrift.rl.controller.RLController`); for ``start="drift"`` environments
+    (it has no entry from rest). Raises :class:`~mjdrift.rl.policy.PolicyError` (a
+    ValueError) naming an unusable policy file.
     """
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r} (known: {', '.join(CONTROLLERS)})")
@@ -239,11 +243,11 @@ def make(name: str = "planner", *, library: str | Path | None = None,
     if name == "planner":
         primitives: dict[str, Any] = {}
         if preload:
-            primitives["set"] = load_primitive_set(library, reference)
+            primitives["set"] = load_primitive_set(library, reference, rebuild_table)
 
         def build(task, params, wheel_radius, settle_filter):
             if len(task.circles) > 1 and "set" not in primitives:
-                primitives["set"] = load_primitive_set(library, reference)
+                primitives["set"] = load_primitive_set(library, reference, rebuild_table)
             return make_driver(task, params, wheel_radius, library, settle_filter, reference,
                                "planner", primitives=primitives.get("set"))
 

@@ -4,7 +4,9 @@ built into that cache at first use.
 :func:`table_for` is what the planner's ``"table"`` reference loads. It returns
 
 1. ``<library>/table`` when it loads and belongs to this library (:func:`load_table` checks
-   the library's manifest sha256): the table a calibration writes, or the shipped one;
+   the library's manifest sha256 and every file's recorded sha256): the table a calibration
+   writes, or the shipped one; one that exists but does not load is refused (a
+   :class:`TableError` naming the file) unless the caller asks for a rebuild;
 2. else the cached table, :func:`cache_dir_for` (``<user cache>/tables/<key>/``, the user
    cache of :func:`mjdrift.resources.user_cache_dir`, the key the first 16 hex digits of the
    sha256 of the library's ``manifest.json``, so a rebuilt library gets a new folder);
@@ -56,14 +58,18 @@ def cache_dir_for(library_dir: str | Path) -> Path:
 
 def table_for(library_dir: str | Path | None = None, progress: bool = True, *,
               config: TableConfig | None = None, datadriven: DataDrivenConfig | None = None,
-              workers: int | None = None) -> LookupTable:
+              workers: int | None = None, rebuild: bool = False) -> LookupTable:
     """The loaded lookup table of the real primitives of ``library_dir`` (default: the shipped
     library), found or built as the module docstring says. ``progress``: the lines saying
     what happens (stderr) and the build's progress bar. ``config``/``datadriven`` (default
     table.toml/datadriven.toml) and ``workers`` (default table.toml) go to the build.
 
-    Raises :class:`TableError` (a LibraryError) for an unusable cached table, a failed build
-    or a library that does not load."""
+    A table beside the library that does not load (a damaged or foreign file) is refused with
+    a :class:`TableError` naming it, unless ``rebuild``: then the cached table is used, or
+    built (minutes), in its place.
+
+    Raises :class:`TableError` (a LibraryError) for an unusable table, a failed build or a
+    library that does not load."""
     if library_dir is None:
         from mjdrift.primitives.library import DEFAULT_DIR
 
@@ -74,7 +80,12 @@ def table_for(library_dir: str | Path | None = None, progress: bool = True, *,
         try:
             table = load_table(own, library_dir, config=config, datadriven=datadriven)
         except TableError as exc:
-            _say(progress, f"not using {own}: {exc}")
+            if not rebuild:
+                raise TableError(f"the library's lookup table is unusable: {exc}; or build a "
+                                 f"replacement into the user cache (minutes) with "
+                                 f"--rebuild-table") from None
+            _say(progress, f"not using {own} ({exc}): --rebuild-table, the cached table "
+                           f"instead")
         else:
             if table.stale:
                 _say(progress, f"note: {own} was built with other settings "

@@ -29,6 +29,31 @@ def _target_radius(provenance: dict) -> float:
     return abs(v / r)
 
 
+def _table_summary(directory: Path) -> str:
+    """The lookup table beside the library, validated as a run loads it (every file's sha256
+    recorded at build, arrays, shapes, grid, the library it was built for): its part of the
+    summary, or a TableError (a LibraryError) naming the damaged file."""
+    from mjdrift.datadriven.table import TableError, load_table
+
+    own = directory / "table"
+    if not own.exists():
+        return ("; no lookup table (the first run with the 'table' reference builds one into "
+                "the user cache: minutes; mjdrift calibrate writes one beside the library)")
+    try:
+        table = load_table(own, directory)
+    except TableError as exc:
+        raise TableError(f"lookup table: {exc}") from None
+    except (OSError, ValueError, TypeError, KeyError) as exc:  # what the checks do not name
+        raise TableError(f"lookup table {own} is unreadable ({type(exc).__name__}: {exc}); "
+                         f"re-run `python scripts/calibrate.py`") from None
+    grids = "; ".join(f"{d} {'x'.join(str(n) for n in table.shape(d))}"
+                      for d in DIRECTIONS)
+    note = f"; table {own.name}/ matches (grid {grids})"
+    if table.stale:
+        note += f", built with other settings ({', '.join(table.stale)})"
+    return note
+
+
 def check_library(directory: str | Path | None = None, *, planner: bool = True) -> str:
     """Validate every kind listed in the manifest (every file, as
     :func:`~mjdrift.primitives.library.load_library`); a one-line summary naming what changed
@@ -57,6 +82,7 @@ def check_library(directory: str | Path | None = None, *, planner: bool = True) 
     summary = f"{directory}: " + ", ".join(parts) + f"; built {manifest.get('created_utc')}"
     summary += f" (landing gap min/median/max on touching {radius:g} m circles: > 0 lands outside)"
     summary += "; models match"
+    summary += _table_summary(directory)
     stale = library_staleness(manifest["provenance"], list(libraries))
     if stale:
         summary += f"; stale (rebuild with mjdrift calibrate): {', '.join(stale)}"
