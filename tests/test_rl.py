@@ -14,7 +14,14 @@ import pytest
 import mjdrift
 from mjdrift.params import ParameterError
 from mjdrift.rl.config import ActionMap, load_rl_config
-from mjdrift.rl.policy import DEFAULT_POLICY, PolicyError, load_policy, save_policy
+from mjdrift.rl.policy import (
+    DEFAULT_POLICY,
+    MULTI_CIRCLE_POLICY,
+    PolicyError,
+    load_policy,
+    policy_for_task,
+    save_policy,
+)
 from mjdrift.rl.reward import lost, reward, reward_terms
 from mjdrift.rl.spaces import FEATURES, features, to_action, to_command
 
@@ -23,9 +30,13 @@ CONFIG = load_rl_config()
 
 # --- the shipped policy ----------------------------------------------------------------------
 
-def test_shipped_policy_gives_the_rl_librarys_actions_on_its_fixture():
-    policy = load_policy()
-    assert policy.source == str(DEFAULT_POLICY)
+SHIPPED = {"circle": DEFAULT_POLICY, "figure8": MULTI_CIRCLE_POLICY}
+
+
+@pytest.mark.parametrize("task", list(SHIPPED))
+def test_shipped_policy_gives_the_rl_librarys_actions_on_its_fixture(task):
+    policy = load_policy(SHIPPED[task])
+    assert policy.source == str(SHIPPED[task])
     assert policy.fixture is not None, "the shipped policy has no fixture"
     obs, expected = policy.fixture
     assert obs.shape == (len(obs), len(FEATURES)) and len(obs) >= 32
@@ -36,14 +47,24 @@ def test_shipped_policy_gives_the_rl_librarys_actions_on_its_fixture():
     np.testing.assert_allclose(policy(obs[0]), expected[0], atol=2e-5, rtol=0)
 
 
-def test_shipped_policy_provenance():
-    prov = load_policy().provenance
+@pytest.mark.parametrize("task", list(SHIPPED))
+def test_shipped_policy_provenance(task):
+    prov = load_policy(SHIPPED[task]).provenance
     for key in ("task", "timesteps", "seed", "rl_config_sha256", "versions", "wall_time_s"):
         assert key in prov, key
-    assert prov["task"] == "circle" and prov["start"] == "drift"
+    assert prov["task"] == task and prov["start"] == "drift"
     assert prov["timesteps"] > 0 and prov["wall_time_s"] > 0
     assert {"stable-baselines3", "torch", "numpy", "mujoco"} <= set(prov["versions"])
-    assert DEFAULT_POLICY.with_suffix(".json").is_file()
+    assert SHIPPED[task].with_suffix(".json").is_file()
+
+
+def test_each_task_gets_the_policy_trained_for_it():
+    assert policy_for_task("circle", 1) == DEFAULT_POLICY
+    assert policy_for_task("figure8", 2) == MULTI_CIRCLE_POLICY
+    # Tasks no policy was trained for: the one trained through the flips for several
+    # circles, the one-circle policy for one.
+    assert policy_for_task("olympic_rings", 5) == MULTI_CIRCLE_POLICY
+    assert policy_for_task("my_circle", 1) == DEFAULT_POLICY
     # The action map is inside the actuator limits of this car.
     c, h = load_policy().action_center, load_policy().action_half_range
     assert abs(c[0]) + h[0] <= 0.45 + 1e-9 and 0 <= c[1] - h[1] and c[1] + h[1] <= 200
@@ -127,6 +148,7 @@ def test_make_rl_drives_a_short_episode_from_the_drift_start():
     s = episode.summary
     assert s.config["controller"] == "rl"
     assert s.config["policy"] == str(DEFAULT_POLICY) and s.config["policy_sha256"]
+    assert s.config["policy_task"] == "circle"
     assert s.laps_requested == 1 and s.sim_time_s > 1.0
     assert "max_abs_e_pos" in s.settled
     # The commands stay inside the policy's action map (mirror +1 on a ccw circle).
@@ -134,6 +156,15 @@ def test_make_rl_drives_a_short_episode_from_the_drift_start():
     assert np.all(episode.log["delta"] >= c[0] - h[0] - 1e-9)
     assert np.all(episode.log["delta"] <= c[0] + h[0] + 1e-9)
     assert np.all(episode.log["omega"] >= c[1] - h[1] - 1e-9)
+
+
+def test_one_rl_controller_drives_each_task_with_its_own_policy():
+    controller = mjdrift.controllers.make("rl")
+    for task, policy in (("figure8", MULTI_CIRCLE_POLICY), ("circle", DEFAULT_POLICY)):
+        episode = mjdrift.run(mjdrift.load(task, start="drift"), controller, laps=1,
+                              max_time=1.0)
+        assert episode.summary.config["policy"] == str(policy)
+        assert episode.summary.config["policy_task"] == task
 
 
 def test_controller_is_listed_and_takes_a_policy_file(tmp_path):
@@ -208,7 +239,10 @@ def test_lost_drift():
     # Right after the target moved to the next circle the sideslip may be far off (the flip).
     assert lost((-2.0, 0.0, 0.0), w, since_switch=1.0) is None
     assert "e_slip" in lost((-2.0, 0.0, 0.0), w, since_switch=3.0)
-    assert "e_pos" in lost((-2.0, 0.9, 0.0), w, since_switch=0.0)
+    # ... and the flip swings the car off the new circle: e_pos is held to the wider limit.
+    assert lost((-2.0, 0.9, 0.0), w, since_switch=0.0) is None
+    assert "e_pos" in lost((-2.0, w.lost_e_pos_switch + 0.01, 0.0), w, since_switch=0.0)
+    assert "e_pos" in lost((0.0, 0.9, 0.0), w, since_switch=3.0)
 
 
 def test_the_shipped_config_loads_and_its_action_map_is_checked(tmp_path):

@@ -50,7 +50,9 @@ from mjdrift.files import atomic_path, atomic_write, file_sha256, package_versio
 from mjdrift.tasks import builtin_names
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
-METHODS = ("planner", "no_planner", "model_inversion", "rl")
+# The paper's comparison (proposed, model inversion, RL) first, then the project's own
+# baseline without the planner.
+METHODS = ("planner", "model_inversion", "rl", "no_planner")
 STARTS = {"rl": "drift"}  # methods that cannot enter a drift from rest
 TASK = "figure8"  # the default task
 FRAME_MARGIN = 1.5  # m, the figure shows the task's bounding box grown by this much

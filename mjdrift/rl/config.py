@@ -88,6 +88,7 @@ class RewardConfig:
     speed_ref: float
     w_du: float
     lost_e_pos: float
+    lost_e_pos_switch: float
     lost_e_slip: float
     lost_grace: float
     lost_penalty: float
@@ -96,7 +97,7 @@ class RewardConfig:
         _non_negative(self, where, "w_pos", "w_slip", "w_dir", "w_speed", "w_du",
                       "lost_grace", "lost_penalty")
         _positive(self, where, "pos_scale", "slip_scale", "dir_scale", "speed_ref",
-                  "lost_e_pos", "lost_e_slip")
+                  "lost_e_pos", "lost_e_pos_switch", "lost_e_slip")
 
 
 @dataclass(frozen=True)

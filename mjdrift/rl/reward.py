@@ -9,8 +9,9 @@ Per 10 ms step::
 
 with ``a`` the normalised action in [-1, 1]^2. When the drift is lost (|e_pos| >
 ``lost_e_pos`` or |e_slip| > ``lost_e_slip``) or the simulation fails, the episode ends with
-``-lost_penalty`` added (the sideslip test waits ``lost_grace`` s after the target moves to
-the next circle, whose sideslip has the other sign). Only training uses it: runs are judged
+``-lost_penalty`` added (for ``lost_grace`` s after the target moves to the next circle,
+whose sideslip has the other sign, the sideslip test waits and the position limit is
+``lost_e_pos_switch``: the flip swings the car off the new circle). Only training uses it: runs are judged
 by :mod:`mjdrift.analysis.metrics`.
 """
 
@@ -45,12 +46,14 @@ def reward(errors, speed: float, action_change, w: RewardConfig) -> float:
 
 def lost(errors, w: RewardConfig, since_switch: float = math.inf) -> str | None:
     """Why the drift counts as lost (the training episode ends), or None; ``since_switch``
-    (s) is the time since the target last moved on (the e_slip test waits ``lost_grace``)."""
+    (s) is the time since the target last moved on (for ``lost_grace`` s the e_slip test
+    waits and e_pos is held to ``lost_e_pos_switch``)."""
     e_slip, e_pos, _ = (float(v) for v in errors)
     if not (math.isfinite(e_pos) and math.isfinite(e_slip)):
         return "non-finite errors"
-    if abs(e_pos) > w.lost_e_pos:
-        return f"|e_pos| {abs(e_pos):.2f} m > {w.lost_e_pos:g} m"
+    pos_limit = w.lost_e_pos_switch if since_switch < w.lost_grace else w.lost_e_pos
+    if abs(e_pos) > pos_limit:
+        return f"|e_pos| {abs(e_pos):.2f} m > {pos_limit:g} m"
     if abs(e_slip) > w.lost_e_slip and since_switch >= w.lost_grace:
         return f"|e_slip| {abs(e_slip):.2f} rad > {w.lost_e_slip:g} rad"
     return None
