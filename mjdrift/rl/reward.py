@@ -11,8 +11,8 @@ with ``a`` the normalised action in [-1, 1]^2. When the drift is lost (|e_pos| >
 ``lost_e_pos`` or |e_slip| > ``lost_e_slip``) or the simulation fails, the episode ends with
 ``-lost_penalty`` added (for ``lost_grace`` s after the target moves to the next circle,
 whose sideslip has the other sign, the sideslip test waits and the position limit is
-``lost_e_pos_switch``: the flip swings the car off the new circle). Only training uses it: runs are judged
-by :mod:`mjdrift.analysis.metrics`.
+``lost_e_pos_switch``: the flip swings the car off the new circle). Only training uses it:
+runs are judged by :mod:`mjdrift.analysis.metrics`.
 """
 
 from __future__ import annotations

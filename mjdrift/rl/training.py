@@ -233,14 +233,15 @@ def read_csv(path: Path) -> list[dict]:
 
 
 def plot_learning_curve(out: Path, title: str = "") -> Path:
-    """learning_curve.png from episodes.csv and evals.csv."""
+    """learning_curve.png from episodes.csv and evals.csv: episode returns and lengths, and
+    per deterministic evaluation the laps completed and the settled error maxima."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     episodes, evals = read_csv(out / "episodes.csv"), read_csv(out / "evals.csv")
-    fig, axes = plt.subplots(3, 1, figsize=(8, 9), sharex=True)
+    fig, axes = plt.subplots(4, 1, figsize=(8, 11), sharex=True)
     if episodes:
         steps = np.array([float(r["timesteps"]) for r in episodes])
         returns = np.array([float(r["return"]) for r in episodes])
@@ -250,25 +251,29 @@ def plot_learning_curve(out: Path, title: str = "") -> Path:
         axes[0].plot(steps, returns, ".", ms=2, alpha=0.4, color="tab:blue", label="episode")
         axes[0].plot(steps[window - 1:], smooth, color="tab:blue",
                      label=f"mean of {window}")
+        axes[0].legend(loc="lower right")
         axes[1].plot(steps, seconds, ".", ms=2, alpha=0.5, color="tab:green")
     axes[0].set_ylabel("return (handcrafted reward)")
-    axes[0].legend(loc="lower right")
     axes[1].set_ylabel("episode length (s simulated)")
     if evals:
         steps = np.array([float(r["timesteps"]) for r in evals])
+        laps = np.array([float(r["laps_completed"]) for r in evals])
+        bounded = np.array([r["bounded"] == "True" for r in evals])
+        axes[2].plot(steps, laps, "o-", ms=3, color="tab:orange", label="laps completed")
+        axes[2].plot(steps[bounded], laps[bounded], "o", ms=6, mfc="none", color="k",
+                     label="bounded")
+        axes[2].legend(loc="upper left", fontsize=8)
         for key, label, color in (("max_e_pos", "max |e_pos| (m)", "tab:red"),
                                   ("max_e_slip", "max |e_slip| (rad)", "tab:purple")):
             values = np.array([float(r[key]) if r[key] not in ("", "nan") else np.nan
                                for r in evals])
-            axes[2].plot(steps, values, "o-", ms=3, color=color, label=label)
-        bounded = np.array([r["bounded"] == "True" for r in evals])
-        axes[2].plot(steps[~bounded], np.full((~bounded).sum(), 0.0), "x", color="k",
-                     label="not bounded")
-        axes[2].axhline(TARGET_E_POS, color="gray", ls="--", lw=1, label="target 0.3")
-        axes[2].set_ylim(0, 1.0)
-        axes[2].legend(loc="upper right", fontsize=8)
-    axes[2].set_ylabel("deterministic eval, settled")
-    axes[2].set_xlabel("environment steps")
+            axes[3].semilogy(steps, values, "o-", ms=3, color=color, label=label)
+        axes[3].axhline(TARGET_E_POS, color="gray", ls="--", lw=1, label="target 0.3")
+        axes[3].legend(loc="upper right", fontsize=8)
+    axes[2].set_ylabel("deterministic eval:\nlaps completed")
+    axes[2].set_ylim(0, max([1.0] + [float(r["laps_completed"]) + 0.5 for r in evals]))
+    axes[3].set_ylabel("deterministic eval:\nsettled maxima")
+    axes[3].set_xlabel("environment steps")
     if title:
         fig.suptitle(title)
     fig.tight_layout()
