@@ -208,7 +208,8 @@ def test_bad_policy_file_is_a_clear_error_naming_it(tmp_path, content):
 def _weights(**kw):
     base = dict(w_pos=1.0, pos_scale=0.1, w_slip=2.0, slip_scale=0.2, w_dir=0.5,
                 dir_scale=0.4, w_speed=0.25, speed_ref=2.0, w_du=3.0, lost_e_pos=0.8,
-                lost_e_slip=0.7, lost_grace=3.0, lost_penalty=100.0)
+                lost_e_slip=0.7, lost_grace=3.0, lost_penalty=100.0, w_pos_broad=0.5,
+                pos_scale_broad=0.5, w_slip_broad=0.25, slip_scale_broad=0.8)
     base.update(kw)
     return dataclasses.replace(CONFIG.reward, **base)
 
@@ -216,13 +217,18 @@ def _weights(**kw):
 def test_reward_terms_on_hand_made_inputs():
     w = _weights()
     perfect = reward_terms((0.0, 0.0, 0.0), 2.5, (0.0, 0.0), w)
-    assert perfect == {"pos": 1.0, "slip": 2.0, "dir": 0.5, "speed": 0.25, "du": -0.0}
-    assert reward((0.0, 0.0, 0.0), 2.5, (0.0, 0.0), w) == pytest.approx(3.75)
+    assert perfect == {"pos": 1.0, "slip": 2.0, "dir": 0.5, "pos_broad": 0.5,
+                       "slip_broad": 0.25, "speed": 0.25, "du": -0.0}
+    assert reward((0.0, 0.0, 0.0), 2.5, (0.0, 0.0), w) == pytest.approx(4.5)
     # Each error at its scale: its kernel at exp(-1); the sign of an error does not matter.
     t = reward_terms((-0.2, 0.1, 0.4), 1.0, (0.1, -0.2), w)
     assert t["slip"] == pytest.approx(2.0 * math.exp(-1))
     assert t["pos"] == pytest.approx(math.exp(-1))
     assert t["dir"] == pytest.approx(0.5 * math.exp(-1))
+    # The broad kernels still answer far from the circle, where the narrow ones are flat.
+    far = reward_terms((-1.6, 1.0, 0.0), 1.0, (0.0, 0.0), w)
+    assert far["pos"] < 1e-40 and far["pos_broad"] == pytest.approx(0.5 * math.exp(-4))
+    assert far["slip"] < 1e-20 and far["slip_broad"] == pytest.approx(0.25 * math.exp(-4))
     assert t["speed"] == pytest.approx(0.25 * 0.5)  # half the reference speed
     assert t["du"] == pytest.approx(-3.0 * (0.01 + 0.04))
     assert reward((-0.2, 0.1, 0.4), 1.0, (0.1, -0.2), w) == pytest.approx(sum(t.values()))

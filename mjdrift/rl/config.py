@@ -87,6 +87,10 @@ class RewardConfig:
     w_speed: float
     speed_ref: float
     w_du: float
+    w_pos_broad: float
+    pos_scale_broad: float
+    w_slip_broad: float
+    slip_scale_broad: float
     lost_e_pos: float
     lost_e_pos_switch: float
     lost_e_slip: float
@@ -95,8 +99,10 @@ class RewardConfig:
 
     def validate(self, where: str) -> None:
         _non_negative(self, where, "w_pos", "w_slip", "w_dir", "w_speed", "w_du",
+                      "w_pos_broad", "w_slip_broad",
                       "lost_grace", "lost_penalty")
         _positive(self, where, "pos_scale", "slip_scale", "dir_scale", "speed_ref",
+                  "pos_scale_broad", "slip_scale_broad",
                   "lost_e_pos", "lost_e_pos_switch", "lost_e_slip")
 
 

@@ -5,7 +5,10 @@ on input changes; weights and scales in ``rl.toml [reward]``.
 Per 10 ms step::
 
     r = w_pos exp(-(e_pos/pos_scale)^2) + w_slip exp(-(e_slip/slip_scale)^2)
-        + w_dir exp(-(e_dir/dir_scale)^2) + w_speed min(V/speed_ref, 1) - w_du |a - a_prev|^2
+        + w_dir exp(-(e_dir/dir_scale)^2)
+        + w_pos_broad exp(-(e_pos/pos_scale_broad)^2)
+        + w_slip_broad exp(-(e_slip/slip_scale_broad)^2)
+        + w_speed min(V/speed_ref, 1) - w_du |a - a_prev|^2
 
 with ``a`` the normalised action in [-1, 1]^2. When the drift is lost (|e_pos| >
 ``lost_e_pos`` or |e_slip| > ``lost_e_slip``) or the simulation fails, the episode ends with
@@ -21,7 +24,7 @@ import math
 
 from mjdrift.rl.config import RewardConfig
 
-TERMS = ("pos", "slip", "dir", "speed", "du")
+TERMS = ("pos", "slip", "dir", "pos_broad", "slip_broad", "speed", "du")
 
 
 def reward_terms(errors, speed: float, action_change, w: RewardConfig) -> dict[str, float]:
@@ -34,6 +37,8 @@ def reward_terms(errors, speed: float, action_change, w: RewardConfig) -> dict[s
         "pos": w.w_pos * math.exp(-(e_pos / w.pos_scale) ** 2),
         "slip": w.w_slip * math.exp(-(e_slip / w.slip_scale) ** 2),
         "dir": w.w_dir * math.exp(-(e_dir / w.dir_scale) ** 2),
+        "pos_broad": w.w_pos_broad * math.exp(-(e_pos / w.pos_scale_broad) ** 2),
+        "slip_broad": w.w_slip_broad * math.exp(-(e_slip / w.slip_scale_broad) ** 2),
         "speed": w.w_speed * min(max(float(speed), 0.0) / w.speed_ref, 1.0),
         "du": -w.w_du * du2,
     }

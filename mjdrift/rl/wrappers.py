@@ -20,7 +20,7 @@ import numpy as np
 from gymnasium import spaces
 
 from mjdrift.rl.config import RLConfig, load_rl_config
-from mjdrift.rl.reward import lost, reward_terms
+from mjdrift.rl.reward import TERMS, lost, reward_terms
 from mjdrift.rl.spaces import FEATURES, features, mirror_sign, to_action, to_command
 from mjdrift.tasks import GYM_IDS
 
@@ -79,7 +79,7 @@ class DriftRLEnv(gymnasium.Wrapper):
         self._target = int(obs["target_index"])
         self._since_switch = float("inf")
         self._stats = {"steps": 0, "return": 0.0, "max_e_pos": 0.0, "max_e_slip": 0.0,
-                       "terms": dict.fromkeys(("pos", "slip", "dir", "speed", "du"), 0.0)}
+                       "terms": dict.fromkeys(TERMS, 0.0)}
         return features(obs, self._command).astype(np.float32), info
 
     def step(self, action):
