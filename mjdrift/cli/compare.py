@@ -229,9 +229,12 @@ def plot_comparison(results: dict, records: dict, path: Path, task_name: str = T
                         "circles)", transform=ax.transAxes, fontsize=8, color="tab:red")
             ax.legend(loc="upper right", fontsize=7)
         verdict = "bounded" if rec["bounded"] else "not bounded"
+        # A controller that names no modes (rl) reports no transitions to judge.
+        transitions = (f"transitions {rec['transitions_succeeded']}/"
+                       f"{rec['transitions_attempted']} settled"
+                       if rec["transitions_attempted"] else "no transitions reported")
         ax.set_title(f"{method}: {verdict}\nlaps {rec['laps_completed']}/"
-                     f"{rec['laps_requested']}, transitions {rec['transitions_succeeded']}/"
-                     f"{rec['transitions_attempted']} settled", fontsize=10)
+                     f"{rec['laps_requested']}, {transitions}", fontsize=10)
         ax.set_xlim(xmin, xmax)
         ax.set_ylim(ymin, ymax)
         ax.set_aspect("equal")
