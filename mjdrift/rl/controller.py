@@ -25,6 +25,7 @@ class RLController:
 
     def __init__(self, policy: str | Path | NumpyPolicy | None = None):
         self._per_task = policy is None
+        self.policy: NumpyPolicy | None = None
         self._use(policy if policy is not None else DEFAULT_POLICY)
         self.command: tuple[float, float] = (0.0, 0.0)
 
@@ -34,7 +35,7 @@ class RLController:
             path = policy.source
         else:
             path = str(policy)
-            if getattr(self, "policy", None) is None or self.policy.source != path:
+            if self.policy is None or self.policy.source != path:  # loaded once per file
                 self.policy = load_policy(path)
         prov = self.policy.provenance
         self.config = {"controller": "rl", "policy": path,

@@ -16,7 +16,7 @@ numpy policy format (:mod:`mjdrift.rl.policy`).
   each with its provenance and a fixture of observations with stable-baselines3's own
   deterministic actions.
 
-Needs torch and stable-baselines3, imported only here.
+Needs torch and stable-baselines3, imported only here and in :mod:`mjdrift.rl.vec_env`.
 """
 
 from __future__ import annotations
