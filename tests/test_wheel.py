@@ -143,13 +143,15 @@ def test_wheel_contents(installed):
                  "mjdrift-0.1.0.dist-info/licenses/LICENSE"):
         assert name in names, name
     assert any(n.startswith("mjdrift/_data/primitives/real/") for n in names)
-    # The nominal library's lookup table ships (the real-time reference); the friction
-    # libraries' tables, built locally, do not.
-    shipped = "mjdrift/_data/primitives/table/"
-    assert sorted(n for n in names if n.startswith(shipped)) == [
-        shipped + f for f in ("README.md", "ccw_to_cw.npz", "cw_to_ccw.npz", "table.json")]
+    # Every library's lookup table ships (the real-time reference), and nothing of an
+    # unfinished build.
+    tables = ("mjdrift/_data/primitives/table/", "mjdrift/_data/primitives/friction_0.8/table/",
+              "mjdrift/_data/primitives/friction_1.2/table/")
+    for shipped in tables:
+        assert sorted(n for n in names if n.startswith(shipped)) == [
+            shipped + f for f in ("README.md", "ccw_to_cw.npz", "cw_to_ccw.npz", "table.json")]
     assert not [n for n in names if "__pycache__" in n or n.endswith(".pyc")
-                or ("/table/" in n and not n.startswith(shipped))
+                or ("/table/" in n and not n.startswith(tables)) or ".partial" in n
                 or n.startswith(("models/", "primitives/", "scripts/", "tests/"))]
     entry_points = zipfile.ZipFile(wheel).read("mjdrift-0.1.0.dist-info/entry_points.txt")
     assert b"mjdrift = mjdrift.cli.main:main" in entry_points
