@@ -35,8 +35,9 @@ class RLController:
             path = policy.source
         else:
             path = str(policy)
-            if self.policy is None or self.policy.source != path:  # loaded once per file
-                self.policy = load_policy(path)
+            if self.policy is not None and self.policy.source == path:
+                return  # the same file as the last episode's: loaded and hashed once
+            self.policy = load_policy(path)
         prov = self.policy.provenance
         self.config = {"controller": "rl", "policy": path,
                        "policy_sha256": file_sha256(path) if path else None,
