@@ -394,3 +394,80 @@ def test_save_rejects_bad_values(tmp_path, p):
     with pytest.raises(ParameterError, match="provenance.bad"):
         bk.save_bicycle(p, path, {"bad": float("nan")})
     assert not path.exists() and list(tmp_path.iterdir()) == []
+
+
+# ---------------------------------------------------------------------------- double track
+
+
+@pytest.fixture(scope="module")
+def double(reference) -> bk.BicycleParams:
+    """A double track with load transfer and a rear tyre of its own."""
+    return dataclasses.replace(reference, track=0.24, cg_height=0.072, B_rear=20.0,
+                               C_rear=1.2, D_rear=0.39, E_rear=0.8)
+
+
+def test_single_track_file_reads_and_writes_without_the_double_track_keys(tmp_path, reference):
+    assert reference.single_track and reference.rear_tyre == reference.front_tyre
+    path = bk.save_bicycle(reference, tmp_path / "single.toml")
+    table = tomllib.loads(path.read_text())["bicycle"]
+    assert not set(bk.DOUBLE_TRACK_KEYS) & set(table)
+    assert bk.load_bicycle(path) == reference
+
+
+def test_double_track_file_round_trip(tmp_path, double):
+    path = bk.save_bicycle(double, tmp_path / "double.toml")
+    assert set(bk.DOUBLE_TRACK_KEYS) <= set(tomllib.loads(path.read_text())["bicycle"])
+    assert bk.load_bicycle(path) == double
+
+
+def test_double_track_without_track_or_transfer_is_the_bicycle(reference):
+    states, inputs = _random_points(40, seed=3)
+    nearly = dataclasses.replace(reference, track=1e-12)  # takes the four-wheel code path
+    np.testing.assert_allclose(bk.reduced_dynamics(states, inputs, nearly),
+                               bk.reduced_dynamics(states, inputs, reference),
+                               rtol=1e-9, atol=1e-9)
+
+
+def test_double_track_backends_agree_and_mirror(double):
+    states, inputs = _random_points(30, seed=4)
+    f = bk.casadi_function(double)
+    ref = bk.reduced_dynamics(states, inputs, double)
+    for k in range(len(states)):
+        np.testing.assert_allclose(np.asarray(f(states[k], inputs[k])).ravel(), ref[k],
+                                   rtol=1e-9, atol=1e-9)
+    mirrored = bk.reduced_dynamics(states * [-1, -1, 1], inputs * [-1, 1], double)
+    np.testing.assert_allclose(mirrored, ref * [-1, -1, 1], rtol=1e-9, atol=1e-9)
+    eq = bk.drift_equilibrium(double, -1.0, V=1.9)
+    assert eq.exact and eq.r > 0
+
+
+def test_load_transfer_moves_load_to_the_rear_when_the_car_accelerates(double):
+    # Straight ahead, wheels spinning faster than the ground: the car accelerates forwards,
+    # the front unloads, the rear loads: the rear pushes more than the front.
+    still = dataclasses.replace(double, cg_height=0.0, B_rear=double.B, C_rear=double.C,
+                                D_rear=double.D, E_rear=double.E)
+    lifted = dataclasses.replace(still, cg_height=0.072)
+    state, inputs = [0.0, 0.0, 1.0], [0.0, 40.0]
+    ffx0, _, frx0, _ = bk.tyre_forces(state, inputs, still)
+    ffx, _, frx, _ = bk.tyre_forces(state, inputs, lifted)
+    assert frx0 > 0 and ffx0 > 0
+    assert ffx < ffx0 and frx > frx0
+    assert ffx + frx == pytest.approx(ffx0 + frx0, rel=0.05)
+
+
+def test_inner_and_outer_wheels_make_a_yaw_moment_the_bicycle_lacks(reference):
+    # A car yawing on a straight line with spinning wheels: the locked axle drives the inner
+    # wheel harder than the outer one, a moment against the yaw rate that one wheel per axle
+    # cannot have (its resultant passes through the axle centre).
+    wide = dataclasses.replace(reference, track=0.24)
+    state, inputs = np.array([2.0, 0.0, 1.5]), np.array([0.0, 60.0])
+    assert bk.reduced_dynamics(state, inputs, wide)[0] < bk.reduced_dynamics(
+        state, inputs, reference)[0] - 0.3
+
+
+@pytest.mark.parametrize("key,value,match", [
+    ("D_rear", -0.1, "D_rear"), ("track", -0.2, "track"), ("E_rear", 1.5, "E_rear"),
+])
+def test_bad_double_track_values_raise(reference, key, value, match):
+    with pytest.raises(ParameterError, match=match):
+        dataclasses.replace(reference, **{key: value}).validate("test")

@@ -3,6 +3,7 @@ directory, and recovery of known tyre parameters from data made by the bicycle m
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -189,3 +190,37 @@ def test_fit_recovers_known_parameters(vc):
     assert fit.values["E"] == pytest.approx(truth.E, abs=0.15)
     r2 = ident.r2_per_channel(fit.params, data)
     assert min(r2.values()) > 0.99
+
+
+def test_fit_recovers_a_double_track_with_a_tyre_per_axle(vc):
+    truth = ident.bicycle_params(vc, B=6.0, C=1.2, D=0.40, E=0.3,
+                                 structure=ident.DOUBLE_TRACK, rear=(12.0, 1.15, 0.36, 0.5))
+    assert truth.track == vc.track > 0 and truth.cg_height == vc.cg_height > 0
+    data = ident.transient_data(_synthetic_runs(truth, 10, seed=2), dt=0.01)
+    eqs = [bk.drift_equilibrium(truth, b, V=v) for b in (-0.7, 1.0, -1.2) for v in (1.6, 2.2)]
+    steady = (np.array([e.state for e in eqs]), np.array([e.inputs for e in eqs]))
+    starts = [{"B": 8.0, "C": 1.1, "D": 0.38, "E": -1.0}]  # one of default_starts' spread
+    fit = ident.fit_tyre(vc, data, steady, structure=ident.DOUBLE_TRACK, starts=starts)
+    for key, truth_value in (("D", 0.40), ("D_rear", 0.36), ("C", 1.2), ("C_rear", 1.15)):
+        assert fit.values[key] == pytest.approx(truth_value, rel=0.03), key
+    assert fit.params.track == vc.track
+    assert min(ident.r2_per_channel(fit.params, data).values()) > 0.99
+    # The paper's bicycle cannot follow the same data as well.
+    paper = ident.fit_tyre(vc, data, steady, structure=ident.BICYCLE, starts=starts)
+    assert ident.r2_per_channel(paper.params, data)["rdot"] < 0.99
+
+
+def test_residual_bands_split_one_minus_r2(vc):
+    truth = ident.bicycle_params(vc, B=4.0, C=1.2, D=0.42, E=0.3)
+    data = ident.transient_data(_synthetic_runs(truth, 6, seed=3), dt=0.01)
+    wrong = dataclasses.replace(truth, D=0.36)
+    r2 = ident.r2_per_channel(wrong, data)
+    bands = ident.residual_bands(wrong, data)
+    for ch in ident.CHANNELS:
+        assert sum(bands[ch].values()) == pytest.approx(1.0 - r2[ch], rel=1e-6, abs=1e-9)
+    assert list(bands["rdot"]) == ["0-2 Hz", "2-4 Hz", ">4 Hz"]
+
+
+def test_unknown_structure_is_refused(vc):
+    with pytest.raises(ValueError, match="structure"):
+        ident.bicycle_params(vc, 4.0, 1.2, 0.4, 0.3, structure="tricycle")

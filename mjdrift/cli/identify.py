@@ -49,6 +49,8 @@ from mjdrift.cli import (
 from mjdrift.design.identification import (
     DEFAULT_BETAS,
     DEFAULT_RADII,
+    DOUBLE_TRACK,
+    STRUCTURES,
     default_plan,
     tiny_plan,
 )
@@ -101,6 +103,9 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     parser.add_argument("--eq-window", type=float, default=8.0,
                         help="averaging window at the end of each equilibrium run, s")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random transients")
+    parser.add_argument("--structure", choices=STRUCTURES, default=DOUBLE_TRACK,
+                        help="design model: double_track (a wheel per corner, load transfer, "
+                             "a tyre per axle; default) or bicycle (the paper's single track)")
     parser.add_argument("--fit-inertia", action="store_true",
                         help="also fit a scale on the model's composite yaw inertia")
     parser.add_argument("--steady-weight", type=float, default=1.0,
@@ -196,7 +201,8 @@ def _identify(args: argparse.Namespace, plan, out: Path) -> None:
         if staged_bicycle is not None:
             staged_bicycle.parent.mkdir(parents=True, exist_ok=True)
         identify_car(plan, staging, workers=args.workers, bicycle_path=staged_bicycle,
-                     bicycle_record=bicycle, fit_inertia=args.fit_inertia,
+                     bicycle_record=bicycle, structure=args.structure,
+                     fit_inertia=args.fit_inertia,
                      steady_weight=args.steady_weight,
                      progress=not args.no_progress and sys.stderr.isatty(), log=log)
         moves = [] if staged_bicycle is None else [(staged_bicycle, bicycle)]

@@ -44,6 +44,8 @@ from mjdrift.params import ParameterError
 
 __all__ = [
     "BicycleParams",
+    "Tyre",
+    "DOUBLE_TRACK_KEYS",
     "Equilibrium",
     "NoEquilibriumError",
     "EQUILIBRIUM_TOL",
@@ -81,8 +83,28 @@ _CASADI_TYPES = (ca.SX, ca.MX, ca.DM)
 
 
 @dataclass(frozen=True)
+class Tyre:
+    """Pacejka magic-formula coefficients of one axle's tyres (-)."""
+
+    B: float  # stiffness factor
+    C: float  # shape factor
+    D: float  # peak friction coefficient
+    E: float  # curvature factor, <= 1
+
+
+# The keys a single-track record with one tyre leaves out (BicycleParams.as_record).
+DOUBLE_TRACK_KEYS = ("track", "cg_height", "B_rear", "C_rear", "D_rear", "E_rear")
+
+
+@dataclass(frozen=True)
 class BicycleParams:
-    """Bicycle design model parameters (SI units)."""
+    """Design model parameters (SI units).
+
+    With ``track = cg_height = 0`` and one tyre this is the paper's bicycle: one lumped wheel
+    per axle under its static load.  With ``track > 0`` each axle has a left and a right wheel
+    (the locked differential spins all four at ``omega``, so the inner and outer wheels slip
+    differently) and with ``cg_height > 0`` the normal loads follow the body-frame
+    acceleration; the state and inputs stay (r, beta, V) and (delta, omega)."""
 
     mass: float  # kg
     yaw_inertia: float  # kg m^2, about the vertical axis through the CoM
@@ -97,6 +119,40 @@ class BicycleParams:
     slip_eps: float  # m/s, floor of the slip denominator (wheel surface speed) at lock
     max_steer: float  # rad, |delta| limit
     omega_max: float  # rad/s, wheel speed limit (0 <= omega <= omega_max)
+    # The double-track extension (0 and the front tyre: the paper's single-track bicycle).
+    track: float = 0.0  # m, distance between the left and right contacts (0: one wheel per axle)
+    cg_height: float = 0.0  # m, CoM height for the load transfer (0: static axle loads)
+    B_rear: float | None = None  # rear-axle tyre (None: the front's B, C, D, E)
+    C_rear: float | None = None
+    D_rear: float | None = None
+    E_rear: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("B", "C", "D", "E"):
+            if getattr(self, f"{name}_rear") is None:
+                object.__setattr__(self, f"{name}_rear", getattr(self, name))
+
+    @property
+    def front_tyre(self) -> Tyre:
+        return Tyre(self.B, self.C, self.D, self.E)
+
+    @property
+    def rear_tyre(self) -> Tyre:
+        return Tyre(self.B_rear, self.C_rear, self.D_rear, self.E_rear)
+
+    @property
+    def single_track(self) -> bool:
+        """True for the paper's bicycle: one lumped wheel per axle, static loads."""
+        return self.track == 0.0 and self.cg_height == 0.0
+
+    def as_record(self) -> dict[str, float]:
+        """The values as a library or report records them: without the double-track keys for
+        the paper's bicycle with one tyre, so such a record reads as it always did."""
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        if self.single_track and self.rear_tyre == self.front_tyre:
+            for name in DOUBLE_TRACK_KEYS:
+                del out[name]
+        return out
 
     def validate(self, where: str) -> None:
         """Raise :class:`ParameterError` (prefixed by ``where``) for an unusable model."""
@@ -117,18 +173,29 @@ class BicycleParams:
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0:
                 raise ParameterError(f"{where}.{name}: must be finite and > 0, got {value}")
-        if not math.isfinite(self.E) or self.E > 1.0:
-            # E > 1 drives the magic formula's argument to -inf at large slip: mu < 0 there.
-            raise ParameterError(f"{where}.E: must be finite and <= 1, got {self.E}")
+        for name in ("B_rear", "C_rear", "D_rear"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value <= 0:
+                raise ParameterError(f"{where}.{name}: must be finite and > 0, got {value}")
+        for name in ("track", "cg_height"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value < 0:
+                raise ParameterError(f"{where}.{name}: must be finite and >= 0, got {value}")
+        for axle, suffix in (("front", ""), ("rear", "_rear")):
+            tyre = getattr(self, f"{axle}_tyre")
+            if not math.isfinite(tyre.E) or tyre.E > 1.0:
+                # E > 1 drives the magic formula's argument to -inf at large slip: mu < 0 there.
+                raise ParameterError(f"{where}.E{suffix}: must be finite and <= 1, got {tyre.E}")
+            limit = _friction_limit(tyre)
+            if limit <= 0:
+                # A non-positive sliding limit makes locked wheels push forwards, which creates
+                # spurious zero-force equilibria for the optimiser.
+                raise ParameterError(
+                    f"{where}: {axle} friction at large slip D sin(C atan(...)) = {limit:.4g} is"
+                    f" not positive; lower C{suffix} (B={tyre.B}, C={tyre.C}, E={tyre.E})"
+                )
         if self.max_steer >= math.pi / 2:
             raise ParameterError(f"{where}.max_steer: must be < pi/2 rad, got {self.max_steer}")
-        if friction_limit(self) <= 0:
-            # A non-positive sliding limit makes locked wheels push forwards, which creates
-            # spurious zero-force equilibria for the optimiser.
-            raise ParameterError(
-                f"{where}: friction at large slip D sin(C atan(...)) = {friction_limit(self):.4g}"
-                f" is not positive; lower C (B={self.B}, C={self.C}, E={self.E})"
-            )
 
     @property
     def wheelbase(self) -> float:
@@ -152,7 +219,8 @@ def load_bicycle_file(path: str | Path | None = None) -> tuple[BicycleParams, di
         )
     if "bicycle" not in data:
         raise ParameterError(f"{path}: missing section [bicycle]")
-    bike = _params.build_section(BicycleParams, data["bicycle"], f"{path}[bicycle]")
+    bike = _params.build_section(BicycleParams, _with_single_track_defaults(data["bicycle"]),
+                                 f"{path}[bicycle]")
     provenance = data.get("provenance", {})
     if not isinstance(provenance, dict):
         raise ParameterError(f"{path}[provenance]: expected a table, got {provenance!r}")
@@ -162,6 +230,20 @@ def load_bicycle_file(path: str | Path | None = None) -> tuple[BicycleParams, di
                 f"{path}[provenance].{key}: expected a string or a number, got {value!r}"
             )
     return bike, dict(provenance)
+
+
+def _with_single_track_defaults(table: Any) -> Any:
+    """A [bicycle] table with the double-track keys it leaves out filled in: a file written
+    before they existed (or for the paper's bicycle) reads as one wheel per axle, one tyre."""
+    if not isinstance(table, dict):
+        return table
+    out = dict(table)
+    out.setdefault("track", 0.0)
+    out.setdefault("cg_height", 0.0)
+    for name in ("B", "C", "D", "E"):
+        if name in out:
+            out.setdefault(f"{name}_rear", out[name])
+    return out
 
 
 def load_bicycle(path: str | Path | None = None) -> BicycleParams:
@@ -186,8 +268,8 @@ def save_bicycle(
         "",
         "[bicycle]",
     ]
-    for f in fields(BicycleParams):
-        lines.append(f"{f.name} = {_toml_value(getattr(params, f.name), f.name)}")
+    for name, value in params.as_record().items():
+        lines.append(f"{name} = {_toml_value(value, name)}")
     if provenance:
         lines += ["", "[provenance]"]
         for key, value in provenance.items():
@@ -327,34 +409,46 @@ def _parts(value: Any, n: int, ops: SimpleNamespace, name: str) -> list[Any]:
 # --------------------------------------------------------------------------------------------
 
 
-def magic_formula(slip: Any, p: BicycleParams) -> Any:
-    """Friction coefficient mu(|s|) = D sin(C atan(B s - E (B s - atan(B s)))) (-)."""
+def magic_formula(slip: Any, p: BicycleParams, axle: str = "front") -> Any:
+    """Friction coefficient mu(|s|) = D sin(C atan(B s - E (B s - atan(B s)))) (-) of the
+    ``axle``'s tyre ("front" or "rear")."""
     ops = _ops(slip)
-    return _mu(ops, _scalar(slip, ops), p)
+    return _mu(ops, _scalar(slip, ops), _tyre(p, axle))
 
 
-def _mu(ops: SimpleNamespace, slip: Any, p: BicycleParams) -> Any:
-    bs = p.B * slip
-    return p.D * ops.sin(p.C * ops.atan(bs - p.E * (bs - ops.atan(bs))))
+def _tyre(p: BicycleParams, axle: str) -> Tyre:
+    if axle not in ("front", "rear"):
+        raise ValueError(f"axle must be 'front' or 'rear', got {axle!r}")
+    return p.front_tyre if axle == "front" else p.rear_tyre
 
 
-def friction_limit(p: BicycleParams) -> float:
-    """lim mu(s) as s -> inf (-): the friction of a locked or wildly spinning wheel."""
-    if p.E == 1.0:
-        return p.D * math.sin(p.C * math.atan(math.pi / 2))
-    if p.E < 1.0:
-        return p.D * math.sin(p.C * math.pi / 2)
-    return -p.D * math.sin(p.C * math.pi / 2)  # E > 1: argument -> -inf (rejected by validate)
+def _mu(ops: SimpleNamespace, slip: Any, tyre: Tyre) -> Any:
+    bs = tyre.B * slip
+    return tyre.D * ops.sin(tyre.C * ops.atan(bs - tyre.E * (bs - ops.atan(bs))))
+
+
+def _friction_limit(tyre: Tyre) -> float:
+    if tyre.E == 1.0:
+        return tyre.D * math.sin(tyre.C * math.atan(math.pi / 2))
+    if tyre.E < 1.0:
+        return tyre.D * math.sin(tyre.C * math.pi / 2)
+    return -tyre.D * math.sin(tyre.C * math.pi / 2)  # E > 1: argument -> -inf (rejected)
+
+
+def friction_limit(p: BicycleParams, axle: str = "front") -> float:
+    """lim mu(s) as s -> inf (-) of the ``axle``'s tyre: the friction of a locked or wildly
+    spinning wheel."""
+    return _friction_limit(_tyre(p, axle))
 
 
 def normal_loads(p: BicycleParams) -> tuple[float, float]:
-    """Static normal loads (Fz_front, Fz_rear) in N; no load transfer is modelled."""
+    """Static normal loads (Fz_front, Fz_rear) of the axles in N (at rest: no load transfer)."""
     weight = p.mass * p.gravity
     return weight * p.lr / p.wheelbase, weight * p.lf / p.wheelbase
 
 
-def _wheel_force(ops: SimpleNamespace, vx: Any, vy: Any, omega: Any, fz: float,
-                 p: BicycleParams) -> tuple[Any, Any]:  # fmt: skip
+def _wheel_force(ops: SimpleNamespace, vx: Any, vy: Any, omega: Any, fz: Any, p: BicycleParams,
+                 tyre: Tyre) -> tuple[Any, Any]:  # fmt: skip
     u = omega * p.wheel_radius  # wheel surface speed, m/s
     # Smooth max(u, 0) floored at slip_eps/2: equals u up to slip_eps^2/(4u) when spinning,
     # stays positive at lock (omega = 0), so the slip is finite and the force is pure braking.
@@ -362,40 +456,127 @@ def _wheel_force(ops: SimpleNamespace, vx: Any, vy: Any, omega: Any, fz: float,
     sx = (vx - u) / den
     sy = vy / den
     smag = ops.sqrt(sx * sx + sy * sy + _SLIP_TINY)
-    k = -_mu(ops, smag, p) * fz / smag  # the force points against the slip vector
+    k = -_mu(ops, smag, tyre) * fz / smag  # the force points against the slip vector
     return k * sx, k * sy
 
 
-def wheel_force(vx: Any, vy: Any, omega: Any, fz: float, p: BicycleParams) -> tuple[Any, Any]:
+def wheel_force(vx: Any, vy: Any, omega: Any, fz: float, p: BicycleParams,
+                axle: str = "front") -> tuple[Any, Any]:  # fmt: skip
     """Tyre force (fx, fy) in N, in the wheel frame, for the wheel-frame contact velocity
-    (vx forward, vy left; m/s), wheel speed ``omega`` (rad/s) and normal load ``fz`` (N).
+    (vx forward, vy left; m/s), wheel speed ``omega`` (rad/s) and normal load ``fz`` (N), with
+    the ``axle``'s tyre.
 
     Combined slip s = (vx - omega Rw, vy) / den(omega Rw); force = -mu(|s|) fz s / |s|.
     """
     ops = _ops(vx, vy, omega)
-    return _wheel_force(ops, _scalar(vx, ops), _scalar(vy, ops), _scalar(omega, ops), fz, p)
+    return _wheel_force(ops, _scalar(vx, ops), _scalar(vy, ops), _scalar(omega, ops), fz, p,
+                        _tyre(p, axle))
 
 
 def _axle_forces(ops: SimpleNamespace, vxb: Any, vyb: Any, r: Any, delta: Any, omega: Any,
                  p: BicycleParams) -> tuple[Any, Any, Any, Any]:  # fmt: skip
-    """(f_fx, f_fy) in the front wheel frame, (f_rx, f_ry) in the body frame (N), from the
-    body-frame CoM velocity (vxb, vyb) and yaw rate r."""
+    """Single track: (f_fx, f_fy) in the front wheel frame, (f_rx, f_ry) in the body frame
+    (N), from the body-frame CoM velocity (vxb, vyb) and yaw rate r."""
     fz_f, fz_r = normal_loads(p)
     cd, sd = ops.cos(delta), ops.sin(delta)
     vyf = vyb + p.lf * r  # front axle velocity, body frame
     # Rotate by -delta into the front wheel frame.
-    ffx, ffy = _wheel_force(ops, cd * vxb + sd * vyf, -sd * vxb + cd * vyf, omega, fz_f, p)
-    frx, fry = _wheel_force(ops, vxb, vyb - p.lr * r, omega, fz_r, p)
+    ffx, ffy = _wheel_force(ops, cd * vxb + sd * vyf, -sd * vxb + cd * vyf, omega, fz_f, p,
+                            p.front_tyre)
+    frx, fry = _wheel_force(ops, vxb, vyb - p.lr * r, omega, fz_r, p, p.rear_tyre)
     return ffx, ffy, frx, fry
 
 
+@dataclass(frozen=True)
+class _Wheels:
+    """Double track, per wheel (front left, front right, rear left, rear right): the tyre
+    force per newton of normal load in the body frame (ux, uy) and in the wheel frame (wx, wy),
+    the normal load fz (N) and the contact position (px, py) relative to the CoM (m)."""
+
+    ux: list[Any]
+    uy: list[Any]
+    wx: list[Any]
+    wy: list[Any]
+    fz: list[Any]
+    px: list[float]
+    py: list[float]
+
+
+def _double_track(ops: SimpleNamespace, vxb: Any, vyb: Any, r: Any, delta: Any, omega: Any,
+                  p: BicycleParams) -> _Wheels:  # fmt: skip
+    """The four wheels' forces and loads from the body-frame CoM velocity (vxb, vyb) (m/s),
+    yaw rate r (rad/s), steering delta (rad) and the common wheel speed omega (rad/s).
+
+    Every tyre force is mu(slip) times its normal load, so with the quasi-static load transfer
+    Fz_i = Fz_i0 + kx_i Fx + ky_i Fy (Fx, Fy the body-frame resultant: m times the CoM
+    acceleration; the front axle unloads by Fx h / L, the left side by Fy h / track) the
+    resultant solves a 2x2 linear system, in closed form here."""
+    cd, sd = ops.cos(delta), ops.sin(delta)
+    half = 0.5 * p.track
+    fz_f, fz_r = normal_loads(p)
+    px = [p.lf, p.lf, -p.lr, -p.lr]
+    py = [half, -half, half, -half]
+    fz0 = [0.5 * fz_f, 0.5 * fz_f, 0.5 * fz_r, 0.5 * fz_r]
+    ux, uy, wx, wy = [], [], [], []
+    for i in range(4):
+        vx, vy = vxb - r * py[i], vyb + r * px[i]  # contact velocity, body frame
+        if i < 2:  # steered: into the wheel frame and back
+            fx, fy = _wheel_force(ops, cd * vx + sd * vy, -sd * vx + cd * vy, omega, 1.0, p,
+                                  p.front_tyre)
+            ux.append(cd * fx - sd * fy)
+            uy.append(sd * fx + cd * fy)
+        else:
+            fx, fy = _wheel_force(ops, vx, vy, omega, 1.0, p, p.rear_tyre)
+            ux.append(fx)
+            uy.append(fy)
+        wx.append(fx)
+        wy.append(fy)
+    kx = [-0.5 * p.cg_height / p.wheelbase] * 2 + [0.5 * p.cg_height / p.wheelbase] * 2
+    ky = [0.0] * 4 if p.track == 0 else [-0.5 * p.cg_height / p.track,
+                                         0.5 * p.cg_height / p.track] * 2  # fmt: skip
+    a11 = 1.0 - sum(ux[i] * kx[i] for i in range(4))
+    a12 = -sum(ux[i] * ky[i] for i in range(4))
+    a21 = -sum(uy[i] * kx[i] for i in range(4))
+    a22 = 1.0 - sum(uy[i] * ky[i] for i in range(4))
+    b1 = sum(ux[i] * fz0[i] for i in range(4))
+    b2 = sum(uy[i] * fz0[i] for i in range(4))
+    det = a11 * a22 - a12 * a21
+    fx_total = (b1 * a22 - a12 * b2) / det
+    fy_total = (a11 * b2 - a21 * b1) / det
+    fz = [fz0[i] + kx[i] * fx_total + ky[i] * fy_total for i in range(4)]
+    return _Wheels(ux, uy, wx, wy, fz, px, py)
+
+
+def _body_wrench(ops: SimpleNamespace, vxb: Any, vyb: Any, r: Any, delta: Any, omega: Any,
+                 p: BicycleParams) -> tuple[Any, Any, Any]:  # fmt: skip
+    """Body-frame tyre force resultant (fx, fy) (N) and yaw moment about the CoM mz (N m)."""
+    cd, sd = ops.cos(delta), ops.sin(delta)
+    if p.single_track:
+        ffx, ffy, frx, fry = _axle_forces(ops, vxb, vyb, r, delta, omega, p)
+        fxb = cd * ffx - sd * ffy + frx
+        fyb = sd * ffx + cd * ffy + fry
+        mz = p.lf * (sd * ffx + cd * ffy) - p.lr * fry
+        return fxb, fyb, mz
+    w = _double_track(ops, vxb, vyb, r, delta, omega, p)
+    fxs = [w.ux[i] * w.fz[i] for i in range(4)]
+    fys = [w.uy[i] * w.fz[i] for i in range(4)]
+    mz = sum(w.px[i] * fys[i] - w.py[i] * fxs[i] for i in range(4))
+    return sum(fxs), sum(fys), mz
+
+
 def tyre_forces(state: Any, inputs: Any, p: BicycleParams) -> tuple[Any, Any, Any, Any]:
-    """Tyre forces (f_fx, f_fy, f_rx, f_ry) in N for reduced state (r, beta, V) and inputs
-    (delta, omega): front in the front wheel frame, rear in the body frame (as in eq. rbV)."""
+    """Axle tyre forces (f_fx, f_fy, f_rx, f_ry) in N for reduced state (r, beta, V) and
+    inputs (delta, omega): front in the front wheel frame, rear in the body frame (as in eq.
+    rbV); a double track sums each axle's two wheels."""
     ops = _ops(state, inputs)
     r, beta, v = _parts(state, 3, ops, "state")
     delta, omega = _parts(inputs, 2, ops, "inputs")
-    return _axle_forces(ops, v * ops.cos(beta), v * ops.sin(beta), r, delta, omega, p)
+    vxb, vyb = v * ops.cos(beta), v * ops.sin(beta)
+    if p.single_track:
+        return _axle_forces(ops, vxb, vyb, r, delta, omega, p)
+    w = _double_track(ops, vxb, vyb, r, delta, omega, p)
+    return (w.wx[0] * w.fz[0] + w.wx[1] * w.fz[1], w.wy[0] * w.fz[0] + w.wy[1] * w.fz[1],
+            w.wx[2] * w.fz[2] + w.wx[3] * w.fz[3], w.wy[2] * w.fz[2] + w.wy[3] * w.fz[3])
 
 
 # --------------------------------------------------------------------------------------------
@@ -409,10 +590,14 @@ def reduced_dynamics(state: Any, inputs: Any, p: BicycleParams) -> Any:
     ops = _ops(state, inputs)
     r, beta, v = _parts(state, 3, ops, "state")
     delta, omega = _parts(inputs, 2, ops, "inputs")
+    cb, sb = ops.cos(beta), ops.sin(beta)
+    if not p.single_track:
+        fxb, fyb, mz = _body_wrench(ops, v * cb, v * sb, r, delta, omega, p)
+        return ops.stack([mz / p.yaw_inertia, (fyb * cb - fxb * sb) / (p.mass * v) - r,
+                          (fxb * cb + fyb * sb) / p.mass])  # fmt: skip
     ffx, ffy, frx, fry = _axle_forces(ops, v * ops.cos(beta), v * ops.sin(beta), r, delta, omega, p)
     cd, sd = ops.cos(delta), ops.sin(delta)
     cdb, sdb = ops.cos(delta - beta), ops.sin(delta - beta)
-    cb, sb = ops.cos(beta), ops.sin(beta)
     rdot = (p.lf * (ffy * cd + ffx * sd) - p.lr * fry) / p.yaw_inertia
     betadot = (ffy * cdb + ffx * sdb + fry * cb - frx * sb) / (p.mass * v) - r
     vdot = (-ffy * sdb + ffx * cdb + fry * sb + frx * cb) / p.mass
@@ -436,11 +621,7 @@ def full_dynamics(X: Any, U: Any, p: BicycleParams) -> Any:
     cp, sp = ops.cos(psi), ops.sin(psi)
     vxb = cp * xd + sp * yd  # world velocity rotated by -psi into the body frame
     vyb = -sp * xd + cp * yd
-    ffx, ffy, frx, fry = _axle_forces(ops, vxb, vyb, psid, delta, omega, p)
-    cd, sd = ops.cos(delta), ops.sin(delta)
-    fxb = cd * ffx - sd * ffy + frx  # body-frame resultant
-    fyb = sd * ffx + cd * ffy + fry
-    mz = p.lf * (sd * ffx + cd * ffy) - p.lr * fry
+    fxb, fyb, mz = _body_wrench(ops, vxb, vyb, psid, delta, omega, p)
     return ops.stack([
         xd,
         yd,

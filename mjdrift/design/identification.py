@@ -72,6 +72,11 @@ __all__ = [
     "validation_runs",
     "evaluate_equilibria",
     "r2_per_channel",
+    "residual_bands",
+    "RESIDUAL_BANDS",
+    "BICYCLE",
+    "DOUBLE_TRACK",
+    "STRUCTURES",
     "simulate",
     "identify",
     "plot_identification",
@@ -189,9 +194,28 @@ def _in_subtree(m: mujoco.MjModel, body: int, root: int) -> bool:
     return body == root
 
 
+# The design model structures the fit can identify (``structure`` of :func:`fit_tyre`):
+# the paper's bicycle (one lumped wheel per axle, static loads, one tyre) and the double track
+# (a left and a right wheel per axle at the car's track, quasi-static load transfer from its
+# CoM height, a tyre per axle; same state and inputs).  Measured on the nominal car: see
+# docs/tuning.md, "The design model's structure".
+BICYCLE = "bicycle"
+DOUBLE_TRACK = "double_track"
+STRUCTURES = (BICYCLE, DOUBLE_TRACK)
+TYRE_KEYS = ("B", "C", "D", "E")
+REAR_KEYS = ("B_rear", "C_rear", "D_rear", "E_rear")
+
+
 def bicycle_params(vc: VehicleConstants, B: float, C: float, D: float, E: float,
-                   yaw_inertia_scale: float = 1.0) -> bk.BicycleParams:  # fmt: skip
-    """The bicycle model for vehicle constants ``vc`` and tyre (B, C, D, E)."""
+                   yaw_inertia_scale: float = 1.0, *, structure: str = BICYCLE,
+                   rear: Sequence[float] | None = None) -> bk.BicycleParams:  # fmt: skip
+    """The design model for vehicle constants ``vc`` and front tyre (B, C, D, E): the paper's
+    bicycle, or with ``structure`` DOUBLE_TRACK four wheels at ``vc``'s track and CoM height;
+    ``rear`` the rear tyre's (B, C, D, E) (default: the front's)."""
+    if structure not in STRUCTURES:
+        raise ValueError(f"structure must be one of {', '.join(STRUCTURES)}, got {structure!r}")
+    rear_tyre = dict(zip(REAR_KEYS, (float(v) for v in rear), strict=True)) if rear else {}
+    double = structure == DOUBLE_TRACK
     return bk.BicycleParams(
         mass=vc.mass,
         yaw_inertia=vc.yaw_inertia * yaw_inertia_scale,
@@ -206,6 +230,9 @@ def bicycle_params(vc: VehicleConstants, B: float, C: float, D: float, E: float,
         slip_eps=SLIP_EPS,
         max_steer=vc.max_steer,
         omega_max=vc.omega_max,
+        track=vc.track if double else 0.0,
+        cg_height=vc.cg_height if double else 0.0,
+        **rear_tyre,
     )
 
 
@@ -598,6 +625,37 @@ def r2_per_channel(p: bk.BicycleParams, data: TransientData) -> dict[str, float 
     return {c: float(1.0 - (e[:, i] ** 2).sum() / ss_tot[i]) for i, c in enumerate(CHANNELS)}
 
 
+# Frequency bands (Hz) over which residual_bands splits 1 - R^2: the drift dynamics and the
+# actuator lags live below a few Hz; wheel hop and the 5 Hz suspension above.
+RESIDUAL_BANDS = ((0.0, 2.0), (2.0, 4.0), (4.0, math.inf))
+
+
+def residual_bands(p: bk.BicycleParams, data: TransientData) -> dict[str, dict[str, float]]:
+    """1 - R^2 of each channel split by frequency (Parseval over each run's valid samples):
+    ``{channel: {"0-2 Hz": share, ...}}``, the shares summing to 1 - R^2 of
+    :func:`r2_per_channel`.  Shows whether the model misses the drift or the chassis' shake."""
+    names = [f"{lo:g}-{hi:g} Hz" if math.isfinite(hi) else f">{lo:g} Hz"
+             for lo, hi in RESIDUAL_BANDS]
+    if data.n_valid == 0:
+        return {}
+    y_all = data.deriv[data.valid]
+    ss_tot = ((y_all - y_all.mean(axis=0)) ** 2).sum(axis=0)
+    err = data.deriv - data.predict(p)
+    energy = np.zeros((len(RESIDUAL_BANDS), 3))
+    for a, b in data.segments:
+        e = err[a:b][data.valid[a:b]]
+        n = len(e)
+        if n == 0:
+            continue
+        spec = np.abs(np.fft.rfft(e, axis=0)) ** 2 / n
+        spec[1 : (n + 1) // 2] *= 2.0  # the negative frequencies of a real signal
+        freq = np.fft.rfftfreq(n, data.dt)
+        for k, (lo, hi) in enumerate(RESIDUAL_BANDS):
+            energy[k] += spec[(freq >= lo) & (freq < hi)].sum(axis=0)
+    return {c: {names[k]: float(energy[k, i] / ss_tot[i]) for k in range(len(names))}
+            for i, c in enumerate(CHANNELS)}  # fmt: skip
+
+
 # --------------------------------------------------------------------------------------------
 # Fit
 # --------------------------------------------------------------------------------------------
@@ -614,6 +672,10 @@ FIT_BOUNDS = {
     "C": (0.72, 1.28),
     "D": (0.05, 1.5),
     "E": (-5.0, 1.0),
+    "B_rear": (0.3, 60.0),  # the rear tyre (double track): the same bounds for the same reasons
+    "C_rear": (0.72, 1.28),
+    "D_rear": (0.05, 1.5),
+    "E_rear": (-5.0, 1.0),
     "yaw_inertia_scale": (0.5, 2.0),
 }
 # Large-slip friction below this fraction of the peak D is penalised: a locked or wildly
@@ -651,6 +713,7 @@ class FitResult:
     scales: dict[str, float]
     at_bounds: list[str]
     fit_inertia: bool
+    structure: str
     steady_weight: float
     n_transient: int
     n_steady: int
@@ -660,10 +723,14 @@ class _Problem:
     """The weighted residual vector of :func:`fit_tyre` (picklable, for worker processes)."""
 
     def __init__(self, vc: VehicleConstants, data: TransientData, xs: np.ndarray,
-                 us: np.ndarray, fit_inertia: bool, steady_weight: float):  # fmt: skip
+                 us: np.ndarray, fit_inertia: bool, steady_weight: float,
+                 structure: str = BICYCLE):  # fmt: skip
         self.vc, self.data, self.xs, self.us = vc, data, xs, us
         self.fit_inertia = fit_inertia
-        self.names = ["B", "C", "D", "E"] + (["yaw_inertia_scale"] if fit_inertia else [])
+        self.structure = structure
+        self.names = (list(TYRE_KEYS) + (list(REAR_KEYS) if structure == DOUBLE_TRACK else [])
+                      + (["yaw_inertia_scale"] if fit_inertia else []))  # fmt: skip
+        self.log_b = [i for i, n in enumerate(self.names) if n in ("B", "B_rear")]
         n_tr, n_ss = data.n_valid, len(xs)
         if n_tr > 0:
             self.y = data.deriv[data.valid]
@@ -676,8 +743,11 @@ class _Problem:
         self.w_ss = math.sqrt(steady_weight / max(n_ss, 1))
 
     def params(self, z: np.ndarray) -> bk.BicycleParams:
-        k = float(z[4]) if self.fit_inertia else 1.0
-        return bicycle_params(self.vc, math.exp(z[0]), z[1], z[2], z[3], k)
+        v = self.values(z)
+        rear = [v[n] for n in REAR_KEYS] if self.structure == DOUBLE_TRACK else None
+        return bicycle_params(self.vc, v["B"], v["C"], v["D"], v["E"],
+                              v.get("yaw_inertia_scale", 1.0), structure=self.structure,
+                              rear=rear)  # fmt: skip
 
     def parts(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         p = self.params(z)
@@ -687,23 +757,27 @@ class _Problem:
             r_ss = (bk.reduced_dynamics(self.xs, self.us, p) / self.scale).ravel() * self.w_ss
         else:
             r_ss = np.zeros(0)
-        limit = bk.friction_limit(p) / p.D
         # Steep enough to act as a constraint: 0.01 below the limit costs more than the fit.
-        r_pen = np.array([100.0 * max(0.0, FRICTION_LIMIT_MIN - limit)])
+        r_pen = np.array([100.0 * max(0.0, FRICTION_LIMIT_MIN - bk.friction_limit(p, axle) / d)
+                          for axle, d in (("front", p.D), ("rear", p.D_rear))])
         return r_tr, r_ss, r_pen
 
     def __call__(self, z: np.ndarray) -> np.ndarray:
         return np.concatenate(self.parts(z))
 
     def z0(self, start: dict[str, float]) -> np.ndarray:
-        z = [math.log(start["B"]), start["C"], start["D"], start["E"]]
-        if self.fit_inertia:
-            z.append(start.get("yaw_inertia_scale", 1.0))
-        return np.array(z, dtype=float)
+        """The search vector of a start; a start without a rear tyre starts it at the front's."""
+        full = {"yaw_inertia_scale": 1.0, **start}
+        for front, rear in zip(TYRE_KEYS, REAR_KEYS, strict=True):
+            full.setdefault(rear, full[front])
+        z = np.array([full[n] for n in self.names], dtype=float)
+        z[self.log_b] = np.log(z[self.log_b])
+        return z
 
     def values(self, z: np.ndarray) -> dict[str, float]:
         out = {n: float(v) for n, v in zip(self.names, z, strict=True)}
-        out["B"] = math.exp(out["B"])
+        for i in self.log_b:
+            out[self.names[i]] = math.exp(out[self.names[i]])
         return out
 
 
@@ -725,6 +799,7 @@ def fit_tyre(
     data: TransientData,
     steady: Sequence[SteadyPoint] | tuple[np.ndarray, np.ndarray] = (),
     *,
+    structure: str = BICYCLE,
     fit_inertia: bool = False,
     steady_weight: float = 1.0,
     starts: Sequence[dict[str, float]] | None = None,
@@ -732,7 +807,8 @@ def fit_tyre(
     max_nfev: int = 400,
     workers: int = 1,
 ) -> FitResult:
-    """Fit B, C, D, E (and with ``fit_inertia`` a yaw-inertia scale) by least squares.
+    """Fit B, C, D, E (for the DOUBLE_TRACK ``structure`` also the rear tyre's, and with
+    ``fit_inertia`` a yaw-inertia scale) by least squares.
 
     Residuals, each channel divided by the std of its measured derivative over ``data``:
 
@@ -741,7 +817,7 @@ def fit_tyre(
     - steady state: eq. rbV at each measured equilibrium (state, actual inputs), which should
       vanish, weighted sqrt(steady_weight / N_steady): the steady block as a whole weighs
       ``steady_weight`` times the transient block;
-    - a penalty keeping the large-slip friction above FRICTION_LIMIT_MIN * D.
+    - a penalty keeping each axle's large-slip friction above FRICTION_LIMIT_MIN * D.
 
     ``steady`` is a list of :class:`SteadyPoint` (only ``ok`` ones are used) or a pair of
     arrays (states (M, 3), inputs (M, 2)).  Every start of ``starts`` (default
@@ -751,11 +827,13 @@ def fit_tyre(
     xs, us = _steady_arrays(steady)
     if data.n_valid == 0 and len(xs) == 0:
         raise ValueError("fit_tyre: no transient samples and no steady points to fit")
-    problem = _Problem(vc, data, xs, us, fit_inertia, steady_weight)
-    names = problem.names
+    if structure not in STRUCTURES:
+        raise ValueError(f"structure must be one of {', '.join(STRUCTURES)}, got {structure!r}")
+    problem = _Problem(vc, data, xs, us, fit_inertia, steady_weight, structure)
     # Search in log B (scale-free) and in the others directly.
-    lo = np.array([math.log(bounds["B"][0])] + [bounds[n][0] for n in names[1:]])
-    hi = np.array([math.log(bounds["B"][1])] + [bounds[n][1] for n in names[1:]])
+    lo = np.array([bounds[n][0] for n in problem.names], dtype=float)
+    hi = np.array([bounds[n][1] for n in problem.names], dtype=float)
+    lo[problem.log_b], hi[problem.log_b] = np.log(lo[problem.log_b]), np.log(hi[problem.log_b])
     if starts is None:
         # The peak friction starts at the grip the data show: steady drifts if any, else the
         # transients' V |r| (a drift runs near the friction limit).
@@ -818,6 +896,7 @@ def _fit_result(problem: _Problem, best: dict[str, Any], runs: list[dict[str, An
         scales=dict(zip(CHANNELS, (float(v) for v in problem.scale), strict=True)),
         at_bounds=at_bounds,
         fit_inertia=problem.fit_inertia,
+        structure=problem.structure,
         steady_weight=steady_weight,
         n_transient=problem.data.n_valid,
         n_steady=len(problem.xs),
@@ -949,6 +1028,7 @@ def identify(
     workers: int = 2,
     bicycle_path: str | Path | None = None,
     bicycle_record: str | Path | None = None,
+    structure: str = DOUBLE_TRACK,
     fit_inertia: bool = False,
     steady_weight: float = 1.0,
     starts: Sequence[dict[str, float]] | None = None,
@@ -975,9 +1055,10 @@ def identify(
         f"{len(data.segments)} transient runs, {train.n_valid} fit samples, "
         f"{val.n_valid} validation samples")
     t_fit = time.perf_counter()
-    fit, alt = _fit_and_alternative(vc, train, points, grip, fit_inertia=fit_inertia,
-                                    steady_weight=steady_weight, starts=starts,
-                                    workers=workers, log=log)
+    fit, alt, paper = _fit_and_references(vc, train, points, grip, structure=structure,
+                                          fit_inertia=fit_inertia,
+                                          steady_weight=steady_weight, starts=starts,
+                                          workers=workers, log=log)
     fit_wall = time.perf_counter() - t_fit
     p = fit.params
     rows = evaluate_equilibria(p, points)
@@ -987,6 +1068,9 @@ def identify(
     coulomb = _coulomb_reference(p, points, val, vc, rms, gap)
     report = _report(plan, vc, grip, fit, alt, data, train, val, points, results, rows, rms,
                      r2, gap, dt)
+    report["paper_bicycle"] = _reference_report(paper, points, train, val)
+    report["residual_bands"] = {"fit": residual_bands(p, train),
+                                "validation": residual_bands(p, val)}
     report["runtime_s"] = {"simulation": sim_wall, "fit": fit_wall}
     report["plan"] = plan.to_dict()
     _log_report(report, fit, alt, coulomb, log)
@@ -995,7 +1079,8 @@ def identify(
     if bicycle_path is not None:
         _write_bicycle(p, bicycle_path, provenance, report, log, bicycle_record)
     if plot:
-        plot_identification(report, data, p, out_dir / "identification.png")
+        plot_identification(report, data, p, out_dir / "identification.png",
+                            reference=None if paper is fit else paper.params)
     report["runtime_s"]["total"] = time.perf_counter() - t0
     (out_dir / "identification.json").write_text(json.dumps(json_ready(report), indent=2) + "\n")
     log(f"wrote {out_dir / 'identification.json'}" + (" and identification.png" if plot else ""))
@@ -1031,24 +1116,38 @@ def _steady_points(plan: Plan, results: list[dict[str, Any]], vc: VehicleConstan
     return points, grip
 
 
-def _fit_and_alternative(vc: VehicleConstants, train: TransientData, points: list[SteadyPoint],
-                         grip: float, *, fit_inertia: bool, steady_weight: float,
-                         starts: Sequence[dict[str, float]] | None, workers: int,
-                         log: Callable[[str], None]) -> tuple[FitResult, FitResult]:
-    """(the fit from ``starts`` (default: :func:`default_starts` of ``grip``), the fit with
-    the other choice about the yaw inertia, refined from the winner)."""
-    n_starts = len(starts) if starts is not None else len(default_starts(grip))
-    log(f"fitting the tyre from {n_starts} starting points"
+def _fit_and_references(vc: VehicleConstants, train: TransientData, points: list[SteadyPoint],
+                        grip: float, *, structure: str, fit_inertia: bool, steady_weight: float,
+                        starts: Sequence[dict[str, float]] | None, workers: int,
+                        log: Callable[[str], None]) -> tuple[FitResult, FitResult, FitResult]:
+    """(the ``structure``'s fit from ``starts`` (default: :func:`default_starts` of
+    ``grip``), the fit with the other choice about the yaw inertia, refined from the winner,
+    the paper's bicycle fitted from the same starts: what the structure gains)."""
+    starts = list(starts) if starts is not None else default_starts(grip)
+    log(f"fitting the {structure.replace('_', ' ')} model from {len(starts)} starting points"
         + (" (with a yaw-inertia scale)" if fit_inertia else "") + " ...")
-    fit = fit_tyre(vc, train, points, fit_inertia=fit_inertia, steady_weight=steady_weight,
-                   starts=starts if starts is not None else default_starts(grip),
-                   workers=workers)
+    fit = fit_tyre(vc, train, points, structure=structure, fit_inertia=fit_inertia,
+                   steady_weight=steady_weight, starts=starts, workers=workers)
     # The other choice about the yaw inertia, refined from the winner: how much would (not)
     # correcting the model's composite inertia change the fit?
     alt_start = {**fit.values, "yaw_inertia_scale": 1.0}
-    alt = fit_tyre(vc, train, points, fit_inertia=not fit_inertia,
+    alt = fit_tyre(vc, train, points, structure=structure, fit_inertia=not fit_inertia,
                    steady_weight=steady_weight, starts=[alt_start])
-    return fit, alt
+    paper = fit if structure == BICYCLE else fit_tyre(
+        vc, train, points, structure=BICYCLE, fit_inertia=fit_inertia,
+        steady_weight=steady_weight, starts=starts, workers=workers)
+    return fit, alt, paper
+
+
+def _reference_report(ref: FitResult, points: list[SteadyPoint], train: TransientData,
+                      val: TransientData) -> dict[str, Any]:
+    """A reference fit's values, cost, equilibrium RMS errors and R^2 (fit and validation)."""
+    rows = evaluate_equilibria(ref.params, points)
+    return {"structure": ref.structure, "values": ref.values, "cost": ref.cost,
+            "rms": {"delta": _rms(rows, "delta"), "omega": _rms(rows, "omega"),
+                    "r": _rms(rows, "r")},
+            "r2": {"fit": r2_per_channel(ref.params, train),
+                   "validation": r2_per_channel(ref.params, val)}}  # fmt: skip
 
 
 def _coulomb_reference(p: bk.BicycleParams, points: list[SteadyPoint], val: TransientData,
@@ -1059,7 +1158,9 @@ def _coulomb_reference(p: bk.BicycleParams, points: list[SteadyPoint], val: Tran
 
     If its equilibria are as far off as the fit's, the equilibrium error is the model
     class's, not the fit's."""
-    coulomb = bicycle_params(vc, FIT_BOUNDS["B"][1], 1.0, p.D, 0.0)
+    structure = BICYCLE if p.single_track else DOUBLE_TRACK
+    coulomb = bicycle_params(vc, FIT_BOUNDS["B"][1], 1.0, p.D, 0.0, structure=structure,
+                             rear=(FIT_BOUNDS["B"][1], 1.0, p.D_rear, 0.0))
     c_rows = evaluate_equilibria(coulomb, points)
     gap["coulomb_reference"] = {
         "params": {"B": coulomb.B, "C": coulomb.C, "D": coulomb.D, "E": coulomb.E},
@@ -1093,7 +1194,8 @@ def _report(plan: Plan, vc: VehicleConstants, grip: float, fit: FitResult, alt: 
             "values": fit.values, "cost": fit.cost, "cost_transient": fit.cost_transient,
             "cost_steady": fit.cost_steady, "success": fit.success, "message": fit.message,
             "nfev": fit.nfev, "at_bounds": fit.at_bounds, "bounds": FIT_BOUNDS,
-            "fit_inertia": fit.fit_inertia, "steady_weight": fit.steady_weight,
+            "fit_inertia": fit.fit_inertia, "structure": fit.structure,
+            "steady_weight": fit.steady_weight,
             "channel_scales": fit.scales, "starts": fit.starts,
             "prefilter": {"savgol_window": data.window, "savgol_order": data.order,
                           "dt": dt},
@@ -1140,6 +1242,16 @@ def _log_report(report: dict[str, Any], fit: FitResult, alt: FitResult,
         + f" (cost {fit.cost:.4g}; at bounds: {', '.join(fit.at_bounds) or 'none'})")
     log(f"alternative (fit_inertia={alt.fit_inertia}): "
         + ", ".join(f"{k}={v:.4g}" for k, v in alt.values.items()) + f", cost {alt.cost:.4g}")
+    paper = report["paper_bicycle"]
+    if fit.structure != BICYCLE:
+        log("the paper's bicycle (one wheel per axle, one tyre) fitted the same way: R^2 "
+            + "; ".join(f"{split} " + ", ".join(f"{k} {_fmt(v, '.3f')}" for k, v in vals.items())
+                        for split, vals in paper["r2"].items())
+            + f"; equilibrium RMS delta {_fmt(paper['rms']['delta'], '.4f')} rad, omega "
+            f"{_fmt(paper['rms']['omega'], '.2f')} rad/s")
+    for ch, shares in report["residual_bands"].get("validation", {}).items():
+        log(f"1 - R^2 of {ch} (validation) by frequency: "
+            + ", ".join(f"{band} {v:.3f}" for band, v in shares.items()))
     log(f"near-Coulomb reference tyre (B={coulomb.B:g}, C=1, E=0, same D): equilibrium RMS "
         f"delta {_fmt(c['delta'], '.4f')} rad, omega {_fmt(c['omega'], '.2f')} rad/s")
     mirror = report["mirror"]
@@ -1213,10 +1325,15 @@ def _gap(p: bk.BicycleParams, rows: list[dict[str, Any]], vc: VehicleConstants
         "about the same friction whatever the slip), the fitted model at "
         f"{a_pred.min():.3f}-{a_pred.max():.3f}; equilibrium inputs are off by up to "
         f"{np.abs(d_err).max():.3f} rad steering and {np.abs(w_err).max():.1f} rad/s wheel "
-        f"speed (mean bias {d_err.mean():+.3f} rad, {w_err.mean():+.1f} rad/s). The bicycle "
-        "model has static axle loads (no load transfer; CoM height "
-        f"{vc.cg_height:.3f} m in MuJoCo), one lumped wheel per axle and no suspension or "
-        "contact dynamics, so this is the floor of the model class, not of the fit."
+        f"speed (mean bias {d_err.mean():+.3f} rad, {w_err.mean():+.1f} rad/s). "
+        + ("The bicycle model has static axle loads (no load transfer; CoM height "
+           f"{vc.cg_height:.3f} m in MuJoCo), one lumped wheel per axle and no suspension or "
+           "contact dynamics, so this is the floor of the model class, not of the fit."
+           if p.single_track else
+           f"The double-track model has a wheel per corner (track {p.track:.3f} m) and "
+           f"quasi-static load transfer (CoM height {p.cg_height:.3f} m), but no suspension "
+           "travel, roll or pitch dynamics, wheel hop or contact compliance: what remains "
+           "above a few Hz (residual_bands) is of that kind.")
     )
     return out
 
@@ -1246,6 +1363,7 @@ def _provenance(plan: Plan, vc: VehicleConstants, points: Sequence[SteadyPoint],
         "n_validation_samples": val.n_valid,
         "fit_cost": fit.cost,
         "fit_inertia": "yes" if fit.fit_inertia else "no",
+        "structure": fit.structure,
         "yaw_inertia_model": vc.yaw_inertia,
     }
     for k, v in rms.items():
@@ -1264,18 +1382,44 @@ def _provenance(plan: Plan, vc: VehicleConstants, points: Sequence[SteadyPoint],
 
 
 def plot_identification(report: dict[str, Any], data: TransientData, p: bk.BicycleParams,
-                        path: str | Path) -> Path:  # fmt: skip
-    """Predicted vs measured equilibrium delta, omega and r (coloured by |beta|), the transient
-    equation error on one run, and the open-loop bicycle response to one MuJoCo step."""
+                        path: str | Path, reference: bk.BicycleParams | None = None
+                        ) -> Path:  # fmt: skip
+    """Predicted vs measured equilibrium delta, omega and r (coloured by |beta|); the three
+    rates over a flip (measured, the design model ``p``, the paper's bicycle ``reference``);
+    yaw acceleration on an OU run, the open-loop response to one MuJoCo step, and how 1 - R^2
+    splits over frequency."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    fig, ax = plt.subplots(3, 3, figsize=(15, 13))
+    _plot_equilibria(fig, ax[0], report)
+    pred = data.predict(p)
+    ref = data.predict(reference) if reference is not None else None
+    units = ("rad/s^2", "rad/s", "m/s^2")
+    seg = _pick_segment(data, ("flip", "ou", "step"))
+    for ch in range(3):
+        _plot_rate(ax[1, ch], data, seg, ch, units[ch], pred, ref, seconds=3.0)
+    _plot_rate(ax[2, 0], data, _pick_segment(data, ("ou", "step")), 0, units[0], pred, None,
+               seconds=8.0)
+    _plot_step_response(ax[2, 1], data, p)
+    _plot_bands(ax[2, 2], report)
+    fig.suptitle(f"mjdrift identification: {report['fit'].get('structure', BICYCLE)} design "
+                 "model (Pacejka) fitted to MuJoCo; "
+                 + ", ".join(f"{k}={v:.3g}" for k, v in report["fit"]["values"].items()),
+                 fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _plot_equilibria(fig: Any, row: Any, report: dict[str, Any]) -> None:
     rows = [r for r in report["equilibria"] if r["delta_pred"] is not None]
-    fig, ax = plt.subplots(2, 3, figsize=(15, 9))
-    for a, key, unit in ((ax[0, 0], "delta", "rad"), (ax[0, 1], "omega", "rad/s"),
-                         (ax[0, 2], "r", "rad/s")):  # fmt: skip
+    for a, key, unit in ((row[0], "delta", "rad"), (row[1], "omega", "rad/s"),
+                         (row[2], "r", "rad/s")):  # fmt: skip
         meas = [r[key if key == "r" else f"{key}_meas"] for r in rows]
         pred = [r[f"{key}_pred"] for r in rows]
         if rows:
@@ -1288,47 +1432,59 @@ def plot_identification(report: dict[str, Any], data: TransientData, p: bk.Bicyc
         rms = report["rms"].get(key)
         a.set_title(f"equilibrium {key} (RMS {_fmt(rms, '.3g')} {unit})")
         a.set_xlabel(f"measured in MuJoCo ({unit})")
-        a.set_ylabel(f"predicted by the bicycle model ({unit})")
+        a.set_ylabel(f"predicted by the design model ({unit})")
 
-    pred = data.predict(p)
-    t = np.arange(len(data.state)) * data.dt
-    seg = _pick_segment(data, ("ou", "flip", "step"))
-    for a, ch, unit in ((ax[1, 0], 0, "rad/s^2"), (ax[1, 1], 2, "m/s^2")):
-        if seg is not None:
-            a0, b0 = data.segments[seg]
-            b0 = min(b0, a0 + int(round(8.0 / data.dt)))
-            m = data.valid[a0:b0]
-            tt = t[a0:b0] - t[a0]
-            a.plot(tt[m], data.deriv[a0:b0, ch][m], "k", lw=1, label="MuJoCo (filtered)")
-            a.plot(tt[m], pred[a0:b0, ch][m], "C1", lw=1, label="bicycle model")
-            a.set_title(f"{CHANNELS[ch]} on run {data.names[seg]}")
-            a.legend(loc="upper right")
-        a.set_xlabel("t (s)")
-        a.set_ylabel(f"{CHANNELS[ch]} ({unit})")
 
-    a = ax[1, 2]
+def _plot_rate(a: Any, data: TransientData, seg: int | None, ch: int, unit: str,
+               pred: np.ndarray, ref: np.ndarray | None, seconds: float) -> None:
+    """Channel ``ch`` of run ``seg``: measured (filtered), the design model, the reference."""
+    if seg is not None:
+        a0, b0 = data.segments[seg]
+        b0 = min(b0, a0 + int(round(seconds / data.dt)))
+        m = data.valid[a0:b0]
+        tt = (np.arange(b0 - a0) * data.dt)[m]
+        a.plot(tt, data.deriv[a0:b0, ch][m], "k", lw=1.2, label="MuJoCo (filtered)")
+        a.plot(tt, pred[a0:b0, ch][m], "C1", lw=1.2, label="design model")
+        if ref is not None:
+            a.plot(tt, ref[a0:b0, ch][m], "C0", lw=1, ls="--", label="paper's bicycle")
+        a.set_title(f"{CHANNELS[ch]} on run {data.names[seg]}")
+        a.legend(loc="best", fontsize=8)
+    a.set_xlabel("t (s)")
+    a.set_ylabel(f"{CHANNELS[ch]} ({unit})")
+
+
+def _plot_step_response(a: Any, data: TransientData, p: bk.BicycleParams) -> None:
     seg = _pick_segment(data, ("step",))
     if seg is not None:
         a0, b0 = data.segments[seg]
-        spec_pre = int(round(0.5 / data.dt))  # the steps log 0.5 s before the step
-        k0 = a0 + spec_pre
+        k0 = a0 + int(round(0.5 / data.dt))  # the steps log 0.5 s before the step
         k1 = min(b0, k0 + int(round(1.2 / data.dt)))
         sim_x = simulate(p, data.state[k0], data.inputs[k0:k1], data.dt)
         tt = np.arange(k1 - k0) * data.dt
         for ch, name, col in ((0, "r (rad/s)", "C0"), (1, "beta (rad)", "C2"),
                               (2, "V (m/s)", "C3")):  # fmt: skip
             a.plot(tt, data.state[k0:k1, ch], color=col, lw=1.5, label=f"MuJoCo {name}")
-            a.plot(tt, sim_x[:, ch], color=col, lw=1.5, ls="--", label=f"bicycle {name}")
+            a.plot(tt, sim_x[:, ch], color=col, lw=1.5, ls="--", label=f"model {name}")
         a.set_title(f"open-loop response to {data.names[seg]}")
         a.legend(fontsize=7, loc="best")
     a.set_xlabel("t after the step (s)")
-    fig.suptitle("mjdrift identification: bicycle model (Pacejka) fitted to MuJoCo; "
-                 + ", ".join(f"{k}={v:.3g}" for k, v in report["fit"]["values"].items()))
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+
+
+def _plot_bands(a: Any, report: dict[str, Any]) -> None:
+    """1 - R^2 on the validation runs, stacked by frequency band, per channel."""
+    bands = report.get("residual_bands", {}).get("validation", {})
+    if not bands:
+        a.set_axis_off()
+        return
+    names = list(next(iter(bands.values())))
+    bottom = np.zeros(len(bands))
+    for k, band in enumerate(names):
+        vals = np.array([bands[c][band] for c in bands])
+        a.bar(list(bands), vals, bottom=bottom, color=f"C{k}", label=band)
+        bottom += vals
+    a.set_ylabel("1 - R^2 (validation)")
+    a.set_title("what the model misses, by frequency")
+    a.legend(fontsize=8)
 
 
 def _pick_segment(data: TransientData, kinds: tuple[str, ...]) -> int | None:
