@@ -135,7 +135,7 @@ class DesignModel:
 
     def values(self) -> dict[str, Any]:
         """The values the build consumes (not the file's name, hash or comments)."""
-        out: dict[str, Any] = {"bicycle": dataclasses.asdict(self.bike)}
+        out: dict[str, Any] = {"bicycle": self.bike.as_record()}
         if self.identified_on is not None:
             out["identified_on"] = self.identified_on
         return json_ready(out)

@@ -295,7 +295,7 @@ class Design:
 
     def key(self) -> str:
         """A canonical JSON text of both (the key of the per-process optimiser cache)."""
-        return json.dumps(json_ready({"bicycle": dataclasses.asdict(self.bike),
+        return json.dumps(json_ready({"bicycle": self.bike.as_record(),
                                       "trajopt": {k: v for k, v in dataclasses.asdict(
                                           self.trajopt).items() if k != "source"}}),
                           sort_keys=True)
