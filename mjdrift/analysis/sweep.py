@@ -280,6 +280,23 @@ def sample_params(sample: Sample):
                                                sample.overrides))
 
 
+def sample_sensing(sample: Sample):
+    """The sensing of a sample's run: its profile's name, or with a ``noise_scale`` other
+    than 1 the profile with its pose noise std (position and yaw) times that, named
+    ``NAME*SCALE`` (summary.json's ``config.sensing`` records the values)."""
+    if sample.noise_scale == 1.0:
+        return sample.sensing
+    from mjdrift.sensing import profile
+
+    base = profile(sample.sensing)
+    if not base.estimated:
+        raise ValueError(f"noise_scale {sample.noise_scale:g} with sensing {base.name!r} "
+                         f"(the true state, no pose noise to scale)")
+    return dataclasses.replace(base, name=f"{base.name}*{sample.noise_scale:g}",
+                               pos_noise_std=base.pos_noise_std * sample.noise_scale,
+                               yaw_noise_std=base.yaw_noise_std * sample.noise_scale)
+
+
 def run_sample(sample: Sample, save_dir: str | None = None) -> Row:
     """Run one sample in this process (a Dask task) and judge it; never raises: an error is
     the row's failure. With ``save_dir`` the run's folder ``save_dir/<name>/`` is written
@@ -308,7 +325,8 @@ def run_sample(sample: Sample, save_dir: str | None = None) -> Row:
         delay = None if sample.delay_ms is None else sample.delay_ms / 1000.0
         env = make_environment(task, Perturbation(sample.friction_scale, delay),
                                noise=sample.noise, seed=sample.seed, start=sample.start,
-                               params=params, settings=settings, sensing=sample.sensing)
+                               params=params, settings=settings,
+                               sensing=sample_sensing(sample))
         episode = run(env, controller, laps=sample.laps, max_time=sample.max_time_s,
                       command_line=["mjdrift", "sweep", f"sample {sample.index}"])
         metrics = RunMetrics.from_summary(episode.summary)
@@ -616,6 +634,8 @@ def breakdowns(config: SweepConfig, rows: Sequence[Row]) -> list[Breakdown]:
     out = []
     if config.fixed:
         return [Breakdown("name", "run", tuple(bin_stat(r.name, [r]) for r in rows))]
+    if config.grids:  # per cell of each map instead: mjdrift.analysis.envelope
+        return []
     bins = config.bins
 
     def friction_bins(subset: Sequence[Row]) -> list[BinStat]:
@@ -722,6 +742,13 @@ def _describe(config: SweepConfig) -> list[str]:
                  + ("drawn per sample" if config.noise_seed is None else str(config.noise_seed))
                  + ")" + ("" if config.placement == type(config.placement)() else
                           f"; placement {config.placement}") + ".")
+    for g in config.grids:
+        from mjdrift.analysis.envelope import fixed_text
+
+        fixed = fixed_text(g)
+        lines.append(f"Grid `{g.name}` (its values replace the sampled ones): {g.x} "
+                     f"{list(g.x_values)} x {g.y} {list(g.y_values)}, {g.runs} run(s) per "
+                     f"cell{f', {fixed}' if fixed else ''}.")
     if config.params:
         lines.append(f"Parameter overrides ([params], every run): "
                      f"{overrides_text(config.params)}.")
@@ -748,6 +775,11 @@ def report_markdown(config: SweepConfig, rows: Sequence[Row],
              f"{_pct(low)} - {_pct(high)})**; goal {_pct(config.goal)}: "
              + ("met." if met else "NOT met."), "",
              f"Success means: {SUCCESS_RULE}", ""]
+    if config.grids:
+        from mjdrift.analysis.envelope import FIGURE, markdown
+
+        lines += markdown(config, rows, FIGURE if FIGURE in figures else None)
+        figures = [f for f in figures if f != FIGURE]
     parts = breakdowns(config, rows)
     short = _short_bins(parts, config.goal)
     if short and not config.fixed:
@@ -775,6 +807,8 @@ def report_markdown(config: SweepConfig, rows: Sequence[Row],
                 f"{p.rotation_deg:.0f} deg, ({p.translation_m[0]:.2f}, {p.translation_m[1]:.2f})"
             noise = "off" if not p.noise else f"on ({p.seed})" if p.sensing == "degraded" \
                 else f"{p.sensing} ({p.seed})"
+            if p.noise and p.noise_scale != 1.0:
+                noise += f" x{p.noise_scale:g}"
             lines.append(f"| {r.name} | {Path(p.task).name} | {p.friction_scale:.3f} | {lib} | "
                          f"{_num(p.delay_ms, '.1f')} | {noise} | "
                          f"{p.start} | {place} | {r.reason} |")
@@ -801,12 +835,19 @@ def report_markdown(config: SweepConfig, rows: Sequence[Row],
 def plot_sweep(config: SweepConfig, rows: Sequence[Row], out: Path) -> list[str]:
     """success.png (success rate per bin of friction scale and delay, with Wilson intervals)
     and landing.png (each run's worst landing |e_pos| against friction scale and delay);
-    returns the file names written (none when neither parameter varies)."""
+    returns the file names written (none when neither parameter varies). A sweep of
+    [[grid]] maps draws their heat maps instead (envelope.png,
+    :func:`mjdrift.analysis.envelope.plot_envelope`)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    if config.grids:  # the heat maps of the cells
+        from mjdrift.analysis.envelope import FIGURE, plot_envelope
+
+        plot_envelope(config, rows, out / FIGURE)
+        return [FIGURE]
     parts = {b.parameter: b for b in breakdowns(config, rows)}
     axes_of = [(key, title) for key, title in (("friction_scale", "friction scale"),
                                                ("delay_ms", "actuator delay (ms)"))

@@ -41,9 +41,24 @@ describes either a distribution to sample or a fixed list of named runs:
 
   They are part of every sample (``Sample.overrides``, so of every row of results.jsonl) and
   listed in report.md.
+- ``[[grid]]`` (optional, with the distributions; one table per map): a grid of cells, each
+  run ``runs`` times. ``x`` and ``y`` name the two axes, each one of :data:`GRID_AXES`
+  (``delay_ms``: both actuators' delay, ms; ``noise_scale``: the sensing profile's pose noise
+  std, position and yaw, times this (0: exact poses, still through the Kalman filter);
+  ``friction_scale``: x the tyre friction), and the key of that name lists the axis' values,
+  e.g. ``x = "delay_ms"``, ``delay_ms = [0, 20, 40]``. Another axis key with one number, or
+  ``sensing`` (a profile name), fixes it for the grid's runs; what the grid does not set is
+  drawn from the distributions as for any sample (so ``[[friction]]`` jitters the grip of
+  every run of a delay x noise map). A grid with a ``noise_scale`` needs every one of its runs
+  on a pose profile (``[sensing] profile``, ``[noise] probability = 1`` or its own
+  ``sensing``). ``name`` names the map (``Sample.grid``). The samples: ``runs`` rounds, in
+  each one run of every cell of every grid that has that many rounds (grids in file order,
+  cells ``y`` outer, ``x`` inner), so the first ``--runs N`` cover the cells evenly; the
+  sweep's runs are all of them (``[sweep] runs``, if given, must be their number).
 - ``[[case]]`` (instead of the distributions): a fixed run per table with ``name`` and any of
   ``task``, ``laps``, ``controller``, ``reference``, ``library``, ``friction_scale``,
   ``delay_ms``, ``noise``, ``sensing`` (a profile name; ``noise = true`` is ``degraded``),
+  ``noise_scale`` (x the profile's pose noise std, default 1),
   ``seed``, ``start``, ``rotation_deg``, ``translation_m``, ``max_time_s``, ``params`` (the
   case's own overrides, ``params.planner.dwell = 0.5`` or ``params = {planner = {dwell =
   0.5}}``, on top of the file's ``[params]``; a later value wins) (the rest from ``[sweep]`` /
@@ -53,7 +68,11 @@ Sample ``i`` of a distribution depends only on ``(seed, i)``: it is drawn from
 ``numpy.random.default_rng([seed, i])``, one uniform number per parameter in a fixed order
 (so a sweep resumes or extends with the same samples, and changing one distribution leaves
 the other parameters of every sample as they were); a ``[sensing]`` section's profile is
-drawn after all of them (a sweep without one samples exactly as before).
+drawn after all of them (a sweep without one samples exactly as before). A grid sample is
+the distribution's sample ``i`` with the grid's values in place of the drawn ones.
+
+A sweep file given by a bare name (``--config envelope``) that is no file is the shipped
+``mjdrift/config/sweeps/NAME.toml``.
 """
 
 from __future__ import annotations
@@ -76,6 +95,10 @@ NOMINAL = "nominal"  # the shipped library (mjdrift.resources.shipped_library_di
 STARTS = ("rest", "drift")
 MAX_DELAY_MS = 500.0  # mjdrift.sim.physics.Perturbation's limit
 NOISE_SEED_LIMIT = 2**31 - 1
+MAX_NOISE_SCALE = 20.0  # x a profile's pose noise std (degraded x 20: 0.1 m, 0.2 rad)
+# The parameters a [[grid]] may put on an axis or fix, with their (inclusive) limits.
+GRID_AXES = {"delay_ms": (0.0, MAX_DELAY_MS), "noise_scale": (0.0, MAX_NOISE_SCALE),
+             "friction_scale": (0.0, None)}
 # The order of the uniform numbers drawn for a sample (one each, always all of them).
 DRAWS = ("task", "friction_range", "friction_scale", "delay", "noise", "start",
          "rotation", "translation_x", "translation_y")
@@ -132,6 +155,29 @@ class Placement:
 
 
 @dataclass(frozen=True)
+class Grid:
+    """One ``[[grid]]`` map: ``runs`` runs of every (x, y) cell, ``fixed`` values set for all
+    of them (axis names of :data:`GRID_AXES`, or ``sensing``)."""
+
+    name: str
+    x: str
+    x_values: tuple[float, ...]
+    y: str
+    y_values: tuple[float, ...]
+    runs: int = 1
+    fixed: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def cells(self) -> list[tuple[float, float]]:
+        """The (x, y) values of the cells, y outer, x inner."""
+        return [(xv, yv) for yv in self.y_values for xv in self.x_values]
+
+    def value(self, key: str) -> Any:
+        """The grid's fixed value of ``key`` (None when it does not fix it)."""
+        return dict(self.fixed).get(key)
+
+
+@dataclass(frozen=True)
 class Sample:
     """Everything that determines one run (the row's ``params``)."""
 
@@ -152,6 +198,8 @@ class Sample:
     max_time_s: float | None = None  # None: metrics.toml's time limit
     planner: str = "tuned"  # the planner variant (mjdrift.control.planner_variants.variant_overlay)
     sensing: str = "ideal"  # the sensing profile (mjdrift.sensing; noise alone: degraded)
+    noise_scale: float = 1.0  # x the sensing profile's pose noise std (position and yaw)
+    grid: str = ""  # the [[grid]] map the sample is a cell run of ("": none)
     # params.toml overrides ({section: {key: value}}: the sweep file's [params] and the case's)
     overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
 
@@ -209,6 +257,7 @@ class SweepConfig:
     save_runs: bool = False
     cases: tuple[Sample, ...] = field(default=())
     params: dict[str, dict[str, Any]] = field(default_factory=dict)  # [params] overrides
+    grids: tuple[Grid, ...] = ()  # [[grid]] maps (their cells' runs are the samples)
 
     __hash__ = None  # holds a dict
 
@@ -226,6 +275,9 @@ class SweepConfig:
             if self.fixed and runs > len(self.cases):
                 raise SweepConfigError(f"{self.source}: lists {len(self.cases)} runs "
                                        f"([[case]]), cannot run {runs}")
+            if self.grids and runs > grid_runs(self.grids):
+                raise SweepConfigError(f"{self.source}: its [[grid]] cells hold "
+                                       f"{grid_runs(self.grids)} runs, cannot run {runs}")
             changes["runs"] = runs
         if seed is not None:
             if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -254,26 +306,55 @@ class SweepConfig:
         if self.sensing:  # drawn last: a sweep without [sensing] samples as before
             sensing = self.sensing[_pick(float(rng.random()), [w for _, w in self.sensing])][0]
             noise = sensing != "ideal"
+        values: dict[str, Any] = {
+            "friction_scale": Range(friction.low, friction.high).at(u["friction_scale"]),
+            "delay_ms": None if self.delay_ms is None else self.delay_ms.at(u["delay"]),
+            "noise_scale": 1.0, "sensing": sensing}
+        grid = ""
+        if self.grids:  # the cell's values in place of the drawn ones
+            g, (xv, yv) = grid_cell(self.grids, index)
+            values.update(dict(g.fixed))
+            values.update({g.x: xv, g.y: yv})
+            grid = g.name
+            noise = values["sensing"] != "ideal"
         p = self.placement
         return Sample(
             index=index, name=f"s{index:05d}", task=task, laps=self.laps,
             controller=self.controller, reference=self.reference, library=friction.library,
-            friction_scale=Range(friction.low, friction.high).at(u["friction_scale"]),
-            delay_ms=None if self.delay_ms is None else self.delay_ms.at(u["delay"]),
             noise=noise,
             seed=(drawn_seed if self.noise_seed is None else self.noise_seed) if noise else 0,
-            sensing=sensing,
             start=self.start[_pick(u["start"], [1.0] * len(self.start))],
             rotation_deg=p.rotation_deg.at(u["rotation"]),
             translation_m=(p.translation_x_m.at(u["translation_x"]),
                            p.translation_y_m.at(u["translation_y"])),
-            max_time_s=self.max_time_s, overrides=_copy(self.params))
+            max_time_s=self.max_time_s, overrides=_copy(self.params), grid=grid, **values)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready description (the sweep's manifest)."""
         out = asdict(self)
         out["cases"] = [c.to_dict() for c in self.cases]
         return out
+
+
+def grid_runs(grids: Sequence[Grid]) -> int:
+    """The runs of all the cells of ``grids``."""
+    return sum(len(g.cells) * g.runs for g in grids)
+
+
+def grid_cell(grids: Sequence[Grid], index: int) -> tuple[Grid, tuple[float, float]]:
+    """(grid, (x, y)) of sample ``index``: round after round, in each one run of every cell
+    of every grid with that many rounds (grids in order, cells as :attr:`Grid.cells`)."""
+    if not 0 <= index < grid_runs(grids):
+        raise IndexError(f"sample {index} is beyond the grids' {grid_runs(grids)} runs")
+    left = index
+    for round_ in range(max(g.runs for g in grids)):
+        for g in grids:
+            if round_ < g.runs:
+                cells = g.cells
+                if left < len(cells):
+                    return g, cells[left]
+                left -= len(cells)
+    raise AssertionError("unreachable")
 
 
 def _copy(overlay: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -392,10 +473,11 @@ class _Reader:
 SWEEP_KEYS = ("name", "runs", "seed", "tasks", "laps", "start", "max_time_s")
 CONTROLLER_KEYS = ("name", "reference")
 CASE_KEYS = ("name", "task", "laps", "controller", "reference", "library", "friction_scale",
-             "delay_ms", "noise", "sensing", "seed", "start", "rotation_deg", "translation_m",
-             "max_time_s", "params")
+             "delay_ms", "noise", "sensing", "noise_scale", "seed", "start", "rotation_deg",
+             "translation_m", "max_time_s", "params")
 TOP_KEYS = ("schema_version", "sweep", "controller", "friction", "delay", "noise", "sensing",
-            "placement", "report", "output", "params", "case")
+            "placement", "report", "output", "params", "case", "grid")
+GRID_KEYS = ("name", "x", "y", "runs", "sensing", *GRID_AXES)
 DISTRIBUTION_KEYS = ("friction", "delay", "noise", "sensing", "placement")
 
 
@@ -403,8 +485,13 @@ def load_sweep_config(path: str | Path | None = None) -> SweepConfig:
     """Read and validate a sweep file (default: the shipped ``default.toml``); raises
     :class:`SweepConfigError` naming the file and the key."""
     path = Path(path) if path is not None else DEFAULT_CONFIG
+    if not path.is_file() and not path.suffix and len(path.parts) == 1 \
+            and (SWEEPS_DIR / f"{path}.toml").is_file():
+        path = SWEEPS_DIR / f"{path}.toml"  # a shipped sweep by name: --config envelope
     if not path.is_file():
-        raise SweepConfigError(f"sweep config not found: {path}")
+        shipped = ", ".join(sorted(p.stem for p in SWEEPS_DIR.glob("*.toml")))
+        raise SweepConfigError(f"sweep config not found: {path} (shipped, by name: "
+                               f"{shipped})")
     try:
         with path.open("rb") as fh:
             data = tomllib.load(fh)
@@ -431,13 +518,22 @@ def sweep_config_from_dict(data: Mapping[str, Any], source: str = "<memory>",
     common.update(_report_sections(r, data))
     common["params"] = _params(r, data.get("params", {}), "[params]")
     if "case" in data:
+        if "grid" in data:
+            raise r.fail("[[grid]]", "a sweep of [[case]] runs has no grid: drop one of them")
         return _case_sweep(r, data, sweep, runs, common)
     friction = _friction_ranges(r, data)
     delay = _delay_range(r, data)
     noise = _sensing_section(r, data) if "sensing" in data else _noise_section(r, data)
     placement = _placement(r, data)
+    grids = _grids(r, data, noise) if "grid" in data else ()
+    if grids:
+        total = grid_runs(grids)
+        if "runs" in sweep and runs != total:
+            raise r.fail("[sweep] runs", f"{runs} but the [[grid]] cells hold {total} runs "
+                                         f"(drop it: a grid sweep runs them all)")
+        runs = total
     return SweepConfig(runs=runs, friction=friction, delay_ms=delay, **noise,
-                       placement=placement, **common)
+                       placement=placement, grids=grids, **common)
 
 
 def _sweep_section(r: _Reader, sweep: dict[str, Any], source: str
@@ -589,6 +685,93 @@ def _sensing_section(r: _Reader, data: dict[str, Any]) -> dict[str, Any]:
                 noise_probability=sum(w for n, w in weights.items() if n != "ideal") / total)
 
 
+def _grids(r: _Reader, data: dict[str, Any], noise: dict[str, Any]) -> tuple[Grid, ...]:
+    """The [[grid]] maps (see the module docstring)."""
+    tables = data["grid"]
+    if not isinstance(tables, list) or not tables:
+        raise r.fail("[[grid]]", "must be a non-empty array of tables")
+    grids = []
+    for i, table in enumerate(tables):
+        table = r.keys(table, f"[[grid]] {i}", GRID_KEYS)
+        if "name" not in table:
+            raise r.fail(f"[[grid]] {i} name", "missing (the map's name)")
+        name = r.string(table["name"], f"[[grid]] {i} name")
+        where = f"[[grid]] {name!r}"
+        if any(g.name == name for g in grids):
+            raise r.fail(where, "appears twice")
+        axes = []
+        for axis in ("x", "y"):
+            if axis not in table:
+                raise r.fail(f"{where} {axis}", f"missing (one of {', '.join(GRID_AXES)})")
+            key = r.string(table[axis], f"{where} {axis}", tuple(GRID_AXES))
+            if key not in table:
+                raise r.fail(f"{where} {key}", f"missing: the values of the {axis} axis")
+            axes.append((key, _axis_values(r, table[key], f"{where} {key}", key)))
+        if axes[0][0] == axes[1][0]:
+            raise r.fail(f"{where} y", f"the same parameter as x ({axes[0][0]!r})")
+        fixed: list[tuple[str, Any]] = []
+        for key, (low, high) in GRID_AXES.items():
+            if key in table and key not in (axes[0][0], axes[1][0]):
+                fixed.append((key, r.number(table[key], f"{where} {key} (a fixed value)",
+                                            low=low, high=high, positive=key == "friction_scale")))
+        if "sensing" in table:
+            fixed.append(("sensing", r.sensing(table["sensing"], f"{where} sensing")))
+        grid = Grid(name=name, x=axes[0][0], x_values=axes[0][1], y=axes[1][0],
+                    y_values=axes[1][1], runs=r.integer(table.get("runs", 1), f"{where} runs",
+                                                        low=1), fixed=tuple(fixed))
+        _check_grid_sensing(r, grid, where, noise)
+        grids.append(grid)
+    return tuple(grids)
+
+
+def _axis_values(r: _Reader, value: Any, where: str, key: str) -> tuple[float, ...]:
+    low, high = GRID_AXES[key]
+    if not isinstance(value, list) or not value:
+        raise r.fail(where, f"must be a non-empty list of numbers (the axis' values), got "
+                            f"{value!r}")
+    values = tuple(r.number(v, f"{where}[{k}]", low=low, high=high,
+                            positive=key == "friction_scale") for k, v in enumerate(value))
+    if len(set(values)) != len(values):
+        raise r.fail(where, f"lists a value twice: {list(values)}")
+    return values
+
+
+def _check_grid_sensing(r: _Reader, grid: Grid, where: str, noise: dict[str, Any]) -> None:
+    """A grid that scales the pose noise must run every cell on a pose profile, within the
+    sensing file's limits of the scaled std."""
+    from mjdrift.sensing import LIMITS, SensingError, profile
+
+    scales = list(grid.x_values if grid.x == "noise_scale" else
+                  grid.y_values if grid.y == "noise_scale" else ())
+    if grid.value("noise_scale") is not None:
+        scales.append(grid.value("noise_scale"))
+    if not scales or scales == [1.0]:
+        return
+    if grid.value("sensing") is not None:
+        names = {grid.value("sensing")}
+    elif noise["sensing"]:
+        names = {n for n, _ in noise["sensing"]}
+    else:
+        p = noise["noise_probability"]
+        names = {"degraded"} if p == 1.0 else {"ideal"} if p == 0.0 else {"ideal", "degraded"}
+    try:
+        profiles = [profile(n) for n in sorted(names)]
+    except SensingError as exc:
+        raise SweepConfigError(str(exc)) from None
+    for prof in profiles:
+        if not prof.estimated:
+            raise r.fail(f"{where} noise_scale", f"scales the pose noise, but its runs may "
+                                                 f"have sensing {prof.name!r} (the true state, "
+                                                 f"no noise): give [sensing] profile = "
+                                                 f"\"degraded\" (or the grid's sensing)")
+        for key in ("pos_noise_std", "yaw_noise_std"):
+            top = max(scales) * getattr(prof, key)
+            if top > LIMITS[key][1]:
+                raise r.fail(f"{where} noise_scale", f"{max(scales):g} x {prof.name}'s "
+                                                     f"{key} is {top:g}, beyond "
+                                                     f"{LIMITS[key][1]:g}")
+
+
 def _profile_names() -> tuple[str, ...]:
     from mjdrift.sensing import SensingError, profile_names
 
@@ -631,6 +814,11 @@ def _case(r: _Reader, table: Any, index: int, common: dict) -> Sample:
             raise r.fail(f"{where} noise", f"noise = true is sensing \"degraded\": it "
                                            f"contradicts sensing {sensing!r}")
         noise = sensing != "ideal"
+    noise_scale = r.number(table.get("noise_scale", 1.0), f"{where} noise_scale", low=0.0,
+                           high=MAX_NOISE_SCALE)
+    if noise_scale != 1.0 and not noise:
+        raise r.fail(f"{where} noise_scale", "scales the pose noise of a run without any "
+                                             "(give sensing, a pose profile, or noise = true)")
     tr = table.get("translation_m", [0.0, 0.0])
     if not isinstance(tr, list) or len(tr) != 2:
         raise r.fail(f"{where} translation_m", f"must be [x, y] in m, got {tr!r}")
@@ -650,7 +838,8 @@ def _case(r: _Reader, table: Any, index: int, common: dict) -> Sample:
                                 positive=True),
         delay_ms=None if delay is None else r.number(delay, f"{where} delay_ms", low=0.0,
                                                      high=MAX_DELAY_MS),
-        noise=noise, sensing=sensing, seed=r.integer(table.get("seed", 0), f"{where} seed"),
+        noise=noise, sensing=sensing, noise_scale=noise_scale,
+        seed=r.integer(table.get("seed", 0), f"{where} seed"),
         start=r.string(table.get("start", common["start"][0]), f"{where} start", STARTS),
         rotation_deg=r.number(table.get("rotation_deg", 0.0), f"{where} rotation_deg",
                               low=-360.0, high=360.0),

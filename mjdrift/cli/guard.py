@@ -95,7 +95,7 @@ OUTPUTS: dict[str, tuple[str, ...]] = {
     # sweep, robustness and ablation (one machinery; the runs' folders are named by the rows,
     # see mjdrift.cli.sweep.SweepFolder)
     "sweep": ("results.jsonl", "sweep.json", "sweep.lock", "report.md", "success.png",
-              "landing.png", "robustness.json", "robustness.md", "ablation.json",
+              "landing.png", "envelope.png", "robustness.json", "robustness.md", "ablation.json",
               "ablation.md"),
 }
 SUB_OUTPUTS: dict[str, tuple[str, ...]] = {"compare": (*RUN_FILES, "error.txt"),
