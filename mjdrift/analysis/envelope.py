@@ -81,7 +81,19 @@ def _profile(config: SweepConfig, grid: Grid) -> str:
 
 
 def axis_title(config: SweepConfig, grid: Grid, key: str) -> str:
-    return AXIS_TITLES[key].format(profile=_profile(config, grid))
+    """The axis label of ``key``; the noise scale's names its profile and the std at x1."""
+    name = _profile(config, grid)
+    title = AXIS_TITLES[key].format(profile=name)
+    if key == "noise_scale" and "/" not in name:
+        from mjdrift.sensing import SensingError, profile
+
+        try:
+            p = profile(name)
+        except SensingError:
+            return title
+        title = title[:-1] + (f": {1000 * p.pos_noise_std:g} mm, "
+                              f"{p.yaw_noise_std:g} rad)")
+    return title
 
 
 def _fmt(key: str, value: float) -> str:
@@ -117,7 +129,8 @@ def markdown(config: SweepConfig, rows: Sequence, figure: str | None = FIGURE) -
     for gmap in grid_maps(config, rows):
         g = gmap.grid
         fixed = fixed_text(g)
-        lines += [f"### {g.name}: {axis_title(config, g, g.y)} x {axis_title(config, g, g.x)}",
+        lines += [f"### {g.name}: {axis_title(config, g, g.x)} (across) by "
+                  f"{axis_title(config, g, g.y)} (down)",
                   "", f"{g.runs} run(s) per cell{f', {fixed}' if fixed else ''}; "
                   f"{gmap.successes}/{gmap.runs} successes. Cells: successes/runs.", "",
                   f"| {AXIS_SHORT[g.y]} \\ {AXIS_SHORT[g.x]} | "
@@ -144,8 +157,7 @@ def plot_envelope(config: SweepConfig, rows: Sequence, path: str | Path) -> Path
     widths = [max(len(m.grid.x_values), 3) * 0.75 + 2.0 for m in maps]
     fig, axes = plt.subplots(1, len(maps), figsize=(sum(widths), 4.6), squeeze=False,
                              gridspec_kw={"width_ratios": widths})
-    cmap = matplotlib.colormaps["RdYlGn"].copy()
-    cmap.set_bad("0.85")
+    cmap = matplotlib.colormaps["RdYlGn"].with_extremes(bad="0.85")
     image = None
     for ax, gmap in zip(axes[0], maps, strict=True):
         g = gmap.grid

@@ -17,7 +17,9 @@ skips the samples that already have a row (so an interrupted sweep resumes where
 a run that raised before it had a summary is tried again), and refuses rows drawn from
 another config or seed. :func:`write_report` writes
 ``report.md`` (success rate with its Wilson 95 % interval overall and per parameter bin, the
-failures) and the figures ``success.png`` and ``landing.png``.
+failures) and the figures ``success.png`` and ``landing.png``; for a sweep of ``[[grid]]``
+maps the success per cell and the heat maps ``envelope.png`` instead
+(:mod:`mjdrift.analysis.envelope`).
 
 Success (:func:`judge`): the run is ``bounded`` AND its lap-to-lap growth is within the limit
 (``summary["growth"]["within"]``, the trend rule of :func:`mjdrift.analysis.metrics.growth`;

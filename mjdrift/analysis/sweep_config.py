@@ -749,8 +749,8 @@ def _check_grid_sensing(r: _Reader, grid: Grid, where: str, noise: dict[str, Any
         return
     if grid.value("sensing") is not None:
         names = {grid.value("sensing")}
-    elif noise["sensing"]:
-        names = {n for n, _ in noise["sensing"]}
+    elif noise.get("sensing"):
+        names = {n for n, _ in noise.get("sensing")}
     else:
         p = noise["noise_probability"]
         names = {"degraded"} if p == 1.0 else {"ideal"} if p == 0.0 else {"ideal", "degraded"}

@@ -19,7 +19,12 @@ it is done (default ``DIR``: ``runs/sweep-<config name>``); run the same command
 resume an interrupted sweep (finished samples are skipped). At the end ``DIR/report.md``
 (success rate with its Wilson 95 % interval, overall and per parameter bin; the failures),
 ``success.png`` and ``landing.png``. A sweep file's ``[params]`` table (``SECTION.KEY =
-value``, as ``mjdrift run --set``) overrides params.toml for every run.
+value``, as ``mjdrift run --set``) overrides params.toml for every run. A sweep file's
+``[[grid]]`` maps (``--config envelope``: actuator delay x pose-noise scale, and friction
+scale x delay, for the planner) run every cell of each map a few times; the report then
+tabulates the success per cell and draws the heat maps ``envelope.png`` instead of the
+per-bin figures. ``--config NAME`` without a file of that name is the shipped
+``mjdrift/config/sweeps/NAME.toml``.
 
 ``DIR`` is checked before any work (:class:`SweepFolder`, shared with ``mjdrift robustness``
 and ``mjdrift ablation``): a folder holding the same sweep is resumed, one holding another
@@ -138,7 +143,8 @@ def interrupted(prog: str, out: Path, exc: BaseException) -> int:
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     p = OneLineParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("--config", type=Path, default=None, metavar="SWEEP.toml",
-                   help="sweep file (default: the shipped default.toml, the 200-run sweep)")
+                   help="sweep file, or the name of a shipped one (default, robustness, "
+                        "ablation, envelope; default: default, the 200-run sweep)")
     p.add_argument("--runs", type=int, default=None, metavar="N",
                    help="number of samples (default: the config's)")
     p.add_argument("--seed", type=int, default=None, metavar="S",
