@@ -226,8 +226,8 @@ def test_the_maps_count_each_cell_from_synthetic_rows(tmp_path):
     assert "| noise \\ delay | 0 | 30 | 60 |" in text
     assert "| 0 | 3/3 | 3/3 | 0/3 |" in text and "| 2 | 3/3 | 1/3 | 0/3 |" in text
     assert "| delay \\ friction | 0.90 | 1.10 |" in text and "| 10 | 0/1 | 1/1 |" in text
-    assert "Below the goal (90 %): noise 0: delay 60 (0/3); noise 2: delay 30 (1/3), " \
-           "60 (0/3)." in text
+    assert "At the goal (90 %): 3 of 6 cells; noise 0: delay 0-30; noise 2: delay 0." in text
+    assert "At the goal (90 %): 1 of 2 cells; delay 10: friction 1.10." in text
     assert "3 run(s) per cell; 10/18 successes" in text
     assert "1 run(s) per cell, sensing ideal; 1/2 successes" in text
     png = plot_envelope(config, rows, tmp_path / "e.png")
@@ -282,3 +282,11 @@ def test_overwrite_deletes_the_heat_maps_too(tmp_path):
     folder.check()
     with folder:
         assert sorted(p.name for p in tmp_path.iterdir()) == [".mjdrift.lock", "notes.txt"]
+
+
+def test_the_spans_where_a_map_holds_join_neighbouring_cells():
+    from mjdrift.analysis.envelope import _spans
+
+    values = [0.9, 0.92, 0.94, 0.96, 0.98]
+    assert _spans("friction_scale", values, [True, False, True, True, True]) == "0.90, 0.94-0.98"
+    assert _spans("delay_ms", [0.0, 10.0], [False, False]) == "none"

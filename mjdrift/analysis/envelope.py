@@ -106,23 +106,33 @@ def fixed_text(grid: Grid) -> str:
                      for k, v in grid.fixed)
 
 
-def breaks_text(gmap: GridMap, goal: float) -> str:
-    """Where the map falls below ``goal``: per y value the x values of the cells short of
-    it (with k/n), e.g. ``noise 1: delay 40 (2/6), 50 (0/6)``."""
+def _spans(key: str, values: Sequence[float], held: Sequence[bool]) -> str:
+    """The runs of consecutive held grid values, ``0.94-1.00, 1.06`` (``none``)."""
+    spans, first = [], None
+    for i, ok in enumerate([*held, False]):
+        if ok and first is None:
+            first = i
+        elif not ok and first is not None:
+            a, b = _fmt(key, values[first]), _fmt(key, values[i - 1])
+            spans.append(a if first == i - 1 else f"{a}-{b}")
+            first = None
+    return ", ".join(spans) or "none"
+
+
+def held_text(gmap: GridMap, goal: float) -> str:
+    """Where the map meets ``goal``: the count of such cells and, per y value, the spans of x
+    values whose cells do, e.g. ``12 of 35 cells; noise 0: delay 0-20, 40; noise 2: none``."""
     g = gmap.grid
-    parts = []
-    for line in gmap.cells:
-        short = [c for c in line if c.runs and c.rate < goal]
-        if short:
-            parts.append(f"{AXIS_SHORT[g.y]} {_fmt(g.y, line[0].y)}: {AXIS_SHORT[g.x]} "
-                         + ", ".join(f"{_fmt(g.x, c.x)} ({c.successes}/{c.runs})"
-                                     for c in short))
-    return "; ".join(parts) if parts else "none"
+    held = [[c.runs > 0 and c.rate >= goal for c in line] for line in gmap.cells]
+    filled = sum(c.runs > 0 for line in gmap.cells for c in line)
+    parts = [f"{AXIS_SHORT[g.y]} {_fmt(g.y, line[0].y)}: {AXIS_SHORT[g.x]} "
+             f"{_spans(g.x, g.x_values, ok)}" for line, ok in zip(gmap.cells, held, strict=True)]
+    return f"{sum(map(sum, held))} of {filled} cells; " + "; ".join(parts)
 
 
 def markdown(config: SweepConfig, rows: Sequence, figure: str | None = FIGURE) -> list[str]:
     """report.md's "Envelope" section: one k/n table per grid (y down, x across) and where
-    each falls below the goal."""
+    each meets the goal."""
     lines = ["## Envelope", ""]
     if figure:
         lines += [f"![envelope]({figure})", ""]
@@ -139,8 +149,8 @@ def markdown(config: SweepConfig, rows: Sequence, figure: str | None = FIGURE) -
         for line in gmap.cells:
             lines.append(f"| {_fmt(g.y, line[0].y)} | " + " | ".join(
                 f"{c.successes}/{c.runs}" if c.runs else "-" for c in line) + " |")
-        lines += ["", f"Below the goal ({100 * config.goal:.0f} %): "
-                      f"{breaks_text(gmap, config.goal)}.", ""]
+        lines += ["", f"At the goal ({100 * config.goal:.0f} %): "
+                      f"{held_text(gmap, config.goal)}.", ""]
     return lines
 
 
