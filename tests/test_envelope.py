@@ -230,6 +230,9 @@ def test_the_maps_count_each_cell_from_synthetic_rows(tmp_path):
     assert "At the goal (90 %): 1 of 2 cells; delay 10: friction 1.10." in text
     assert "3 run(s) per cell; 10/18 successes" in text
     assert "1 run(s) per cell, sensing ideal; 1/2 successes" in text
+    nowhere = "\n".join(markdown(config, _rows(config, lambda s: s.index == 7)))
+    assert "At the goal (90 %): 0 of 6 cells (the best: 0/3 at delay 0, noise 0)." in nowhere
+    assert "At the goal (90 %): 1 of 2 cells; delay 10: friction 1.10." in nowhere
     png = plot_envelope(config, rows, tmp_path / "e.png")
     import matplotlib.image
 

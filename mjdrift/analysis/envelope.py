@@ -121,13 +121,22 @@ def _spans(key: str, values: Sequence[float], held: Sequence[bool]) -> str:
 
 def held_text(gmap: GridMap, goal: float) -> str:
     """Where the map meets ``goal``: the count of such cells and, per y value, the spans of x
-    values whose cells do, e.g. ``12 of 35 cells; noise 0: delay 0-20, 40; noise 2: none``."""
+    values whose cells do, e.g. ``12 of 35 cells; noise 0: delay 0-20, 40; noise 2: none``
+    (with none, the best cell)."""
     g = gmap.grid
     held = [[c.runs > 0 and c.rate >= goal for c in line] for line in gmap.cells]
     filled = sum(c.runs > 0 for line in gmap.cells for c in line)
+    count = sum(map(sum, held))
+    if not count:  # none: the best cell instead
+        run = [c for line in gmap.cells for c in line if c.runs]
+        if not run:
+            return f"0 of {filled} cells"
+        best = max(run, key=lambda c: c.rate)
+        return (f"0 of {filled} cells (the best: {best.successes}/{best.runs} at "
+                f"{AXIS_SHORT[g.x]} {_fmt(g.x, best.x)}, {AXIS_SHORT[g.y]} {_fmt(g.y, best.y)})")
     parts = [f"{AXIS_SHORT[g.y]} {_fmt(g.y, line[0].y)}: {AXIS_SHORT[g.x]} "
              f"{_spans(g.x, g.x_values, ok)}" for line, ok in zip(gmap.cells, held, strict=True)]
-    return f"{sum(map(sum, held))} of {filled} cells; " + "; ".join(parts)
+    return f"{count} of {filled} cells; " + "; ".join(parts)
 
 
 def markdown(config: SweepConfig, rows: Sequence, figure: str | None = FIGURE) -> list[str]:
