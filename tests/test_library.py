@@ -414,3 +414,11 @@ def test_the_first_sample_is_checked_in_the_recorded_metric(both_kinds):
 
 def test_library_error_is_a_value_error():
     assert issubclass(LibraryError, ValueError)
+
+
+def test_check_reports_how_far_the_real_flips_stray_from_their_optima():
+    summary = check_library(lb.DEFAULT_DIR)
+    found = re.search(r"real \(.*path off its optimum median/max (\d+\.\d+)/(\d+\.\d+) m", summary)
+    assert found, summary
+    assert 0.0 < float(found.group(1)) <= float(found.group(2))
+    assert "ideal (" in summary and "mean speed median" in summary

@@ -1,5 +1,6 @@
 """The primitive data type: shape checks, mirroring, body-frame displacement."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -88,3 +89,16 @@ def test_the_landing_gap_is_the_miss_along_the_line_of_centres():
 def test_the_landing_gap_needs_a_positive_radius(radius):
     with pytest.raises(ValueError, match="radius must be a positive number"):
         _primitive().landing_gap(radius)
+
+
+def test_path_deviation_is_zero_on_itself_and_grows_with_a_faster_flip():
+    from mjdrift.primitives.primitive import path_deviation
+
+    p = _primitive()
+    assert path_deviation(p, p) == 0.0
+    tau = p.tau.copy()
+    tau[:, 2] *= 1.1  # the same turn, 10 % faster: the path is 10 % longer
+    faster = dataclasses.replace(p, tau=tau)
+    straight = np.hypot(*integrate_poses(p.tau, p.dt)[-1, :2])
+    assert path_deviation(faster, p) == pytest.approx(path_deviation(p, faster))
+    assert 0.05 * straight < path_deviation(faster, p) <= 0.1 * p.tau[:, 2].sum() * p.dt * 1.01

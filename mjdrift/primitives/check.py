@@ -13,7 +13,7 @@ from statistics import median
 
 from mjdrift.primitives import library as lib
 from mjdrift.primitives.build import library_staleness
-from mjdrift.primitives.primitive import DIRECTIONS
+from mjdrift.primitives.primitive import DIRECTIONS, path_deviation
 from mjdrift.primitives.target import load_primitive_target
 
 __all__ = ["check_library"]
@@ -66,6 +66,8 @@ def check_library(directory: str | Path | None = None, *, planner: bool = True) 
                                f"the planner needs (an unfinished build?); {lib.FIX}")
     radius = _target_radius(manifest["provenance"])
     parts = []
+    optima = {(p.direction, p.grid_point): p for d in DIRECTIONS
+              for p in (libraries["ideal"].primitives(d) if "ideal" in libraries else [])}
     for kind, library in libraries.items():
         if planner and kind == "real":
             for direction in DIRECTIONS:
@@ -76,9 +78,16 @@ def check_library(directory: str | Path | None = None, *, planner: bool = True) 
         prims = [p for d in DIRECTIONS for p in library.primitives(d)]
         durations = [p.duration for p in prims]
         gaps = sorted(p.landing_gap(radius) for p in prims)
-        parts.append(f"{len(library)} {kind} ({counts} {'/'.join(DIRECTIONS)}, "
-                     f"T {min(durations):.2f}-{max(durations):.2f} s, landing gap "
-                     f"{gaps[0]:+.2f}/{median(gaps):+.2f}/{gaps[-1]:+.2f} m)")  # fmt: skip
+        part = (f"{len(library)} {kind} ({counts} {'/'.join(DIRECTIONS)}, "
+                f"T {min(durations):.2f}-{max(durations):.2f} s, landing gap "
+                f"{gaps[0]:+.2f}/{median(gaps):+.2f}/{gaps[-1]:+.2f} m, mean speed median "
+                f"{median(float(p.tau[:, 2].mean()) for p in prims):.2f} m/s")  # fmt: skip
+        pairs = [(p, optima[(p.direction, p.grid_point)]) for p in prims
+                 if kind != "ideal" and (p.direction, p.grid_point) in optima]
+        if pairs:
+            devs = sorted(path_deviation(p, o) for p, o in pairs)
+            part += f", path off its optimum median/max {median(devs):.2f}/{devs[-1]:.2f} m"
+        parts.append(part + ")")
     summary = f"{directory}: " + ", ".join(parts) + f"; built {manifest.get('created_utc')}"
     summary += f" (landing gap min/median/max on touching {radius:g} m circles: > 0 lands outside)"
     summary += "; models match"

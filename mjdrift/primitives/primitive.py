@@ -118,6 +118,18 @@ class Primitive:
         )
 
 
+def path_deviation(flip: Primitive, optimum: Primitive) -> float:
+    """Largest distance (m) between two flips' CoM paths, sample by sample from the switch
+    (each in its own start body frame, integrated from its samples by eq. xypsi) over the
+    shorter one: how far a real flip strays from the optimum it was tracked from."""
+    if abs(flip.dt - optimum.dt) > 1e-12:
+        raise ValueError(f"the flips have different sample periods ({flip.dt} s, {optimum.dt} s)")
+    n = min(flip.T, optimum.T)
+    a = integrate_poses(flip.tau[:n], flip.dt)
+    b = integrate_poses(optimum.tau[:n], optimum.dt)
+    return float(np.max(np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1])))
+
+
 def displacement_from_poses(poses: np.ndarray) -> tuple[float, float, float]:
     """(dx_b, dy_b, dpsi) of a pose sequence (N, 3) of (x, y, psi), psi continuous."""
     poses = np.asarray(poses, dtype=float)
