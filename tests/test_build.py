@@ -79,7 +79,7 @@ def test_the_manifest_records_the_values_consumed(built, configs):
     prov = _manifest(out)["provenance"]
     inputs = prov["inputs"]
     assert set(inputs) == {"design", "trajopt", "calibration", "car"}
-    assert inputs["design"]["bicycle"] == dataclasses.asdict(bk.load_bicycle())
+    assert inputs["design"]["bicycle"] == bk.load_bicycle().as_record()
     assert inputs["trajopt"]["grid"] == [[1.9], [-1.0], [1.9]] and "source" not in inputs[
         "trajopt"]
     assert inputs["calibration"]["acceptance"]["tolerance"] == 50.0
