@@ -363,11 +363,13 @@ def read_toml(path: str | Path) -> dict[str, Any]:
 
 def build_section(cls: type[T], table: Any, where: str) -> T:
     """Build dataclass ``cls`` from a TOML table, checking keys and types: a number for every
-    field but those annotated ``bool``, which take a TOML boolean."""
+    field but those annotated ``bool``, which take a TOML boolean; a field whose default is
+    None may be left out."""
     if not isinstance(table, dict):
         raise ParameterError(f"{where}: expected a table, got {type(table).__name__}")
     names = [f.name for f in fields(cls) if f.name != "source"]
-    missing = [n for n in names if n not in table]
+    optional = {f.name for f in fields(cls) if f.default is None}  # None: left out = unset
+    missing = [n for n in names if n not in table and n not in optional]
     if missing:
         raise ParameterError(f"{where}: missing key(s) {', '.join(missing)}")
     unknown = sorted(set(table) - set(names))
@@ -378,6 +380,8 @@ def build_section(cls: type[T], table: Any, where: str) -> T:
     values: dict[str, Any] = {}
     switches = {f.name for f in fields(cls) if f.type in ("bool", bool)}
     for name in names:
+        if name not in table:
+            continue  # an optional field: its default
         value = table[name]
         if name in switches:
             if not isinstance(value, bool):

@@ -471,3 +471,9 @@ def test_inner_and_outer_wheels_make_a_yaw_moment_the_bicycle_lacks(reference):
 def test_bad_double_track_values_raise(reference, key, value, match):
     with pytest.raises(ParameterError, match=match):
         dataclasses.replace(reference, **{key: value}).validate("test")
+
+
+def test_one_tyre_stays_one_tyre_when_it_is_changed(reference):
+    # The rear tyre of a one-tyre model is the front's, not a copy taken at construction.
+    weaker = dataclasses.replace(reference, D=0.8 * reference.D)
+    assert weaker.rear_tyre == weaker.front_tyre and weaker.rear_tyre.D == 0.8 * reference.D

@@ -127,18 +127,16 @@ class BicycleParams:
     D_rear: float | None = None
     E_rear: float | None = None
 
-    def __post_init__(self) -> None:
-        for name in ("B", "C", "D", "E"):
-            if getattr(self, f"{name}_rear") is None:
-                object.__setattr__(self, f"{name}_rear", getattr(self, name))
-
     @property
     def front_tyre(self) -> Tyre:
         return Tyre(self.B, self.C, self.D, self.E)
 
     @property
     def rear_tyre(self) -> Tyre:
-        return Tyre(self.B_rear, self.C_rear, self.D_rear, self.E_rear)
+        """The rear axle's tyre: each coefficient left None is the front's."""
+        front = self.front_tyre
+        return Tyre(*(getattr(front, k) if getattr(self, f"{k}_rear") is None
+                      else getattr(self, f"{k}_rear") for k in ("B", "C", "D", "E")))
 
     @property
     def single_track(self) -> bool:
@@ -146,13 +144,11 @@ class BicycleParams:
         return self.track == 0.0 and self.cg_height == 0.0
 
     def as_record(self) -> dict[str, float]:
-        """The values as a library or report records them: without the double-track keys for
-        the paper's bicycle with one tyre, so such a record reads as it always did."""
-        out = {f.name: getattr(self, f.name) for f in fields(self)}
-        if self.single_track and self.rear_tyre == self.front_tyre:
-            for name in DOUBLE_TRACK_KEYS:
-                del out[name]
-        return out
+        """The values as a file or a library records them: the double-track keys only where
+        they differ from their defaults, so the paper's bicycle reads as it always did."""
+        defaults = {f.name: f.default for f in fields(self) if f.name in DOUBLE_TRACK_KEYS}
+        return {f.name: getattr(self, f.name) for f in fields(self)
+                if f.name not in defaults or getattr(self, f.name) != defaults[f.name]}
 
     def validate(self, where: str) -> None:
         """Raise :class:`ParameterError` (prefixed by ``where``) for an unusable model."""
@@ -175,7 +171,7 @@ class BicycleParams:
                 raise ParameterError(f"{where}.{name}: must be finite and > 0, got {value}")
         for name in ("B_rear", "C_rear", "D_rear"):
             value = getattr(self, name)
-            if not math.isfinite(value) or value <= 0:
+            if value is not None and (not math.isfinite(value) or value <= 0):
                 raise ParameterError(f"{where}.{name}: must be finite and > 0, got {value}")
         for name in ("track", "cg_height"):
             value = getattr(self, name)
@@ -233,16 +229,14 @@ def load_bicycle_file(path: str | Path | None = None) -> tuple[BicycleParams, di
 
 
 def _with_single_track_defaults(table: Any) -> Any:
-    """A [bicycle] table with the double-track keys it leaves out filled in: a file written
-    before they existed (or for the paper's bicycle) reads as one wheel per axle, one tyre."""
+    """A [bicycle] table with the track and CoM height it leaves out set to 0: a file written
+    before they existed (or for the paper's bicycle) reads as one wheel per axle (the rear
+    tyre's keys may be left out too: build_section leaves them None, the front's)."""
     if not isinstance(table, dict):
         return table
     out = dict(table)
     out.setdefault("track", 0.0)
     out.setdefault("cg_height", 0.0)
-    for name in ("B", "C", "D", "E"):
-        if name in out:
-            out.setdefault(f"{name}_rear", out[name])
     return out
 
 

@@ -759,7 +759,7 @@ class _Problem:
             r_ss = np.zeros(0)
         # Steep enough to act as a constraint: 0.01 below the limit costs more than the fit.
         r_pen = np.array([100.0 * max(0.0, FRICTION_LIMIT_MIN - bk.friction_limit(p, axle) / d)
-                          for axle, d in (("front", p.D), ("rear", p.D_rear))])
+                          for axle, d in (("front", p.D), ("rear", p.rear_tyre.D))])
         return r_tr, r_ss, r_pen
 
     def __call__(self, z: np.ndarray) -> np.ndarray:
@@ -1160,7 +1160,7 @@ def _coulomb_reference(p: bk.BicycleParams, points: list[SteadyPoint], val: Tran
     class's, not the fit's."""
     structure = BICYCLE if p.single_track else DOUBLE_TRACK
     coulomb = bicycle_params(vc, FIT_BOUNDS["B"][1], 1.0, p.D, 0.0, structure=structure,
-                             rear=(FIT_BOUNDS["B"][1], 1.0, p.D_rear, 0.0))
+                             rear=(FIT_BOUNDS["B"][1], 1.0, p.rear_tyre.D, 0.0))
     c_rows = evaluate_equilibria(coulomb, points)
     gap["coulomb_reference"] = {
         "params": {"B": coulomb.B, "C": coulomb.C, "D": coulomb.D, "E": coulomb.E},
