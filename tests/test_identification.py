@@ -127,7 +127,22 @@ def test_tiny_identification_run(tmp_path):
                 "version_mujoco", "version_numpy", "version_scipy", "grip_measured",
                 "n_equilibria", "n_transient_samples", "rms_delta", "rms_omega"):
         assert key in prov
+    # The default structure is the double track; the paper's bicycle is fitted beside it.
+    assert params.track > 0 and params.cg_height > 0 and prov["structure"] == "double_track"
+    assert report["paper_bicycle"]["structure"] == "bicycle"
+    assert set(report["residual_bands"]["fit"]["rdot"]) == {"0-2 Hz", "2-4 Hz", ">4 Hz"}
     assert _sha(BICYCLE_FILE) == shipped
+
+
+def test_tiny_identification_of_the_papers_bicycle_writes_a_single_track_file(tmp_path):
+    out_file = tmp_path / "bicycle.toml"
+    assert _script().main(["--tiny", "--structure", "bicycle", "--out", str(tmp_path / "run"),
+                           "--workers", "2", "--no-progress", "--bicycle-out",
+                           str(out_file)]) == 0
+    params, prov = bk.load_bicycle_file(out_file)
+    assert params.single_track and params.rear_tyre == params.front_tyre
+    assert prov["structure"] == "bicycle"
+    assert "track" not in out_file.read_text()  # read exactly as the files written before
 
 
 def test_dry_run_writes_no_model_file(tmp_path):
