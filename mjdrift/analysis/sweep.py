@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 from mjdrift import interrupts
+from mjdrift.analysis.envelope import FIGURE, fixed_text, markdown, plot_envelope
 from mjdrift.analysis.sweep_config import (
     NOMINAL,
     Sample,
@@ -745,8 +746,6 @@ def _describe(config: SweepConfig) -> list[str]:
                  + ")" + ("" if config.placement == type(config.placement)() else
                           f"; placement {config.placement}") + ".")
     for g in config.grids:
-        from mjdrift.analysis.envelope import fixed_text
-
         fixed = fixed_text(g)
         lines.append(f"Grid `{g.name}` (its values replace the sampled ones): {g.x} "
                      f"{list(g.x_values)} x {g.y} {list(g.y_values)}, {g.runs} run(s) per "
@@ -778,8 +777,6 @@ def report_markdown(config: SweepConfig, rows: Sequence[Row],
              + ("met." if met else "NOT met."), "",
              f"Success means: {SUCCESS_RULE}", ""]
     if config.grids:
-        from mjdrift.analysis.envelope import FIGURE, markdown
-
         lines += markdown(config, rows, FIGURE if FIGURE in figures else None)
         figures = [f for f in figures if f != FIGURE]
     parts = breakdowns(config, rows)
@@ -846,8 +843,6 @@ def plot_sweep(config: SweepConfig, rows: Sequence[Row], out: Path) -> list[str]
     import matplotlib.pyplot as plt
 
     if config.grids:  # the heat maps of the cells
-        from mjdrift.analysis.envelope import FIGURE, plot_envelope
-
         plot_envelope(config, rows, out / FIGURE)
         return [FIGURE]
     parts = {b.parameter: b for b in breakdowns(config, rows)}
