@@ -52,10 +52,18 @@ scales, ``primitive.toml``, judge every distance here):
    with the smallest terminal error; every iteration is recorded in its info
    (``calibration.iteration``), the re-solved reference it tracked as provenance
    (``calibration.reference``; the library's ``ideal/`` keeps the original optimum).
+   4b. **Learn** (``[learning]``, :mod:`mjdrift.primitives.learning`): the kept rollout ends
+   near the target, but its path is the car's, not the optimum's, and the real flips landed
+   far outside the next circle (median +0.63 m on the touching circles of the target drift,
+   :meth:`Primitive.landing_gap`). Its reference's wheel speed and steering get smooth
+   corrections fitted by rollouts to make the landing gap and the terminal miss small
+   together (each in units of what acceptance allows); the best rollout is kept, never worse
+   than the one learning started from.
 5. **Accept** if the terminal reduced state is within ``acceptance.tolerance`` (scaled) of the
-   target (mirrored for cw_to_ccw), the car kept ``acceptance.min_speed`` throughout and the
-   switch state is within the library's ``MAX_GRID_GAP`` of the grid point; otherwise reject
-   with the reason (terminal error, speed, start, SimulationError, guide timeout).
+   target (mirrored for cw_to_ccw), the flip lands within ``acceptance.landing_gap_max`` of
+   the next circle, the car kept ``acceptance.min_speed`` throughout and the switch state is
+   within the library's ``MAX_GRID_GAP`` of the grid point; otherwise reject with the reason
+   (terminal error, landing gap, speed, start, SimulationError, guide timeout).
 
 Units: SI throughout (rad/s, rad, m/s, m, s); poses in the world frame, displacements in the
 initial body frame.
@@ -95,9 +103,10 @@ from mjdrift.params import (
     load_params,
     read_toml,
 )
+from mjdrift.primitives.learning import LearnedFeedforward, LearningConfig, learn_feedforward
 from mjdrift.primitives.library import MAX_GRID_GAP
-from mjdrift.primitives.primitive import Primitive, displacement_from_poses
-from mjdrift.primitives.target import scaled_distance, target_for
+from mjdrift.primitives.primitive import Primitive, displacement_from_poses, path_deviation
+from mjdrift.primitives.target import scaled_distance, target_for, target_radius
 from mjdrift.sim.simulator import SimulationError, Simulator, reduced_from_full
 
 if TYPE_CHECKING:  # trajopt (CasADi) is imported only when a re-solve needs it
@@ -201,12 +210,16 @@ class AcceptanceConfig:
     tolerance: float  # scaled distance (primitive.toml [scale]) from the target
     settle_tail: float  # s, the reference's last sample held this long before judging
     min_speed: float  # m/s, the car must keep at least this speed throughout
+    landing_gap_max: float  # m, |landing gap| on the target drift's touching circles
 
     def validate(self, where: str) -> None:
         if self.tolerance <= 0:
             raise ParameterError(f"{where}.tolerance: must be > 0, got {self.tolerance}")
         if self.min_speed < 0:
             raise ParameterError(f"{where}.min_speed: must be >= 0, got {self.min_speed}")
+        if not self.landing_gap_max > 0:
+            raise ParameterError(f"{where}.landing_gap_max: must be > 0 m, got "
+                                 f"{self.landing_gap_max}")
         if not 0 <= self.settle_tail <= 2:
             raise ParameterError(f"{where}.settle_tail: must be in [0, 2] s, got "
                                  f"{self.settle_tail}")
@@ -245,6 +258,7 @@ class CalibrationConfig:
     guide: GuideConfig
     acceptance: AcceptanceConfig
     iteration: IterationConfig
+    learning: LearningConfig
     source: str = "<memory>"
 
 
@@ -253,6 +267,7 @@ _CAL_SECTIONS = {
     "guide": GuideConfig,
     "acceptance": AcceptanceConfig,
     "iteration": IterationConfig,
+    "learning": LearningConfig,
 }
 
 
@@ -974,19 +989,78 @@ def _attempt(cal: _Calibration, guide: GuideOutcome) -> CalibrationResult:
         return cal.result(False, str(exc), None, exc.reached,
                           scaled_distance(exc.reached, cal.grid, scale), info=info)
     best, best_k, history = _iterate(cal, guide, first)
+    learned = _learn(cal, guide, best)
+    if learned is not None and learned.improved:
+        best = learned.outcome
     reached = best.reached
     dist0 = scaled_distance(reached, cal.grid, scale)
     term = best.terminal_error
     info.update(_attempt_info(cal, first, best, best_k, history, dist0))
+    info["learning"] = _learning_info(cal, learned)
     accepted, reason = _verdict(cal, first, best, best_k, len(history) - 1, dist0)
     info["min_speed"] = best.min_speed
     info["reason"] = reason
-    dx_b, dy_b, dpsi = best.displacement
-    real = Primitive(direction=cal.direction, kind="real", dt=cal.ideal.dt, tau=best.tau,
+    real = _real_primitive(cal, best, info)
+    return cal.result(accepted, reason, real, reached, dist0, term, info=info)
+
+
+def _real_primitive(cal: _Calibration, rollout: _Rollout,
+                    info: dict[str, Any] | None = None) -> Primitive:
+    """The real primitive a rollout recorded (step 3), ``info`` as its calibration record."""
+    dx_b, dy_b, dpsi = rollout.displacement
+    return Primitive(direction=cal.direction, kind="real", dt=cal.ideal.dt, tau=rollout.tau,
                      dx_b=dx_b, dy_b=dy_b, dpsi=dpsi,
                      grid_point=tuple(float(v) for v in cal.grid),
-                     info={"calibration": json_ready(info)})
-    return cal.result(accepted, reason, real, reached, dist0, term, info=info)
+                     info={} if info is None else {"calibration": json_ready(info)})
+
+
+def _landing_gap(cal: _Calibration, rollout: _Rollout) -> float:
+    """m, where the rollout's flip lands against a circle touching the one it left
+    (:meth:`Primitive.landing_gap` on the target drift's circle; > 0 outside)."""
+    return _real_primitive(cal, rollout).landing_gap(target_radius(cal.design.trajopt.target))
+
+
+def _learning_residual(cal: _Calibration, rollout: _Rollout) -> np.ndarray:
+    """Step 4b's residual of a rollout: the landing gap in ``gap_scale`` and the terminal
+    miss per (r, beta, V) in units of the acceptance tolerance (scaled); infinite for a
+    rollout acceptance refuses for its speed."""
+    acc, scale = cal.config.acceptance, np.asarray(cal.design.trajopt.scale, float)
+    if rollout.min_speed < acc.min_speed:
+        return np.full(4, np.inf)
+    miss = (rollout.terminal - cal.target) / scale / acc.tolerance
+    return np.concatenate([[_landing_gap(cal, rollout) / cal.config.learning.gap_scale], miss])
+
+
+def _learn(cal: _Calibration, guide: GuideOutcome, kept: _Rollout
+           ) -> LearnedFeedforward[_Rollout | None] | None:
+    """Step 4b: the kept rollout's reference with its feedforward learned from rollouts
+    (:mod:`mjdrift.primitives.learning`) so the flip lands on the next circle and ends at the
+    target; None when ``[learning] iterations`` is 0."""
+    if not cal.config.learning.count:
+        return None
+
+    def evaluate(reference: Primitive) -> tuple[np.ndarray, _Rollout | None]:
+        try:
+            rollout = _rollout(reference, guide, cal.direction, cal.params, cal.config,
+                               cal.design)
+        except (GuideTimeout, SimulationError, _TrackingFailed):
+            return np.full(4, np.nan), None
+        return _learning_residual(cal, rollout), rollout
+
+    return learn_feedforward(kept.reference, evaluate, cal.config.learning,
+                             cal.params.drive.omega_max, cal.params.steering.max_angle,
+                             start=(_learning_residual(cal, kept), kept))
+
+
+def _learning_info(cal: _Calibration, learned: LearnedFeedforward | None) -> dict[str, Any]:
+    """Step 4b's record: the objective before and after, the weights, every improvement."""
+    if learned is None:
+        return {"enabled": False}
+    return {"enabled": True, "improved": learned.improved, "rollouts": learned.rollouts,
+            "bases": int(cal.config.learning.bases), "objective_start": learned.start_objective,
+            "objective": learned.objective,
+            "residual": learned.residual.tolist(), "weights": learned.weights.tolist(),
+            "history": [dataclasses.asdict(step) for step in learned.history]}
 
 
 def _iterate(cal: _Calibration, guide: GuideOutcome, first: _Rollout
@@ -1090,6 +1164,8 @@ def _attempt_info(cal: _Calibration, first: _Rollout, best: _Rollout, best_k: in
         saturation_fraction=[float(np.mean([s.delta_saturated for s in statuses])),
                              float(np.mean([s.omega_saturated for s in statuses]))],
         ideal_displacement=list(cal.ideal.displacement),
+        landing_gap=_landing_gap(cal, best),
+        path_deviation=path_deviation(_real_primitive(cal, best), cal.ideal),
         gains=[tracking.k_V, tracking.k_beta, tracking.k_r, tracking.feedforward_advance],
         iteration={"iterations": it_cfg.count, "gain": it_cfg.gain, "chosen": best_k,
                    "first_terminal_error": first.terminal_error, "history": history},
@@ -1102,10 +1178,12 @@ def _verdict(cal: _Calibration, first: _Rollout, best: _Rollout, best_k: int,
     """Step 5: (accepted, why) for the kept rollout (``dist0``: scaled distance of its
     switch state from the grid point; ``resolves``: re-solves tried)."""
     acc, term, slowest = cal.config.acceptance, best.terminal_error, best.min_speed
+    gap = _landing_gap(cal, best)
     # A start this far from its grid point is another grid point's primitive: the library
     # refuses it (its MAX_GRID_GAP), so calibration does not accept it.
     far = dist0 > MAX_GRID_GAP
-    accepted = term <= acc.tolerance and slowest >= acc.min_speed and not far
+    lands = abs(gap) <= acc.landing_gap_max
+    accepted = term <= acc.tolerance and slowest >= acc.min_speed and lands and not far
     chosen = (f" (rollout {best_k} of {resolves} re-solves; first rollout "
               f"{first.terminal_error:.3f})" if cal.config.iteration.count else "")
     if far:
@@ -1113,14 +1191,18 @@ def _verdict(cal: _Calibration, first: _Rollout, best: _Rollout, best_k: int,
                   f"than a primitive may start from it ({MAX_GRID_GAP:g}; reached "
                   f"{np.round(best.reached, 3).tolist()})")
     elif accepted:
-        reason = f"accepted: terminal error {term:.3f} <= {acc.tolerance:g}{chosen}"
+        reason = (f"accepted: terminal error {term:.3f} <= {acc.tolerance:g}, landing gap "
+                  f"{gap:+.3f} m{chosen}")
     elif term > acc.tolerance:
         reason = (f"terminal error {term:.3f} > tolerance {acc.tolerance:g}{chosen} "
                   f"(terminal state {np.round(best.terminal, 3).tolist()}, "
                   f"target {cal.target.tolist()})")
-    else:
+    elif slowest < acc.min_speed:
         reason = (f"speed fell to {slowest:.2f} m/s < min_speed {acc.min_speed:g}{chosen} "
                   f"(terminal error {term:.3f})")
+    else:
+        reason = (f"landing gap {gap:+.3f} m beyond landing_gap_max {acc.landing_gap_max:g} m"
+                  f"{chosen} (terminal error {term:.3f})")
     return accepted, reason
 
 

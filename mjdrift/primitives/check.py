@@ -14,7 +14,7 @@ from statistics import median
 from mjdrift.primitives import library as lib
 from mjdrift.primitives.build import library_staleness
 from mjdrift.primitives.primitive import DIRECTIONS, path_deviation
-from mjdrift.primitives.target import load_primitive_target
+from mjdrift.primitives.target import load_primitive_target, target_radius
 
 __all__ = ["check_library"]
 
@@ -23,10 +23,9 @@ def _target_radius(provenance: dict) -> float:
     """m, the circle of the library's target drift |V / r| (its recorded design target, else
     the packaged primitive.toml's): the tasks' circles the primitives are built for."""
     try:
-        r, _, v = (float(x) for x in provenance["inputs"]["trajopt"]["target"])
+        return target_radius(provenance["inputs"]["trajopt"]["target"])
     except (KeyError, TypeError, ValueError):
-        r, _, v = load_primitive_target().target
-    return abs(v / r)
+        return target_radius(load_primitive_target().target)
 
 
 def _table_summary(directory: Path) -> str:

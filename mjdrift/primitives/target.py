@@ -73,6 +73,13 @@ def target_for(direction: str, target: Any) -> np.ndarray:
     raise ValueError(f"unknown direction {direction!r}")
 
 
+def target_radius(target: Any) -> float:
+    """m, the circle |V / r| of the target drift (r, beta, V): the tasks' circles a library
+    with this target is built for, on which its landing gaps are measured."""
+    r, _, v = (float(x) for x in target)
+    return abs(v / r)
+
+
 def scaled_distance(x: Any, x_ref: Any, scale: Any) -> float:
     """|(x - x_ref) / scale| over (r, beta, V) (dimensionless; extra columns ignored)."""
     d = (np.asarray(x, float)[:3] - np.asarray(x_ref, float)[:3]) / np.asarray(scale, float)
