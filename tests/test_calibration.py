@@ -22,7 +22,7 @@ from mjdrift.primitives.calibration import (
     target_state,
 )
 from mjdrift.primitives.primitive import Primitive, displacement_from_poses, integrate_poses
-from mjdrift.primitives.target import scaled_distance
+from mjdrift.primitives.target import scaled_distance, target_radius
 from mjdrift.sim.simulator import SimulationError, reduced_from_full
 
 GRID_POINT = (1.9, -1.0, 1.9)  # a sustained-drift-compatible grid point (R = 1 m)
@@ -36,12 +36,15 @@ def config():
     # No settling tail: the recorded manoeuvre is replayed sample for sample.
     # No retries from rescue guides: a rejected flip stays the first guide's (the rescue has
     # its own tests below).
+    # No feedforward learning and no landing-gap bound: the hand-made flick is not built to
+    # land on a touching circle (step 4b has its own tests in test_learning.py).
     base = load_calibration_config()
     return dataclasses.replace(
         base, tracking=dataclasses.replace(base.tracking, feedforward_advance=0.0),
         guide=dataclasses.replace(base.guide, retry_guides=0.0),
         iteration=dataclasses.replace(base.iteration, iterations=0.0),
-        acceptance=dataclasses.replace(base.acceptance, settle_tail=0.0))
+        learning=dataclasses.replace(base.learning, iterations=0.0),
+        acceptance=dataclasses.replace(base.acceptance, settle_tail=0.0, landing_gap_max=10.0))
 
 
 @pytest.fixture(scope="module")
@@ -153,6 +156,20 @@ def test_end_to_end_reproduces_a_feasible_reference(params, config, design, synt
     np.testing.assert_allclose(real.tau, synthetic.tau, atol=1e-6)
     assert res.terminal_error < 1e-6
     assert res.wall_time_s > 0 and real.info["calibration"]["guide_radius"] > 0
+
+
+def test_a_flip_landing_beyond_the_gap_bound_is_rejected_with_its_gap(params, config, design,
+                                                                        synthetic):
+    cfg, des = _accepting(config, design, synthetic)
+    cfg = dataclasses.replace(cfg, acceptance=dataclasses.replace(cfg.acceptance,
+                                                                  landing_gap_max=1e-4))
+    res = calibrate_primitive(synthetic, params, cfg, design=des)
+    assert not res.accepted and "landing gap" in res.reason, res.reason
+    gap = res.info["landing_gap"]
+    assert abs(gap) > 1e-4 and f"{gap:+.3f}" in res.reason
+    # on the circles of the target drift (here the flick's own end: |V / r|)
+    assert res.real.landing_gap(target_radius(des.trajopt.target)) == pytest.approx(gap)
+    assert res.info["path_deviation"] >= 0 and res.info["learning"] == {"enabled": False}
 
 
 def test_real_displacement_matches_the_recorded_poses(params, config, synthetic):

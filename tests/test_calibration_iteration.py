@@ -36,7 +36,13 @@ def _with_iteration(config, iterations, gain=None, good_enough=0.0):
 
 @pytest.fixture(scope="module")
 def config():
-    return load_calibration_config()
+    # Without step 4b (the feedforward learning, tested in test_learning.py) and its bound on
+    # the landing gap: these tests are about the iteration before it (the flips tracked from
+    # these optima land 0.5-0.7 m out, so the bound would send them to the rescue guides).
+    base = load_calibration_config()
+    return dataclasses.replace(
+        base, learning=dataclasses.replace(base.learning, iterations=0.0),
+        acceptance=dataclasses.replace(base.acceptance, landing_gap_max=10.0))
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,10 @@ GRID = np.array([2.0, -0.7, 1.6])
 
 @pytest.fixture(scope="module")
 def config():
-    return load_calibration_config()
+    # Without step 4b (the feedforward learning, tested in test_learning.py): these tests
+    # are about the steps before it.
+    base = load_calibration_config()
+    return dataclasses.replace(base, learning=dataclasses.replace(base.learning, iterations=0.0))
 
 
 @pytest.fixture(scope="module")

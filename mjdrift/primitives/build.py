@@ -590,6 +590,9 @@ def _result_saver(out: Path, state: dict[str, Any],
             "wall_time_s": res.wall_time_s, "friction_scale": run["friction_scale"],
             "settings_sha256": run["settings_sha256"], "iteration": run["iteration"],
             **_iteration_summary(res.info.get("iteration")),
+            "landing_gap": res.info.get("landing_gap"),
+            "path_deviation": res.info.get("path_deviation"),
+            **_learning_summary(res.info.get("learning")),
         }
         _atomic_json(state_path, state)
 
@@ -634,6 +637,13 @@ def _report(entries: list[dict[str, Any]], iteration: dict[str, Any], wall: floa
         "primitives": entries,
         "distance_from_grid": _stats([e["distance_from_grid"] for e in entries]),
         "terminal_error": _stats([e["terminal_error"] for e in entries]),
+        "landing_gap": _stats([e.get("landing_gap") for e in entries]),
+        "path_deviation": _stats([e.get("path_deviation") for e in entries]),
+        "learning": {
+            "objective_start": _stats([e.get("learning_objective_start") for e in entries]),
+            "objective": _stats([e.get("learning_objective") for e in entries]),
+            "rollouts": _stats([e.get("learning_rollouts") for e in entries]),
+        },
         "iteration": {
             **iteration,
             "first_terminal_error": _stats([e.get("first_terminal_error") for e in entries]),
@@ -651,6 +661,14 @@ def _iteration_summary(it: dict | None) -> dict[str, Any]:
             "chosen_iteration": it["chosen"],
             "iteration_errors": [h.get("terminal_error", h.get("failed"))
                                  for h in it["history"]]}
+
+
+def _learning_summary(learning: dict | None) -> dict[str, Any]:
+    """State-file fields of a result's ``info["learning"]`` (None when it did not run)."""
+    ran = bool(learning) and learning.get("enabled", False)
+    return {"learning_objective_start": learning["objective_start"] if ran else None,
+            "learning_objective": learning["objective"] if ran else None,
+            "learning_rollouts": learning["rollouts"] if ran else None}
 
 
 def _stats(values: list[float | None]) -> dict[str, float | None]:

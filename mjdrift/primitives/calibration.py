@@ -1058,7 +1058,7 @@ def _learning_info(cal: _Calibration, learned: LearnedFeedforward | None) -> dic
         return {"enabled": False}
     return {"enabled": True, "improved": learned.improved, "rollouts": learned.rollouts,
             "bases": int(cal.config.learning.bases), "objective_start": learned.start_objective,
-            "objective": learned.objective,
+            "objective": learned.objective, "residual_start": learned.start_residual.tolist(),
             "residual": learned.residual.tolist(), "weights": learned.weights.tolist(),
             "history": [dataclasses.asdict(step) for step in learned.history]}
 

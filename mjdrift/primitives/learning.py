@@ -16,7 +16,8 @@ fitted to what the rollouts measure.
   size (``probe_omega``, ``probe_delta``), the step ``-(J^T J + damping I)^-1 J^T e`` in probe
   units, tried at full, half and quarter length and the best of the three kept if it beats
   the last (else learning stops), so learning never returns worse than it started. One step
-  costs ``2 bases + 3`` rollouts.
+  costs ``2 bases + 3`` rollouts (one more for each probe whose rollout failed: it is taken
+  on the other side).
 
 Rollouts are deterministic (the guide replays to the same switch state), so the differences
 are exact for the car as simulated; no model is linearised, so there is no model error left
@@ -94,7 +95,7 @@ class LearningStep:
 @dataclass
 class LearnedFeedforward(Generic[Outcome]):
     """The best rollout found: its corrected reference, weights, residual and outcome (what
-    the caller's ``evaluate`` returned), the rollouts spent, the objective learning started
+    the caller's ``evaluate`` returned), the rollouts spent, the residual learning started
     from and every improvement on the way."""
 
     reference: Primitive
@@ -102,12 +103,16 @@ class LearnedFeedforward(Generic[Outcome]):
     residual: np.ndarray
     outcome: Outcome
     rollouts: int
-    start_objective: float
+    start_residual: np.ndarray
     history: list[LearningStep] = field(default_factory=list)
 
     @property
     def objective(self) -> float:
         return float(np.linalg.norm(self.residual))
+
+    @property
+    def start_objective(self) -> float:
+        return float(np.linalg.norm(self.start_residual))
 
     @property
     def improved(self) -> bool:
@@ -163,8 +168,7 @@ def learn_feedforward(reference: Primitive,
         residual, outcome = measure(weights)
     else:
         residual, outcome = np.asarray(start[0], float), start[1]
-    best = LearnedFeedforward(reference, weights, residual, outcome, spent,
-                              float(np.linalg.norm(residual)))
+    best = LearnedFeedforward(reference, weights, residual, outcome, spent, residual)
     if not np.all(np.isfinite(residual)):
         return best  # nothing to differentiate from
     for _ in range(config.count):
@@ -194,7 +198,7 @@ def learn_feedforward(reference: Primitive,
         _, _, trial, r_t, o_t = min(tried, key=lambda c: c[0])
         best = LearnedFeedforward(corrected_reference(reference, trial, basis, omega_max,
                                                       max_angle),
-                                  trial, r_t, o_t, spent, best.start_objective, best.history)
+                                  trial, r_t, o_t, spent, best.start_residual, best.history)
         best.history.append(LearningStep(spent, best.objective,
                                          tuple(float(v) for v in best.residual),
                                          tuple(float(v) for v in best.weights)))
