@@ -14,7 +14,7 @@ from mjdrift.primitives.learning import (
 from mjdrift.primitives.primitive import Primitive
 
 CONFIG = LearningConfig(iterations=5, bases=4, probe_omega=5.0, probe_delta=0.03, damping=0.01,
-                        gap_scale=0.15)
+                        gap_scale=0.15, speed_scale=0.2)
 
 
 def _reference(samples: int = 50) -> Primitive:

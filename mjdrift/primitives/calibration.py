@@ -103,7 +103,12 @@ from mjdrift.params import (
     load_params,
     read_toml,
 )
-from mjdrift.primitives.learning import LearnedFeedforward, LearningConfig, learn_feedforward
+from mjdrift.primitives.learning import (
+    LearnedFeedforward,
+    LearningConfig,
+    hat_basis,
+    learn_feedforward,
+)
 from mjdrift.primitives.library import MAX_GRID_GAP
 from mjdrift.primitives.primitive import Primitive, displacement_from_poses, path_deviation
 from mjdrift.primitives.target import scaled_distance, target_for, target_radius
@@ -1020,15 +1025,23 @@ def _landing_gap(cal: _Calibration, rollout: _Rollout) -> float:
     return _real_primitive(cal, rollout).landing_gap(target_radius(cal.design.trajopt.target))
 
 
-def _learning_residual(cal: _Calibration, rollout: _Rollout) -> np.ndarray:
-    """Step 4b's residual of a rollout: the landing gap in ``gap_scale`` and the terminal
-    miss per (r, beta, V) in units of the acceptance tolerance (scaled); infinite for a
-    rollout acceptance refuses for its speed."""
-    acc, scale = cal.config.acceptance, np.asarray(cal.design.trajopt.scale, float)
+def _learning_residual(cal: _Calibration, rollout: _Rollout, reference: Primitive
+                       ) -> np.ndarray:
+    """Step 4b's residual of a rollout of ``reference`` (the kept rollout's, before any
+    correction): the landing gap in ``gap_scale``, the terminal miss per (r, beta, V) in units
+    of the acceptance tolerance (scaled), and the speed's deviation from the reference's over
+    the flip in ``speed_scale``, one mean per basis function (weighted by it: the flip keeps
+    the optimum's speed, which the corrections could otherwise trade for the landing);
+    infinite for a rollout acceptance refuses for its speed."""
+    acc, lc = cal.config.acceptance, cal.config.learning
+    scale = np.asarray(cal.design.trajopt.scale, float)
+    basis = hat_basis(reference.T, int(lc.bases))
     if rollout.min_speed < acc.min_speed:
-        return np.full(4, np.inf)
+        return np.full(4 + basis.shape[1], np.inf)
     miss = (rollout.terminal - cal.target) / scale / acc.tolerance
-    return np.concatenate([[_landing_gap(cal, rollout) / cal.config.learning.gap_scale], miss])
+    speed = (basis.T @ (rollout.tau[:reference.T, 2] - reference.tau[:, 2])) / basis.sum(axis=0)
+    return np.concatenate([[_landing_gap(cal, rollout) / lc.gap_scale], miss,
+                           speed / lc.speed_scale])
 
 
 def _learn(cal: _Calibration, guide: GuideOutcome, kept: _Rollout
@@ -1044,12 +1057,12 @@ def _learn(cal: _Calibration, guide: GuideOutcome, kept: _Rollout
             rollout = _rollout(reference, guide, cal.direction, cal.params, cal.config,
                                cal.design)
         except (GuideTimeout, SimulationError, _TrackingFailed):
-            return np.full(4, np.nan), None
-        return _learning_residual(cal, rollout), rollout
+            return np.array([np.nan]), None
+        return _learning_residual(cal, rollout, kept.reference), rollout
 
     return learn_feedforward(kept.reference, evaluate, cal.config.learning,
                              cal.params.drive.omega_max, cal.params.steering.max_angle,
-                             start=(_learning_residual(cal, kept), kept))
+                             start=(_learning_residual(cal, kept, kept.reference), kept))
 
 
 def _learning_info(cal: _Calibration, learned: LearnedFeedforward | None) -> dict[str, Any]:

@@ -54,6 +54,7 @@ class LearningConfig:
     probe_delta: float  # rad, finite-difference step of a steering weight
     damping: float  # Levenberg-Marquardt damping, in probe units
     gap_scale: float  # m, landing gap that weighs as much as the terminal tolerance
+    speed_scale: float  # m/s, speed deviation from the reference that weighs as much
 
     MAX_ITERATIONS = 10
 
@@ -65,7 +66,7 @@ class LearningConfig:
         if self.bases != int(self.bases) or not 2 <= self.bases <= 20:
             raise ParameterError(f"{where}.bases: must be a whole number in [2, 20], "
                                  f"got {self.bases}")
-        for name in ("probe_omega", "probe_delta", "gap_scale"):
+        for name in ("probe_omega", "probe_delta", "gap_scale", "speed_scale"):
             if not getattr(self, name) > 0:
                 raise ParameterError(f"{where}.{name}: must be > 0, got {getattr(self, name)}")
         if not self.damping >= 0:
