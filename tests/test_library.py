@@ -396,6 +396,22 @@ def test_every_shipped_primitive_starts_within_the_gap_goal(name):
         assert np.all(gap <= goal), (prim.direction, prim.grid_point, gap.tolist())
 
 
+@pytest.mark.parametrize("name", ["", "friction_0.8", "friction_1.2"])
+def test_every_shipped_primitive_lands_on_the_next_circle(name):
+    # The flips-issue's targets: every accepted flip within landing_gap_max of a circle
+    # touching the one it leaves (on the target drift's circle), the median within 0.10 m.
+    from mjdrift.primitives.calibration import load_calibration_config
+    from mjdrift.primitives.target import target_radius
+
+    bound = load_calibration_config().acceptance.landing_gap_max
+    library = load_library(ROOT / "primitives" / name, "real")
+    radius = target_radius(library.provenance["inputs"]["trajopt"]["target"])
+    gaps = [p.landing_gap(radius) for d in ("ccw_to_cw", "cw_to_ccw")
+            for p in library.primitives(d)]
+    assert max(abs(g) for g in gaps) <= bound
+    assert abs(float(np.median(gaps))) <= 0.10
+
+
 def test_the_first_sample_is_checked_in_the_recorded_metric(both_kinds):
     rel = "real/ccw_to_cw_r1.5_b-0.7_v1.9.json"
     doc = json.loads((both_kinds / rel).read_text())

@@ -6,8 +6,7 @@ import pytest
 from mjdrift.control.planner_variants import load_additions, planner_overlay, variant_overlay
 from mjdrift.params import ParameterError, load_params
 
-NAMES = ("dwell", "approach", "local_minimum", "fallback", "late_handover", "state_filter",
-         "rate_gain", "yaw_feedback")
+NAMES = ("dwell", "approach", "local_minimum", "fallback", "late_handover", "state_filter")
 
 
 def test_every_addition_is_listed_and_tuned_is_the_parameter_file():
@@ -30,10 +29,10 @@ def test_paper_switches_every_addition_off():
 
 
 def test_one_addition_off_or_on():
-    off = load_params(overlay=variant_overlay("tuned-yaw_feedback")).planner
-    assert off.tracking_yaw_gain == 0.0 and off.switch_at_minimum
-    on = load_params(overlay=variant_overlay("paper+yaw_feedback+dwell")).planner
-    assert on.tracking_yaw_gain == load_params().planner.tracking_yaw_gain
+    off = load_params(overlay=variant_overlay("tuned-state_filter")).planner
+    assert off.state_filter == 0.0 and off.switch_at_minimum
+    on = load_params(overlay=variant_overlay("paper+state_filter+dwell")).planner
+    assert on.state_filter == load_params().planner.state_filter
     assert on.dwell == load_params().planner.dwell and on.wait_for_settled
     assert not on.switch_at_minimum
 
