@@ -107,17 +107,27 @@ class DriveParams:
 @dataclass(frozen=True)
 class EstimationParams:
     # |value| <= these (a plausible bound, checked by build_section)
-    LIMITS: ClassVar[dict[str, float]] = {"accel_psd": 1e4, "yaw_accel_psd": 1e5}
+    LIMITS: ClassVar[dict[str, float]] = {
+        "accel_psd": 1e4, "yaw_accel_psd": 1e5, "model_accel_psd": 1e4,
+        "model_yaw_accel_psd": 1e5, "gyro_std": 10.0, "accel_std": 100.0}
 
-    accel_psd: float  # (m/s^2)^2 s
-    yaw_accel_psd: float  # (rad/s^2)^2 s
-    turn_coupling: float  # velocity turns at this times the yaw rate (0 constant velocity)
+    model_based: bool  # the design-model EKF (mjdrift.control.estimator); else the pose filter
+    latency_compensation: bool  # model EKF: a frame fused at its capture time
+    model_accel_psd: float  # (m/s^2)^2 s, model EKF: white acceleration per world axis
+    model_yaw_accel_psd: float  # (rad/s^2)^2 s, model EKF: white yaw acceleration
+    gyro_std: float  # rad/s, model EKF: gyro z against the world yaw rate
+    fuse_accel: bool  # model EKF: fuse the accelerometer's body x, y
+    accel_std: float  # m/s^2, model EKF: accelerometer against the model's acceleration
+    accel_psd: float  # (m/s^2)^2 s, pose filter
+    yaw_accel_psd: float  # (rad/s^2)^2 s, pose filter
+    turn_coupling: float  # pose filter: velocity turns at this times the yaw rate (0: CV)
 
     def validate(self, where: str) -> None:
         if not 0.0 <= self.turn_coupling <= 1.0:
             raise ParameterError(f"{where}.turn_coupling: must be in [0, 1], got "
                                  f"{self.turn_coupling}")
-        _positive(self, where, "accel_psd", "yaw_accel_psd")
+        _positive(self, where, "accel_psd", "yaw_accel_psd", "model_accel_psd",
+                  "model_yaw_accel_psd", "gyro_std", "accel_std")
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,6 @@
 """The project's drift environment: :mod:`mjdrift.sim.env`'s task with the project's target
-schedule (:mod:`mjdrift.control.schedule`) and drift start (:mod:`mjdrift.control.drift_start`).
+schedule (:mod:`mjdrift.control.schedule`), drift start (:mod:`mjdrift.control.drift_start`)
+and state estimator (:mod:`mjdrift.control.estimator`, with ``[estimation] model_based``).
 
 ``mjdrift.load(task) -> control.Environment`` is :func:`load`; the gymnasium ids
 (``mjdrift/Figure8-v0``, ...) are made by :func:`gym_environment`.
@@ -10,6 +11,7 @@ from __future__ import annotations
 from dm_control.rl import control
 
 from mjdrift.control.drift_start import SettledDriftStart
+from mjdrift.control.estimator import model_estimator_factory
 from mjdrift.control.schedule import target_schedule
 from mjdrift.params import Params, load_params
 from mjdrift.run_settings import MetricsConfig, load_metrics_config
@@ -62,7 +64,8 @@ def make_environment(task: str | Task, perturbation: Perturbation = sim_env.NOMI
         task, perturbation, noise=noise, seed=seed, start=start, time_limit=time_limit,
         laps=laps, params=params, settings=settings, record_frames=record_frames,
         sensing=sensing, schedule=target_schedule(task, params, settings),
-        drift_start=SettledDriftStart(task, params, settings))
+        drift_start=SettledDriftStart(task, params, settings),
+        estimator=model_estimator_factory(params) if params.estimation.model_based else None)
 
 
 def gym_environment(task: str = "figure8", render_mode: str | None = None,

@@ -6,15 +6,16 @@ reward and observation), and ``control.Environment`` steps them at the control p
 (``params.toml [sim] control_dt``, 10 ms). What the task does not decide reaches it through
 small interfaces, given by whoever builds the environment (:func:`make_environment`; the
 project's composition is :func:`mjdrift.control.environment.load`): a :class:`Schedule` of
-the target, a :data:`DriftStart` and a :class:`~mjdrift.sim.recorder.Recorder`.
+the target, a :data:`DriftStart`, a :class:`~mjdrift.sim.recorder.Recorder` and the sensor's
+:data:`~mjdrift.sim.estimation.EstimatorFactory`.
 
 Action: ``(delta, omega)``, front wheel angle (rad, + left) and wheel rotational speed (rad/s),
 within the actuator limits; values outside them are saturated as the servo and ESC would.
 
 Observation (what a controller may use; the true state only without ``noise``):
 
-- ``state`` (6,): (x, y, psi, xdot, ydot, psidot), world frame, CoM; under ``noise`` the
-  Kalman-filter estimate from noisy motion-capture poses (as on the paper's car);
+- ``state`` (6,): (x, y, psi, xdot, ydot, psidot), world frame, CoM; under a pose sensing
+  profile the estimate from its noisy motion-capture poses and IMU (as on the paper's car);
 - ``reduced`` (3,): (r, beta, V) of ``state``;
 - ``errors`` (3,): (e_slip, e_pos, e_dir) of ``state`` against the current target circle;
 - ``target`` (4,): the target circle's centre x, y (m), radius (m) and reference sideslip
@@ -48,7 +49,7 @@ from mjdrift.params import Params, load_params
 from mjdrift.run_settings import MetricsConfig, load_metrics_config
 from mjdrift.sensing import SensingProfile, resolve
 from mjdrift.sim.car import Car, StartState
-from mjdrift.sim.estimation import Sensor
+from mjdrift.sim.estimation import EstimatorFactory, Sensor
 from mjdrift.sim.physics import SCENE_FILE, CarPhysics, Perturbation, SimulationError
 from mjdrift.sim.recorder import LapCounter, Recorder
 from mjdrift.tasks import Task, load_task
@@ -130,11 +131,13 @@ class DriftTask(control.Task):
                  laps: int | None = None, max_time: float | None = None,
                  sensing: str | SensingProfile | None = None,
                  schedule: ScheduleFactory | None = None,
-                 drift_start: DriftStart | None = None, recorder: Recorder | None = None):
+                 drift_start: DriftStart | None = None, recorder: Recorder | None = None,
+                 estimator: EstimatorFactory | None = None):
         super().__init__()
         check_episode(start, laps, max_time, drift_start is not None)
         self.task, self.params, self.settings = task, params, settings
-        self.sensor = Sensor(params.estimation, params.sim.control_dt, noise, seed, sensing)
+        self.sensor = Sensor(params.estimation, params.sim.control_dt, noise, seed, sensing,
+                             estimator)
         self.noise, self.start, self.laps, self.max_time = self.sensor.noise, start, laps, \
             max_time
         self.schedule, self.drift_start, self.recorder = schedule, drift_start, recorder
@@ -166,9 +169,10 @@ class DriftTask(control.Task):
             car.place(self.start if isinstance(self.start, StartState)
                       else StartState(self.task.start))
         self.sensor.attach(physics)
-        self.sensor.reset(car.state)
+        self.sensor.reset(car.state, car.command)
         # Bound once: they run every control step.
         self._hold, self._checked, self._sense = car.hold, car.checked_state, self.sensor.update
+        self._send = self.sensor.send
         self._version, self._sensed_for = 0, None  # _version counts the sensed states
         self._schedule = self.schedule(drift) if self.schedule is not None else None
         self.mode = self._schedule.mode if self._schedule is not None else "entry"
@@ -219,6 +223,7 @@ class DriftTask(control.Task):
                 self.failure = time_limit_reason(self.max_time, self.laps, laps)
                 self.timed_out = True
         self._hold(delta, omega)
+        self._send(self.car.command)  # the estimator's model input: the command as held
 
     def after_step(self, physics: CarPhysics) -> None:
         """Check the new state (a failure ends the episode) and sense it."""
@@ -286,11 +291,13 @@ def make_environment(task: str | Task, perturbation: Perturbation = NOMINAL, *,
                      sensing: str | SensingProfile | None = None,
                      schedule: ScheduleFactory | None = None,
                      drift_start: DriftStart | None = None, record_frames: bool = False,
-                     scene: Path = SCENE_FILE) -> control.Environment:
+                     scene: Path = SCENE_FILE,
+                     estimator: EstimatorFactory | None = None) -> control.Environment:
     """The environment of ``task`` (a built-in name, a task file or a
     :class:`~mjdrift.tasks.Task`) on the car of ``params`` (default: the packaged
     ``params.toml``) with ``perturbation`` (delay in s) and the task's ``schedule`` and
-    ``drift_start`` (see :class:`DriftTask`). With ``laps`` or ``record_frames`` the task
+    ``drift_start`` (see :class:`DriftTask`), ``estimator`` the sensor's (see
+    :class:`~mjdrift.sim.estimation.Sensor`). With ``laps`` or ``record_frames`` the task
     gets a recorder (:func:`mjdrift.run` attaches its own): it counts the laps and with
     ``record_frames`` keeps qpos at the video rate. ``time_limit`` (s) ends an episode (None:
     unlimited).
@@ -305,7 +312,7 @@ def make_environment(task: str | Task, perturbation: Perturbation = NOMINAL, *,
     drift_task = DriftTask(task, params, settings, noise=noise,
                            seed=0 if seed is None else seed, start=start, laps=laps,
                            max_time=time_limit, sensing=sensing, schedule=schedule,
-                           drift_start=drift_start,
+                           drift_start=drift_start, estimator=estimator,
                            recorder=recorder_for(task, settings, record_frames)
                            if laps is not None or record_frames else None)
     # The task's time limit judges the episode (a failure with its reason); the

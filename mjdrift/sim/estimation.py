@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import collections
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Protocol
 
 import numpy as np
 
@@ -349,32 +350,109 @@ class PoseKalmanFilter:
         return a, b, c
 
 
+def checked_vector(values: Sequence[float] | np.ndarray, n: int, name: str
+                   ) -> tuple[float, ...]:
+    """``values`` as ``n`` finite floats; ValueError naming ``name`` otherwise (a non-finite
+    input must never enter a filter's state: it would poison every later estimate)."""
+    try:
+        out = tuple(float(v) for v in values)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be {n} finite numbers, got {values!r}") from None
+    if len(out) != n:
+        raise ValueError(f"{name} must be {n} finite numbers, got {values!r}")
+    if not all(math.isfinite(v) for v in out):
+        raise ValueError(f"{name} is not finite: {out!r}")
+    return out
+
+
+class Estimator(Protocol):
+    """What the :class:`Sensor` asks of a state estimator (world frame, CoM; SI units): the
+    full state (x, y, psi, xdot, ydot, psidot) and its covariance from the frames and IMU
+    readings of one episode, one :meth:`step` per control period."""
+
+    def reset(self, state: Sequence[float], command: Sequence[float]) -> None:
+        """Start at the known true full ``state`` with ``command`` (delta, omega) held."""
+
+    def send(self, command: Sequence[float]) -> None:
+        """The command (delta, omega) sent at the present sample (after its :meth:`step`)."""
+
+    def step(self, frame: Sequence[float] | None, age: float,
+             imu: Sequence[float] | None) -> np.ndarray:
+        """One period on with the pose ``frame`` (None: none arrived) captured ``age`` s ago
+        and the IMU reading (gyro xyz, accelerometer xyz; None: no IMU); the state."""
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """The state's covariance (6x6)."""
+
+
+# (profile, control period s, physics or None) -> the episode's estimator; given by whoever
+# builds the environment (the project's: mjdrift.control.estimator.model_estimator_factory).
+EstimatorFactory = Callable[..., Estimator]
+
+
+class PoseFilterEstimator:
+    """:class:`PoseKalmanFilter` as an :class:`Estimator`: each frame taken as current, the
+    gyro's yaw rate fused with the profile's white noise per sample (the estimator before the
+    model-based one, ``[estimation] model_based = false``)."""
+
+    def __init__(self, params: EstimationParams, dt: float, capture) -> None:
+        self._filter = PoseKalmanFilter(params, dt, capture)
+        self._gyro_std = capture.gyro_noise_density / math.sqrt(dt) if capture.imu else 0.0
+
+    def reset(self, state: Sequence[float], command: Sequence[float] = (0.0, 0.0)) -> None:
+        self._filter.reset(state[:3], state[3:])
+
+    def send(self, command: Sequence[float]) -> None:
+        pass  # a pose filter does not use the commands
+
+    def step(self, frame, age: float = 0.0, imu=None) -> np.ndarray:
+        f = self._filter
+        state = f.update(frame) if frame is not None else f.predict()
+        if imu is not None:
+            state = f.correct_yaw_rate(float(imu[2]), self._gyro_std)
+        return state
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """Diagonal: the per-axis filters' cross terms between axes are zero, their
+        position-rate terms left out."""
+        return np.diag(self._filter.std ** 2)
+
+
 
 class Sensor:
     """What is known of the car: :attr:`state`, the true full state (x, y, psi, xdot, ydot,
     psidot) of the last sample (world frame, CoM, floats), and what a controller sees of it,
     :attr:`measured`: the true state, or under a pose ``profile``
     (:class:`mjdrift.sensing.SensingProfile`; ``noise`` without one: ``degraded``) the
-    Kalman estimate (:attr:`estimate`, else None) from noisy poses. The noise is drawn from a
-    generator seeded with ``seed`` (:meth:`reseed` restarts it), three normals per captured
-    frame, dropped or not; the dropped frames from a second generator seeded with
-    ``[seed, 1]``, so the pose noise of a seed is the same with or without drops.
+    estimate (:attr:`estimate`, else None; :attr:`covariance` its 6x6 covariance) of the
+    episode's :class:`Estimator`: made by ``estimator`` (an :data:`EstimatorFactory`; the
+    project's composition gives the model-based one of :mod:`mjdrift.control.estimator`),
+    else the :class:`PoseFilterEstimator`. The noise is drawn from a generator seeded with
+    ``seed`` (:meth:`reseed` restarts it), three normals per captured frame, dropped or not;
+    the dropped frames from a second generator seeded with ``[seed, 1]``, so the pose noise of
+    a seed is the same with or without drops.
 
     A pose profile's frames arrive at ``rate_hz`` from the episode's start (the capture clock
     starts with the episode: at the control rate one frame arrives with each control step),
     each the pose the car had ``latency_ms`` before it arrived (interpolated linearly between
     the two control samples around that time; before the start, the start pose). At each
-    control step the filter is corrected with the newest frame that arrived, as if it were
-    current (no delay compensation: the estimate lags by the latency). A step with no new
-    frame (dropped, or the capture slower than the control) only predicts.
+    control step the estimator gets the newest frame that arrived and its age (the latency,
+    plus the time since its arrival when the capture is slower than the control), or None
+    (dropped, or no new frame), and the IMU's reading. :meth:`send` passes the command sent
+    on to the estimator.
     """
 
     def __init__(self, params: EstimationParams, dt: float, noise: bool = False,
-                 seed: int = 0, profile=None) -> None:
+                 seed: int = 0, profile=None, estimator: EstimatorFactory | None = None
+                 ) -> None:
         from mjdrift.sensing import resolve
 
         self.profile = resolve(profile, noise)
         self.params, self.dt, self.noise = params, dt, self.profile.estimated
+        self._factory = estimator
+        self._physics = None
         if self.noise:
             # The measurement noise is the profile's, the filter's process noise params.toml's.
             rate, latency = self.profile.rate_hz, self.profile.latency_ms / 1000.0
@@ -391,21 +469,22 @@ class Sensor:
         self.frames = self.dropped = 0  # frames captured / lost in the episode
         self.imu: np.ndarray | None = None  # last IMU reading: gyro (rad/s), accel (m/s^2)
         self._imu_adr: tuple[int, int] | None = None
+        self._estimator: Estimator | None = None
         self.reseed(seed)
 
     def reseed(self, seed: int) -> None:
-        """A new noise generator seeded with ``seed`` and a new filter."""
+        """A new noise generator seeded with ``seed`` (the estimator is new each episode)."""
         self.seed = seed
         self.rng = np.random.default_rng(seed)
         if self.noise:
             self._noise = PoseNoise(self.profile, self.rng)
-            self._filter = PoseKalmanFilter(self.params, self.dt, self.profile)
             self._drops = np.random.default_rng([seed, 1])
             self._imu_rng = np.random.default_rng([seed, 2])
 
     def attach(self, physics) -> None:
-        """Read the IMU of ``physics`` (a :class:`~mjdrift.sim.physics.CarPhysics` built with
-        ``imu=True``) from now on; without an IMU profile nothing happens."""
+        """The episode's car: its platform for the estimator and, under an IMU profile, its
+        IMU (``physics`` a :class:`~mjdrift.sim.physics.CarPhysics` built with ``imu=True``)."""
+        self._physics = physics
         if not (self.noise and self.profile.imu):
             return
         from mjdrift.sim.physics import IMU_ACCEL, IMU_GYRO
@@ -418,11 +497,15 @@ class Sensor:
                              f"build the physics with imu=True") from None
         self._imu_data, self._imu_adr = physics.raw_data, adr
 
-    def reset(self, state: Sequence[float]) -> None:
-        """Start from the known true full state ``state`` (the episode's start)."""
+    def reset(self, state: Sequence[float], command: Sequence[float] = (0.0, 0.0)) -> None:
+        """Start from the known true full state ``state`` (the episode's start) with
+        ``command`` (delta, omega) held in the actuators."""
         self.state, self._true = state, None
         if self.noise:
-            self._filter.reset(state[:3], state[3:])
+            self._estimator = (self._factory(self.profile, self.dt, self._physics)
+                               if self._factory is not None
+                               else PoseFilterEstimator(self.params, self.dt, self.profile))
+            self._estimator.reset(state, command)
             self.estimate = np.array(state)
             self._step, self._last_frame = 0, 0  # frame 0: the known start
             self._poses = collections.deque([(0.0, tuple(state[:3]))], maxlen=self._keep)
@@ -438,6 +521,18 @@ class Sensor:
                 self._imu_bias = np.zeros(6)
                 self.imu = None
 
+    def send(self, command: Sequence[float]) -> None:
+        """The command (delta, omega) sent after the last sample (saturated): the estimator's
+        model input. Nothing without estimation."""
+        if self._estimator is not None and self.noise:
+            self._estimator.send(command)
+
+    @property
+    def covariance(self) -> np.ndarray | None:
+        """The estimate's covariance (6x6, world frame; m, rad, m/s, rad/s), None without
+        estimation."""
+        return None if self.estimate is None else self._estimator.covariance
+
     def update(self, state: Sequence[float]) -> None:
         """Sense the true full state ``state`` of a new sample."""
         self.state, self._true = state, None
@@ -446,7 +541,7 @@ class Sensor:
         if self._direct:
             self.frames += 1
             noisy_pose = self._noise.measure(state[:3])
-            self.estimate = np.asarray(self._filter.update(noisy_pose), dtype=float)
+            self.estimate = np.asarray(self._estimator.step(noisy_pose, 0.0, None), dtype=float)
             return
         self._step += 1
         t = self._step * self.dt
@@ -454,17 +549,16 @@ class Sensor:
         # The newest frame that has arrived: frame k arrives at k * period, captured
         # latency before.
         k = int(math.floor(t / self._period + 1e-9))
-        pose = None
+        pose, age = None, 0.0
         if k > self._last_frame:
             for _ in range(k - self._last_frame - 1):  # frames between control steps: unused
                 self._capture(None)
             self._last_frame = k
-            pose = self._capture(self._pose_at(k * self._period - self._latency))
-        self.estimate = np.asarray(self._filter.update(pose) if pose is not None
-                                   else self._filter.predict(), dtype=float)
-        if self.profile.imu:
-            self.estimate = np.asarray(self._filter.correct_yaw_rate(
-                float(self._read_imu()[2]), float(self._imu_std[2])), dtype=float)
+            arrived = k * self._period
+            pose = self._capture(self._pose_at(arrived - self._latency))
+            age = t - arrived + self._latency
+        imu = self._read_imu() if self.profile.imu else None
+        self.estimate = np.asarray(self._estimator.step(pose, age, imu), dtype=float)
 
     def _read_imu(self) -> np.ndarray:
         """The IMU's noisy reading (gyro xyz rad/s, accelerometer xyz m/s^2, chassis frame):
