@@ -109,12 +109,18 @@ class EstimationParams:
     # |value| <= these (a plausible bound, checked by build_section)
     LIMITS: ClassVar[dict[str, float]] = {
         "accel_psd": 1e4, "yaw_accel_psd": 1e5, "model_accel_psd": 1e4,
-        "model_yaw_accel_psd": 1e5, "gyro_std": 10.0, "accel_std": 100.0}
+        "model_yaw_accel_psd": 1e5, "gyro_std": 10.0, "accel_std": 100.0,
+        "model_bias_psd": 1e4, "model_yaw_bias_psd": 1e5, "initial_bias_std": 100.0,
+        "initial_yaw_bias_std": 1000.0}
 
     model_based: bool  # the design-model EKF (mjdrift.control.estimator); else the pose filter
     latency_compensation: bool  # model EKF: a frame fused at its capture time
     model_accel_psd: float  # (m/s^2)^2 s, model EKF: white acceleration per world axis
     model_yaw_accel_psd: float  # (rad/s^2)^2 s, model EKF: white yaw acceleration
+    model_bias_psd: float  # (m/s^2)^2 / s, model EKF: random walk of the acceleration bias
+    model_yaw_bias_psd: float  # (rad/s^2)^2 / s, model EKF: random walk of the yaw bias
+    initial_bias_std: float  # m/s^2, model EKF: acceleration bias std at the start
+    initial_yaw_bias_std: float  # rad/s^2, model EKF: yaw-acceleration bias std at the start
     gyro_std: float  # rad/s, model EKF: gyro z against the world yaw rate
     fuse_accel: bool  # model EKF: fuse the accelerometer's body x, y
     accel_std: float  # m/s^2, model EKF: accelerometer against the model's acceleration
@@ -127,7 +133,8 @@ class EstimationParams:
             raise ParameterError(f"{where}.turn_coupling: must be in [0, 1], got "
                                  f"{self.turn_coupling}")
         _positive(self, where, "accel_psd", "yaw_accel_psd", "model_accel_psd",
-                  "model_yaw_accel_psd", "gyro_std", "accel_std")
+                  "model_yaw_accel_psd", "gyro_std", "accel_std", "model_bias_psd",
+                  "model_yaw_bias_psd", "initial_bias_std", "initial_yaw_bias_std")
 
 
 @dataclass(frozen=True)

@@ -1,15 +1,21 @@
 """The drift estimator: an extended Kalman filter on the design model, fusing what the sensing
 profile provides.
 
-State (world frame, CoM; m, rad, m/s, rad/s): X = (x, y, psi, xdot, ydot, psidot), psi kept
-unwrapped (reported wrapped to (-pi, pi]), with its covariance P (6x6).
+State (world frame, CoM; m, rad, m/s, rad/s): (x, y, psi, xdot, ydot, psidot), psi kept
+unwrapped (reported wrapped to (-pi, pi]), with its covariance (6x6), and three model-error
+states: the bias of the model's acceleration (body x, y; m/s^2) and yaw acceleration (rad/s^2),
+random walks of PSD ``model_bias_psd`` / ``model_yaw_bias_psd``. Without them a model that is
+a few per cent off the car (its grip, its drag) pulls the velocity towards where the model
+would be consistent: measured, a 0.03 m/s speed bias and a 0.02-0.03 rad sideslip bias that
+cost the landings more than the smaller noise gained.
 
 Process model: the design model (:func:`mjdrift.design.bicycle.full_dynamics`, the library's
 bicycle) driven by the commands already sent, passed through the actuators' transport delay and
 first-order lags (the :class:`~mjdrift.control.delay.DelayPredictor`'s actuator estimate), one
 RK4 step per control period (or part of one) with its Jacobian; white acceleration of PSD
 ``[estimation] model_accel_psd`` per world axis and yaw acceleration of PSD
-``model_yaw_accel_psd`` cover what the model gets wrong (grip, roll, vibration). A pose-only
+``model_yaw_accel_psd`` cover what the model gets wrong from step to step (vibration), the
+bias states what it gets wrong for longer (grip, roll, drag). A pose-only
 car knows its commands: this model predicts the centripetal acceleration and the sideslip's flip
 in a transition that a constant-velocity model must take as noise.
 
@@ -50,6 +56,7 @@ from mjdrift.sim.estimation import (
 )
 
 _EPS_T = 1e-9  # s, times closer than this are the same instant
+N = 9  # filter states: the full state (6) and the model-error states (3)
 
 
 @dataclass(frozen=True)
@@ -119,6 +126,7 @@ class ModelEstimator:
         self._fuse_accel = params.fuse_accel
         self._compensate = params.latency_compensation
         self._q = (params.model_accel_psd, params.model_accel_psd, params.model_yaw_accel_psd)
+        self._q_bias = (params.model_bias_psd, params.model_bias_psd, params.model_yaw_bias_psd)
         # History: the oldest checkpoint needed is one before a frame latency + a capture
         # period old (a frame after a dropped one).
         period = 1.0 / capture.rate_hz if capture.rate_hz > 0 else dt
@@ -126,10 +134,10 @@ class ModelEstimator:
         step_fn, accel_fn = _model_functions(bicycle)
         # CasADi through preallocated buffers: a plain call spends ~80 us converting its
         # arguments, the evaluation itself ~20 us.
-        self._step_in, self._step_out = np.zeros(9), np.zeros(42)
+        self._step_in, self._step_out = np.zeros(N + 3), np.zeros(N + N * N)
         self._step_eval = _bind(step_fn, self._step_in, self._step_out)
-        self._acc_in, self._acc_out = np.zeros(10), np.zeros(14)
-        self._acc_in[8:10] = platform.imu_offset
+        self._acc_in, self._acc_out = np.zeros(N + 4), np.zeros(2 + 2 * N)
+        self._acc_in[N + 2:N + 4] = platform.imu_offset
         self._acc_eval = _bind(accel_fn, self._acc_in, self._acc_out)
         self._actuators: DelayPredictor | None = None
         self._hist: deque[_Checkpoint] = deque(maxlen=self._keep)
@@ -140,10 +148,12 @@ class ModelEstimator:
         """Start at the known full ``state`` (x, y, psi, xdot, ydot, psidot) with ``command``
         (delta, omega) held in the actuators; position and yaw variance the measurement's,
         velocity std ``DEFAULT_VELOCITY_STD``."""
-        X = np.array(checked_vector(state, 6, "state"))
+        X = np.array([*checked_vector(state, 6, "state"), 0.0, 0.0, 0.0])
         command = checked_vector(command, 2, "command")
         P = np.diag([self._R_pose[0, 0], self._R_pose[1, 1], self._R_pose[2, 2],
-                     *(s * s for s in DEFAULT_VELOCITY_STD)])
+                     *(s * s for s in DEFAULT_VELOCITY_STD),
+                     *(self.params.initial_bias_std ** 2 for _ in range(2)),
+                     self.params.initial_yaw_bias_std ** 2])
         self._actuators = DelayPredictor(self.platform.delay, self.dt, 0.0, command,
                                          time_constants=self.platform.time_constants)
         self._hist.clear()
@@ -211,14 +221,19 @@ class ModelEstimator:
     @property
     def state(self) -> np.ndarray:
         """(x, y, psi, xdot, ydot, psidot) now, psi wrapped to (-pi, pi] (m, rad, m/s, rad/s)."""
-        X = self._hist[-1].X.copy()
+        X = self._hist[-1].X[:6].copy()
         X[2] = wrap_angle(float(X[2]))
         return X
 
     @property
     def covariance(self) -> np.ndarray:
         """The state's covariance now (6x6, symmetric positive definite), a copy."""
-        return self._hist[-1].P.copy()
+        return self._hist[-1].P[:6, :6].copy()
+
+    @property
+    def model_bias(self) -> np.ndarray:
+        """The model-error states now: acceleration bias body x, y (m/s^2), yaw (rad/s^2)."""
+        return self._hist[-1].X[6:].copy()
 
     @property
     def yaw_unwrapped(self) -> float:
@@ -234,16 +249,16 @@ class ModelEstimator:
     def _predict(self, X: np.ndarray, P: np.ndarray, u, h: float):
         """X, P propagated ``h`` s by the design model with input ``u`` (delta, omega)."""
         buf = self._step_in
-        buf[:6] = X
-        buf[6], buf[7] = u
-        buf[8] = h
+        buf[:N] = X
+        buf[N], buf[N + 1] = u
+        buf[N + 2] = h
         self._step_eval()
         out = self._step_out
         if np.all(np.isfinite(out)):
-            Xn = out[:6].copy()
-            A = out[6:].reshape(6, 6, order="F")  # CasADi stores column-major
+            Xn = out[:N].copy()
+            A = out[N:].reshape(N, N, order="F")  # CasADi stores column-major
         else:  # outside the model's reach: constant velocity for this step
-            A = np.eye(6)
+            A = np.eye(N)
             A[0, 3] = A[1, 4] = A[2, 5] = h
             Xn = A @ X
         Pn = A @ P @ A.T
@@ -254,13 +269,15 @@ class ModelEstimator:
             Pn[k, k + 3] += q * h2
             Pn[k + 3, k] += q * h2
             Pn[k + 3, k + 3] += q * h
+        for k, q in enumerate(self._q_bias):
+            Pn[6 + k, 6 + k] += q * h
         return Xn, Pn
 
     def _correct_pose(self, X: np.ndarray, P: np.ndarray, z: tuple[float, float, float]):
         innovation = np.array([z[0] - X[0], z[1] - X[1], wrap_angle(z[2] - float(X[2]))])
         S = P[:3, :3] + self._R_pose
         K = np.linalg.solve(S, P[:3, :]).T  # P H^T S^-1 with H = [I 0]
-        A = np.eye(6)
+        A = np.eye(N)
         A[:, :3] -= K
         # Joseph form: P stays symmetric positive definite with the tiny floor R.
         return X + K @ innovation, _sym(A @ P @ A.T + K @ self._R_pose @ K.T)
@@ -272,22 +289,22 @@ class ModelEstimator:
         s = P[5, 5] + self._gyro_var
         K = P[:, 5] / s
         X = X + K * (imu[2] - X[5])
-        A = np.eye(6)
+        A = np.eye(N)
         A[:, 5] -= K
         P = _sym(A @ P @ A.T + self._gyro_var * np.outer(K, K))
         if not self._fuse_accel:
             return X, P
         buf = self._acc_in
-        buf[:6] = X
-        buf[6], buf[7] = u
+        buf[:N] = X
+        buf[N], buf[N + 1] = u
         self._acc_eval()
         out = self._acc_out
         if not np.all(np.isfinite(out)):
             return X, P
-        H = out[2:].reshape(2, 6, order="F")
+        H = out[2:].reshape(2, N, order="F")
         S = H @ P @ H.T + self._R_accel
         K = np.linalg.solve(S, H @ P).T
-        A = np.eye(6) - K @ H
+        A = np.eye(N) - K @ H
         return (X + K @ (imu[3:5] - out[:2]),
                 _sym(A @ P @ A.T + K @ self._R_accel @ K.T))
 
@@ -307,34 +324,43 @@ def _bind(fn, arg: np.ndarray, res: np.ndarray):
 
 @functools.lru_cache(maxsize=8)
 def _model_functions(p):
-    """CasADi functions of the design model ``p``: the step ``[X, u, h] -> [X_next,
-    vec(dX_next/dX)]`` (RK4 over h s, input held) and the accelerometer
-    ``[X, u, dx, dy] -> [f (2), vec(df/dX)]``: the body-frame specific force (m/s^2) at an IMU
-    (dx, dy) m from the CoM, gravity left out (the chassis stays level in the model)."""
+    """CasADi functions of the design model ``p`` on the filter state (the full state and the
+    model-error states b: body x, y acceleration and yaw acceleration): the step
+    ``[X, u, h] -> [X_next, vec(dX_next/dX)]`` (RK4 over h s, input held) and the
+    accelerometer ``[X, u, dx, dy] -> [f (2), vec(df/dX)]``: the body-frame specific force
+    (m/s^2) at an IMU (dx, dy) m from the CoM, gravity left out (the model's chassis is level)."""
     import casadi as ca
 
     from mjdrift.design.bicycle import full_dynamics
 
-    z = ca.SX.sym("z", 9)
-    X, u, h = z[:6], z[6:8], z[8]
-    k1 = full_dynamics(X, u, p)
-    k2 = full_dynamics(X + 0.5 * h * k1, u, p)
-    k3 = full_dynamics(X + 0.5 * h * k2, u, p)
-    k4 = full_dynamics(X + h * k3, u, p)
-    Xn = X + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-    step = ca.Function("estimator_step", [z],
-                       [ca.vertcat(Xn, ca.reshape(ca.jacobian(Xn, X), 36, 1))])
+    def dynamics(X, u):
+        d = full_dynamics(X[:6], u, p)
+        c, s = ca.cos(X[2]), ca.sin(X[2])
+        bx, by = X[6], X[7]  # body frame: a grip or drag error turns with the car
+        return ca.vertcat(d[:3], d[3] + c * bx - s * by, d[4] + s * bx + c * by,
+                          d[5] + X[8], 0.0, 0.0, 0.0)
 
-    w = ca.SX.sym("w", 10)
-    Xa, ua, dx, dy = w[:6], w[6:8], w[8], w[9]
-    d = full_dynamics(Xa, ua, p)
+    z = ca.SX.sym("z", N + 3)
+    X, u, h = z[:N], z[N:N + 2], z[N + 2]
+    k1 = dynamics(X, u)
+    k2 = dynamics(X + 0.5 * h * k1, u)
+    k3 = dynamics(X + 0.5 * h * k2, u)
+    k4 = dynamics(X + h * k3, u)
+    Xn = X + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+    # Dense outputs: the buffer evaluation writes the nonzeros only, and the Jacobian is sparse.
+    step = ca.Function("estimator_step", [z], [ca.densify(
+        ca.vertcat(Xn, ca.reshape(ca.jacobian(Xn, X), N * N, 1)))])
+
+    w = ca.SX.sym("w", N + 4)
+    Xa, ua, dx, dy = w[:N], w[N:N + 2], w[N + 2], w[N + 3]
+    d = dynamics(Xa, ua)
     c, s = ca.cos(Xa[2]), ca.sin(Xa[2])
     ax, ay = c * d[3] + s * d[4], -s * d[3] + c * d[4]  # CoM acceleration, body frame
     r, rdot = Xa[5], d[5]
     # The IMU's point on the rigid body: centripetal -r^2 d and tangential rdot x d.
     f = ca.vertcat(ax - r * r * dx - rdot * dy, ay - r * r * dy + rdot * dx)
-    accel = ca.Function("estimator_accel", [w],
-                        [ca.vertcat(f, ca.reshape(ca.jacobian(f, Xa), 12, 1))])
+    accel = ca.Function("estimator_accel", [w], [ca.densify(
+        ca.vertcat(f, ca.reshape(ca.jacobian(f, Xa), 2 * N, 1)))])
     return step, accel
 
 
