@@ -290,3 +290,187 @@ def test_the_sensor_sees_the_truth_or_a_reproducible_estimate():
     noisy.reseed(4)
     assert run(noisy) == first
     assert noisy.true.tolist() == [0.54, -0.2, 1.0, 1.0, 0.5, 2.0]  # the truth is kept
+
+
+# --- the design-model estimator (mjdrift.control.estimator) ---------------------------------
+
+from mjdrift.control.estimator import ModelEstimator, Platform  # noqa: E402
+from mjdrift.design.bicycle import drift_equilibrium, load_bicycle  # noqa: E402
+from mjdrift.sim.estimation import PoseFilterEstimator  # noqa: E402
+
+# The test car's actuators: params.toml's delays and lags, an IMU at the CoM.
+PLATFORM = Platform(delay=(0.01, 0.01), time_constants=(0.03, 0.05))
+
+
+@pytest.fixture(scope="module")
+def bicycle():
+    return load_bicycle()
+
+
+@pytest.fixture(scope="module")
+def steady(bicycle):
+    """A steady counter-clockwise drift of the design model: sideslip -1 rad at 1.9 m/s."""
+    return drift_equilibrium(bicycle, -1.0, V=1.9)
+
+
+def drift_truth(eq, t: float) -> np.ndarray:
+    """The full state on the steady drift's circle (centre at the origin) at t (s)."""
+    phi = eq.r * t
+    course = phi + math.pi / 2  # counter-clockwise: the velocity leads the radius by pi/2
+    return np.array([eq.radius * math.cos(phi), eq.radius * math.sin(phi), course - eq.beta,
+                     eq.V * math.cos(course), eq.V * math.sin(course), eq.r])
+
+
+def specific_force(eq, state: np.ndarray) -> tuple[float, float]:
+    """Body-frame (x, y) acceleration of the circle (the velocity turning at r), m/s^2."""
+    ax, ay = -eq.r * state[4], eq.r * state[3]
+    c, s = math.cos(state[2]), math.sin(state[2])
+    return c * ax + s * ay, -s * ax + c * ay
+
+
+def drive(estimator, eq, capture, *, latency: float = 0.0, seconds: float = 4.0,
+          accel_std: float | None = None, seed: int = 0) -> np.ndarray:
+    """Run ``estimator`` on the steady drift with ``capture``'s pose noise, frames
+    ``latency`` s old, an IMU (gyro, accelerometer of std ``accel_std``) if given; rows
+    (t, position error m, sideslip error rad, yaw-rate error rad/s)."""
+    rng = np.random.default_rng(seed)
+    std = np.array([capture.pos_noise_std] * 2 + [capture.yaw_noise_std])
+    estimator.reset(drift_truth(eq, 0.0), (eq.delta, eq.omega))
+    rows = []
+    for k in range(1, int(round(seconds / DT)) + 1):
+        t = k * DT
+        truth = drift_truth(eq, t)
+        estimator.send((eq.delta, eq.omega))
+        imu = None
+        if accel_std is not None:
+            fx, fy = specific_force(eq, truth)
+            imu = [0.0, 0.0, eq.r + 2e-3 * rng.standard_normal(),
+                   fx + accel_std * rng.standard_normal(),
+                   fy + accel_std * rng.standard_normal(), 9.81]
+        frame = drift_truth(eq, t - latency)[:3] + std * rng.standard_normal(3)
+        s = estimator.step(frame, latency, imu)
+        beta_error = wrap_angle((math.atan2(s[4], s[3]) - s[2])
+                                - (math.atan2(truth[4], truth[3]) - truth[2]))
+        rows.append((t, math.hypot(s[0] - truth[0], s[1] - truth[1]), beta_error,
+                     s[5] - truth[5]))
+    return np.array(rows)
+
+
+def rms_after(rows: np.ndarray, column: int, t0: float = 1.0) -> float:
+    keep = rows[:, 0] > t0
+    return float(np.sqrt(np.mean(rows[keep, column] ** 2)))
+
+
+def test_latency_compensation_recovers_the_delayed_pose(est, bicycle, steady):
+    # Frames 25 ms old on the drift circle (1.9 m/s): taken as current they put the estimate
+    # 48 mm behind; fused at their capture time and replayed to now, about 1 mm (measured
+    # 1.2 mm against 47.6 mm, the pose filter 47.6 mm; sideslip 0.009, 0.008, 0.038 rad).
+    capture = dataclasses.replace(profile("mocap"), latency_ms=25.0, drop_probability=0.0)
+    compensated = drive(ModelEstimator(est, DT, capture, bicycle, PLATFORM), steady, capture,
+                        latency=0.025)
+    as_current = drive(ModelEstimator(dataclasses.replace(est, latency_compensation=False),
+                                      DT, capture, bicycle, PLATFORM), steady, capture,
+                       latency=0.025)
+    pose_filter = drive(PoseFilterEstimator(est, DT, capture), steady, capture, latency=0.025)
+    assert rms_after(compensated, 1) < 0.003
+    assert rms_after(compensated, 1) < 0.1 * rms_after(as_current, 1)
+    assert rms_after(compensated, 1) < 0.1 * rms_after(pose_filter, 1)
+    # the velocity is no worse for it; the pose filter's sideslip lags the turning velocity
+    assert rms_after(compensated, 2) < 1.3 * rms_after(as_current, 2)
+    assert rms_after(compensated, 2) < 0.5 * rms_after(pose_filter, 2)
+
+
+def test_model_estimator_beats_the_pose_filter_on_a_drift(est, bicycle, steady):
+    # The degraded capture (5 mm, 10 mrad): the model knows the commands, so the centripetal
+    # acceleration is no surprise. Measured sideslip rms 0.014 rad against 0.072 rad, yaw rate
+    # 0.075 against 0.20 rad/s.
+    capture = profile("degraded")
+    model = drive(ModelEstimator(est, DT, capture, bicycle, PLATFORM), steady, capture)
+    pose = drive(PoseFilterEstimator(est, DT, capture), steady, capture)
+    assert rms_after(model, 2) < 0.5 * rms_after(pose, 2)
+    assert rms_after(model, 3) < 0.7 * rms_after(pose, 3)
+
+
+def test_accelerometer_fusion_sharpens_the_sideslip(est, bicycle, steady):
+    # A clean accelerometer (0.05 m/s^2 per sample) on the drift with degraded poses and the
+    # model 10 % low in grip: fused, it measures the model's error directly (the bias
+    # states), and the sideslip error falls (measured rms 0.0146 -> 0.0123 rad). The
+    # simulated chassis IMU's single samples carry 2.4-3.8 m/s^2 of contact vibration, which
+    # is why params.toml leaves the fusion off.
+    capture = profile("degraded")
+    wrong = dataclasses.replace(bicycle, D=0.9 * bicycle.D)
+    errors = {}
+    for fuse in (False, True):
+        params = dataclasses.replace(est, fuse_accel=fuse, accel_std=0.05)
+        rows = drive(ModelEstimator(params, DT, capture, wrong, PLATFORM), steady, capture,
+                     seconds=3.0, accel_std=0.05)
+        errors[fuse] = rms_after(rows, 2, t0=0.2)
+    assert errors[True] < 0.92 * errors[False]
+
+
+def test_model_covariance_stays_symmetric_positive_definite(est, bicycle, steady):
+    # Through frames late, dropped and current, the gyro and the accelerometer, and a
+    # noise-free capture (the tiny floor R).
+    for capture, accel in ((profile("mocap_imu"), 0.5),
+                           (dataclasses.replace(profile("mocap"), pos_noise_std=0.0,
+                                                yaw_noise_std=0.0), None)):
+        params = dataclasses.replace(est, fuse_accel=accel is not None)
+        kf = ModelEstimator(params, DT, capture, bicycle, PLATFORM)
+        kf.reset(drift_truth(steady, 0.0), (steady.delta, steady.omega))
+        rng = np.random.default_rng(2)
+        for k in range(1, 300):
+            truth = drift_truth(steady, k * DT)
+            kf.send((steady.delta, steady.omega))
+            imu = None if accel is None else [0.0, 0.0, steady.r, *specific_force(steady, truth),
+                                              9.81]
+            frame = None if k % 7 == 0 else truth[:3] + 1e-3 * rng.standard_normal(3)
+            kf.step(frame, 0.005, imu)
+            P = kf.covariance
+            assert P.shape == (6, 6)
+            np.testing.assert_allclose(P, P.T, atol=1e-15)
+            assert np.all(np.linalg.eigvalsh(P) > 0.0)
+        assert np.all(np.isfinite(kf.state))
+
+
+@pytest.mark.parametrize("what", ["frame", "imu", "age"])
+def test_model_estimator_refuses_a_non_finite_input(est, bicycle, steady, what):
+    kf = ModelEstimator(est, DT, profile("mocap_imu"), bicycle, PLATFORM)
+    kf.reset(drift_truth(steady, 0.0), (steady.delta, steady.omega))
+    kf.send((steady.delta, steady.omega))
+    kf.step(drift_truth(steady, DT)[:3], 0.005, [0.0, 0.0, steady.r, 0.0, 0.0, 9.81])
+    before, cov = kf.state, kf.covariance
+    frame, imu, age = list(drift_truth(steady, 2 * DT)[:3]), [0.0, 0.0, steady.r, 0, 0, 9.81], 0.005
+    if what == "frame":
+        frame[2] = math.nan
+    elif what == "imu":
+        imu[4] = math.inf
+    else:
+        age = math.nan
+    with pytest.raises(ValueError, match="finite"):
+        kf.step(frame, age, imu)
+    assert np.array_equal(kf.state, before) and np.array_equal(kf.covariance, cov)
+    with pytest.raises(ValueError, match="finite"):
+        kf.send((math.nan, 50.0))
+
+
+def test_the_environment_estimates_with_the_model_and_reproducibly():
+    # mjdrift.load composes the model estimator for a pose profile; the same seed gives the
+    # same estimates; the covariance comes with them; ideal sees the truth.
+    import mjdrift
+
+    def estimates(sensing: str, seed: int) -> tuple[np.ndarray, np.ndarray | None]:
+        env = mjdrift.load("figure8", sensing=sensing, seed=seed)
+        env.reset()
+        for _ in range(30):
+            env.step(np.array([0.0, 40.0]))
+        sensor = env.task.sensor
+        return sensor.measured.copy(), sensor.covariance
+
+    first, cov = estimates("mocap", 3)
+    again, _ = estimates("mocap", 3)
+    assert np.array_equal(first, again)
+    assert cov is not None and cov.shape == (6, 6)
+    env = mjdrift.load("figure8", sensing="mocap", seed=3)
+    assert env.task.sensor._factory is not None  # the model estimator, not the pose filter
+    truth, none = estimates("ideal", 3)
+    assert none is None and np.all(np.isfinite(truth))
