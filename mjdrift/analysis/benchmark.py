@@ -21,7 +21,9 @@ What :func:`run_benchmarks` measures (keys of the JSON written by ``scripts/benc
   ``closed_loop_table`` the same run with the lookup table when the headline run used another
   reference;
 - ``control_step_us``: median, p99, max, mean and count over 1 ms of the driver call
-  (planner + controllers) of every step of that run;
+  (planner + controllers) of every step of that run; with a sensing profile (``sensing``),
+  ``estimator_step_us`` the same of the state estimator's step (its prediction, latency
+  replay and fusion: the rest of the 100 Hz budget the sensing takes);
 - ``weights_us``, ``predict_us``: :meth:`WeightSolver.solve` and :meth:`PrimitiveSet.predict`
   (median) on the queries the planner made in that run; ``table_query_us``:
   :meth:`LookupTable.query` on the same states; ``online_barycenter_ms``: median and max of
@@ -204,18 +206,60 @@ def _make_driver(task, params: Params, reference: str, library: Path | None):
     return make_driver(task, params, wheel_radius, library, settle_filter, reference)
 
 
+class TimedEstimator:
+    """Wraps a state estimator (:class:`mjdrift.sim.estimation.Estimator`) and records the
+    wall time (ns) of every :meth:`step` into ``durations``."""
+
+    def __init__(self, estimator, durations: list[int]):
+        self._estimator, self.durations = estimator, durations
+
+    def reset(self, state, command) -> None:
+        self._estimator.reset(state, command)
+
+    def send(self, command) -> None:
+        self._estimator.send(command)
+
+    def step(self, frame, age, imu):
+        t0 = time.perf_counter_ns()
+        out = self._estimator.step(frame, age, imu)
+        self.durations.append(time.perf_counter_ns() - t0)
+        return out
+
+    @property
+    def covariance(self):
+        return self._estimator.covariance
+
+
+def timed_estimator_factory(params: Params, durations: list[int]):
+    """The project's estimator factory for ``params``, each estimator wrapped by
+    :class:`TimedEstimator` recording into ``durations``."""
+    from mjdrift.control.estimator import model_estimator_factory
+    from mjdrift.sim.estimation import PoseFilterEstimator
+
+    inner = model_estimator_factory(params) if params.estimation.model_based else \
+        (lambda capture, dt, physics: PoseFilterEstimator(params.estimation, dt, capture))
+    return lambda capture, dt, physics: TimedEstimator(inner(capture, dt, physics), durations)
+
+
 def _timed_run(task, laps: int, params: Params, reference: str, library: Path | None,
-               max_time: float | None, instrumented: bool = True):
+               max_time: float | None, instrumented: bool = True, sensing: str | None = None):
     """One run through :func:`run_episode`: (result, driver, wall s). ``instrumented`` wraps
-    the driver in a :class:`TimedDriver`; otherwise the run is exactly what a user runs."""
+    the driver in a :class:`TimedDriver` (and under ``sensing`` the estimator in a
+    :class:`TimedEstimator`, its durations in ``driver.estimator_ns``); otherwise the run is
+    exactly what a user runs."""
     from mjdrift.analysis.runner import run_episode
 
     driver = _make_driver(task, params, reference, library)
+    estimator = None
     if instrumented:
         driver = TimedDriver(driver)
+        if sensing is not None:
+            driver.estimator_ns = []
+            estimator = timed_estimator_factory(params, driver.estimator_ns)
     start = time.perf_counter()
     result = run_episode(task, laps, params=params, progress=False, driver=driver,
-                         max_time=max_time, reference=reference)
+                         max_time=max_time, reference=reference, sensing=sensing,
+                         estimator=estimator)
     return result, driver, time.perf_counter() - start
 
 
@@ -224,7 +268,7 @@ def closed_loop(params: Params | None = None, laps: int = 2, *, task_name: str =
                 max_time: float | None = None, raw_rate: float | None = None,
                 repeats: int = 1, replay: bool = True,
                 paired_raw: Simulator | None = None,
-                paired_raw_steps: int = 20000) -> dict[str, Any]:
+                paired_raw_steps: int = 20000, sensing: str | None = None) -> dict[str, Any]:
     """Timed closed-loop run of ``task_name`` through :func:`run_episode`: the fastest of
     ``repeats`` runs (all identical: the simulation is deterministic), with the wall times of
     all of them in ``all_wall_s``.
@@ -244,7 +288,8 @@ def closed_loop(params: Params | None = None, laps: int = 2, *, task_name: str =
     ``breakdown_s`` splits the loop's wall time into driver, physics (steps / raw rate) and the
     rest (``Simulator.step`` overhead, logging, and physics slower than the raw drift's).
     With ``replay``, :func:`physics_replay` times the physics of the same trajectory alone,
-    which splits the loop into physics and ``stack`` (everything else) exactly.
+    which splits the loop into physics and ``stack`` (everything else) exactly. ``sensing``
+    runs it under that sensing profile (``estimator_step_us``; default: the true state).
 
     With ``paired_raw`` (a :class:`Simulator`), every repeat is bracketed by its own raw rate
     (``paired_raw_steps`` mj_steps just before it) and physics replay (just after it), so the
@@ -255,10 +300,13 @@ def closed_loop(params: Params | None = None, laps: int = 2, *, task_name: str =
     params = params if params is not None else load_params()
     task = load_task(task_name)
     runs, pairs = _repeated_runs(task, laps, params, reference, library, max_time, repeats,
-                                 paired_raw, paired_raw_steps)
+                                 paired_raw, paired_raw_steps, sensing)
     driver = runs[0][1]
     result, _, wall = min(runs, key=lambda r: r[2])
     out = _loop_figures(result, driver, wall, params, task_name, laps, reference)
+    if sensing is not None:
+        out["sensing"] = sensing
+        out["estimator_step_us"] = _stats_us(np.array(driver.estimator_ns, dtype=float))
     out["all_wall_s"] = [float(r[2]) for r in runs]
     out["setup_s"] = setup_timing(params)
     rest = out["loop_wall_s"] - out["reference_s"]
@@ -276,7 +324,7 @@ def closed_loop(params: Params | None = None, laps: int = 2, *, task_name: str =
 
 def _repeated_runs(task, laps: int, params: Params, reference: str, library: Path | None,
                    max_time: float | None, repeats: int, paired_raw: Simulator | None,
-                   paired_raw_steps: int) -> tuple[list, list]:
+                   paired_raw_steps: int, sensing: str | None = None) -> tuple[list, list]:
     """(the runs of :func:`_timed_run`, and with ``paired_raw`` each run bracketed as
     (raw mj_step/s just before, the run, its physics replay just after))."""
     runs, pairs = [], []
@@ -286,7 +334,7 @@ def _repeated_runs(task, laps: int, params: Params, reference: str, library: Pat
         # The first run times every driver call; the others run the bare driver, so the
         # fastest wall time is of the run as a user runs it, without the recording.
         run = _timed_run(task, laps, params, reference, library, max_time,
-                         instrumented=not runs)
+                         instrumented=not runs, sensing=sensing)
         runs.append(run)
         if paired_raw is not None:
             pairs.append((raw_i, run, physics_replay(run[0], params, 1)))
@@ -683,7 +731,7 @@ def run_benchmarks(params: Params | None = None, *, laps: int = 2, reference: st
                    workers: int = 2, table_loop: bool = True, table_repeats: int = 3,
                    raw_steps: int = 20000, control_steps: int = 2000,
                    max_time: float | None = None, rl_training: bool = False,
-                   say: Say = _quiet) -> dict:
+                   sensing: str | None = None, say: Say = _quiet) -> dict:
     """All figures of one run, as a JSON-ready dict; ``say`` gets a line per stage.
 
     The closed loop is run with the planner's ``reference`` method (the headline keys), and,
@@ -694,7 +742,8 @@ def run_benchmarks(params: Params | None = None, *, laps: int = 2, reference: st
     ``max_time`` (s, of every closed-loop run; default: the episode's own limit) shorten the
     measurements (tests). ``rl_training`` (needs the ``rl`` extra) adds ``rl_training``: PPO
     training steps per second on the 8-shape with 16 environments, batched into one worker
-    per core against one process per environment, and their ratio."""
+    per core against one process per environment, and their ratio. ``sensing`` runs the
+    headline closed loop under that sensing profile (``estimator_step_us``)."""
     from mjdrift.control.controllers import load_primitive_set
     from mjdrift.primitives.library import LibraryError
 
@@ -711,7 +760,7 @@ def run_benchmarks(params: Params | None = None, *, laps: int = 2, reference: st
                                      reference=reference, profile=profile, workers=workers,
                                      table_loop=table_loop, table_repeats=table_repeats,
                                      raw_steps=raw_steps, control_steps=control_steps,
-                                     max_time=max_time, say=say)
+                                     max_time=max_time, sensing=sensing, say=say)
     else:
         stages.skip(4 + bool(profile))
         rates = _best_platform(sim, params, raw_steps, control_steps, *rates)
@@ -782,7 +831,7 @@ def _data_driven_figures(results: dict[str, Any], rates: _Rates, prims, sim: Sim
                          params: Params, stages: _Stages, *, laps: int, reference: str,
                          profile: bool, workers: int, table_loop: bool, table_repeats: int,
                          raw_steps: int, control_steps: int, max_time: float | None,
-                         say: Say) -> _Rates:
+                         say: Say, sensing: str | None = None) -> _Rates:
     """Stages 3-6 (7 with ``profile``) into ``results``: the closed loops, the platform
     again, the weights and table queries, the online reference and the profiles. Returns
     the best rates (as :func:`_platform_figures`)."""
@@ -795,7 +844,7 @@ def _data_driven_figures(results: dict[str, Any], rates: _Rates, prims, sim: Sim
         say("  warm-up call of the online reference (numba compilation)")
         results["online_barycenter_first_call_ms"] = warm_up_reference(online)
     cl = closed_loop(params, laps, reference=reference, max_time=max_time, paired_raw=sim,
-                     paired_raw_steps=raw_steps)
+                     paired_raw_steps=raw_steps, sensing=sensing)
     result = cl.pop("_result")
     driver = cl.pop("_driver")
     results["closed_loop"] = cl
@@ -804,6 +853,10 @@ def _data_driven_figures(results: dict[str, Any], rates: _Rates, prims, sim: Sim
         f"{cl['reference_s']:.2f} s of it in {cl['reference_calls']} reference builds; "
         f"control step median {cl['control_step_us']['median']:.0f} us, p99 "
         f"{cl['control_step_us']['p99']:.0f} us")
+    if sensing is not None:
+        est = cl["estimator_step_us"]
+        say(f"  estimator ({sensing}) step median {est['median']:.0f} us, p99 "
+            f"{est['p99']:.0f} us, max {est['max']:.0f} us")
     table, why = _usable_table(_library_dir(), allow_stale=True)
     if table_loop and reference != "table":
         _table_closed_loop(results, loops, table, why, params, sim, laps=laps,
@@ -817,6 +870,8 @@ def _data_driven_figures(results: dict[str, Any], rates: _Rates, prims, sim: Sim
     results["closed_loop_rtf"] = cl["rtf"]
     results["closed_loop_vs_raw"] = cl["vs_raw"]
     results["control_step_us"] = cl["control_step_us"]
+    if sensing is not None:
+        results["estimator_step_us"] = cl["estimator_step_us"]
     stages.step("weights, predictions and table queries on the planner's queries of that run")
     _query_figures(results, prims, driver, result, workers, say)
     stages.step("online reference at the switch states of that run")

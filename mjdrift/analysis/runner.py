@@ -404,17 +404,21 @@ def run_episode(task: Task, laps: int, *, params=None, perturbation=None, noise:
                 settings=None, record_frames: bool = False, library: Path | None = None,
                 command_line: Sequence[str] | None = None, driver=None,
                 reference: str = "table", controller: str = "planner",
-                start: str = "rest") -> Episode:
+                start: str = "rest", sensing: str | None = None,
+                estimator=None) -> Episode:
     """:func:`run` on a new environment of ``task`` with the project's controller
     ``controller`` (``library``, ``reference`` for the planner), or with ``driver`` (a
-    :class:`~mjdrift.control.controllers.Driver`, recorded under the ``controller`` name)."""
+    :class:`~mjdrift.control.controllers.Driver`, recorded under the ``controller`` name);
+    ``sensing`` a profile name, ``estimator`` the sensor's estimator factory (default: the
+    project's)."""
     from mjdrift.control.controllers import DriverController, make
     from mjdrift.control.environment import make_environment
     from mjdrift.sim.physics import Perturbation
 
     perturbation = perturbation if perturbation is not None else Perturbation()
     env = make_environment(task, perturbation, noise=noise, seed=seed, params=params,
-                           settings=settings, start=start)
+                           settings=settings, start=start, sensing=sensing,
+                           estimator=estimator)
     if driver is not None:
         ctl = DriverController(controller, lambda *_: driver, {"controller": controller})
     else:

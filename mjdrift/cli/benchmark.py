@@ -57,6 +57,9 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     parser.add_argument("--rl-training", action="store_true",
                         help="also time PPO training on the 8-shape, batched environments "
                              "against one process per environment (needs the rl extra)")
+    parser.add_argument("--sensing", default=None, metavar="PROFILE",
+                        help="run the headline closed loop under this sensing profile and "
+                             "time its estimator (estimator_step_us; default: the true state)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     return parser
 
@@ -70,6 +73,13 @@ def _main(argv: list[str] | None, prog: str) -> int:
         args = build_parser(prog).parse_args(argv)
         check_run_options(args.laps, None, None)
         check_workers(args.workers)
+        if args.sensing is not None:
+            from mjdrift.sensing import SensingError, profile
+
+            try:
+                profile(args.sensing)
+            except SensingError as exc:
+                raise UsageError(f"--sensing: {exc}") from None
         out = guard.OutputFile(args.out, overwrite=args.overwrite)
         out.check()
         if args.rl_training:
@@ -93,7 +103,8 @@ def _main(argv: list[str] | None, prog: str) -> int:
                                      profile=not args.no_profile, calibrate=args.calibrate,
                                      calibrate_table=not args.no_table, workers=args.workers,
                                      table_loop=not args.no_table_loop,
-                                     rl_training=args.rl_training, say=say)
+                                     rl_training=args.rl_training, sensing=args.sensing,
+                                     say=say)
             atomic_write(args.out, (json.dumps(json_ready(results), indent=2,
                                                allow_nan=False) + "\n").encode())
     except UsageError as exc:  # the folder is in use by another process

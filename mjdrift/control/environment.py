@@ -18,6 +18,7 @@ from mjdrift.run_settings import MetricsConfig, load_metrics_config
 from mjdrift.sensing import SensingProfile
 from mjdrift.sim import env as sim_env
 from mjdrift.sim.car import StartState
+from mjdrift.sim.estimation import EstimatorFactory
 from mjdrift.sim.gym import DriftEnv
 from mjdrift.sim.physics import Perturbation
 from mjdrift.tasks import Task, load_task
@@ -54,9 +55,12 @@ def make_environment(task: str | Task, perturbation: Perturbation = sim_env.NOMI
                      start: str | StartState = "rest", time_limit: float | None = None,
                      laps: int | None = None, params: Params | None = None,
                      settings: MetricsConfig | None = None, record_frames: bool = False,
-                     sensing: str | SensingProfile | None = None) -> control.Environment:
+                     sensing: str | SensingProfile | None = None,
+                     estimator: EstimatorFactory | None = None) -> control.Environment:
     """:func:`load` with the platform perturbation given as a
-    :class:`~mjdrift.sim.physics.Perturbation` (delay in s)."""
+    :class:`~mjdrift.sim.physics.Perturbation` (delay in s); ``estimator`` replaces the
+    sensor's estimator factory (default: the model estimator, or with ``[estimation]
+    model_based = false`` the pose filter)."""
     task = task if isinstance(task, Task) else load_task(task)
     params = params if params is not None else load_params()
     settings = settings if settings is not None else load_metrics_config()
@@ -65,7 +69,8 @@ def make_environment(task: str | Task, perturbation: Perturbation = sim_env.NOMI
         laps=laps, params=params, settings=settings, record_frames=record_frames,
         sensing=sensing, schedule=target_schedule(task, params, settings),
         drift_start=SettledDriftStart(task, params, settings),
-        estimator=model_estimator_factory(params) if params.estimation.model_based else None)
+        estimator=estimator if estimator is not None
+        else model_estimator_factory(params) if params.estimation.model_based else None)
 
 
 def gym_environment(task: str = "figure8", render_mode: str | None = None,
