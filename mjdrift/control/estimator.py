@@ -121,6 +121,7 @@ class ModelEstimator:
         pos_var = max(capture.pos_noise_std, POS_STD_FLOOR) ** 2
         yaw_var = max(capture.yaw_noise_std, YAW_STD_FLOOR) ** 2
         self._R_pose = np.diag([pos_var, pos_var, yaw_var])
+        self._r_pose = np.array([pos_var, pos_var, yaw_var])
         self._gyro_var = params.gyro_std ** 2
         self._R_accel = np.eye(2) * params.accel_std ** 2
         self._fuse_accel = params.fuse_accel
@@ -133,6 +134,7 @@ class ModelEstimator:
         cols = [k for k in range(3)] + [k + 3 for k in range(3)] + [k for k in range(3)] \
             + [k + 3 for k in range(3)] + [6 + k for k in range(3)]
         zero = (0.0,) * 3
+        self._q_cache: dict[float, np.ndarray] = {}
         self._q_index = (np.array(rows), np.array(cols), np.array(q + zero * 4),
                          np.array(zero + q + q + zero + zero), np.array(zero * 3 + q + q_bias))
         # History: the oldest checkpoint needed is one before a frame latency + a capture
@@ -272,18 +274,30 @@ class ModelEstimator:
         Pn = A @ P @ A.T
         # White acceleration of PSD q per axis over h: [[h^3/3, h^2/2], [h^2/2, h]] q, and
         # the bias random walks q h, written into their entries in one indexed add.
-        qi, qj, c3, c2, c1 = self._q_index
-        Pn[qi, qj] += c3 * (h * h * h / 3.0) + c2 * (0.5 * h * h) + c1 * h
+        qi, qj = self._q_index[:2]
+        Pn[qi, qj] += self._q_values(h)
         return Xn, Pn
 
+    def _q_values(self, h: float) -> np.ndarray:
+        """The process noise's entries over h s (cached: h is the period or a latency's
+        part of it)."""
+        q = self._q_cache.get(h)
+        if q is None:
+            _, _, c3, c2, c1 = self._q_index
+            q = self._q_cache[h] = c3 * (h * h * h / 3.0) + c2 * (0.5 * h * h) + c1 * h
+            if len(self._q_cache) > 64:  # ages that vary (a slow capture): keep it small
+                self._q_cache.clear()
+        return q
+
     def _correct_pose(self, X: np.ndarray, P: np.ndarray, z: tuple[float, float, float]):
-        # x, y, psi one at a time: with a diagonal R the same update as the 3-row one, and
-        # three scalar updates cost less than one 3x3 solve.
-        R = self._R_pose
-        for i in (0, 1, 2):
-            innovation = z[i] - X[i] if i < 2 else wrap_angle(z[2] - float(X[2]))
-            X, P = _scalar_update(X, P, i, innovation, R[i, i])
-        return X, P
+        """X, P corrected by the pose z (x, y, psi), H = [I 0], R the profile's (diagonal)."""
+        innovation = np.array((z[0] - X[0], z[1] - X[1], wrap_angle(z[2] - float(X[2]))))
+        Pc = P[:, :3]
+        K = Pc @ _inverse3(Pc[:3] + self._R_pose)  # P H' S^-1
+        # Joseph form (I - K H) P (I - K H)' + K R K', with H = [I 0] written out: P stays
+        # symmetric positive definite even with the tiny floor R of a noise-free capture.
+        M = P - K @ Pc.T
+        return X + K @ innovation, _sym(M - M[:, :3] @ K.T + (K * self._r_pose) @ K.T)
 
     def _fuse_imu(self, X: np.ndarray, P: np.ndarray, imu: np.ndarray | None, u):
         if imu is None:
@@ -320,6 +334,17 @@ def _scalar_update(X: np.ndarray, P: np.ndarray, i: int, innovation: float, r: f
 
 def _sym(P: np.ndarray) -> np.ndarray:
     return 0.5 * (P + P.T)
+
+
+def _inverse3(S: np.ndarray) -> np.ndarray:
+    """The inverse of the 3x3 matrix S by cofactors (plain floats: a numpy solve on 3x3 costs
+    ten times as much)."""
+    (a, b, c), (d, e, f), (g, h, i) = S.tolist()
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * A + b * B + c * C
+    return np.array(((A, c * h - b * i, b * f - c * e),
+                     (B, a * i - c * g, c * d - a * f),
+                     (C, b * g - a * h, a * e - b * d))) / det
 
 
 def _bind(fn, arg: np.ndarray, res: np.ndarray):
