@@ -281,10 +281,11 @@ class ModelEstimator:
     def _q_values(self, h: float) -> np.ndarray:
         """The process noise's entries over h s (cached: h is the period or a latency's
         part of it)."""
-        q = self._q_cache.get(h)
+        key = round(h * 1e9)  # ns: a latency's part of the period differs in its last bits
+        q = self._q_cache.get(key)
         if q is None:
             _, _, c3, c2, c1 = self._q_index
-            q = self._q_cache[h] = c3 * (h * h * h / 3.0) + c2 * (0.5 * h * h) + c1 * h
+            q = self._q_cache[key] = c3 * (h * h * h / 3.0) + c2 * (0.5 * h * h) + c1 * h
             if len(self._q_cache) > 64:  # ages that vary (a slow capture): keep it small
                 self._q_cache.clear()
         return q
