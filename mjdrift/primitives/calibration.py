@@ -387,6 +387,16 @@ class GuideTimeout(RuntimeError):
     yields its nearest late state; this is left for a run with no usable state at all)."""
 
 
+def _estimator(params: Params, noise: bool):
+    """The run's estimator factory under ``noise``: the project's (the model estimator unless
+    ``[estimation] model_based`` is off), as a closed-loop run has it."""
+    if not (noise and params.estimation.model_based):
+        return None
+    from mjdrift.control.estimator import model_estimator_factory
+
+    return model_estimator_factory(params)
+
+
 def _drift_reset(sim: Simulator, controller: SustainedDriftController, circle: Circle,
                  beta_mag: float, speed: float) -> None:
     """Reset the car onto ``circle`` at (R, 0) in a steady drift of |beta| ``beta_mag``."""
@@ -415,7 +425,7 @@ def _run_guide(params: Params, seed: int, circle: Circle, beta_mag: float,
     of the scaled distance (which is still the distance returned).
     ``noise``: the controllers see the Kalman estimate from noisy poses (seeded)."""
     g, scale = config.guide, design.trajopt.scale
-    sim = Simulator(params, seed=seed, noise=noise)
+    sim = Simulator(params, seed=seed, noise=noise, estimator=_estimator(params, noise))
     ctl = SustainedDriftController(params, circle, beta_mag, sim.wheel_radius)
     _drift_reset(sim, ctl, circle, beta_mag,
                  math.sqrt(drift_acceleration(design, beta_mag) * circle.radius))

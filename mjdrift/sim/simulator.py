@@ -18,6 +18,7 @@ from mjdrift.params import Params, load_params
 from mjdrift.run_settings import load_metrics_config
 from mjdrift.sim.car import StartState
 from mjdrift.sim.env import NOMINAL, make_environment
+from mjdrift.sim.estimation import EstimatorFactory
 from mjdrift.sim.physics import (  # noqa: F401  (the platform's names, for the offline tools)
     CAR_FILE,
     CHASSIS,
@@ -41,18 +42,21 @@ class StepResult:
 class Simulator:
     """The car at the control rate: reset, step(delta, omega), read state; fails loudly.
 
-    ``noise`` adds motion-capture pose noise and makes ``measured`` a Kalman-filter estimate
-    (as on the paper's real car); otherwise the controller sees the true state.
+    ``noise`` adds motion-capture pose noise and makes ``measured`` an estimate (as on the
+    paper's real car; ``estimator`` the sensor's estimator factory, default the pose filter of
+    :mod:`mjdrift.sim.estimation`); otherwise the controller sees the true state.
     Deterministic for a given seed.
     """
 
     def __init__(self, params: Params | None = None, perturbation: Perturbation = NOMINAL, *,
-                 noise: bool = False, seed: int = 0, scene: Path = SCENE_FILE):
+                 noise: bool = False, seed: int = 0, scene: Path = SCENE_FILE,
+                 estimator: EstimatorFactory | None = None):
         self.params = params if params is not None else load_params()
         self.perturbation = perturbation
         self.env = make_environment(load_task("circle"), perturbation, noise=noise, seed=seed,
                                     start=StartState((0.0, 0.0, 0.0)), params=self.params,
-                                    settings=load_metrics_config(), scene=scene)
+                                    settings=load_metrics_config(), scene=scene,
+                                    estimator=estimator)
         self.physics: CarPhysics = self.env.physics
         self.model = self.physics.raw_model
         self.data = self.physics.raw_data
