@@ -1,5 +1,6 @@
 """The project's drift environment: :mod:`mjdrift.sim.env`'s task with the project's target
-schedule (:mod:`mjdrift.control.schedule`) and drift start (:mod:`mjdrift.control.drift_start`).
+schedule (:mod:`mjdrift.control.schedule`), drift start (:mod:`mjdrift.control.drift_start`)
+and state estimator (:mod:`mjdrift.control.estimator`, with ``[estimation] model_based``).
 
 ``mjdrift.load(task) -> control.Environment`` is :func:`load`; the gymnasium ids
 (``mjdrift/Figure8-v0``, ...) are made by :func:`gym_environment`.
@@ -10,12 +11,14 @@ from __future__ import annotations
 from dm_control.rl import control
 
 from mjdrift.control.drift_start import SettledDriftStart
+from mjdrift.control.estimator import model_estimator_factory
 from mjdrift.control.schedule import target_schedule
 from mjdrift.params import Params, load_params
 from mjdrift.run_settings import MetricsConfig, load_metrics_config
 from mjdrift.sensing import SensingProfile
 from mjdrift.sim import env as sim_env
 from mjdrift.sim.car import StartState
+from mjdrift.sim.estimation import EstimatorFactory
 from mjdrift.sim.gym import DriftEnv
 from mjdrift.sim.physics import Perturbation
 from mjdrift.tasks import Task, load_task
@@ -52,9 +55,12 @@ def make_environment(task: str | Task, perturbation: Perturbation = sim_env.NOMI
                      start: str | StartState = "rest", time_limit: float | None = None,
                      laps: int | None = None, params: Params | None = None,
                      settings: MetricsConfig | None = None, record_frames: bool = False,
-                     sensing: str | SensingProfile | None = None) -> control.Environment:
+                     sensing: str | SensingProfile | None = None,
+                     estimator: EstimatorFactory | None = None) -> control.Environment:
     """:func:`load` with the platform perturbation given as a
-    :class:`~mjdrift.sim.physics.Perturbation` (delay in s)."""
+    :class:`~mjdrift.sim.physics.Perturbation` (delay in s); ``estimator`` replaces the
+    sensor's estimator factory (default: the model estimator, or with ``[estimation]
+    model_based = false`` the pose filter)."""
     task = task if isinstance(task, Task) else load_task(task)
     params = params if params is not None else load_params()
     settings = settings if settings is not None else load_metrics_config()
@@ -62,7 +68,9 @@ def make_environment(task: str | Task, perturbation: Perturbation = sim_env.NOMI
         task, perturbation, noise=noise, seed=seed, start=start, time_limit=time_limit,
         laps=laps, params=params, settings=settings, record_frames=record_frames,
         sensing=sensing, schedule=target_schedule(task, params, settings),
-        drift_start=SettledDriftStart(task, params, settings))
+        drift_start=SettledDriftStart(task, params, settings),
+        estimator=estimator if estimator is not None
+        else model_estimator_factory(params) if params.estimation.model_based else None)
 
 
 def gym_environment(task: str = "figure8", render_mode: str | None = None,
