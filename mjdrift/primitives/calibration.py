@@ -56,9 +56,9 @@ scales, ``primitive.toml``, judge every distance here):
    near the target, but its path is the car's, not the optimum's, and the real flips landed
    far outside the next circle (median +0.63 m on the touching circles of the target drift,
    :meth:`Primitive.landing_gap`). Its reference's wheel speed and steering get smooth
-   corrections fitted by rollouts to make the landing gap and the terminal miss small
-   together (each in units of what acceptance allows); the best rollout is kept, never worse
-   than the one learning started from.
+   corrections fitted by rollouts to make the landing gap, the terminal miss (each in units
+   of what acceptance allows) and the speed's deviation from the reference small together;
+   the best rollout is kept, never worse than the one learning started from.
 5. **Accept** if the terminal reduced state is within ``acceptance.tolerance`` (scaled) of the
    target (mirrored for cw_to_ccw), the flip lands within ``acceptance.landing_gap_max`` of
    the next circle, the car kept ``acceptance.min_speed`` throughout and the switch state is
