@@ -1010,9 +1010,10 @@ def _attempt(cal: _Calibration, guide: GuideOutcome) -> CalibrationResult:
     reached = best.reached
     dist0 = scaled_distance(reached, cal.grid, scale)
     term = best.terminal_error
-    info.update(_attempt_info(cal, first, best, best_k, history, dist0))
+    gap = _landing_gap(cal, best)
+    info.update(_attempt_info(cal, first, best, best_k, history, dist0, gap))
     info["learning"] = _learning_info(cal, learned)
-    accepted, reason = _verdict(cal, first, best, best_k, len(history) - 1, dist0)
+    accepted, reason = _verdict(cal, first, best, best_k, len(history) - 1, dist0, gap)
     info["min_speed"] = best.min_speed
     info["reason"] = reason
     real = _real_primitive(cal, best, info)
@@ -1035,17 +1036,17 @@ def _landing_gap(cal: _Calibration, rollout: _Rollout) -> float:
     return _real_primitive(cal, rollout).landing_gap(target_radius(cal.design.trajopt.target))
 
 
-def _learning_residual(cal: _Calibration, rollout: _Rollout, reference: Primitive
-                       ) -> np.ndarray:
+def _learning_residual(cal: _Calibration, rollout: _Rollout, reference: Primitive,
+                       basis: np.ndarray) -> np.ndarray:
     """Step 4b's residual of a rollout of ``reference`` (the kept rollout's, before any
     correction): the landing gap in ``gap_scale``, the terminal miss per (r, beta, V) in units
     of the acceptance tolerance (scaled), and the speed's deviation from the reference's over
     the flip in ``speed_scale``, one mean per basis function (weighted by it: the flip keeps
     the optimum's speed, which the corrections could otherwise trade for the landing);
-    infinite for a rollout acceptance refuses for its speed."""
+    infinite for a rollout acceptance refuses for its speed (``basis``: the hat functions
+    over ``reference``'s samples)."""
     acc, lc = cal.config.acceptance, cal.config.learning
     scale = np.asarray(cal.design.trajopt.scale, float)
-    basis = hat_basis(reference.T, int(lc.bases))
     if rollout.min_speed < acc.min_speed:
         return np.full(4 + basis.shape[1], np.inf)
     miss = (rollout.terminal - cal.target) / scale / acc.tolerance
@@ -1061,6 +1062,7 @@ def _learn(cal: _Calibration, guide: GuideOutcome, kept: _Rollout
     target; None when ``[learning] iterations`` is 0."""
     if not cal.config.learning.count:
         return None
+    basis = hat_basis(kept.reference.T, int(cal.config.learning.bases))
 
     def evaluate(reference: Primitive) -> tuple[np.ndarray, _Rollout | None]:
         try:
@@ -1068,11 +1070,11 @@ def _learn(cal: _Calibration, guide: GuideOutcome, kept: _Rollout
                                cal.design)
         except (GuideTimeout, SimulationError, _TrackingFailed):
             return np.array([np.nan]), None
-        return _learning_residual(cal, rollout, kept.reference), rollout
+        return _learning_residual(cal, rollout, kept.reference, basis), rollout
 
     return learn_feedforward(kept.reference, evaluate, cal.config.learning,
                              cal.params.drive.omega_max, cal.params.steering.max_angle,
-                             start=(_learning_residual(cal, kept, kept.reference), kept))
+                             start=(_learning_residual(cal, kept, kept.reference, basis), kept))
 
 
 def _learning_info(cal: _Calibration, learned: LearnedFeedforward | None) -> dict[str, Any]:
@@ -1156,9 +1158,10 @@ def _reference_info(best: _Rollout, best_k: int, history: list[dict[str, Any]]
 
 
 def _attempt_info(cal: _Calibration, first: _Rollout, best: _Rollout, best_k: int,
-                  history: list[dict[str, Any]], dist0: float) -> dict[str, Any]:
+                  history: list[dict[str, Any]], dist0: float, gap: float) -> dict[str, Any]:
     """The diagnostics of one attempt (guide, switch, tracking, iteration), in the order
-    the calibration record lists them (``dist0``: scaled distance of the switch state)."""
+    the calibration record lists them (``dist0``: scaled distance of the switch state;
+    ``gap``: the kept rollout's landing gap, m)."""
     guide, statuses, grid = best.guide, best.statuses, cal.grid
     acc, it_cfg, tracking = cal.config.acceptance, cal.config.iteration, cal.config.tracking
     reached = best.reached
@@ -1187,7 +1190,7 @@ def _attempt_info(cal: _Calibration, first: _Rollout, best: _Rollout, best_k: in
         saturation_fraction=[float(np.mean([s.delta_saturated for s in statuses])),
                              float(np.mean([s.omega_saturated for s in statuses]))],
         ideal_displacement=list(cal.ideal.displacement),
-        landing_gap=_landing_gap(cal, best),
+        landing_gap=gap,
         path_deviation=path_deviation(_real_primitive(cal, best), cal.ideal),
         gains=[tracking.k_V, tracking.k_beta, tracking.k_r, tracking.feedforward_advance],
         iteration={"iterations": it_cfg.count, "gain": it_cfg.gain, "chosen": best_k,
@@ -1197,11 +1200,11 @@ def _attempt_info(cal: _Calibration, first: _Rollout, best: _Rollout, best_k: in
 
 
 def _verdict(cal: _Calibration, first: _Rollout, best: _Rollout, best_k: int,
-             resolves: int, dist0: float) -> tuple[bool, str]:
+             resolves: int, dist0: float, gap: float) -> tuple[bool, str]:
     """Step 5: (accepted, why) for the kept rollout (``dist0``: scaled distance of its
-    switch state from the grid point; ``resolves``: re-solves tried)."""
+    switch state from the grid point; ``resolves``: re-solves tried; ``gap``: its landing
+    gap, m)."""
     acc, term, slowest = cal.config.acceptance, best.terminal_error, best.min_speed
-    gap = _landing_gap(cal, best)
     # A start this far from its grid point is another grid point's primitive: the library
     # refuses it (its MAX_GRID_GAP), so calibration does not accept it.
     far = dist0 > MAX_GRID_GAP
