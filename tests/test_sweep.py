@@ -306,8 +306,9 @@ def test_every_controller_and_reference_is_accepted_and_shipped_configs_load():
     assert (default.runs, default.laps, default.tasks, default.reference) == \
         (200, 5, ("figure8",), "table")
     assert [(f.low, f.high, f.library) for f in default.friction] == [(0.95, 1.05, "nominal")]
-    assert (default.delay_ms.low, default.delay_ms.high, default.noise_probability) == \
-        (10.0, 40.0, 0.5)
+    assert (default.delay_ms.low, default.delay_ms.high, default.sensing) == \
+        (10.0, 40.0, (("mocap", 1.0),))
+    assert {default.sample(i).sensing for i in range(20)} == {"mocap"}
     assert load_sweep_config(SWEEPS_DIR / "robustness.toml").fixed
     assert default.goal == 0.98
 

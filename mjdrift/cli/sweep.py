@@ -10,7 +10,7 @@ Usage::
 
 The sweep file (format in :mod:`mjdrift.analysis.sweep_config`; default
 ``mjdrift/config/sweeps/default.toml``: 200 runs of figure8, 5 laps, friction x U[0.95, 1.05],
-delay U[10, 40] ms, pose noise on half of the runs) says what to run and what to sample;
+delay U[10, 40] ms, `mocap` sensing on every run) says what to run and what to sample;
 sample i depends only on (seed, i). The runs go to a Dask cluster: by default a LocalCluster
 with one worker process per core (``--workers N`` to choose), or the cluster of an existing
 scheduler (``--scheduler tcp://HOST:PORT``). Every worker keeps its platform, library and
