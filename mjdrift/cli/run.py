@@ -81,7 +81,8 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
                    help="what the controller is told, a profile of config/sensing.toml: ideal "
                         "(the true state, default), mocap (motion capture: 1 mm, 5 ms late, "
                         "1 %% dropped frames), degraded (5 mm / 0.01 rad, the stress test), "
-                        "mocap_imu (mocap plus a fused chassis gyro); docs/sensing.md")
+                        "mocap_imu (mocap plus a fused chassis gyro), degraded_imu (degraded "
+                        "plus that gyro); docs/sensing.md")
     p.add_argument("--seed", type=int, default=0, help="random seed of the noise (default 0)")
     p.add_argument("--reference", choices=REFERENCE_METHODS,
                    default="table",
