@@ -45,6 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mjdrift.control.delay import DelayPredictor
+from mjdrift.control.ekf_reference import sym
 from mjdrift.geometry import wrap_angle
 from mjdrift.params import EstimationParams, Params
 from mjdrift.sensing import SensingProfile
@@ -149,6 +150,10 @@ class ModelEstimator:
         self._acc_in, self._acc_out = np.zeros(N + 4), np.zeros(2 + 2 * N)
         self._acc_in[N + 2:N + 4] = platform.imu_offset
         self._acc_eval = _bind(accel_fn, self._acc_in, self._acc_out)
+        # The filter algebra (numba; imported here: importing this module compiles nothing).
+        from mjdrift.control import ekf_kernels
+
+        self._kernels = ekf_kernels
         self._actuators: DelayPredictor | None = None
         self._hist: deque[_Checkpoint] = deque(maxlen=self._keep)
         self._n = 0
@@ -263,20 +268,8 @@ class ModelEstimator:
         buf[N], buf[N + 1] = u
         buf[N + 2] = h
         self._step_eval()
-        out = self._step_out
-        if math.isfinite(out.sum()):  # one sum: a NaN or inf anywhere makes it non-finite
-            Xn = out[:N].copy()
-            A = out[N:].reshape(N, N, order="F")  # CasADi stores column-major
-        else:  # outside the model's reach: constant velocity for this step
-            A = np.eye(N)
-            A[0, 3] = A[1, 4] = A[2, 5] = h
-            Xn = A @ X
-        Pn = A @ P @ A.T
-        # White acceleration of PSD q per axis over h: [[h^3/3, h^2/2], [h^2/2, h]] q, and
-        # the bias random walks q h, written into their entries in one indexed add.
         qi, qj = self._q_index[:2]
-        Pn[qi, qj] += self._q_values(h)
-        return Xn, Pn
+        return self._kernels.predict(self._step_out, X, P, h, qi, qj, self._q_values(h))
 
     def _q_values(self, h: float) -> np.ndarray:
         """The process noise's entries over h s (cached: h is the period or a latency's
@@ -293,17 +286,12 @@ class ModelEstimator:
     def _correct_pose(self, X: np.ndarray, P: np.ndarray, z: tuple[float, float, float]):
         """X, P corrected by the pose z (x, y, psi), H = [I 0], R the profile's (diagonal)."""
         innovation = np.array((z[0] - X[0], z[1] - X[1], wrap_angle(z[2] - float(X[2]))))
-        Pc = P[:, :3]
-        K = Pc @ _inverse3(Pc[:3] + self._R_pose)  # P H' S^-1
-        # Joseph form (I - K H) P (I - K H)' + K R K', with H = [I 0] written out: P stays
-        # symmetric positive definite even with the tiny floor R of a noise-free capture.
-        M = P - K @ Pc.T
-        return X + K @ innovation, _sym(M - M[:, :3] @ K.T + (K * self._r_pose) @ K.T)
+        return self._kernels.correct_pose(X, P, innovation, self._R_pose, self._r_pose)
 
     def _fuse_imu(self, X: np.ndarray, P: np.ndarray, imu: np.ndarray | None, u):
         if imu is None:
             return X, P
-        X, P = _scalar_update(X, P, 5, imu[2] - X[5], self._gyro_var)  # gyro z: psidot
+        X, P = self._kernels.scalar_update(X, P, 5, imu[2] - X[5], self._gyro_var)  # gyro z
         if not self._fuse_accel:
             return X, P
         buf = self._acc_in
@@ -318,34 +306,7 @@ class ModelEstimator:
         K = np.linalg.solve(S, H @ P).T
         A = np.eye(N) - K @ H
         return (X + K @ (imu[3:5] - out[:2]),
-                _sym(A @ P @ A.T + K @ self._R_accel @ K.T))
-
-
-def _scalar_update(X: np.ndarray, P: np.ndarray, i: int, innovation: float, r: float):
-    """X, P corrected by a measurement of state ``i`` with ``innovation`` and variance ``r``.
-
-    Joseph form (I - K e_i') P (I - K e_i')' + r K K', expanded: P stays symmetric positive
-    definite even with the tiny floor r of a noise-free capture."""
-    Pi = P[:, i].copy()
-    s = Pi[i] + r
-    K = Pi / s
-    KPi = np.outer(K, Pi)
-    return X + K * innovation, P - KPi - KPi.T + s * np.outer(K, K)
-
-
-def _sym(P: np.ndarray) -> np.ndarray:
-    return 0.5 * (P + P.T)
-
-
-def _inverse3(S: np.ndarray) -> np.ndarray:
-    """The inverse of the 3x3 matrix S by cofactors (plain floats: a numpy solve on 3x3 costs
-    ten times as much)."""
-    (a, b, c), (d, e, f), (g, h, i) = S.tolist()
-    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
-    det = a * A + b * B + c * C
-    return np.array(((A, c * h - b * i, b * f - c * e),
-                     (B, a * i - c * g, c * d - a * f),
-                     (C, b * g - a * h, a * e - b * d))) / det
+                sym(A @ P @ A.T + K @ self._R_accel @ K.T))
 
 
 def _bind(fn, arg: np.ndarray, res: np.ndarray):
