@@ -8,12 +8,14 @@ matrices: a prediction's algebra takes ~13 us in numpy (three products, an index
 copy, a reshape) and ~3 us here, a pose correction ~20 us and ~4 us.
 
 Units and shapes as in the estimator: X the filter state (N,), P its covariance (N, N).
-numba compiles the kernels at their first call (cached on disk, ``cache=True``); importing this
-module compiles nothing.
+numba compiles the kernels at their first call (cached on disk, ``cache=True``): importing this
+module compiles nothing, and :func:`warm_up` (the estimator's constructor calls it) makes that
+first call outside the control loop.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -103,3 +105,14 @@ def _inverse3(S):  # pragma: no cover - numba
     out[1, 0], out[1, 1], out[1, 2] = B / det, (a * i - c * g) / det, (c * d - a * f) / det
     out[2, 0], out[2, 1], out[2, 2] = C / det, (b * g - a * h) / det, (a * e - b * d) / det
     return out
+
+
+@functools.cache
+def warm_up() -> None:
+    """Compile every kernel for the estimator's argument types, or load it from numba's cache,
+    once per process: a first call inside the control loop would make its step take ~30 ms
+    (loading) or ~5 s (compiling, the first run on a machine)."""
+    X, P, out, index = np.zeros(3), np.eye(3), np.zeros(12), np.zeros(1, dtype=np.int64)
+    predict(out, X, P, 0.01, index, index, np.zeros(1))
+    correct_pose(X, P, np.zeros(3), np.eye(3), np.ones(3))
+    scalar_update(X, P, 2, np.float64(0.0), 1.0)

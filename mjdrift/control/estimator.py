@@ -138,6 +138,7 @@ class ModelEstimator:
         self._q_cache: dict[float, np.ndarray] = {}
         self._q_index = (np.array(rows), np.array(cols), np.array(q + zero * 4),
                          np.array(zero + q + q + zero + zero), np.array(zero * 3 + q + q_bias))
+        self._qi, self._qj = self._q_index[:2]
         # History: the oldest checkpoint needed is one before a frame latency + a capture
         # period old (a frame after a dropped one).
         period = 1.0 / capture.rate_hz if capture.rate_hz > 0 else dt
@@ -153,6 +154,7 @@ class ModelEstimator:
         # The filter algebra (numba; imported here: importing this module compiles nothing).
         from mjdrift.control import ekf_kernels
 
+        ekf_kernels.warm_up()
         self._kernels = ekf_kernels
         self._actuators: DelayPredictor | None = None
         self._hist: deque[_Checkpoint] = deque(maxlen=self._keep)
@@ -268,8 +270,8 @@ class ModelEstimator:
         buf[N], buf[N + 1] = u
         buf[N + 2] = h
         self._step_eval()
-        qi, qj = self._q_index[:2]
-        return self._kernels.predict(self._step_out, X, P, h, qi, qj, self._q_values(h))
+        return self._kernels.predict(self._step_out, X, P, h, self._qi, self._qj,
+                                     self._q_values(h))
 
     def _q_values(self, h: float) -> np.ndarray:
         """The process noise's entries over h s (cached: h is the period or a latency's
@@ -285,7 +287,8 @@ class ModelEstimator:
 
     def _correct_pose(self, X: np.ndarray, P: np.ndarray, z: tuple[float, float, float]):
         """X, P corrected by the pose z (x, y, psi), H = [I 0], R the profile's (diagonal)."""
-        innovation = np.array((z[0] - X[0], z[1] - X[1], wrap_angle(z[2] - float(X[2]))))
+        x, y, psi = X[:3].tolist()  # floats: numpy scalars cost ~0.1 us an operation
+        innovation = np.array((z[0] - x, z[1] - y, wrap_angle(z[2] - psi)))
         return self._kernels.correct_pose(X, P, innovation, self._R_pose, self._r_pose)
 
     def _fuse_imu(self, X: np.ndarray, P: np.ndarray, imu: np.ndarray | None, u):
