@@ -127,8 +127,13 @@ def test_native_compiles_once_and_falls_back_without_a_compiler(tmp_path, monkey
     assert native(fn, tmp_path).is_a("External") and library.stat().st_mtime_ns == stamp
     v = [0.7, -1.3]
     assert np.array_equal(np.asarray(compiled(v)), np.asarray(fn(v)))
-    library.write_bytes(b"not a library")  # a broken cache: the virtual machine
-    assert native(fn, tmp_path) is fn
+    # A cached file that does not load (never this one: it is mapped into the process).
+    import mjdrift.design.codegen as codegen
+
+    broken = ca.Function("codegen_broken", [x], [2.0 * x])
+    monkeypatch.setattr(codegen, "_compile",
+                        lambda compiler, source, library: library.write_bytes(b"not a library"))
+    assert native(broken, tmp_path) is broken
 
 
 def test_the_estimator_without_a_compiler_gives_the_same_estimates(monkeypatch):
