@@ -45,6 +45,7 @@ class PoseNoise:
         self._std = np.array(
             [capture.pos_noise_std, capture.pos_noise_std, capture.yaw_noise_std], dtype=float
         )
+        self._std_floats = tuple(self._std.tolist())
         self._rng = rng
 
     @property
@@ -57,6 +58,13 @@ class PoseNoise:
 
         The yaw is wrapped because a capture system reports an orientation, not a turn count.
         """
+        if type(true_pose) is tuple and len(true_pose) == 3:
+            # The Sensor's poses: in floats, the array path's operations on each element
+            # (the same bits) at half its cost.
+            x, y, psi = (float(v) for v in true_pose)
+            n0, n1, n2 = self._rng.standard_normal(3).tolist()
+            s0, s1, s2 = self._std_floats
+            return np.array((x + s0 * n0, y + s1 * n1, wrap_angle(psi + s2 * n2)))
         pose = np.asarray(true_pose, dtype=float)
         if pose.shape != (3,):
             raise ValueError(f"true_pose must be (x, y, psi), got shape {pose.shape}")
