@@ -94,7 +94,7 @@ def _sym(P):  # pragma: no cover - numba
 
 @njit(cache=True)
 def _inverse3(S):  # pragma: no cover - numba
-    """The cofactor inverse of the estimator's ``_inverse3``, term for term."""
+    """:func:`mjdrift.control.ekf_reference.inverse3`, term for term."""
     a, b, c = S[0, 0], S[0, 1], S[0, 2]
     d, e, f = S[1, 0], S[1, 1], S[1, 2]
     g, h, i = S[2, 0], S[2, 1], S[2, 2]

@@ -32,6 +32,11 @@ Measurements:
 
 No wheel encoder: the wheels are locked together, so it would give the wheel speed, the model's
 input omega, which the actuator estimate already gives to the model's accuracy (docs/sensing.md).
+
+Cost: the model step and its Jacobian are CasADi's generated C of the one symbolic definition
+(:mod:`mjdrift.design.codegen`: compiled once per machine, the virtual machine without a
+compiler, the same results), the filter algebra numba kernels (:mod:`mjdrift.control.ekf_kernels`)
+that agree bit for bit with their numpy reference (:mod:`mjdrift.control.ekf_reference`).
 """
 
 from __future__ import annotations
@@ -145,7 +150,7 @@ class ModelEstimator:
         self._keep = int(math.ceil((capture.latency_ms / 1000.0 + period) / dt)) + 2
         step_fn, accel_fn = _model_functions(bicycle)
         # CasADi through preallocated buffers: a plain call spends ~80 us converting its
-        # arguments, the evaluation itself ~20 us.
+        # arguments, the compiled evaluation itself ~1 us (the virtual machine's ~8 us).
         self._step_in, self._step_out = np.zeros(N + 3), np.zeros(N + N * N)
         self._step_eval = _bind(step_fn, self._step_in, self._step_out)
         self._acc_in, self._acc_out = np.zeros(N + 4), np.zeros(2 + 2 * N)
