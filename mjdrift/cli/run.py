@@ -121,6 +121,13 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     p.add_argument("--rebuild-table", action="store_true",
                    help="when the library's lookup table is damaged, build a replacement "
                         "into the user cache (minutes) instead of refusing")
+    p.add_argument("--adapt", action="store_true",
+                   help="adapt the library to this car while driving: admit the car's own "
+                        "flips into an overlay and correct the next flips "
+                        "(mjdrift.control.adaptation, config/adaptation.toml)")
+    p.add_argument("--overlay", type=guard.path_arg, default=None, metavar="DIR",
+                   help="with --adapt: start from the overlay in DIR and write it back there "
+                        "(default: a new one in <out>/overlay)")
     p.add_argument("--out", type=guard.path_arg, default=None, metavar="DIR",
                    help="output folder (default: runs/<timestamp>-<task>)")
     p.add_argument("--overwrite", action="store_true",
@@ -154,6 +161,9 @@ def check_options(args: argparse.Namespace) -> None:
                              f"{args.sensing}")
     if args.library is not None:
         check_input_dir(args.library, "--library")
+    from mjdrift.cli.adapt import check_adapt_options
+
+    check_adapt_options(args)
 
 
 def default_out(task_name: str) -> Path:
@@ -264,13 +274,19 @@ def _main(argv: list[str], prog: str) -> int:
         # fails now, not after the entry, on a bad baselines.toml or an unusable library
         if args.policy is not None and args.controller != "rl":
             raise UsageError("--policy is for --controller rl")
+        adapt = None
+        if args.adapt:
+            from mjdrift.cli.adapt import prepare
+
+            adapt = prepare(args, argv, prog)
         if args.controller == "rl":
             controller = controllers.make("rl", policy=args.policy)
         else:
             controller = controllers.make(args.controller, library=args.library,
                                           reference=args.reference,
                                           preload=len(task.circles) > 1,
-                                          rebuild_table=args.rebuild_table)
+                                          rebuild_table=args.rebuild_table,
+                                          on_driver=None if adapt is None else adapt.attach)
         # The variant first, so that --params and --set override its values.
         params = load_params(overlay=merge_overlays(
             planner_overlay(args.planner), build_overlay(args.params, args.assignments)))
@@ -288,7 +304,7 @@ def _main(argv: list[str], prog: str) -> int:
     try:
         with folder:  # created, locked against a second process, earlier outputs cleared
             return _drive(args, argv, prog, task, env, controller, settings, out,
-                          video_backend, video_error)
+                          video_backend, video_error, adapt)
     except UsageError as exc:  # the folder is in use by another process
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -309,7 +325,7 @@ def _check_library_period(args: argparse.Namespace, task, params) -> None:
 
 
 def _drive(args, argv, prog, task, env, controller, settings, out: Path,
-           video_backend, video_error) -> int:
+           video_backend, video_error, adapt=None) -> int:
     """The run and its outputs, in the locked folder ``out``."""
     import dataclasses
 
@@ -369,6 +385,10 @@ def _drive(args, argv, prog, task, env, controller, settings, out: Path,
               + ("; no video.mp4" if args.video else ""), file=sys.stderr)
         return interrupts.exit_status(exc)
     print(report(result.summary, out))
+    if adapt is not None:
+        from mjdrift.cli.adapt import finish
+
+        print(finish(adapt, out))
     return EXIT_BOUNDED if result.summary["bounded"] else EXIT_DIVERGED
 
 

@@ -208,7 +208,8 @@ def make_driver(task: Task, params: Params, wheel_radius: float,
 
 def make(name: str = "planner", *, library: str | Path | None = None,
          reference: str = "table", preload: bool = False,
-         policy: str | Path | None = None, rebuild_table: bool = False) -> DriverController:
+         policy: str | Path | None = None, rebuild_table: bool = False,
+         on_driver: Callable[[Driver], None] | None = None) -> DriverController:
     """The project's controller ``name`` (one of :data:`CONTROLLERS`).
 
     ``planner``: the primitive planner with the real primitives of ``library`` (default: the
@@ -217,6 +218,9 @@ def make(name: str = "planner", *, library: str | Path | None = None,
     first multi-circle episode, or now with ``preload``. Raises ValueError for an unknown
     name and :class:`~mjdrift.primitives.library.LibraryError` for an unusable library (a
     damaged lookup table too, unless ``rebuild_table``: then one is built into the user cache).
+
+    ``on_driver`` (planner only): called with every multi-circle planner built, before its
+    episode (``mjdrift run --adapt`` attaches its adapter so).
 
     ``rl``: the trained PPO policy of ``policy`` (a ``.npz`` file; default the shipped policy
     trained for the episode's task, :func:`mjdrift.rl.policy.policy_for_task`) run with
@@ -248,8 +252,11 @@ def make(name: str = "planner", *, library: str | Path | None = None,
         def build(task, params, wheel_radius, settle_filter):
             if len(task.circles) > 1 and "set" not in primitives:
                 primitives["set"] = load_primitive_set(library, reference, rebuild_table)
-            return make_driver(task, params, wheel_radius, library, settle_filter, reference,
-                               "planner", primitives=primitives.get("set"))
+            driver = make_driver(task, params, wheel_radius, library, settle_filter,
+                                 reference, "planner", primitives=primitives.get("set"))
+            if on_driver is not None and len(task.circles) > 1:
+                on_driver(driver)
+            return driver
 
         return DriverController(name, build, {"controller": name, "reference": reference,
                                               "library": None if library is None

@@ -98,6 +98,8 @@ class PlannerDriver:
         self._approach_since: float | None = None  # time the offset was applied
         self._approach_calm = False  # calm at least once since the ramp ended
         self._approach_ramped = False  # the full offset is in the reference
+        # --adapt: mjdrift.control.adaptation.Adapter (records the flips, corrects the lookup)
+        self.adapter = None
 
     @property
     def busy(self) -> bool:
@@ -176,6 +178,8 @@ class PlannerDriver:
                 self._enter_sustained(t, "entry settled")
             return command
         if self.mode == "sustained":
+            if self.adapter is not None:
+                self.adapter.work()
             return self._sustained(state, t)
         return self._inertia(state, t)
 
@@ -266,6 +270,9 @@ class PlannerDriver:
         self._tracker = PrimitiveTracker(self.params, self._tracking_gains, reference,
                                          self.p.tracking_yaw_gain, self.p.tracking_error_filter)
         self.references.append(reference)
+        if self.adapter is not None:
+            self.adapter.on_switch(direction, reduced, pred.query if pred.query is not None
+                                   else self._reduced_mean, t)
         self._k = 0
         origin = self.target_index
         self.target_index = self.task.next_index(origin)
@@ -292,6 +299,8 @@ class PlannerDriver:
         tracker = self._tracker
         command = tracker(state, self._k)
         self._k += 1
+        if self.adapter is not None:
+            self.adapter.on_step(state, command, tracker.yaw_travel)
         x, y, psi, xdot, ydot, _ = (state.tolist() if isinstance(state, np.ndarray)
                                     else [float(v) for v in state])
         beta = wrap_angle(math.atan2(ydot, xdot) - psi)
@@ -307,6 +316,8 @@ class PlannerDriver:
             record["actual_displacement"] = self._displacement(record["pose"], x, y,
                                                                tracker.yaw_travel)
             self._learn_offset(record["direction"], e_pos)
+            if self.adapter is not None:
+                self.adapter.on_handover(record)
             self.sustained.set_target(circle, self.task.beta_ref)
             self.sustained.reset()
             self._pending = record

@@ -1,0 +1,557 @@
+"""A library that learns from the car it drives (``mjdrift run ... --adapt``).
+
+The planner (:class:`~mjdrift.control.planner.PlannerDriver`) calls four hooks of an
+:class:`Adapter` when one is attached (:func:`attach`); without one nothing changes.
+
+1. **Record** (:meth:`Adapter.on_switch`, :meth:`Adapter.on_step`): every executed inertia
+   drift, from the state the controller sees (the estimator's under sensing; never the
+   simulator's truth): the reduced state (r rad/s, beta rad, V m/s) and the command
+   (omega rad/s, delta rad) of every control step from the switch to the hand-over, the pose
+   (x, y m, psi rad, world frame) for the body-frame displacement, and the query state the
+   prediction was made from.
+2. **Admit** (:meth:`Adapter.on_handover` queues, :meth:`Adapter.work` runs): the recorded
+   flip becomes a candidate real :class:`~mjdrift.primitives.primitive.Primitive`; it joins
+   the overlay (:mod:`mjdrift.primitives.overlay`) as a primitive of its cell (the library
+   primitive whose initial state is nearest, scaled metric) when it passes the library's
+   acceptance test (``calibration.toml [acceptance]``: terminal error against the library's
+   target drift <= ``tolerance`` (scaled), speed >= ``min_speed``, |landing gap| on the
+   target's touching circles <= ``landing_gap_max``, start within the library's grid gap) and
+   the library's content checks.
+3. **Look up with the overlay** (:class:`AdaptiveLookup`, the planner's primitive set while
+   adapting). The prediction of a query q (T, dx_b, dy_b, dpsi, terminal r, beta, V) is the
+   library's plus a correction from the admitted flips::
+
+       c(q) = sum_j w_j k_j(q) (y_j - p_j) / (prior_weight + sum_j w_j k_j(q))
+
+   y_j: flip j's outcome; p_j: the library's prediction at the query it was switched from;
+   w_j = forgetting^(number of newer flips of its cell) (at most ``cap`` flips per cell kept);
+   k_j(q) = exp(-d^2 / 2) with d the scaled distance (primitive.toml [scale]) from q to that
+   query: the car's own recent flips dominate where they were driven, the library elsewhere.
+   A new flip updates only its direction's correction arrays (one job).
+4. **Misses correct the next attempt**: a wheel-speed offset per direction (rad/s) added to
+   the tracked reference's feedforward, moved after each flip by
+   ``-gain * landing gap`` clipped to ``step_max`` (and the offset to ``offset_max``); a flip
+   whose |gap| exceeds ``outlier_gap`` changes nothing. One flip moves it by at most
+   ``step_max``, and a flip is admitted only if it passes acceptance, so one bad flip cannot
+   poison the overlay or the correction.
+
+Bookkeeping runs as jobs, ``jobs_per_step`` per control step outside the inertia drift (each a
+fraction of a millisecond), so no control step waits for a whole update.
+Settings: ``mjdrift/config/adaptation.toml``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mjdrift.datadriven.reference import Prediction, _linear_prediction
+from mjdrift.geometry import wrap_angle
+from mjdrift.params import CONFIG_DIR, ParameterError, load_sections, read_toml
+from mjdrift.primitives import library as lib
+from mjdrift.primitives.overlay import Overlay, OverlayEntry, manifest_sha256
+from mjdrift.primitives.primitive import DIRECTIONS, Primitive
+from mjdrift.primitives.target import (
+    load_primitive_target,
+    scaled_distance,
+    target_for,
+    target_radius,
+)
+
+__all__ = ["ADAPTATION_FILE", "AdaptationConfig", "load_adaptation_config", "Acceptance",
+           "Verdict", "judge", "flip_weights", "correction_step", "AdaptiveLookup", "Adapter",
+           "attach"]
+
+ADAPTATION_FILE = CONFIG_DIR / "adaptation.toml"
+CALIBRATION_FILE = CONFIG_DIR / "calibration.toml"
+_ROW = ("T", "dx_b", "dy_b", "dpsi", "r_end", "beta_end", "V_end")  # a prediction's outcome
+
+
+# --- settings --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AdmissionSettings:
+    """``[admission]``: the speed floor of an admitted flip (the rest of the test is the
+    library's, calibration.toml [acceptance])."""
+
+    min_speed: float  # m/s
+
+    def validate(self, where: str) -> None:
+        if not (math.isfinite(self.min_speed) and self.min_speed >= 0):
+            raise ParameterError(f"{where}.min_speed: must be a number >= 0 m/s, got "
+                                 f"{self.min_speed}")
+
+
+@dataclass(frozen=True)
+class LookupSettings:
+    """``[lookup]``: how the flips of a cell weigh against the library (module doc, step 3)."""
+
+    prior_weight: float  # the library's weight against one fresh flip
+    forgetting: float  # weight factor per newer flip of the same cell, (0, 1]
+    cap: float  # flips kept per cell (a whole number >= 1)
+    blend_table: bool  # also blend the cells' table trajectories (not implemented: false)
+
+    def validate(self, where: str) -> None:
+        if not self.prior_weight > 0:
+            raise ParameterError(f"{where}.prior_weight: must be > 0, got {self.prior_weight}")
+        if not 0 < self.forgetting <= 1:
+            raise ParameterError(f"{where}.forgetting: must be in (0, 1], got "
+                                 f"{self.forgetting}")
+        if self.cap != int(self.cap) or not 1 <= self.cap <= 100:
+            raise ParameterError(f"{where}.cap: must be a whole number in [1, 100], got "
+                                 f"{self.cap}")
+        if self.blend_table:
+            raise ParameterError(f"{where}.blend_table: the table blend is not available "
+                                 f"(docs/adaptation.md); set it to false")
+
+
+@dataclass(frozen=True)
+class CorrectionSettings:
+    """``[correction]``: the wheel-speed offset learned from the landing gaps (step 4)."""
+
+    gain: float  # rad/s per m of landing gap
+    step_max: float  # rad/s, largest change from one flip
+    offset_max: float  # rad/s, |offset| limit
+    outlier_gap: float  # m, a flip with a larger |gap| changes nothing
+
+    def validate(self, where: str) -> None:
+        for name in ("gain", "step_max", "offset_max", "outlier_gap"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ParameterError(f"{where}.{name}: must be a number >= 0, got {value}")
+
+
+@dataclass(frozen=True)
+class BudgetSettings:
+    """``[budget]``: bookkeeping jobs per control step."""
+
+    jobs_per_step: float
+
+    def validate(self, where: str) -> None:
+        if self.jobs_per_step != int(self.jobs_per_step) or not 1 <= self.jobs_per_step <= 10:
+            raise ParameterError(f"{where}.jobs_per_step: must be a whole number in [1, 10], "
+                                 f"got {self.jobs_per_step}")
+
+
+@dataclass(frozen=True)
+class AdaptationConfig:
+    """Everything in ``adaptation.toml``."""
+
+    admission: AdmissionSettings
+    lookup: LookupSettings
+    correction: CorrectionSettings
+    budget: BudgetSettings
+    source: str = "<memory>"
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"admission": dataclasses.asdict(self.admission),
+                "lookup": dataclasses.asdict(self.lookup),
+                "correction": dataclasses.asdict(self.correction),
+                "budget": dataclasses.asdict(self.budget), "source": self.source}
+
+
+def load_adaptation_config(path: str | Path | None = None) -> AdaptationConfig:
+    """Read and check ``adaptation.toml`` (default: the packaged one); ParameterError."""
+    path = Path(path) if path is not None else ADAPTATION_FILE
+    sections = load_sections(path, {"admission": AdmissionSettings,
+                                    "lookup": LookupSettings,
+                                    "correction": CorrectionSettings,
+                                    "budget": BudgetSettings})
+    return AdaptationConfig(sections["admission"], sections["lookup"], sections["correction"],
+                            sections["budget"], str(path))
+
+
+# --- admission -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Acceptance:
+    """The library's acceptance test as an overlay applies it: ``calibration.toml
+    [acceptance]`` (tolerance scaled, min_speed m/s, landing_gap_max m) with the library's
+    design target (ccw_to_cw r rad/s, beta rad, V m/s), distance scales and circle radius (m)."""
+
+    tolerance: float
+    min_speed: float
+    landing_gap_max: float
+    target: tuple[float, float, float]
+    scale: tuple[float, float, float]
+    radius: float
+
+    @classmethod
+    def of_library(cls, provenance: dict[str, Any], min_speed: float | None = None,
+                   calibration_file: str | Path | None = None) -> Acceptance:
+        """From the library's provenance (its recorded design target and scales; else
+        primitive.toml's) and calibration.toml [acceptance] (``min_speed``, m/s, replaces
+        its speed floor: adaptation.toml [admission])."""
+        path = Path(calibration_file) if calibration_file is not None else CALIBRATION_FILE
+        try:
+            acc = read_toml(path)["acceptance"]
+            values = [float(acc[k]) for k in ("tolerance", "min_speed", "landing_gap_max")]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ParameterError(f"{path}[acceptance]: {exc}") from None
+        if min_speed is not None:
+            values[1] = float(min_speed)
+        packaged = load_primitive_target()
+        try:
+            target = tuple(float(v) for v in provenance["inputs"]["trajopt"]["target"])
+        except (KeyError, TypeError, ValueError):
+            target = packaged.target
+        scale = lib.recorded_metric(provenance) or packaged.scale
+        return cls(*values, target, tuple(scale), target_radius(target))  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """What the acceptance test says of one recorded flip."""
+
+    admitted: bool
+    reason: str
+    landing_gap: float  # m, > 0 outside the next circle
+    terminal_error: float  # scaled distance of the end state from the target drift
+    min_speed: float  # m/s
+
+
+def judge(prim: Primitive, acc: Acceptance, cell_distance: float,
+          limits: lib.ContentLimits | None = None) -> Verdict:
+    """Admit ``prim`` (a recorded flip) as :func:`calibration._verdict` accepts a rollout:
+    terminal error, speed, landing gap, a start within the library's grid gap
+    (``cell_distance``, scaled, from its cell's grid point), and the library's content checks
+    (``limits``; None: skipped)."""
+    gap = prim.landing_gap(acc.radius)
+    term = scaled_distance(prim.terminal_state, target_for(prim.direction, acc.target),
+                           acc.scale)
+    slowest = float(prim.tau[:, 2].min())
+    if not math.isfinite(gap):
+        return Verdict(False, "landing gap not finite", gap, term, slowest)
+    if term > acc.tolerance:
+        reason = f"terminal error {term:.3f} > tolerance {acc.tolerance:g}"
+    elif slowest < acc.min_speed:
+        reason = f"speed fell to {slowest:.2f} m/s < min_speed {acc.min_speed:g}"
+    elif abs(gap) > acc.landing_gap_max:
+        reason = f"landing gap {gap:+.3f} m beyond landing_gap_max {acc.landing_gap_max:g} m"
+    elif cell_distance > lib.MAX_GRID_GAP:
+        reason = (f"start {cell_distance:.2f} (scaled) from its cell, beyond the library's "
+                  f"{lib.MAX_GRID_GAP:g}")
+    else:
+        reason = ""
+    if not reason and limits is not None:
+        try:
+            lib.check_primitive(prim, limits)
+        except lib.LibraryError as exc:
+            reason = f"refused by the library's checks: {exc}"
+    if reason:
+        return Verdict(False, reason, gap, term, slowest)
+    return Verdict(True, f"admitted: terminal error {term:.3f}, landing gap {gap:+.3f} m",
+                   gap, term, slowest)
+
+
+def flip_weights(count: int, forgetting: float) -> np.ndarray:
+    """Weights of a cell's ``count`` flips, oldest first: forgetting^(newer flips)."""
+    return forgetting ** np.arange(count - 1, -1, -1, dtype=float)
+
+
+def correction_step(offset: float, gap: float, settings: CorrectionSettings) -> float:
+    """The wheel-speed offset (rad/s) after a flip that landed ``gap`` m from the next
+    circle (module doc, step 4)."""
+    if not math.isfinite(gap) or abs(gap) > settings.outlier_gap:
+        return offset
+    step = min(max(-settings.gain * gap, -settings.step_max), settings.step_max)
+    return min(max(offset + step, -settings.offset_max), settings.offset_max)
+
+
+# --- the lookup ------------------------------------------------------------------------------
+
+
+class AdaptiveLookup:
+    """The planner's primitive set while adapting: the library's
+    (:class:`~mjdrift.datadriven.reference.PrimitiveSet`, unchanged) with the overlay's
+    correction on every prediction (module doc, step 3) and the wheel-speed offset on every
+    reference (step 4). Everything else is the library set's."""
+
+    def __init__(self, base, scale: tuple[float, float, float]):
+        self._base = base
+        self._scale = tuple(float(v) for v in scale)
+        # Per direction: flip queries (n, 3), forgetting weights (n,), residual rows (n, 7).
+        self._queries: dict[str, np.ndarray] = {d: np.zeros((0, 3)) for d in DIRECTIONS}
+        self._weights: dict[str, np.ndarray] = {d: np.zeros(0) for d in DIRECTIONS}
+        self._residuals: dict[str, np.ndarray] = {d: np.zeros((0, 7)) for d in DIRECTIONS}
+        self.prior_weight = 1.0
+        self.offset = {d: 0.0 for d in DIRECTIONS}  # rad/s, added to the feedforward
+
+    def __getattr__(self, name):  # primitives, table, method, solvers, ...
+        return getattr(self._base, name)
+
+    def library_prediction(self, direction: str, state) -> Prediction:
+        """The library's own prediction (the linear averages of its weights)."""
+        return _linear_prediction(self._base, direction, state,
+                                  record_query=self._base.method == "table")
+
+    def set_flips(self, direction: str, queries: np.ndarray, weights: np.ndarray,
+                  residuals: np.ndarray, prior_weight: float) -> None:
+        """Replace ``direction``'s correction data (one job: arrays built beforehand)."""
+        self._queries[direction] = np.asarray(queries, float).reshape(-1, 3)
+        self._weights[direction] = np.asarray(weights, float).reshape(-1)
+        self._residuals[direction] = np.asarray(residuals, float).reshape(-1, 7)
+        self.prior_weight = float(prior_weight)
+
+    def correction(self, direction: str, state) -> np.ndarray | None:
+        """c(q) of the module doc (7 values: T samples, m, m, rad, rad/s, rad, m/s), or None
+        without flips in ``direction``."""
+        queries = self._queries[direction]
+        if not len(queries):
+            return None
+        q = np.asarray(state, float)
+        d2 = (((queries - q) / self._scale) ** 2).sum(axis=1)
+        w = self._weights[direction] * np.exp(-0.5 * d2)
+        total = float(w.sum())
+        if total <= 0.0:
+            return None
+        return (w @ self._residuals[direction]) / (self.prior_weight + total)
+
+    def predict(self, direction: str, state) -> Prediction:
+        pred = self._base.predict(direction, state)
+        c = self.correction(direction, state)
+        if c is None:
+            return pred
+        T, dx, dy, dpsi, r, beta, v = c.tolist()
+        d0, d1, d2 = pred.displacement
+        t0, t1, t2 = pred.terminal.tolist()
+        return dataclasses.replace(pred, T=max(2, int(round(pred.T + T))),
+                                   displacement=(d0 + dx, d1 + dy, d2 + dpsi),
+                                   terminal=np.array((t0 + r, t1 + beta, t2 + v)))
+
+    def reference(self, direction: str, state, prediction: Prediction | None = None
+                  ) -> Primitive:
+        ref = self._base.reference(direction, state, prediction)
+        offset = self.offset[direction]
+        if offset == 0.0:
+            return ref
+        tau = ref.tau.copy()
+        tau[:, 3] = np.clip(tau[:, 3] + offset, 0.0, self._omega_max)
+        return dataclasses.replace(ref, tau=tau)
+
+    _omega_max = math.inf  # set by the Adapter (params.toml [drive] omega_max)
+
+
+# --- the recorder and the adapter ------------------------------------------------------------
+
+
+@dataclass
+class _Flip:
+    """One inertia drift being recorded (controller's view, SI units, world frame poses)."""
+
+    direction: str
+    t_switch: float
+    query: tuple[float, float, float]  # the state the prediction was made from
+    predicted: tuple[float, ...]  # the library's prediction there (row of _ROW)
+    omega_offset: float
+    rows: list[tuple[float, float, float, float, float]] = field(default_factory=list)
+    poses: list[tuple[float, float, float]] = field(default_factory=list)
+    yaw_travel: float = 0.0
+    record: dict | None = None
+
+
+class Adapter:
+    """The online recorder, admission and lookup update of one run (module doc).
+
+    ``lookup`` is the planner's primitive set while adapting; ``overlay`` the admitted flips
+    (loaded from ``--overlay DIR`` or new); ``events`` one dict per recorded flip."""
+
+    def __init__(self, primitives, library: lib.Library, config: AdaptationConfig,
+                 overlay: Overlay, omega_max: float, run_info: dict[str, Any] | None = None,
+                 acceptance: Acceptance | None = None):
+        self.config = config
+        self.library = library
+        self.acceptance = acceptance or Acceptance.of_library(library.provenance,
+                                                              config.admission.min_speed)
+        self.lookup = AdaptiveLookup(primitives, self.acceptance.scale)
+        self.lookup._omega_max = float(omega_max)
+        self.overlay = overlay
+        self.limits = lib.ContentLimits.current(None, lib.recorded_metric(library.provenance))
+        self.events: list[dict[str, Any]] = []
+        self.run_info = dict(run_info or {})
+        self._jobs: deque = deque()
+        self._flip: _Flip | None = None
+        self._cells = {d: np.array([p.grid_point for p in library.primitives(d)])
+                       for d in DIRECTIONS}
+        self._inits = {d: library.initial_states(d) for d in DIRECTIONS}
+        self.admitted_here = 0
+        self.error: str | None = None  # what stopped the adaptation (a failed job)
+        for d in DIRECTIONS:
+            self._rebuild(d)
+
+    # -- planner hooks -----------------------------------------------------------------------
+    def on_switch(self, direction: str, reduced, query, t: float) -> None:
+        """An inertia drift starts (``reduced``: the state at the switch, ``query``: the
+        state the switch's prediction was made from)."""
+        q = tuple(float(v) for v in (query if query is not None else reduced))
+        lib_pred = self.lookup.library_prediction(direction, q)
+        row = (lib_pred.T, *lib_pred.displacement, *lib_pred.terminal.tolist())
+        self._flip = _Flip(direction, float(t), q, tuple(float(v) for v in row),
+                           self.lookup.offset[direction])
+
+    def on_step(self, state, command, yaw_travel: float) -> None:
+        """One control step of the inertia drift: the state the controller saw and the
+        command (delta rad, omega rad/s) it sent."""
+        flip = self._flip
+        if flip is None:
+            return
+        x, y, psi, xdot, ydot, psidot = (state.tolist() if isinstance(state, np.ndarray)
+                                         else [float(v) for v in state])
+        beta = wrap_angle(math.atan2(ydot, xdot) - psi)
+        delta, omega = command
+        flip.rows.append((psidot, beta, math.hypot(xdot, ydot), float(omega), float(delta)))
+        flip.poses.append((x, y, psi))
+        flip.yaw_travel = float(yaw_travel)
+
+    def on_handover(self, record: dict) -> None:
+        """The inertia drift ended (``record``: the planner's transition record): queue its
+        judgement (run by :meth:`work`)."""
+        flip, self._flip = self._flip, None
+        if flip is None or len(flip.rows) < 2:
+            return
+        flip.record = record
+        self._jobs.append(lambda: self._judge(flip))
+
+    def work(self) -> None:
+        """Run the queued bookkeeping jobs allowed per control step."""
+        for _ in range(int(self.config.budget.jobs_per_step)):
+            if not self._jobs:
+                return
+            self._run(self._jobs.popleft())
+
+    def _run(self, job) -> None:
+        """One job; a failing one stops the adaptation (recorded in ``error``), never the
+        car: the lookup then predicts as it last did, without further updates."""
+        if self.error is not None:
+            return
+        try:
+            job()
+        except Exception as exc:  # noqa: BLE001 - the control loop must go on
+            self.error = f"{type(exc).__name__}: {exc}"
+            self._jobs.clear()
+
+    @property
+    def idle(self) -> bool:
+        return not self._jobs
+
+    def finish(self) -> None:
+        """Run every queued job (end of the run)."""
+        while self._jobs:
+            self._run(self._jobs.popleft())
+
+    # -- jobs --------------------------------------------------------------------------------
+    def _candidate(self, flip: _Flip) -> tuple[Primitive, int, float]:
+        """The recorded flip as a real primitive, its cell index and scaled distance."""
+        tau = np.array(flip.rows)
+        poses = np.array(flip.poses)
+        x0, y0, psi0 = poses[0]
+        dx, dy = poses[-1, 0] - x0, poses[-1, 1] - y0
+        c, s = math.cos(psi0), math.sin(psi0)
+        start = tau[0, :3]
+        dist = np.linalg.norm((self._cells[flip.direction] - start)
+                              / np.asarray(self.acceptance.scale), axis=1)
+        cell = int(np.argmin(dist))
+        prim = Primitive(
+            direction=flip.direction, kind="real", dt=self.limits.control_dt, tau=tau,
+            dx_b=float(c * dx + s * dy), dy_b=float(-s * dx + c * dy), dpsi=flip.yaw_travel,
+            grid_point=tuple(float(v) for v in start),
+            info={"adaptation": {
+                "cell": [float(v) for v in self._cells[flip.direction][cell]],
+                "query": list(flip.query), "library_prediction": list(flip.predicted),
+                "omega_offset": flip.omega_offset, "t_switch": flip.t_switch,
+                "run": self.run_info}})
+        return prim, cell, float(dist[cell])
+
+    def _judge(self, flip: _Flip) -> None:
+        prim, cell, dist = self._candidate(flip)
+        verdict = judge(prim, self.acceptance, dist, self.limits)
+        d = flip.direction
+        before = self.lookup.offset[d]
+        self.lookup.offset[d] = correction_step(before, verdict.landing_gap,
+                                                self.config.correction)
+        event = {"t_switch": flip.t_switch, "direction": d,
+                 "cell": [float(v) for v in self._cells[d][cell]],
+                 "landing_gap": verdict.landing_gap, "terminal_error": verdict.terminal_error,
+                 "min_speed": verdict.min_speed, "admitted": verdict.admitted,
+                 "reason": verdict.reason, "omega_offset": before,
+                 "omega_offset_next": self.lookup.offset[d], "samples": prim.T}
+        self.events.append(event)
+        if flip.record is not None:
+            flip.record["adaptation"] = {k: event[k] for k in (
+                "landing_gap", "admitted", "omega_offset", "omega_offset_next")}
+        if verdict.admitted:
+            self._jobs.append(lambda: self._admit(prim, cell))
+
+    def _admit(self, prim: Primitive, cell: int) -> None:
+        d = prim.direction
+        key = tuple(float(v) for v in self._cells[d][cell])
+        seq = self.overlay.next_seq()
+        info = dict(prim.info)
+        info["adaptation"] = dict(info["adaptation"], seq=seq)
+        prim = dataclasses.replace(prim, info=info)
+        self.overlay.entries.append(OverlayEntry(prim, key, seq))
+        kept = self.overlay.of_cell(d, key)
+        cap = int(self.config.lookup.cap)
+        dropped = {e.seq for e in kept[:-cap]} if len(kept) > cap else set()
+        if dropped:
+            self.overlay.entries = [e for e in self.overlay.entries if e.seq not in dropped]
+        self.admitted_here += 1
+        self._rebuild(d)
+
+    def _rebuild(self, direction: str) -> None:
+        """Recompute ``direction``'s correction arrays from the overlay (one job)."""
+        lk = self.config.lookup
+        queries, weights, residuals = [], [], []
+        cells = {e.cell for e in self.overlay.entries if e.direction == direction}
+        for cell in sorted(cells):
+            entries = self.overlay.of_cell(direction, cell)[-int(lk.cap):]
+            w = flip_weights(len(entries), lk.forgetting)
+            for entry, wj in zip(entries, w, strict=True):
+                info = entry.primitive.info["adaptation"]
+                p = entry.primitive
+                outcome = np.array([p.T, *p.displacement, *p.terminal_state])
+                predicted = info.get("library_prediction")
+                query = info.get("query", list(p.initial_state))
+                if predicted is None or len(predicted) != 7:
+                    pred = self.lookup.library_prediction(direction, query)
+                    predicted = [pred.T, *pred.displacement, *pred.terminal.tolist()]
+                queries.append([float(v) for v in query])
+                weights.append(float(wj))
+                residuals.append(outcome - np.asarray(predicted, float))
+        self.lookup.set_flips(direction, np.array(queries), np.array(weights),
+                              np.array(residuals), lk.prior_weight)
+
+    # -- report ------------------------------------------------------------------------------
+    def summary(self) -> dict[str, Any]:
+        admitted = [e for e in self.events if e["admitted"]]
+        return {"recorded": len(self.events), "admitted": len(admitted), "error": self.error,
+                "overlay_entries": len(self.overlay.entries),
+                "omega_offset": dict(self.lookup.offset),
+                "config": self.config.as_dict(),
+                "acceptance": dataclasses.asdict(self.acceptance),
+                "flips": self.events}
+
+
+def attach(driver, library_dir: str | Path, config: AdaptationConfig | None = None,
+           overlay: Overlay | None = None, run_info: dict[str, Any] | None = None) -> Adapter:
+    """Give ``driver`` (a :class:`~mjdrift.control.planner.PlannerDriver`) an adapter on the
+    library in ``library_dir``: its primitive set becomes the adapter's lookup. ``overlay``:
+    flips to start from (default: none). Returns the adapter (``driver.adapter``)."""
+    library = lib.load_library(library_dir, "real")
+    config = config if config is not None else load_adaptation_config()
+    if overlay is None:
+        overlay = Overlay(Path(library_dir).resolve(), manifest_sha256(library_dir))
+    overlay.rule = config.as_dict()
+    adapter = Adapter(driver.primitives, library, config, overlay,
+                      driver.params.drive.omega_max, run_info)
+    driver.primitives = adapter.lookup
+    driver.adapter = adapter
+    return adapter
