@@ -71,7 +71,9 @@ def prepare(args, argv: list[str], prog: str) -> AdaptRun:
         overlay = load_overlay(directory, library, base)
     else:
         overlay = Overlay(library.resolve(), manifest_sha256(library))
-    overlay.car = {"friction_scale": args.friction_scale, "delay_ms": args.delay_ms,
+    overlay.car = {**({"grip_ratio": overlay.car["grip_ratio"]} if "grip_ratio" in overlay.car
+                       else {}),
+                   "friction_scale": args.friction_scale, "delay_ms": args.delay_ms,
                    "sensing": args.sensing or ("degraded" if args.noise else None),
                    "seed": args.seed}
     run_info = {"command_line": [*prog.split(), *argv],
@@ -89,6 +91,7 @@ def finish(adapt: AdaptRun, out: Path) -> str:
     adapter.finish()
     summary = adapter.summary()
     directory = adapt.overlay_dir if adapt.overlay_dir is not None else out / "overlay"
+    adapt.overlay.car["grip_ratio"] = summary["grip_ratio"]
     adapt.overlay.runs.append(dict(adapt.run_info, recorded=summary["recorded"],
                                    admitted=summary["admitted"]))
     save_overlay(adapt.overlay, directory)

@@ -90,6 +90,24 @@ class AdmissionSettings:
 
 
 @dataclass(frozen=True)
+class GripSettings:
+    """``[grip]``: the similarity of the library to a car of other grip (module doc, step 0)."""
+
+    enabled: bool
+    time_constant: float  # s, low-pass of the sustained drift's lateral acceleration
+    settle_time: float  # s after a hand-over or the entry not counted
+    min_ratio: float  # clip of g
+    max_ratio: float
+
+    def validate(self, where: str) -> None:
+        if not self.time_constant > 0 or not self.settle_time >= 0:
+            raise ParameterError(f"{where}: time_constant must be > 0 s and settle_time >= 0 s")
+        if not 0 < self.min_ratio <= 1 <= self.max_ratio <= 10:
+            raise ParameterError(f"{where}: need 0 < min_ratio <= 1 <= max_ratio <= 10, got "
+                                 f"{self.min_ratio}, {self.max_ratio}")
+
+
+@dataclass(frozen=True)
 class LookupSettings:
     """``[lookup]``: how the flips of a cell weigh against the library (module doc, step 3)."""
 
@@ -120,9 +138,10 @@ class CorrectionSettings:
     step_max: float  # rad/s, largest change from one flip
     offset_max: float  # rad/s, |offset| limit
     outlier_gap: float  # m, a flip with a larger |gap| changes nothing
+    deadband: float  # m, a flip with a smaller |gap| changes nothing
 
     def validate(self, where: str) -> None:
-        for name in ("gain", "step_max", "offset_max", "outlier_gap"):
+        for name in ("gain", "step_max", "offset_max", "outlier_gap", "deadband"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ParameterError(f"{where}.{name}: must be a number >= 0, got {value}")
@@ -145,6 +164,7 @@ class AdaptationConfig:
     """Everything in ``adaptation.toml``."""
 
     admission: AdmissionSettings
+    grip: GripSettings
     lookup: LookupSettings
     correction: CorrectionSettings
     budget: BudgetSettings
@@ -152,6 +172,7 @@ class AdaptationConfig:
 
     def as_dict(self) -> dict[str, Any]:
         return {"admission": dataclasses.asdict(self.admission),
+                "grip": dataclasses.asdict(self.grip),
                 "lookup": dataclasses.asdict(self.lookup),
                 "correction": dataclasses.asdict(self.correction),
                 "budget": dataclasses.asdict(self.budget), "source": self.source}
@@ -160,12 +181,12 @@ class AdaptationConfig:
 def load_adaptation_config(path: str | Path | None = None) -> AdaptationConfig:
     """Read and check ``adaptation.toml`` (default: the packaged one); ParameterError."""
     path = Path(path) if path is not None else ADAPTATION_FILE
-    sections = load_sections(path, {"admission": AdmissionSettings,
+    sections = load_sections(path, {"admission": AdmissionSettings, "grip": GripSettings,
                                     "lookup": LookupSettings,
                                     "correction": CorrectionSettings,
                                     "budget": BudgetSettings})
-    return AdaptationConfig(sections["admission"], sections["lookup"], sections["correction"],
-                            sections["budget"], str(path))
+    return AdaptationConfig(sections["admission"], sections["grip"], sections["lookup"],
+                            sections["correction"], sections["budget"], str(path))
 
 
 # --- admission -------------------------------------------------------------------------------
@@ -219,14 +240,18 @@ class Verdict:
 
 
 def judge(prim: Primitive, acc: Acceptance, cell_distance: float,
-          limits: lib.ContentLimits | None = None) -> Verdict:
+          limits: lib.ContentLimits | None = None, grip: float = 1.0) -> Verdict:
     """Admit ``prim`` (a recorded flip) as :func:`calibration._verdict` accepts a rollout:
     terminal error, speed, landing gap, a start within the library's grid gap
     (``cell_distance``, scaled, from its cell's grid point), and the library's content checks
-    (``limits``; None: skipped)."""
+    (``limits``; None: skipped). The terminal error is measured against the library's target
+    drift on a car of grip ratio ``grip``: (r, V) x sqrt(grip), the target the car's own
+    calibrated library has (friction_0.8: V_t 1.6996 = 1.9 sqrt(0.8))."""
     gap = prim.landing_gap(acc.radius)
-    term = scaled_distance(prim.terminal_state, target_for(prim.direction, acc.target),
-                           acc.scale)
+    k = math.sqrt(grip)
+    r_t, b_t, v_t = acc.target
+    term = scaled_distance(prim.terminal_state,
+                           target_for(prim.direction, (r_t * k, b_t, v_t * k)), acc.scale)
     slowest = float(prim.tau[:, 2].min())
     if not math.isfinite(gap):
         return Verdict(False, "landing gap not finite", gap, term, slowest)
@@ -257,13 +282,37 @@ def flip_weights(count: int, forgetting: float) -> np.ndarray:
     return forgetting ** np.arange(count - 1, -1, -1, dtype=float)
 
 
-def correction_step(offset: float, gap: float, settings: CorrectionSettings) -> float:
-    """The wheel-speed offset (rad/s) after a flip that landed ``gap`` m from the next
-    circle (module doc, step 4)."""
+@dataclass
+class CorrectionState:
+    """The wheel-speed correction of one direction: the offset (rad/s) the next flip is
+    driven with, the gain scale (halved on every step back) and the previous flip's
+    (offset, gap m)."""
+
+    offset: float = 0.0
+    gain_scale: float = 1.0
+    previous: tuple[float, float] | None = None
+
+
+def correction_step(state: CorrectionState, gap: float,
+                    settings: CorrectionSettings) -> CorrectionState:
+    """The correction after a flip driven with ``state.offset`` that landed ``gap`` m from
+    the next circle (module doc, step 4): nothing for a non-finite gap, one beyond
+    ``outlier_gap`` or within ``deadband``; back to the previous offset (gain halved) when
+    |gap| grew by more than the deadband since the offset moved; else ``-gain * gap``
+    clipped to ``step_max``, the offset to ``offset_max``."""
     if not math.isfinite(gap) or abs(gap) > settings.outlier_gap:
-        return offset
-    step = min(max(-settings.gain * gap, -settings.step_max), settings.step_max)
-    return min(max(offset + step, -settings.offset_max), settings.offset_max)
+        return state
+    prev = state.previous
+    if (prev is not None and prev[0] != state.offset
+            and abs(gap) > abs(prev[1]) + settings.deadband):
+        return CorrectionState(prev[0], 0.5 * state.gain_scale, None)
+    here = (state.offset, gap)
+    if abs(gap) <= settings.deadband:
+        return CorrectionState(state.offset, state.gain_scale, here)
+    step = -settings.gain * state.gain_scale * gap
+    step = min(max(step, -settings.step_max), settings.step_max)
+    offset = min(max(state.offset + step, -settings.offset_max), settings.offset_max)
+    return CorrectionState(offset, state.gain_scale, here)
 
 
 # --- the lookup ------------------------------------------------------------------------------
@@ -284,14 +333,43 @@ class AdaptiveLookup:
         self._residuals: dict[str, np.ndarray] = {d: np.zeros((0, 7)) for d in DIRECTIONS}
         self.prior_weight = 1.0
         self.offset = {d: 0.0 for d in DIRECTIONS}  # rad/s, added to the feedforward
+        self.grip = 1.0  # g, the car's grip over the library's design (1: the library as is)
+        self._root = 1.0  # sqrt(g)
 
+    def set_grip(self, ratio: float) -> None:
+        self.grip = float(ratio)
+        self._root = math.sqrt(self.grip)
+
+    def car_state(self, state) -> tuple[float, float, float]:
+        """The inverse of the similarity: a library-side state for the car, (r, V) x sqrt(g)."""
+        r, beta, v = (float(x) for x in state)
+        k = self._root
+        return (r * k, beta, v * k)
+
+    def _scaled(self, state) -> tuple[float, float, float]:
+        """The library state equivalent to the car's ``state``: (r, V) / sqrt(g)."""
+        r, beta, v = (float(x) for x in state)
+        k = self._root
+        return (r / k, beta, v / k)
     def __getattr__(self, name):  # primitives, table, method, solvers, ...
         return getattr(self._base, name)
 
     def library_prediction(self, direction: str, state) -> Prediction:
-        """The library's own prediction (the linear averages of its weights)."""
-        return _linear_prediction(self._base, direction, state,
+        """The library's own prediction (the linear averages of its weights) for the car's
+        ``state``, through the grip similarity."""
+        pred = _linear_prediction(self._base, direction, self._scaled(state),
                                   record_query=self._base.method == "table")
+        return self._unscaled(pred)
+
+    def _unscaled(self, pred: Prediction) -> Prediction:
+        """A library prediction made at the scaled state, for the car: T / sqrt(g), terminal
+        (r, V) x sqrt(g); the displacement is the library's (same circles)."""
+        k = self._root
+        if k == 1.0:
+            return pred
+        r, beta, v = pred.terminal.tolist()
+        return dataclasses.replace(pred, T=max(2, int(round(pred.T / k))),
+                                   terminal=np.array((r * k, beta, v * k)))
 
     def set_flips(self, direction: str, queries: np.ndarray, weights: np.ndarray,
                   residuals: np.ndarray, prior_weight: float) -> None:
@@ -316,7 +394,7 @@ class AdaptiveLookup:
         return (w @ self._residuals[direction]) / (self.prior_weight + total)
 
     def predict(self, direction: str, state) -> Prediction:
-        pred = self._base.predict(direction, state)
+        pred = self._unscaled(self._base.predict(direction, self._scaled(state)))
         c = self.correction(direction, state)
         if c is None:
             return pred
@@ -329,11 +407,21 @@ class AdaptiveLookup:
 
     def reference(self, direction: str, state, prediction: Prediction | None = None
                   ) -> Primitive:
-        ref = self._base.reference(direction, state, prediction)
-        offset = self.offset[direction]
-        if offset == 0.0:
+        ref = self._base.reference(direction, self._scaled(state), prediction)
+        offset, k = self.offset[direction], self._root
+        if offset == 0.0 and k == 1.0:
             return ref
-        tau = ref.tau.copy()
+        tau = ref.tau
+        if k != 1.0:
+            # Time x 1/sqrt(g) (resampled at the control period, first and last sample kept),
+            # r, V and the wheel speed x sqrt(g); beta and steering as they are.
+            n = max(2, int(round((ref.T - 1) / k)) + 1)
+            u = np.linspace(0.0, ref.T - 1.0, n)
+            grid = np.arange(ref.T, dtype=float)
+            tau = np.column_stack([np.interp(u, grid, tau[:, c]) for c in range(5)])
+            tau[:, (0, 2, 3)] *= k
+        else:
+            tau = tau.copy()
         tau[:, 3] = np.clip(tau[:, 3] + offset, 0.0, self._omega_max)
         return dataclasses.replace(ref, tau=tau)
 
@@ -356,6 +444,7 @@ class _Flip:
     poses: list[tuple[float, float, float]] = field(default_factory=list)
     yaw_travel: float = 0.0
     record: dict | None = None
+    origin: tuple[float, float, float] | None = None  # pose the switch was predicted from
 
 
 class Adapter:
@@ -384,18 +473,43 @@ class Adapter:
         self._inits = {d: library.initial_states(d) for d in DIRECTIONS}
         self.admitted_here = 0
         self.error: str | None = None  # what stopped the adaptation (a failed job)
+        self.corrections = {d: CorrectionState() for d in DIRECTIONS}
+        # The grip estimate: the library's target lateral acceleration V_t |r_t| (m/s^2), the
+        # low-passed one of the car's sustained drift, and the time before which samples do
+        # not count (the entry's or a hand-over's settling).
+        r_t, _, v_t = self.acceptance.target
+        self._a_target = abs(r_t) * v_t
+        self._a_mean: float | None = None
+        self._count_from = -math.inf
+        self._t_last: float | None = None
+        # The last two sustained-drift states seen (observe): with switch_at_minimum the
+        # switch's prediction was made one step before the switch, from the earlier one.
+        self._before = self._now = None
+        self.predicted_one_step_early = True
+        start = overlay.car.get("grip_ratio") if isinstance(overlay.car, dict) else None
+        if config.grip.enabled and isinstance(start, int | float) and math.isfinite(start):
+            self._a_mean = float(start) * self._a_target
+            self.lookup.set_grip(self._clip_grip(float(start)))
         for d in DIRECTIONS:
             self._rebuild(d)
 
     # -- planner hooks -----------------------------------------------------------------------
-    def on_switch(self, direction: str, reduced, query, t: float) -> None:
-        """An inertia drift starts (``reduced``: the state at the switch, ``query``: the
-        state the switch's prediction was made from)."""
-        q = tuple(float(v) for v in (query if query is not None else reduced))
+    def on_switch(self, direction: str, reduced, prediction, mean, t: float) -> None:
+        """An inertia drift starts (``reduced``: the state at the switch; ``prediction``: the
+        lookup's prediction it switched on, whose ``query`` (table) is the library-side state
+        of the similarity; ``mean``: the planner's filtered state, for the other methods)."""
+        query = getattr(prediction, "query", None)
+        if query is not None:
+            q = self.lookup.car_state(query)
+        else:
+            q = tuple(float(v) for v in (mean if mean is not None else reduced))
         lib_pred = self.lookup.library_prediction(direction, q)
         row = (lib_pred.T, *lib_pred.displacement, *lib_pred.terminal.tolist())
         self._flip = _Flip(direction, float(t), q, tuple(float(v) for v in row),
                            self.lookup.offset[direction])
+        origin = self._before if self.predicted_one_step_early else self._now
+        if origin is not None:
+            self._flip.origin = (float(origin[0]), float(origin[1]), float(origin[2]))
 
     def on_step(self, state, command, yaw_travel: float) -> None:
         """One control step of the inertia drift: the state the controller saw and the
@@ -420,8 +534,40 @@ class Adapter:
         flip.record = record
         self._jobs.append(lambda: self._judge(flip))
 
-    def work(self) -> None:
-        """Run the queued bookkeeping jobs allowed per control step."""
+    def _clip_grip(self, g: float) -> float:
+        gs = self.config.grip
+        return min(max(g, gs.min_ratio), gs.max_ratio)
+
+    def observe(self, state, t: float) -> None:
+        """A sustained-drift step (the state the controller saw, time s): the grip estimate
+        (a few float operations); its time constant keeps it within a fraction of a per cent
+        over an approach."""
+        self._before, self._now = self._now, state
+        gs = self.config.grip
+        if not gs.enabled:
+            return
+        if self._t_last is None or t - self._t_last > 0.05:  # a gap: the entry or a flip
+            self._count_from = t + gs.settle_time
+        self._t_last = t
+        if t < self._count_from:
+            return
+        a = math.hypot(float(state[3]), float(state[4])) * abs(float(state[5]))
+        if self._a_mean is None:
+            self._a_mean = a
+        else:
+            dt = self.limits.control_dt
+            self._a_mean += min(1.0, dt / gs.time_constant) * (a - self._a_mean)
+        self.lookup.set_grip(self._clip_grip(self._a_mean / self._a_target))
+
+    @property
+    def grip(self) -> float:
+        return self.lookup.grip
+
+    def work(self, state=None, t: float | None = None) -> None:
+        """Each sustained-drift step: the grip estimate (:meth:`observe`) and the queued
+        bookkeeping jobs allowed per control step."""
+        if state is not None and t is not None:
+            self.observe(state, t)
         for _ in range(int(self.config.budget.jobs_per_step)):
             if not self._jobs:
                 return
@@ -456,7 +602,9 @@ class Adapter:
         dx, dy = poses[-1, 0] - x0, poses[-1, 1] - y0
         c, s = math.cos(psi0), math.sin(psi0)
         start = tau[0, :3]
-        dist = np.linalg.norm((self._cells[flip.direction] - start)
+        # The cell: the library grid point nearest to the start's similar state (grip).
+        similar = np.asarray(self.lookup._scaled(start))
+        dist = np.linalg.norm((self._cells[flip.direction] - similar)
                               / np.asarray(self.acceptance.scale), axis=1)
         cell = int(np.argmin(dist))
         prim = Primitive(
@@ -467,21 +615,35 @@ class Adapter:
                 "cell": [float(v) for v in self._cells[flip.direction][cell]],
                 "query": list(flip.query), "library_prediction": list(flip.predicted),
                 "omega_offset": flip.omega_offset, "t_switch": flip.t_switch,
+                "outcome": self._outcome(flip, tau, poses),
                 "run": self.run_info}})
         return prim, cell, float(dist[cell])
 
+    def _outcome(self, flip: _Flip, tau: np.ndarray, poses: np.ndarray) -> list[float]:
+        """What the switch's prediction should have said (row of _ROW): the flip's T and
+        terminal state, and its end pose in the body frame of the pose the prediction was made
+        from (one control step before the switch with switch_at_minimum: the car moves on by
+        V dt and turns by r dt meanwhile, which over a 2.8 m flip moves the end by ~5 cm)."""
+        x0, y0, psi0 = flip.origin if flip.origin is not None else poses[0]
+        dx, dy = poses[-1, 0] - x0, poses[-1, 1] - y0
+        c, s = math.cos(psi0), math.sin(psi0)
+        dpsi = flip.yaw_travel + wrap_angle(float(poses[0, 2]) - psi0)
+        return [float(len(tau)), float(c * dx + s * dy), float(-s * dx + c * dy), float(dpsi),
+                *(float(v) for v in tau[-1, :3])]
+
     def _judge(self, flip: _Flip) -> None:
         prim, cell, dist = self._candidate(flip)
-        verdict = judge(prim, self.acceptance, dist, self.limits)
+        verdict = judge(prim, self.acceptance, dist, self.limits, self.grip)
         d = flip.direction
         before = self.lookup.offset[d]
-        self.lookup.offset[d] = correction_step(before, verdict.landing_gap,
-                                                self.config.correction)
+        self.corrections[d] = correction_step(self.corrections[d], verdict.landing_gap,
+                                              self.config.correction)
+        self.lookup.offset[d] = self.corrections[d].offset
         event = {"t_switch": flip.t_switch, "direction": d,
                  "cell": [float(v) for v in self._cells[d][cell]],
                  "landing_gap": verdict.landing_gap, "terminal_error": verdict.terminal_error,
                  "min_speed": verdict.min_speed, "admitted": verdict.admitted,
-                 "reason": verdict.reason, "omega_offset": before,
+                 "reason": verdict.reason, "omega_offset": before, "grip": self.grip,
                  "omega_offset_next": self.lookup.offset[d], "samples": prim.T}
         self.events.append(event)
         if flip.record is not None:
@@ -517,7 +679,8 @@ class Adapter:
             for entry, wj in zip(entries, w, strict=True):
                 info = entry.primitive.info["adaptation"]
                 p = entry.primitive
-                outcome = np.array([p.T, *p.displacement, *p.terminal_state])
+                outcome = np.asarray(info.get("outcome") or
+                                     [p.T, *p.displacement, *p.terminal_state], float)
                 predicted = info.get("library_prediction")
                 query = info.get("query", list(p.initial_state))
                 if predicted is None or len(predicted) != 7:
@@ -534,7 +697,7 @@ class Adapter:
         admitted = [e for e in self.events if e["admitted"]]
         return {"recorded": len(self.events), "admitted": len(admitted), "error": self.error,
                 "overlay_entries": len(self.overlay.entries),
-                "omega_offset": dict(self.lookup.offset),
+                "omega_offset": dict(self.lookup.offset), "grip_ratio": self.grip,
                 "config": self.config.as_dict(),
                 "acceptance": dataclasses.asdict(self.acceptance),
                 "flips": self.events}
@@ -552,6 +715,7 @@ def attach(driver, library_dir: str | Path, config: AdaptationConfig | None = No
     overlay.rule = config.as_dict()
     adapter = Adapter(driver.primitives, library, config, overlay,
                       driver.params.drive.omega_max, run_info)
+    adapter.predicted_one_step_early = bool(driver.p.switch_at_minimum)
     driver.primitives = adapter.lookup
     driver.adapter = adapter
     return adapter

@@ -179,7 +179,7 @@ class PlannerDriver:
             return command
         if self.mode == "sustained":
             if self.adapter is not None:
-                self.adapter.work()
+                self.adapter.work(state, t)
             return self._sustained(state, t)
         return self._inertia(state, t)
 
@@ -271,8 +271,7 @@ class PlannerDriver:
                                          self.p.tracking_yaw_gain, self.p.tracking_error_filter)
         self.references.append(reference)
         if self.adapter is not None:
-            self.adapter.on_switch(direction, reduced, pred.query if pred.query is not None
-                                   else self._reduced_mean, t)
+            self.adapter.on_switch(direction, reduced, pred, self._reduced_mean, t)
         self._k = 0
         origin = self.target_index
         self.target_index = self.task.next_index(origin)
