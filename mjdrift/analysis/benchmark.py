@@ -197,13 +197,20 @@ class TimedDriver:
         return getattr(self._driver, name)
 
 
-def _make_driver(task, params: Params, reference: str, library: Path | None):
+def _make_driver(task, params: Params, reference: str, library: Path | None,
+                 adapt: bool = False):
     from mjdrift.control.controllers import make_driver
     from mjdrift.run_settings import load_metrics_config
 
     settle_filter = load_metrics_config().window.settle_filter
     wheel_radius = Simulator(params).wheel_radius
-    return make_driver(task, params, wheel_radius, library, settle_filter, reference)
+    driver = make_driver(task, params, wheel_radius, library, settle_filter, reference)
+    if adapt and len(task.circles) > 1:  # mjdrift run --adapt's adapter, a new overlay
+        from mjdrift.control.adaptation import attach
+        from mjdrift.primitives.library import DEFAULT_DIR
+
+        attach(driver, library if library is not None else DEFAULT_DIR)
+    return driver
 
 
 class TimedEstimator:
@@ -242,14 +249,15 @@ def timed_estimator_factory(params: Params, durations: list[int]):
 
 
 def _timed_run(task, laps: int, params: Params, reference: str, library: Path | None,
-               max_time: float | None, instrumented: bool = True, sensing: str | None = None):
+               max_time: float | None, instrumented: bool = True, sensing: str | None = None,
+               adapt: bool = False):
     """One run through :func:`run_episode`: (result, driver, wall s). ``instrumented`` wraps
     the driver in a :class:`TimedDriver` (and under ``sensing`` the estimator in a
     :class:`TimedEstimator`, its durations in ``driver.estimator_ns``); otherwise the run is
     exactly what a user runs."""
     from mjdrift.analysis.runner import run_episode
 
-    driver = _make_driver(task, params, reference, library)
+    driver = _make_driver(task, params, reference, library, adapt)
     estimator = None
     if instrumented:
         driver = TimedDriver(driver)
@@ -268,7 +276,8 @@ def closed_loop(params: Params | None = None, laps: int = 2, *, task_name: str =
                 max_time: float | None = None, raw_rate: float | None = None,
                 repeats: int = 1, replay: bool = True,
                 paired_raw: Simulator | None = None,
-                paired_raw_steps: int = 20000, sensing: str | None = None) -> dict[str, Any]:
+                paired_raw_steps: int = 20000, sensing: str | None = None,
+                adapt: bool = False) -> dict[str, Any]:
     """Timed closed-loop run of ``task_name`` through :func:`run_episode`: the fastest of
     ``repeats`` runs (all identical: the simulation is deterministic), with the wall times of
     all of them in ``all_wall_s``.
@@ -300,7 +309,7 @@ def closed_loop(params: Params | None = None, laps: int = 2, *, task_name: str =
     params = params if params is not None else load_params()
     task = load_task(task_name)
     runs, pairs = _repeated_runs(task, laps, params, reference, library, max_time, repeats,
-                                 paired_raw, paired_raw_steps, sensing)
+                                 paired_raw, paired_raw_steps, sensing, adapt)
     driver = runs[0][1]
     result, _, wall = min(runs, key=lambda r: r[2])
     out = _loop_figures(result, driver, wall, params, task_name, laps, reference)
@@ -308,6 +317,8 @@ def closed_loop(params: Params | None = None, laps: int = 2, *, task_name: str =
         out["sensing"] = sensing
         out["estimator_step_us"] = _stats_us(np.array(driver.estimator_ns, dtype=float))
     out["all_wall_s"] = [float(r[2]) for r in runs]
+    if adapt:
+        out["adapt"] = True
     out["setup_s"] = setup_timing(params)
     rest = out["loop_wall_s"] - out["reference_s"]
     out["loop_rtf_without_reference"] = out["sim_s"] / rest if rest > 0 else None
@@ -324,7 +335,8 @@ def closed_loop(params: Params | None = None, laps: int = 2, *, task_name: str =
 
 def _repeated_runs(task, laps: int, params: Params, reference: str, library: Path | None,
                    max_time: float | None, repeats: int, paired_raw: Simulator | None,
-                   paired_raw_steps: int, sensing: str | None = None) -> tuple[list, list]:
+                   paired_raw_steps: int, sensing: str | None = None,
+                   adapt: bool = False) -> tuple[list, list]:
     """(the runs of :func:`_timed_run`, and with ``paired_raw`` each run bracketed as
     (raw mj_step/s just before, the run, its physics replay just after))."""
     runs, pairs = [], []
@@ -334,7 +346,7 @@ def _repeated_runs(task, laps: int, params: Params, reference: str, library: Pat
         # The first run times every driver call; the others run the bare driver, so the
         # fastest wall time is of the run as a user runs it, without the recording.
         run = _timed_run(task, laps, params, reference, library, max_time,
-                         instrumented=not runs, sensing=sensing)
+                         instrumented=not runs, sensing=sensing, adapt=adapt)
         runs.append(run)
         if paired_raw is not None:
             pairs.append((raw_i, run, physics_replay(run[0], params, 1)))
@@ -731,7 +743,8 @@ def run_benchmarks(params: Params | None = None, *, laps: int = 2, reference: st
                    workers: int = 2, table_loop: bool = True, table_repeats: int = 3,
                    raw_steps: int = 20000, control_steps: int = 2000,
                    max_time: float | None = None, rl_training: bool = False,
-                   sensing: str | None = None, say: Say = _quiet) -> dict:
+                   sensing: str | None = None, adapt: bool = False,
+                   say: Say = _quiet) -> dict:
     """All figures of one run, as a JSON-ready dict; ``say`` gets a line per stage.
 
     The closed loop is run with the planner's ``reference`` method (the headline keys), and,
@@ -743,7 +756,9 @@ def run_benchmarks(params: Params | None = None, *, laps: int = 2, reference: st
     measurements (tests). ``rl_training`` (needs the ``rl`` extra) adds ``rl_training``: PPO
     training steps per second on the 8-shape with 16 environments, batched into one worker
     per core against one process per environment, and their ratio. ``sensing`` runs the
-    headline closed loop under that sensing profile (``estimator_step_us``)."""
+    headline closed loop under that sensing profile (``estimator_step_us``); ``adapt`` runs
+    the headline closed loop with ``mjdrift run --adapt``'s adapter (a new overlay, not
+    written: :mod:`mjdrift.control.adaptation`)."""
     from mjdrift.control.controllers import load_primitive_set
     from mjdrift.primitives.library import LibraryError
 
@@ -760,7 +775,8 @@ def run_benchmarks(params: Params | None = None, *, laps: int = 2, reference: st
                                      reference=reference, profile=profile, workers=workers,
                                      table_loop=table_loop, table_repeats=table_repeats,
                                      raw_steps=raw_steps, control_steps=control_steps,
-                                     max_time=max_time, sensing=sensing, say=say)
+                                     max_time=max_time, sensing=sensing, adapt=adapt,
+                                     say=say)
     else:
         stages.skip(4 + bool(profile))
         rates = _best_platform(sim, params, raw_steps, control_steps, *rates)
@@ -831,7 +847,8 @@ def _data_driven_figures(results: dict[str, Any], rates: _Rates, prims, sim: Sim
                          params: Params, stages: _Stages, *, laps: int, reference: str,
                          profile: bool, workers: int, table_loop: bool, table_repeats: int,
                          raw_steps: int, control_steps: int, max_time: float | None,
-                         say: Say, sensing: str | None = None) -> _Rates:
+                         say: Say, sensing: str | None = None, adapt: bool = False
+                         ) -> _Rates:
     """Stages 3-6 (7 with ``profile``) into ``results``: the closed loops, the platform
     again, the weights and table queries, the online reference and the profiles. Returns
     the best rates (as :func:`_platform_figures`)."""
@@ -844,7 +861,7 @@ def _data_driven_figures(results: dict[str, Any], rates: _Rates, prims, sim: Sim
         say("  warm-up call of the online reference (numba compilation)")
         results["online_barycenter_first_call_ms"] = warm_up_reference(online)
     cl = closed_loop(params, laps, reference=reference, max_time=max_time, paired_raw=sim,
-                     paired_raw_steps=raw_steps, sensing=sensing)
+                     paired_raw_steps=raw_steps, sensing=sensing, adapt=adapt)
     result = cl.pop("_result")
     driver = cl.pop("_driver")
     results["closed_loop"] = cl

@@ -67,13 +67,13 @@ def prepare(args, argv: list[str], prog: str) -> AdaptRun:
     if directory is not None and directory.is_dir() and any(directory.iterdir()):
         if not (directory / lib.MANIFEST).exists():
             raise OverlayError(f"--overlay {directory}: not an overlay (no manifest.json, "
-                               f"and not empty); delete it or pass another --overlay DIR")
+                               f"and not empty); pass an overlay written by `mjdrift run --adapt`, "
+                               f"or a new folder")
         overlay = load_overlay(directory, library, base)
     else:
         overlay = Overlay(library.resolve(), manifest_sha256(library))
-    overlay.car = {**({"grip_ratio": overlay.car["grip_ratio"]} if "grip_ratio" in overlay.car
-                       else {}),
-                   "friction_scale": args.friction_scale, "delay_ms": args.delay_ms,
+    kept = {k: overlay.car[k] for k in ("grip_ratio", "omega_offset") if k in overlay.car}
+    overlay.car = {**kept, "friction_scale": args.friction_scale, "delay_ms": args.delay_ms,
                    "sensing": args.sensing or ("degraded" if args.noise else None),
                    "seed": args.seed}
     run_info = {"command_line": [*prog.split(), *argv],
@@ -92,6 +92,7 @@ def finish(adapt: AdaptRun, out: Path) -> str:
     summary = adapter.summary()
     directory = adapt.overlay_dir if adapt.overlay_dir is not None else out / "overlay"
     adapt.overlay.car["grip_ratio"] = summary["grip_ratio"]
+    adapt.overlay.car["omega_offset"] = summary["omega_offset"]
     adapt.overlay.runs.append(dict(adapt.run_info, recorded=summary["recorded"],
                                    admitted=summary["admitted"]))
     save_overlay(adapt.overlay, directory)

@@ -60,6 +60,9 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     parser.add_argument("--sensing", default=None, metavar="PROFILE",
                         help="run the headline closed loop under this sensing profile and "
                              "time its estimator (estimator_step_us; default: the true state)")
+    parser.add_argument("--adapt", action="store_true",
+                        help="run the headline closed loop with the online adaptation of "
+                             "mjdrift run --adapt (control_step_us then includes it)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     return parser
 
@@ -104,7 +107,7 @@ def _main(argv: list[str] | None, prog: str) -> int:
                                      calibrate_table=not args.no_table, workers=args.workers,
                                      table_loop=not args.no_table_loop,
                                      rl_training=args.rl_training, sensing=args.sensing,
-                                     say=say)
+                                     adapt=args.adapt, say=say)
             atomic_write(args.out, (json.dumps(json_ready(results), indent=2,
                                                allow_nan=False) + "\n").encode())
     except UsageError as exc:  # the folder is in use by another process

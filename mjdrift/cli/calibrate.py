@@ -27,7 +27,9 @@ works at F = 1 (default: the packaged bicycle.toml).
 
 ``--check`` validates a library without changing it (every file's hash and content, and what
 the planner needs): exit 0 with a one-line summary that names the configuration values changed
-since the build (stale), or exit 2 naming the file and the problem.
+since the build (stale), or exit 2 naming the file and the problem. An overlay written by
+``mjdrift run --adapt`` (mjdrift.primitives.overlay) is validated the same way, file by file,
+and against the library it was recorded on.
 """
 
 import argparse
@@ -96,9 +98,13 @@ def _main(argv: list[str] | None, prog: str) -> int:
         return _error(prog, str(exc))
     if args.check is not None:
         from mjdrift.primitives.check import check_library
+        from mjdrift.primitives.overlay import check_overlay, is_overlay
 
         try:
-            print(check_library(args.check))
+            # An overlay (mjdrift run --adapt) is checked as a library, on the library it
+            # was recorded on.
+            print(check_overlay(args.check) if is_overlay(args.check)
+                  else check_library(args.check))
         except LibraryError as exc:
             return _error(prog, f"--check: {exc}")
         return 0

@@ -44,8 +44,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -440,8 +441,7 @@ class _Flip:
     query: tuple[float, float, float]  # the state the prediction was made from
     predicted: tuple[float, ...]  # the library's prediction there (row of _ROW)
     omega_offset: float
-    rows: list[tuple[float, float, float, float, float]] = field(default_factory=list)
-    poses: list[tuple[float, float, float]] = field(default_factory=list)
+    count: int = 0  # samples recorded so far into the adapter's buffers
     yaw_travel: float = 0.0
     record: dict | None = None
     origin: tuple[float, float, float] | None = None  # pose the switch was predicted from
@@ -468,10 +468,15 @@ class Adapter:
         self.run_info = dict(run_info or {})
         self._jobs: deque = deque()
         self._flip: _Flip | None = None
+        # Recording buffers of the flip under way (reused): 20 s at the control period.
+        n = int(round(20.0 / self.limits.control_dt))
+        self._rows = np.zeros((n, 5))  # r, beta, V, omega, delta
+        self._poses = np.zeros((n, 3))  # x, y, psi
         self._cells = {d: np.array([p.grid_point for p in library.primitives(d)])
                        for d in DIRECTIONS}
         self._inits = {d: library.initial_states(d) for d in DIRECTIONS}
         self.admitted_here = 0
+        self.job_ns: list[int] = []  # wall time of every bookkeeping job (ns)
         self.error: str | None = None  # what stopped the adaptation (a failed job)
         self.corrections = {d: CorrectionState() for d in DIRECTIONS}
         # The grip estimate: the library's target lateral acceleration V_t |r_t| (m/s^2), the
@@ -486,6 +491,13 @@ class Adapter:
         # switch's prediction was made one step before the switch, from the earlier one.
         self._before = self._now = None
         self.predicted_one_step_early = True
+        offsets = overlay.car.get("omega_offset") if isinstance(overlay.car, dict) else None
+        for d in DIRECTIONS:  # an overlay's wheel-speed correction, clipped to this config's
+            value = offsets.get(d) if isinstance(offsets, dict) else None
+            if isinstance(value, int | float) and math.isfinite(value):
+                limit = config.correction.offset_max
+                self.corrections[d] = CorrectionState(min(max(float(value), -limit), limit))
+                self.lookup.offset[d] = self.corrections[d].offset
         start = overlay.car.get("grip_ratio") if isinstance(overlay.car, dict) else None
         if config.grip.enabled and isinstance(start, int | float) and math.isfinite(start):
             self._a_mean = float(start) * self._a_target
@@ -515,24 +527,28 @@ class Adapter:
         """One control step of the inertia drift: the state the controller saw and the
         command (delta rad, omega rad/s) it sent."""
         flip = self._flip
-        if flip is None:
-            return
+        if flip is None or flip.count >= len(self._rows):
+            return  # longer than the buffers (20 s): the flip is cut there
         x, y, psi, xdot, ydot, psidot = (state.tolist() if isinstance(state, np.ndarray)
                                          else [float(v) for v in state])
         beta = wrap_angle(math.atan2(ydot, xdot) - psi)
         delta, omega = command
-        flip.rows.append((psidot, beta, math.hypot(xdot, ydot), float(omega), float(delta)))
-        flip.poses.append((x, y, psi))
+        i = flip.count
+        self._rows[i] = (psidot, beta, math.hypot(xdot, ydot), float(omega), float(delta))
+        self._poses[i] = (x, y, psi)
+        flip.count = i + 1
         flip.yaw_travel = float(yaw_travel)
 
     def on_handover(self, record: dict) -> None:
         """The inertia drift ended (``record``: the planner's transition record): queue its
         judgement (run by :meth:`work`)."""
         flip, self._flip = self._flip, None
-        if flip is None or len(flip.rows) < 2:
+        if flip is None or flip.count < 2:
             return
         flip.record = record
-        self._jobs.append(lambda: self._judge(flip))
+        # Copies of the filled rows (microseconds): the buffers serve the next flip.
+        tau, poses = self._rows[:flip.count].copy(), self._poses[:flip.count].copy()
+        self._jobs.append(lambda: self._make_candidate(flip, tau, poses))
 
     def _clip_grip(self, g: float) -> float:
         gs = self.config.grip
@@ -578,8 +594,10 @@ class Adapter:
         car: the lookup then predicts as it last did, without further updates."""
         if self.error is not None:
             return
+        t0 = time.perf_counter_ns()
         try:
             job()
+            self.job_ns.append(time.perf_counter_ns() - t0)
         except Exception as exc:  # noqa: BLE001 - the control loop must go on
             self.error = f"{type(exc).__name__}: {exc}"
             self._jobs.clear()
@@ -594,10 +612,15 @@ class Adapter:
             self._run(self._jobs.popleft())
 
     # -- jobs --------------------------------------------------------------------------------
-    def _candidate(self, flip: _Flip) -> tuple[Primitive, int, float]:
+    # Each job queues the next: candidate, verdict, correction, admission, lookup update
+    # (each a fraction of a millisecond; measured in ``job_ns``).
+    def _make_candidate(self, flip: _Flip, tau: np.ndarray, poses: np.ndarray) -> None:
+        prim, cell, dist = self._candidate(flip, tau, poses)
+        self._jobs.append(lambda: self._judge(flip, prim, cell, dist))
+
+    def _candidate(self, flip: _Flip, tau: np.ndarray, poses: np.ndarray
+                   ) -> tuple[Primitive, int, float]:
         """The recorded flip as a real primitive, its cell index and scaled distance."""
-        tau = np.array(flip.rows)
-        poses = np.array(flip.poses)
         x0, y0, psi0 = poses[0]
         dx, dy = poses[-1, 0] - x0, poses[-1, 1] - y0
         c, s = math.cos(psi0), math.sin(psi0)
@@ -631,9 +654,11 @@ class Adapter:
         return [float(len(tau)), float(c * dx + s * dy), float(-s * dx + c * dy), float(dpsi),
                 *(float(v) for v in tau[-1, :3])]
 
-    def _judge(self, flip: _Flip) -> None:
-        prim, cell, dist = self._candidate(flip)
+    def _judge(self, flip: _Flip, prim: Primitive, cell: int, dist: float) -> None:
         verdict = judge(prim, self.acceptance, dist, self.limits, self.grip)
+        self._jobs.append(lambda: self._correct(flip, prim, cell, verdict))
+
+    def _correct(self, flip: _Flip, prim: Primitive, cell: int, verdict: Verdict) -> None:
         d = flip.direction
         before = self.lookup.offset[d]
         self.corrections[d] = correction_step(self.corrections[d], verdict.landing_gap,
@@ -666,7 +691,7 @@ class Adapter:
         if dropped:
             self.overlay.entries = [e for e in self.overlay.entries if e.seq not in dropped]
         self.admitted_here += 1
-        self._rebuild(d)
+        self._jobs.append(lambda: self._rebuild(d))
 
     def _rebuild(self, direction: str) -> None:
         """Recompute ``direction``'s correction arrays from the overlay (one job)."""
@@ -698,6 +723,10 @@ class Adapter:
         return {"recorded": len(self.events), "admitted": len(admitted), "error": self.error,
                 "overlay_entries": len(self.overlay.entries),
                 "omega_offset": dict(self.lookup.offset), "grip_ratio": self.grip,
+                "job_us": {"count": len(self.job_ns),
+                           "max": max(self.job_ns, default=0) / 1e3,
+                           "median": float(np.median(self.job_ns)) / 1e3 if self.job_ns
+                           else 0.0},
                 "config": self.config.as_dict(),
                 "acceptance": dataclasses.asdict(self.acceptance),
                 "flips": self.events}

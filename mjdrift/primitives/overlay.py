@@ -44,6 +44,7 @@ __all__ = ["OverlayError", "OverlayEntry", "Overlay", "OVERLAY_KEY", "manifest_s
 
 OVERLAY_KEY = "overlay"  # provenance key that marks a library directory as an overlay
 _FIX = "delete it or pass another --overlay DIR"
+_NOT = "pass an overlay written by `mjdrift run --adapt`, or a new folder"
 
 
 class OverlayError(lib.LibraryError):
@@ -144,12 +145,12 @@ def load_overlay(directory: str | Path, base_dir: str | Path | None = None,
     try:
         manifest = lib.read_manifest(directory)
     except lib.LibraryError as exc:
-        raise OverlayError(f"overlay: {exc}") from None
+        raise OverlayError(f"overlay: {str(exc).replace(lib.FIX, _FIX)}") from None
     record = manifest["provenance"].get(OVERLAY_KEY) if isinstance(
         manifest["provenance"], dict) else None
     if not isinstance(record, dict):
         raise OverlayError(f"{directory}: not an overlay (its manifest.json has no "
-                           f"provenance.{OVERLAY_KEY}: a library, or another folder); {_FIX}")
+                           f"provenance.{OVERLAY_KEY}: a library, or another folder); {_NOT}")
     try:
         recorded_base = Path(str(record["base_library"]))
         recorded_sha = str(record["base_manifest_sha256"])
@@ -170,7 +171,7 @@ def load_overlay(directory: str | Path, base_dir: str | Path | None = None,
     try:
         prims = lib._load_entries(directory, manifest, "real", limits)
     except lib.LibraryError as exc:
-        raise OverlayError(f"overlay: {exc}") from None
+        raise OverlayError(f"overlay: {str(exc).replace(lib.FIX, _FIX)}") from None
     cells = _cells(base)
     entries = []
     for prim in prims:
