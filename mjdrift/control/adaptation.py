@@ -115,7 +115,6 @@ class LookupSettings:
     prior_weight: float  # the library's weight against one fresh flip
     forgetting: float  # weight factor per newer flip of the same cell, (0, 1]
     cap: float  # flips kept per cell (a whole number >= 1)
-    blend_table: bool  # also blend the cells' table trajectories (not implemented: false)
 
     def validate(self, where: str) -> None:
         if not self.prior_weight > 0:
@@ -126,9 +125,6 @@ class LookupSettings:
         if self.cap != int(self.cap) or not 1 <= self.cap <= 100:
             raise ParameterError(f"{where}.cap: must be a whole number in [1, 100], got "
                                  f"{self.cap}")
-        if self.blend_table:
-            raise ParameterError(f"{where}.blend_table: the table blend is not available "
-                                 f"(docs/adaptation.md); set it to false")
 
 
 @dataclass(frozen=True)
