@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cars = sorted({label.split()[0] for label in data}, key=list(data).index)
+    cars = list(dict.fromkeys(label.split()[0] for label in data))  # in argument order
     fig, axes = plt.subplots(len(cars), 2, figsize=(11, 3.2 * len(cars)), squeeze=False)
     for row, car in enumerate(cars):
         ax_l, ax_s = axes[row]

@@ -52,7 +52,7 @@ def _as_flip(prim, seq=0, cell=None):
     return dataclasses.replace(prim, grid_point=start, info=info)
 
 
-# --- rules --------------------------------------------------------------------------------------
+# --- rules ----------------------------------------------------------------
 
 
 def test_config_loads_and_every_key_has_a_reason():
@@ -112,6 +112,16 @@ def test_correction_is_bounded_and_steps_back():
     # the gap got worse since the offset moved: back to the previous offset, gain halved
     back = correction_step(state, 1.2, s)
     assert back.offset == 0.0 and back.gain_scale == 0.5
+    # a flip that is no valid primitive: back to the last offset whose flip was admitted
+    state = CorrectionState(offset=-8.0, good=-3.0)
+    back = correction_step(state, 0.1, s, valid=False)
+    assert back.offset == -3.0 and back.gain_scale == 0.5
+    # after two flips at different offsets: half the secant step
+    state = CorrectionState(offset=-4.0, previous=(0.0, 0.09), good=0.0)
+    step = correction_step(state, 0.07, s)  # slope 0.005 m per rad/s: -0.5 * 0.07 / 0.005
+    assert step.offset == pytest.approx(-4.0 - 5.0)  # -7 clipped to step_max
+    state = CorrectionState(offset=-4.0, previous=(0.0, 0.1), good=0.0)
+    assert correction_step(state, 0.06, s).offset == pytest.approx(-7.0)
     # never beyond offset_max
     state = CorrectionState()
     for _ in range(20):
@@ -136,7 +146,7 @@ def test_lookup_correction_follows_the_flips_near_their_query():
     assert look._scaled((1.8, -1.0, 1.8)) == pytest.approx((2.0, -1.0, 2.0))
 
 
-# --- persistence and bad input --------------------------------------------------------------------
+# --- persistence and bad input ----------------------------------------------------------------
 
 
 def _overlay(base, tmp_path):
@@ -214,7 +224,7 @@ def test_cli_refuses_bad_overlay_with_exit_2(base, tmp_path, capsys):
     assert "--overlay is for --adapt" in capsys.readouterr().err
 
 
-# --- closed loop ------------------------------------------------------------------------------------
+# --- closed loop ----------------------------------------------------------------
 
 
 def test_closed_loop_adapts_to_less_grip(tmp_path, capsys):

@@ -4,7 +4,7 @@ Usage::
 
     mjdrift run TASK [--laps N] [--friction-scale F] [--delay-ms D] [--noise]
                      [--sensing ideal|degraded|mocap|...] [--seed S] [--start rest|drift]
-                     [--library DIR] [--out DIR] [--video]
+                     [--library DIR] [--adapt [--overlay DIR]] [--out DIR] [--video]
                      [--camera track|top] [--max-time S] [--quiet] [--overwrite]
                      [--controller planner|sustained|no_planner|model_inversion]
                      [--set SECTION.KEY=VALUE ...] [--params FILE]
@@ -21,6 +21,13 @@ drives the circles: the primitive planner (default), the sustained-drift control
 first circle, or one of the baselines of mjdrift.control.baselines (no_planner,
 model_inversion; settings in config/baselines.toml). ``--set`` and ``--params`` override
 ``params.toml`` values for this run (validated like the file, recorded in summary.json).
+
+``--adapt`` adapts the planner's library to the car while it drives (mjdrift.control.adaptation,
+config/adaptation.toml, docs/adaptation.md): the car's grip from its sustained drift, its own
+flips admitted into an overlay of the library, misses correcting the next flip's wheel speed.
+The overlay is written to ``--overlay DIR`` (started from it when it exists; a corrupt or
+foreign one is refused, exit 2) or ``<out>/overlay``, and ``<out>/adaptation.json`` lists every
+flip with its verdict.
 
 An output folder that holds an earlier run's outputs is refused unless ``--overwrite``
 (which deletes them first); a folder another mjdrift process is writing is refused.

@@ -115,6 +115,7 @@ class LookupSettings:
     prior_weight: float  # the library's weight against one fresh flip
     forgetting: float  # weight factor per newer flip of the same cell, (0, 1]
     cap: float  # flips kept per cell (a whole number >= 1)
+    switch_error: float  # scaled e_hat a switch needs once a direction has flips
 
     def validate(self, where: str) -> None:
         if not self.prior_weight > 0:
@@ -122,6 +123,8 @@ class LookupSettings:
         if not 0 < self.forgetting <= 1:
             raise ParameterError(f"{where}.forgetting: must be in (0, 1], got "
                                  f"{self.forgetting}")
+        if not self.switch_error > 0:
+            raise ParameterError(f"{where}.switch_error: must be > 0, got {self.switch_error}")
         if self.cap != int(self.cap) or not 1 <= self.cap <= 100:
             raise ParameterError(f"{where}.cap: must be a whole number in [1, 100], got "
                                  f"{self.cap}")
@@ -288,28 +291,43 @@ class CorrectionState:
     offset: float = 0.0
     gain_scale: float = 1.0
     previous: tuple[float, float] | None = None
+    good: float | None = None  # the last offset whose flip passed the acceptance test
 
 
-def correction_step(state: CorrectionState, gap: float,
-                    settings: CorrectionSettings) -> CorrectionState:
+def correction_step(state: CorrectionState, gap: float, settings: CorrectionSettings,
+                    valid: bool = True) -> CorrectionState:
     """The correction after a flip driven with ``state.offset`` that landed ``gap`` m from
     the next circle (module doc, step 4): nothing for a non-finite gap, one beyond
     ``outlier_gap`` or within ``deadband``; back to the previous offset (gain halved) when
-    |gap| grew by more than the deadband since the offset moved; else ``-gain * gap``
-    clipped to ``step_max``, the offset to ``offset_max``."""
+    |gap| grew by more than the deadband since the offset moved; else a step against the gap:
+    half the secant step ``-gap / slope`` when the last two flips give a slope of the
+    expected sign (d gap / d offset > 0), ``-gain * gap`` otherwise, clipped to ``step_max``
+    and the offset to ``offset_max``. A flip that is no valid primitive (``valid`` false:
+    refused by the acceptance test for anything but its landing gap) says the offset has left
+    the region where flips are flips: back to the last offset whose flip was admitted (or
+    unchanged before any), gain halved."""
     if not math.isfinite(gap) or abs(gap) > settings.outlier_gap:
         return state
+    good = state.good
+    if not valid:
+        back = good if good is not None else state.offset
+        return CorrectionState(back, 0.5 * state.gain_scale, None, good)
+    good = state.offset
     prev = state.previous
     if (prev is not None and prev[0] != state.offset
             and abs(gap) > abs(prev[1]) + settings.deadband):
-        return CorrectionState(prev[0], 0.5 * state.gain_scale, None)
+        return CorrectionState(prev[0], 0.5 * state.gain_scale, None, good)
     here = (state.offset, gap)
     if abs(gap) <= settings.deadband:
-        return CorrectionState(state.offset, state.gain_scale, here)
+        return CorrectionState(state.offset, state.gain_scale, here, good)
     step = -settings.gain * state.gain_scale * gap
+    if prev is not None and prev[0] != state.offset:
+        slope = (gap - prev[1]) / (state.offset - prev[0])  # m per rad/s
+        if slope > 0:
+            step = -0.5 * gap / slope
     step = min(max(step, -settings.step_max), settings.step_max)
     offset = min(max(state.offset + step, -settings.offset_max), settings.offset_max)
-    return CorrectionState(offset, state.gain_scale, here)
+    return CorrectionState(offset, state.gain_scale, here, good)
 
 
 # --- the lookup ------------------------------------------------------------------------------
@@ -375,6 +393,9 @@ class AdaptiveLookup:
         self._weights[direction] = np.asarray(weights, float).reshape(-1)
         self._residuals[direction] = np.asarray(residuals, float).reshape(-1, 7)
         self.prior_weight = float(prior_weight)
+
+    def has_flips(self, direction: str) -> bool:
+        return bool(len(self._queries[direction]))
 
     def correction(self, direction: str, state) -> np.ndarray | None:
         """c(q) of the module doc (7 values: T samples, m, m, rad, rad/s, rad, m/s), or None
@@ -546,6 +567,13 @@ class Adapter:
         tau, poses = self._rows[:flip.count].copy(), self._poses[:flip.count].copy()
         self._jobs.append(lambda: self._make_candidate(flip, tau, poses))
 
+    def end_error(self, direction: str, default: float) -> float:
+        """The planner's eps_end for ``direction``: ``[lookup] switch_error`` once its
+        predictions are corrected by flips of this car, else ``default``."""
+        if self.lookup.has_flips(direction):
+            return min(default, self.config.lookup.switch_error)
+        return default
+
     def _clip_grip(self, g: float) -> float:
         gs = self.config.grip
         return min(max(g, gs.min_ratio), gs.max_ratio)
@@ -657,8 +685,9 @@ class Adapter:
     def _correct(self, flip: _Flip, prim: Primitive, cell: int, verdict: Verdict) -> None:
         d = flip.direction
         before = self.lookup.offset[d]
+        valid = verdict.admitted or verdict.reason.startswith("landing gap")
         self.corrections[d] = correction_step(self.corrections[d], verdict.landing_gap,
-                                              self.config.correction)
+                                              self.config.correction, valid)
         self.lookup.offset[d] = self.corrections[d].offset
         event = {"t_switch": flip.t_switch, "direction": d,
                  "cell": [float(v) for v in self._cells[d][cell]],

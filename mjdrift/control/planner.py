@@ -258,9 +258,11 @@ class PlannerDriver:
         circle for ever (the previous revolution's, so that one jittery prediction cannot set
         the bar for good). Only steps with a prediction count towards the revolution: with
         pose noise, a revolution whose steps were mostly not calm has a best that is no bar."""
+        end_error = self.p.end_error if self.adapter is None else \
+            self.adapter.end_error(self.direction(), self.p.end_error)
         if not self.p.fallback or not math.isfinite(self._best_last):
-            return self.p.end_error
-        return max(self.p.end_error, (1.0 + self.p.fallback_margin) * self._best_last)
+            return end_error
+        return max(end_error, (1.0 + self.p.fallback_margin) * self._best_last)
 
     def _switch(self, state, t, e_hat, errors, pred) -> None:
         x, y, psi, xdot, ydot, psidot = state
