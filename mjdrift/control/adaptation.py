@@ -1,37 +1,52 @@
 """A library that learns from the car it drives (``mjdrift run ... --adapt``).
 
-The planner (:class:`~mjdrift.control.planner.PlannerDriver`) calls four hooks of an
+The planner (:class:`~mjdrift.control.planner.PlannerDriver`) calls the hooks of an
 :class:`Adapter` when one is attached (:func:`attach`); without one nothing changes.
+docs/adaptation.md has the measurements behind every rule.
 
+0. **Grip similarity** (:meth:`Adapter.observe`, :class:`AdaptiveLookup`): the car's grip
+   over the library's design, g = a / (V_t |r_t|), from the low-passed lateral acceleration
+   a = V |r| (m/s^2) of its sustained drift and the library's target drift (r_t rad/s, V_t
+   m/s). On circles of the same radius speeds scale with sqrt(g) and times with 1/sqrt(g):
+   queries are made at (r, beta, V) -> (r / sqrt(g), beta, V / sqrt(g)); the tracked
+   reference is resampled to 1/sqrt(g) of its duration with r, V, omega x sqrt(g); predicted
+   T / sqrt(g), terminal (r, V) x sqrt(g), displacement unchanged.
 1. **Record** (:meth:`Adapter.on_switch`, :meth:`Adapter.on_step`): every executed inertia
    drift, from the state the controller sees (the estimator's under sensing; never the
    simulator's truth): the reduced state (r rad/s, beta rad, V m/s) and the command
    (omega rad/s, delta rad) of every control step from the switch to the hand-over, the pose
-   (x, y m, psi rad, world frame) for the body-frame displacement, and the query state the
-   prediction was made from.
+   (x, y m, psi rad, world frame) for the body-frame displacement, the query state the
+   prediction was made from and the pose it was made at (one step before the switch with
+   ``switch_at_minimum``).
 2. **Admit** (:meth:`Adapter.on_handover` queues, :meth:`Adapter.work` runs): the recorded
    flip becomes a candidate real :class:`~mjdrift.primitives.primitive.Primitive`; it joins
    the overlay (:mod:`mjdrift.primitives.overlay`) as a primitive of its cell (the library
-   primitive whose initial state is nearest, scaled metric) when it passes the library's
-   acceptance test (``calibration.toml [acceptance]``: terminal error against the library's
-   target drift <= ``tolerance`` (scaled), speed >= ``min_speed``, |landing gap| on the
-   target's touching circles <= ``landing_gap_max``, start within the library's grid gap) and
-   the library's content checks.
+   primitive whose initial state is nearest to the start's similar state, scaled metric) when
+   it passes the library's acceptance test (``calibration.toml [acceptance]``: terminal error
+   against the library's target drift on this car, (r, V) x sqrt(g), <= ``tolerance``
+   (scaled), |landing gap| on the target's touching circles <= ``landing_gap_max``, start
+   within the library's grid gap; speed >= ``adaptation.toml [admission] min_speed``) and the
+   library's content checks.
 3. **Look up with the overlay** (:class:`AdaptiveLookup`, the planner's primitive set while
    adapting). The prediction of a query q (T, dx_b, dy_b, dpsi, terminal r, beta, V) is the
    library's plus a correction from the admitted flips::
 
        c(q) = sum_j w_j k_j(q) (y_j - p_j) / (prior_weight + sum_j w_j k_j(q))
 
-   y_j: flip j's outcome; p_j: the library's prediction at the query it was switched from;
+   y_j: flip j's outcome (its end pose in the body frame of the pose the switch was predicted
+   from); p_j: the library's prediction at the query it was switched from;
    w_j = forgetting^(number of newer flips of its cell) (at most ``cap`` flips per cell kept);
    k_j(q) = exp(-d^2 / 2) with d the scaled distance (primitive.toml [scale]) from q to that
    query: the car's own recent flips dominate where they were driven, the library elsewhere.
-   A new flip updates only its direction's correction arrays (one job).
-4. **Misses correct the next attempt**: a wheel-speed offset per direction (rad/s) added to
-   the tracked reference's feedforward, moved after each flip by
-   ``-gain * landing gap`` clipped to ``step_max`` (and the offset to ``offset_max``); a flip
-   whose |gap| exceeds ``outlier_gap`` changes nothing. One flip moves it by at most
+   A new flip updates only its direction's correction arrays (one job). A direction with
+   flips switches at e_hat <= ``switch_error`` instead of the planner's eps_end
+   (:meth:`Adapter.end_error`).
+4. **Misses correct the next attempt** (:func:`correction_step`): a wheel-speed offset per
+   direction (rad/s) added to the tracked reference's feedforward, moved after each flip
+   against its landing gap (half the secant step, or ``-gain * gap``), clipped to
+   ``step_max`` per flip and ``offset_max``; nothing within ``deadband`` or beyond
+   ``outlier_gap``; back to the previous offset when the gap grew, to the last admitted
+   flip's offset after a flip that is no valid primitive. One flip moves it by at most
    ``step_max``, and a flip is admitted only if it passes acceptance, so one bad flip cannot
    poison the overlay or the correction.
 
