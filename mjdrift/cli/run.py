@@ -4,7 +4,7 @@ Usage::
 
     mjdrift run TASK [--laps N] [--friction-scale F] [--delay-ms D] [--noise]
                      [--sensing ideal|degraded|mocap|...] [--seed S] [--start rest|drift]
-                     [--library DIR] [--out DIR] [--video]
+                     [--library DIR] [--adapt [--overlay DIR]] [--out DIR] [--video]
                      [--camera track|top] [--max-time S] [--quiet] [--overwrite]
                      [--controller planner|sustained|no_planner|model_inversion]
                      [--set SECTION.KEY=VALUE ...] [--params FILE]
@@ -21,6 +21,13 @@ drives the circles: the primitive planner (default), the sustained-drift control
 first circle, or one of the baselines of mjdrift.control.baselines (no_planner,
 model_inversion; settings in config/baselines.toml). ``--set`` and ``--params`` override
 ``params.toml`` values for this run (validated like the file, recorded in summary.json).
+
+``--adapt`` adapts the planner's library to the car while it drives (mjdrift.control.adaptation,
+config/adaptation.toml, docs/adaptation.md): the car's grip from its sustained drift, its own
+flips admitted into an overlay of the library, misses correcting the next flip's wheel speed.
+The overlay is written to ``--overlay DIR`` (started from it when it exists; a corrupt or
+foreign one is refused, exit 2) or ``<out>/overlay``, and ``<out>/adaptation.json`` lists every
+flip with its verdict.
 
 An output folder that holds an earlier run's outputs is refused unless ``--overwrite``
 (which deletes them first); a folder another mjdrift process is writing is refused.
@@ -122,6 +129,13 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     p.add_argument("--rebuild-table", action="store_true",
                    help="when the library's lookup table is damaged, build a replacement "
                         "into the user cache (minutes) instead of refusing")
+    p.add_argument("--adapt", action="store_true",
+                   help="adapt the library to this car while driving: admit the car's own "
+                        "flips into an overlay and correct the next flips "
+                        "(mjdrift.control.adaptation, config/adaptation.toml)")
+    p.add_argument("--overlay", type=guard.path_arg, default=None, metavar="DIR",
+                   help="with --adapt: start from the overlay in DIR and write it back there "
+                        "(default: a new one in <out>/overlay)")
     p.add_argument("--out", type=guard.path_arg, default=None, metavar="DIR",
                    help="output folder (default: runs/<timestamp>-<task>)")
     p.add_argument("--overwrite", action="store_true",
@@ -155,6 +169,9 @@ def check_options(args: argparse.Namespace) -> None:
                              f"{args.sensing}")
     if args.library is not None:
         check_input_dir(args.library, "--library")
+    from mjdrift.cli.adapt import check_adapt_options
+
+    check_adapt_options(args)
 
 
 def default_out(task_name: str) -> Path:
@@ -265,13 +282,19 @@ def _main(argv: list[str], prog: str) -> int:
         # fails now, not after the entry, on a bad baselines.toml or an unusable library
         if args.policy is not None and args.controller != "rl":
             raise UsageError("--policy is for --controller rl")
+        adapt = None
+        if args.adapt:
+            from mjdrift.cli.adapt import prepare
+
+            adapt = prepare(args, argv, prog)
         if args.controller == "rl":
             controller = controllers.make("rl", policy=args.policy)
         else:
             controller = controllers.make(args.controller, library=args.library,
                                           reference=args.reference,
                                           preload=len(task.circles) > 1,
-                                          rebuild_table=args.rebuild_table)
+                                          rebuild_table=args.rebuild_table,
+                                          on_driver=None if adapt is None else adapt.attach)
         # The variant first, so that --params and --set override its values.
         params = load_params(overlay=merge_overlays(
             planner_overlay(args.planner), build_overlay(args.params, args.assignments)))
@@ -289,7 +312,7 @@ def _main(argv: list[str], prog: str) -> int:
     try:
         with folder:  # created, locked against a second process, earlier outputs cleared
             return _drive(args, argv, prog, task, env, controller, settings, out,
-                          video_backend, video_error)
+                          video_backend, video_error, adapt)
     except UsageError as exc:  # the folder is in use by another process
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -310,7 +333,7 @@ def _check_library_period(args: argparse.Namespace, task, params) -> None:
 
 
 def _drive(args, argv, prog, task, env, controller, settings, out: Path,
-           video_backend, video_error) -> int:
+           video_backend, video_error, adapt=None) -> int:
     """The run and its outputs, in the locked folder ``out``."""
     import dataclasses
 
@@ -370,6 +393,10 @@ def _drive(args, argv, prog, task, env, controller, settings, out: Path,
               + ("; no video.mp4" if args.video else ""), file=sys.stderr)
         return interrupts.exit_status(exc)
     print(report(result.summary, out))
+    if adapt is not None:
+        from mjdrift.cli.adapt import finish
+
+        print(finish(adapt, out))
     return EXIT_BOUNDED if result.summary["bounded"] else EXIT_DIVERGED
 
 
