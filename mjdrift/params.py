@@ -243,7 +243,7 @@ class PlannerParams:
         "dwell": 100.0, "init_e_pos": 10.0, "init_e_slip": math.pi, "init_e_dir": math.pi,
         "end_error": 1e3, "state_filter": 10.0, "scale_e_pos": 10.0, "scale_e_slip": math.pi,
         "scale_e_dir": math.pi, "handover_e_slip": math.pi, "settle_timeout": 600.0,
-        "handover_min_fraction": 1.0, "approach_offset": math.pi / 2,
+        "handover_min_fraction": 1.0, "fallback_margin": 10.0, "approach_offset": math.pi / 2,
         "approach_time": 60.0, "approach_patience": 60.0, "approach_gain": 10.0,
         "approach_max": math.pi / 2, "tracking_yaw_gain": 100.0, "tracking_rate_scale": 10.0,
         "tracking_error_filter": 10.0}
@@ -260,6 +260,7 @@ class PlannerParams:
     handover_e_slip: float  # rad
     settle_timeout: float  # s
     handover_min_fraction: float
+    fallback_margin: float  # relative
     approach_offset: float  # rad, initial sideslip offset of the approach
     approach_time: float  # s
     approach_patience: float  # s
@@ -271,13 +272,14 @@ class PlannerParams:
     # Switches of the additions to the paper's state machine (mjdrift.control.planner_variants).
     wait_for_settled: bool  # leave a circle only once the last hand-over's drift has settled
     switch_at_minimum: bool  # switch at the first local minimum of e_hat below eps_end
+    fallback: bool  # after a revolution with no e_hat below eps_end, lower the bar
 
     def validate(self, where: str) -> None:
         _positive(self, where, "init_e_pos", "init_e_slip", "init_e_dir", "end_error",
                   "scale_e_pos", "scale_e_slip", "scale_e_dir", "handover_e_slip",
                   "settle_timeout")
         _non_negative(self, where, "dwell", "handover_min_fraction", "state_filter",
-                      "approach_time", "approach_patience", "approach_gain",
+                      "fallback_margin", "approach_time", "approach_patience", "approach_gain",
                       "approach_max", "tracking_yaw_gain", "tracking_rate_scale",
                       "tracking_error_filter")
         if abs(self.approach_offset) > self.approach_max:

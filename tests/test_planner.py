@@ -36,6 +36,16 @@ def _planner(displacement=(2.0, -2.0, -3.6), **planner):
                          FixedPrediction(displacement), load_tracking_gains())
 
 
+def test_threshold_is_eps_end_until_a_revolution_has_been_watched():
+    planner = _planner(end_error=1.5, fallback_margin=0.1)
+    planner._best_seen = 4.0  # the revolution being watched
+    assert planner._threshold() == 1.5
+    planner._best_last = 4.0  # a whole revolution watched, its best 4.0
+    assert planner._threshold() == pytest.approx(4.4)
+    planner._best_last = 1.0  # a good minimum exists: eps_end stays the bar
+    assert planner._threshold() == 1.5
+
+
 def test_displacement_is_measured_in_the_body_frame_of_the_switch():
     planner = _planner()
     start = (1.0, 2.0, math.pi / 2)  # facing +y: body x is world +y
@@ -52,6 +62,13 @@ def test_prediction_places_the_primitive_at_the_current_pose():
     centre = load_task("figure8").circles[1].center
     assert errors[1] == pytest.approx(math.hypot(xe - centre[0], ye - centre[1]) - 1.0)
     assert errors[0] == pytest.approx(0.0)  # terminal beta 1 rad on the clockwise circle
+
+
+def test_negative_fallback_margin_is_rejected():
+    params = load_params()
+    bad = dataclasses.replace(params.planner, fallback_margin=-0.1)
+    with pytest.raises(ParameterError, match="fallback_margin"):
+        bad.validate("planner")
 
 
 def test_landing_outside_asks_for_more_sideslip_next_time():
@@ -118,14 +135,22 @@ def _watch(planner, calm_every, steps=400):
     for k in range(steps):
         state = _on_circle(2 * math.pi * k / 300, 0.3 if k % 10 >= calm_every else 0.0)
         planner._sustained(state, 10.0 + 0.01 * k)
-        assert planner.mode == "sustained"  # end_error unreachable: no switch
+        assert planner.mode == "sustained"  # end_error unreachable, fallback off: no switch
 
 
-def test_a_step_that_is_not_calm_does_not_restart_the_state_filter():
-    # One step in ten not calm (pose noise): the state filter goes on through it, or noise
-    # would restart it for ever.
-    planner = _planner(approach_offset=0.0, approach_time=0.0, end_error=0.01)
+def test_a_step_that_is_not_calm_does_not_restart_the_watch():
+    # One step in ten not calm (pose noise): the state filter and the watched revolution go
+    # on, so a revolution is watched and its best becomes the bar.
+    planner = _planner(approach_offset=0.0, approach_time=0.0, end_error=0.01, fallback=False)
     _watch(planner, calm_every=9)
     assert planner._armed and planner._reduced_mean is not None
+    assert math.isfinite(planner._best_last)
 
 
+def test_a_revolution_mostly_not_calm_sets_no_bar():
+    # Two calm steps in ten: 1.33 revolutions driven, but only one step in ten (from one
+    # prediction to the next) watched, about 0.13 revolutions.
+    planner = _planner(approach_offset=0.0, approach_time=0.0, end_error=0.01, fallback=False)
+    _watch(planner, calm_every=2)
+    assert planner._best_last == math.inf
+    assert planner._watched == pytest.approx(0.133, abs=0.02)

@@ -6,7 +6,7 @@ import pytest
 from mjdrift.control.planner_variants import load_additions, planner_overlay, variant_overlay
 from mjdrift.params import ParameterError, load_params
 
-NAMES = ("dwell", "approach", "local_minimum", "late_handover", "state_filter")
+NAMES = ("dwell", "approach", "local_minimum", "fallback", "late_handover", "state_filter")
 
 
 def test_every_addition_is_listed_and_tuned_is_the_parameter_file():
@@ -18,8 +18,8 @@ def test_every_addition_is_listed_and_tuned_is_the_parameter_file():
 def test_paper_switches_every_addition_off():
     p = load_params(overlay=variant_overlay("paper")).planner
     tuned = load_params().planner
-    assert tuned.switch_at_minimum and tuned.wait_for_settled
-    assert not (p.switch_at_minimum or p.wait_for_settled)
+    assert tuned.switch_at_minimum and tuned.fallback and tuned.wait_for_settled
+    assert not (p.switch_at_minimum or p.fallback or p.wait_for_settled)
     assert (p.dwell, p.approach_offset, p.approach_gain, p.handover_min_fraction,
             p.state_filter, p.tracking_yaw_gain, p.tracking_rate_scale,
             p.tracking_error_filter) == (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0)
@@ -51,14 +51,13 @@ def test_bad_variant_names(spec, message):
 
 
 def test_a_switch_takes_a_boolean_only():
-    with pytest.raises(ParameterError, match=r"wait_for_settled: expected true or false, got 1"):
-        load_params(overlay={"planner": {"wait_for_settled": 1}})
+    with pytest.raises(ParameterError, match=r"fallback: expected true or false, got 1"):
+        load_params(overlay={"planner": {"fallback": 1}})
 
 
 @pytest.mark.parametrize("text, message", [
     ('schema_version = 1\n[x]\ndescription = "d"\noff = { nokey = 0.0 }\n', "not a .planner. key"),
-    ('schema_version = 1\n[x]\ndescription = "d"\noff = { wait_for_settled = 0 }\n',
-     "true or false"),
+    ('schema_version = 1\n[x]\ndescription = "d"\noff = { fallback = 0.0 }\n', "true or false"),
     ('schema_version = 1\n[x]\ndescription = "d"\noff = { dwell = true }\n', "a number"),
     ('schema_version = 1\n[x]\noff = { dwell = 0.0 }\n', "exactly a description and an off"),
     ('[x]\ndescription = "d"\noff = { dwell = 0.0 }\n', "schema_version"),

@@ -80,6 +80,12 @@ class PlannerDriver:
         self._revolutions = 0.0
         self._bearing: float | None = None
         self._armed = False
+        # Fallback bookkeeping: revolutions watched with a prediction since the watched
+        # revolution began (steps that are not calm do not count), the revolutions at the
+        # previous step's prediction (None: that step made none), the best prediction of the
+        # watched revolution so far and the best of the previous one.
+        self._watched, self._rev_last = 0.0, None
+        self._best_seen, self._best_last = math.inf, math.inf
         self._e_prev = math.inf
         self._tracker: PrimitiveTracker | None = None
         self._k = 0
@@ -209,28 +215,52 @@ class PlannerDriver:
             self._approach(t)
         if not self._approach_ready(t, calm):
             # Still ramping: nothing is watched yet. Not calm after the ramp (with pose noise
-            # one step in ten): no switch from this step, but the state filter goes on, or
-            # noise would restart it for ever.
+            # one step in ten): no switch from this step, but the state filter and the
+            # revolution watched for the fallback go on, or noise would restart them for ever.
             if not self._approach_ramped:
                 self._armed, self._reduced_mean = False, None
             elif self._armed:
                 self._filter_reduced(state)
-            self._e_prev = math.inf
+            self._e_prev, self._rev_last = math.inf, None
             return command
         self._filter_reduced(state)
         e_hat, errors, pred = self.predicted_error(state)
+        if not self._armed:
+            self._watched, self._best_seen, self._best_last = 0.0, math.inf, math.inf
+        elif self._rev_last is not None:
+            self._watched += self._revolutions - self._rev_last
+        self._rev_last = self._revolutions
+        if self._watched >= 1.0:
+            # A revolution watched: its best becomes the bar of the next one.
+            self._watched -= 1.0
+            self._best_last, self._best_seen = self._best_seen, math.inf
         if self.p.switch_at_minimum:
-            if self._armed and self._e_prev <= self.p.end_error and e_hat > self._e_prev:
+            if self._armed and self._e_prev <= self._threshold() and e_hat > self._e_prev:
                 # The previous step was the minimum; switch now with what was predicted there.
                 self._switch(state, t, self._e_prev, *self._prev_prediction)
                 return self._inertia(state, t)
-        elif e_hat <= self.p.end_error:
+        elif e_hat <= self._threshold():
             # The paper's rule: switch at the first prediction within eps_end.
             self._switch(state, t, e_hat, errors, pred)
             return self._inertia(state, t)
+        self._best_seen = min(self._best_seen, e_hat)
         self._armed, self._e_prev = True, e_hat
         self._prev_prediction = (errors, pred)
         return command
+
+    def _threshold(self) -> float:
+        """The predicted error a local minimum must not exceed to trigger the switch.
+
+        eps_end, unless a whole revolution has been watched without any prediction below it
+        (e.g. on a car whose grip differs from the library's): the best minimum of the circle
+        then recurs once per revolution, and waiting longer cannot beat it, so accept one
+        within ``fallback_margin`` of the previous revolution's best rather than drift on the
+        circle for ever (the previous revolution's, so that one jittery prediction cannot set
+        the bar for good). Only steps with a prediction count towards the revolution: with
+        pose noise, a revolution whose steps were mostly not calm has a best that is no bar."""
+        if not self.p.fallback or not math.isfinite(self._best_last):
+            return self.p.end_error
+        return max(self.p.end_error, (1.0 + self.p.fallback_margin) * self._best_last)
 
     def _switch(self, state, t, e_hat, errors, pred) -> None:
         x, y, psi, xdot, ydot, psidot = state
@@ -253,7 +283,7 @@ class PlannerDriver:
             "projected": bool(pred.projected), "hull_distance": float(pred.distance),
             "pose": [float(x), float(y), float(psi)],
             "predicted_displacement": [float(v) for v in pred.displacement],
-            "threshold": self.p.end_error,
+            "threshold": self._threshold(),
             "T": reference.T, "settled": False,
         }
         self.transitions.append(record)
