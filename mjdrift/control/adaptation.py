@@ -404,9 +404,6 @@ class AdaptiveLookup:
         self._residuals[direction] = np.asarray(residuals, float).reshape(-1, 7)
         self.prior_weight = float(prior_weight)
 
-    def has_flips(self, direction: str) -> bool:
-        return bool(len(self._queries[direction]))
-
     def correction(self, direction: str, state) -> np.ndarray | None:
         """c(q) of the module doc (7 values: T samples, m, m, rad, rad/s, rad, m/s), or None
         without flips in ``direction``."""
