@@ -71,6 +71,9 @@ def main(argv: list[str] | None = None) -> int:
             with contextlib.redirect_stdout(io.StringIO()), \
                     contextlib.redirect_stderr(io.StringIO()):
                 code = run(cmd)
+            if code in (130, 143):  # interrupted (Ctrl-C, SIGTERM): keep what is done, stop
+                (args.out / "sweep.json").write_text(json.dumps(records, indent=1) + "\n")
+                return code
             rec = {"run": i, "friction_scale": float(f), "adapt": adapt, "exit": code}
             try:
                 rec.update(_record(out, args.laps))
