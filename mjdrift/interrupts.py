@@ -89,6 +89,7 @@ class _State:
     raised: bool = False  # the interrupt has been raised to the program once
     taken: bool = False  # the program took it to stop by itself (take())
     prog: str = "mjdrift"  # the command as typed, for the watchdog's line
+    resume: str = ""  # how to go on after a forced stop, for the watchdog's line
     delivered: int = 0  # signals the watchdog was woken for
     locks: tuple = ()  # lock files held (the watchdog removes them)
 
@@ -152,10 +153,16 @@ def _exit_now(fallback: int, where: str) -> None:
     for lock in _state.locks:
         with contextlib.suppress(OSError):
             os.unlink(lock)
-    with contextlib.suppress(Exception):
-        sys.stderr.write(f"{_state.prog}: interrupted by {signal_name(signum)}; stopped at "
-                         f"once {where} (finished results are kept)\n")
-        sys.stderr.flush()
+    resume = f"; {_state.resume}" if _state.resume else ""
+    line = (f"{_state.prog}: interrupted by {signal_name(signum)}; stopped at once {where} "
+            f"(finished results are kept{resume})\n")
+    # Straight to file descriptor 2: the main thread may be inside contextlib.redirect_stderr
+    # (an IPOPT solve captures CasADi's warnings), where sys.stderr is a StringIO that
+    # os._exit would discard with the line.
+    with contextlib.suppress(Exception):  # what the real stderr holds goes first
+        sys.__stderr__.flush()
+    with contextlib.suppress(OSError):
+        os.write(2, line.encode(errors="replace"))
     os._exit(128 + signum)
 
 
@@ -191,16 +198,17 @@ def _spawnv_ignoring_sigint(*args, **kwargs):
 
 
 @contextlib.contextmanager
-def handling_signals(prog: str = "mjdrift") -> Iterator[None]:
+def handling_signals(prog: str = "mjdrift", resume: str = "") -> Iterator[None]:
     """SIGINT and SIGTERM raise :class:`Interrupted` while the block runs (see the module
-    doc; ``prog``, the command as typed, names it in the watchdog's line); the previous
-    handlers are restored afterwards. Nested use and use outside the main thread change
-    nothing."""
+    doc; ``prog``, the command as typed, names it in the watchdog's line, and ``resume``, if
+    given, tells there how to go on, e.g. "run the same command again to resume"); the
+    previous handlers are restored afterwards. Nested use and use outside the main thread
+    change nothing."""
     if _state.active or threading.current_thread() is not threading.main_thread():
         yield
         return
     previous = {s: signal.getsignal(s) for s in SIGNALS}
-    _state.__init__(active=True, owner=os.getpid(), prog=prog)
+    _state.__init__(active=True, owner=os.getpid(), prog=prog, resume=resume)
     read_fd, write_fd = os.pipe()
     os.set_blocking(write_fd, False)
     previous_wakeup = signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)

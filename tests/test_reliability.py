@@ -722,6 +722,32 @@ def test_every_command_reports_bad_input_in_one_line(capsys, command, argv, frag
     assert line.startswith(f"mjdrift {command}: error: ") and fragment in line, line
 
 
+def test_the_watchdog_line_reaches_stderr_while_it_is_redirected():
+    """The main thread stuck in a call that does not check for interrupts while sys.stderr
+    is redirected (an IPOPT solve captures CasADi's warnings): the watchdog's line still
+    reaches the process's stderr, with how to resume, and the exit status is 128 + signal.
+    (The call is a sleep with SIGINT blocked in the main thread, so the signal reaches the
+    watchdog's thread only and the main thread's handler cannot run before it ends.)"""
+    code = textwrap.dedent("""
+        import contextlib, io, signal, time
+        from mjdrift import interrupts
+        with interrupts.handling_signals("stuck", resume="run it again to resume"):
+            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+            with contextlib.redirect_stderr(io.StringIO()):
+                print("ready", flush=True)
+                time.sleep(60)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    rc, _, err, seconds = _stop(proc, signal.SIGINT)
+    assert rc == 130 and seconds < interrupts.GRACE_S + 3, (rc, seconds, err)
+    line = _one_line(err)
+    assert line.startswith("stuck: interrupted by SIGINT; stopped at once inside a "
+                           "computation that does not check for interrupts"), line
+    assert "run it again to resume" in line, line
+
+
 def test_an_interrupt_that_c_code_drops_still_ends_the_command():
     """C code that calls back into Python (CasADi building a solver) may print and drop the
     Interrupted its handler raised; the watchdog then ends the command with 128 + signal."""

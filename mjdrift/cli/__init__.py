@@ -95,15 +95,16 @@ def check_input_dir(path: Path, option: str) -> None:
         raise UsageError(f"{option}: {path} is not readable (permission denied)")
 
 
-def main_guarded(body, argv, prog: str, kept: str) -> int:
+def main_guarded(body, argv, prog: str, kept: str, resume: str = "") -> int:
     """Run a command's ``body(argv, prog)`` under :func:`mjdrift.interrupts.handling_signals`:
     an interrupt (also one that surfaced out of a C extension) ends it with its exit status
-    (130 / 143) and one line saying what was ``kept`` (e.g. "nothing written")."""
+    (130 / 143) and one line saying what was ``kept`` (e.g. "nothing written"); ``resume``
+    is how to go on after the watchdog had to stop it at once (a resumable command's)."""
     import sys
 
     from mjdrift import interrupts
 
-    with interrupts.handling_signals(prog):
+    with interrupts.handling_signals(prog, resume=resume):
         try:
             return body(argv, prog)
         except BaseException as exc:  # SystemError out of a C extension too

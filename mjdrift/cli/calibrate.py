@@ -83,7 +83,8 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    return main_guarded(_main, argv, prog, '; nothing written')
+    return main_guarded(_main, argv, prog, '; nothing written',
+                        resume="run the same command again to resume")
 
 
 def _error(prog: str, message: str) -> int:

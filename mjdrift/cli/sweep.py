@@ -168,7 +168,8 @@ def check_options(args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    return main_guarded(_main, argv, prog, "; nothing written")
+    return main_guarded(_main, argv, prog, "; nothing written",
+                        resume="run the same command again to resume")
 
 
 def _main(argv: list[str] | None, prog: str) -> int:
