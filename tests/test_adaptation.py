@@ -146,6 +146,28 @@ def test_lookup_correction_follows_the_flips_near_their_query():
     assert look._scaled((1.8, -1.0, 1.8)) == pytest.approx((2.0, -1.0, 2.0))
 
 
+def test_tracked_reference_averages_the_flips_that_landed_close():
+    """The reference is the library's plus the share of each close-landed flip's difference
+    from it (held at its last sample beyond the flip's end); a flip that landed wide, gain 0
+    or a far state leave the library's trajectory."""
+    look = AdaptiveLookup(type("Stub", (), {"method": "table"})(), (0.4, 0.3, 0.4))
+    q = np.array([1.7, -1.0, 1.7])
+    library = np.tile(np.array([1.7, -1.0, 1.7, 80.0, 0.1]), (6, 1))
+    flip = library[:4] + np.array([0.2, 0.0, 0.1, 4.0, -0.05])
+    resid = np.zeros((1, 7))
+    look.set_flips("ccw_to_cw", q[None, :], np.ones(1), resid, 0.05, [flip], 1.0)
+    share = 1.0 / 1.05
+    got = look._averaged("ccw_to_cw", q, library)
+    assert got[:4] == pytest.approx(library[:4] + share * (flip - library[:4]))
+    assert got[4:] == pytest.approx(library[4:] + share * (flip[-1] - library[-1]))
+    far = look._averaged("ccw_to_cw", q + np.array([0.0, 0.0, 2.0]), library)
+    assert np.abs(far - library).max() < 0.01 * 4.0
+    look.set_flips("ccw_to_cw", q[None, :], np.ones(1), resid, 0.05, [flip], 0.0)
+    assert np.array_equal(look._averaged("ccw_to_cw", q, library), library)
+    look.set_flips("ccw_to_cw", q[None, :], np.ones(1), resid, 0.05, [None], 1.0)
+    assert np.array_equal(look._averaged("ccw_to_cw", q, library), library)
+
+
 # --- persistence and bad input ----------------------------------------------------------------
 
 
@@ -244,6 +266,9 @@ def test_closed_loop_adapts_to_less_grip(tmp_path, capsys):
     assert 0.75 <= report["grip_ratio"] <= 0.85
     assert report["admitted"] >= 3 and report["error"] is None
     assert all(abs(f["landing_gap"]) < 0.05 for f in report["flips"][2:])
+    # the later flips were tracked with the close-landed ones averaged in
+    assert report["references_averaged"] >= 2
+    assert all(0 < f["trajectory_share"] <= 1 for f in report["flips"][3:])
     assert "admitted flips" in check_overlay(overlay)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["bounded"] and summary["transitions_succeeded"] == 6

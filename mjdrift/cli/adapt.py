@@ -101,5 +101,7 @@ def finish(adapt: AdaptRun, out: Path) -> str:
                  (json.dumps(json_ready(summary), indent=1) + "\n").encode())
     offsets = ", ".join(f"{d} {v:+.1f}" for d, v in summary["omega_offset"].items())
     return (f"adaptation: {summary['recorded']} flips recorded, {summary['admitted']} "
-            f"admitted ({summary['overlay_entries']} in the overlay), wheel-speed correction "
+            f"admitted ({summary['overlay_entries']} in the overlay), "
+            f"{summary['references_averaged']} tracked with the overlay's flips averaged in, "
+            f"wheel-speed correction "
             f"{offsets} rad/s; overlay -> {directory}")

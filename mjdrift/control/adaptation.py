@@ -38,7 +38,11 @@ docs/adaptation.md has the measurements behind every rule.
    w_j = forgetting^(number of newer flips of its cell) (at most ``cap`` flips per cell kept);
    k_j(q) = exp(-d^2 / 2) with d the scaled distance (primitive.toml [scale]) from q to that
    query: the car's own recent flips dominate where they were driven, the library elsewhere.
-   A new flip updates only its direction's correction arrays (one job).
+   The tracked reference is averaged with the same shares, sample for sample from the
+   switch: the library's trajectory (table blend, through the grip similarity) plus
+   ``trajectory_gain`` x sum_j share_j (tau_j - tau), over the flips that landed within
+   ``trajectory_gap_max`` (a flip that landed wider corrects the prediction only: tracking
+   it would repeat its miss). A new flip updates only its direction's arrays (one job).
 4. **Misses correct the next attempt** (:func:`correction_step`): a wheel-speed offset per
    direction (rad/s) added to the tracked reference's feedforward, moved after each flip
    against its landing gap (half the secant step, or ``-gain * gap``), clipped to
@@ -128,10 +132,15 @@ class LookupSettings:
     prior_weight: float  # the library's weight against one fresh flip
     forgetting: float  # weight factor per newer flip of the same cell, (0, 1]
     cap: float  # flips kept per cell (a whole number >= 1)
+    trajectory_gain: float  # share of the flips' weight in the tracked trajectory, [0, 1]
+    trajectory_gap_max: float  # m, |landing gap| of a flip whose trajectory is averaged in
 
     def validate(self, where: str) -> None:
         if not self.prior_weight > 0:
             raise ParameterError(f"{where}.prior_weight: must be > 0, got {self.prior_weight}")
+        if not 0 <= self.trajectory_gain <= 1:
+            raise ParameterError(f"{where}.trajectory_gain: must be in [0, 1], got "
+                                 f"{self.trajectory_gain}")
         if not 0 < self.forgetting <= 1:
             raise ParameterError(f"{where}.forgetting: must be in (0, 1], got "
                                  f"{self.forgetting}")
@@ -346,8 +355,9 @@ def correction_step(state: CorrectionState, gap: float, settings: CorrectionSett
 class AdaptiveLookup:
     """The planner's primitive set while adapting: the library's
     (:class:`~mjdrift.datadriven.reference.PrimitiveSet`, unchanged) with the overlay's
-    correction on every prediction (module doc, step 3) and the wheel-speed offset on every
-    reference (step 4). Everything else is the library set's."""
+    correction on every prediction (module doc, step 3), its flips averaged into every
+    tracked reference (step 3) and the wheel-speed offset on every reference (step 4).
+    Everything else is the library set's."""
 
     def __init__(self, base, scale: tuple[float, float, float]):
         self._base = base
@@ -356,7 +366,12 @@ class AdaptiveLookup:
         self._queries: dict[str, np.ndarray] = {d: np.zeros((0, 3)) for d in DIRECTIONS}
         self._weights: dict[str, np.ndarray] = {d: np.zeros(0) for d in DIRECTIONS}
         self._residuals: dict[str, np.ndarray] = {d: np.zeros((0, 7)) for d in DIRECTIONS}
+        # Per direction, row for row with the queries: the flips' recorded (r, beta, V, omega,
+        # delta) per control step, their own wheel-speed offset taken out.
+        self._taus: dict[str, list[np.ndarray | None]] = {d: [] for d in DIRECTIONS}
         self.prior_weight = 1.0
+        self.trajectory_gain = 0.0  # share of the flips' weight in the tracked reference
+        self.last_share = 0.0  # gain x the flips' total share in the last reference averaged
         self.offset = {d: 0.0 for d in DIRECTIONS}  # rad/s, added to the feedforward
         self.grip = 1.0  # g, the car's grip over the library's design (1: the library as is)
         self._root = 1.0  # sqrt(g)
@@ -397,16 +412,22 @@ class AdaptiveLookup:
                                    terminal=np.array((r * k, beta, v * k)))
 
     def set_flips(self, direction: str, queries: np.ndarray, weights: np.ndarray,
-                  residuals: np.ndarray, prior_weight: float) -> None:
-        """Replace ``direction``'s correction data (one job: arrays built beforehand)."""
+                  residuals: np.ndarray, prior_weight: float,
+                  taus: list[np.ndarray | None] | None = None,
+                  trajectory_gain: float = 0.0) -> None:
+        """Replace ``direction``'s correction data (one job: arrays built beforehand);
+        ``taus``, row for row with ``queries``: the flips' trajectories (without their
+        wheel-speed offset) for the tracked reference's average."""
         self._queries[direction] = np.asarray(queries, float).reshape(-1, 3)
         self._weights[direction] = np.asarray(weights, float).reshape(-1)
         self._residuals[direction] = np.asarray(residuals, float).reshape(-1, 7)
+        self._taus[direction] = list(taus) if taus is not None else []
         self.prior_weight = float(prior_weight)
+        self.trajectory_gain = float(trajectory_gain)
 
-    def correction(self, direction: str, state) -> np.ndarray | None:
-        """c(q) of the module doc (7 values: T samples, m, m, rad, rad/s, rad, m/s), or None
-        without flips in ``direction``."""
+    def _shares(self, direction: str, state) -> np.ndarray | None:
+        """w_j k_j(q) / (prior_weight + sum_j w_j k_j(q)) of every flip of ``direction`` at
+        the car's ``state`` (module doc, step 3), None without flips or weight."""
         queries = self._queries[direction]
         if not len(queries):
             return None
@@ -416,7 +437,40 @@ class AdaptiveLookup:
         total = float(w.sum())
         if total <= 0.0:
             return None
-        return (w @ self._residuals[direction]) / (self.prior_weight + total)
+        return w / (self.prior_weight + total)
+
+    def correction(self, direction: str, state) -> np.ndarray | None:
+        """c(q) of the module doc (7 values: T samples, m, m, rad, rad/s, rad, m/s), or None
+        without flips in ``direction``."""
+        shares = self._shares(direction, state)
+        if shares is None:
+            return None
+        return shares @ self._residuals[direction]
+
+    def _averaged(self, direction: str, state, tau: np.ndarray) -> np.ndarray:
+        """``tau`` (the library's reference for the car, n x 5) averaged with the flips
+        driven near ``state``, sample for sample from the switch: tau + gain x
+        sum_j share_j (tau_j - tau), each flip's difference held at its last sample beyond
+        its hand-over (the tail the late hand-over rarely reaches). The same shares as the
+        prediction's correction, so the reference tracked is the one whose outcome the
+        planner predicted."""
+        self.last_share = 0.0
+        shares = self._shares(direction, state)
+        taus = self._taus[direction]
+        if shares is None or not taus or self.trajectory_gain == 0.0:
+            return tau
+        n = len(tau)
+        blended = tau.copy()
+        for share, flip in zip(shares, taus, strict=True):
+            if flip is None or share < 1e-4:  # landed wide, or far from the state
+                continue
+            self.last_share += self.trajectory_gain * float(share)
+            m = min(n, len(flip))
+            diff = flip[:m] - tau[:m]
+            blended[:m] += (self.trajectory_gain * share) * diff
+            if m < n:
+                blended[m:] += (self.trajectory_gain * share) * diff[-1]
+        return blended
 
     def predict(self, direction: str, state) -> Prediction:
         pred = self._unscaled(self._base.predict(direction, self._scaled(state)))
@@ -433,8 +487,12 @@ class AdaptiveLookup:
     def reference(self, direction: str, state, prediction: Prediction | None = None
                   ) -> Primitive:
         ref = self._base.reference(direction, self._scaled(state), prediction)
+        self.last_share = 0.0
         offset, k = self.offset[direction], self._root
-        if offset == 0.0 and k == 1.0:
+        # The car's state the switch's prediction was made from (the flips' kernel centre).
+        query = getattr(prediction, "query", None)
+        at = self.car_state(query) if query is not None else state
+        if offset == 0.0 and k == 1.0 and self._shares(direction, at) is None:
             return ref
         tau = ref.tau
         if k != 1.0:
@@ -447,6 +505,7 @@ class AdaptiveLookup:
             tau[:, (0, 2, 3)] *= k
         else:
             tau = tau.copy()
+        tau = self._averaged(direction, at, tau)
         tau[:, 3] = np.clip(tau[:, 3] + offset, 0.0, self._omega_max)
         return dataclasses.replace(ref, tau=tau)
 
@@ -465,6 +524,7 @@ class _Flip:
     query: tuple[float, float, float]  # the state the prediction was made from
     predicted: tuple[float, ...]  # the library's prediction there (row of _ROW)
     omega_offset: float
+    trajectory_share: float = 0.0  # the flips' share in the reference tracked (0: the library's)
     count: int = 0  # samples recorded so far into the adapter's buffers
     yaw_travel: float = 0.0
     record: dict | None = None
@@ -542,7 +602,7 @@ class Adapter:
         lib_pred = self.lookup.library_prediction(direction, q)
         row = (lib_pred.T, *lib_pred.displacement, *lib_pred.terminal.tolist())
         self._flip = _Flip(direction, float(t), q, tuple(float(v) for v in row),
-                           self.lookup.offset[direction])
+                           self.lookup.offset[direction], self.lookup.last_share)
         origin = self._before if self.predicted_one_step_early else self._now
         if origin is not None:
             self._flip.origin = (float(origin[0]), float(origin[1]), float(origin[2]))
@@ -694,20 +754,22 @@ class Adapter:
                  "landing_gap": verdict.landing_gap, "terminal_error": verdict.terminal_error,
                  "min_speed": verdict.min_speed, "admitted": verdict.admitted,
                  "reason": verdict.reason, "omega_offset": before, "grip": self.grip,
-                 "omega_offset_next": self.lookup.offset[d], "samples": prim.T}
+                 "omega_offset_next": self.lookup.offset[d], "samples": prim.T,
+                 "trajectory_share": flip.trajectory_share}
         self.events.append(event)
         if flip.record is not None:
             flip.record["adaptation"] = {k: event[k] for k in (
-                "landing_gap", "admitted", "omega_offset", "omega_offset_next")}
+                "landing_gap", "admitted", "omega_offset", "omega_offset_next",
+                "trajectory_share")}
         if verdict.admitted:
-            self._jobs.append(lambda: self._admit(prim, cell))
+            self._jobs.append(lambda: self._admit(prim, cell, verdict.landing_gap))
 
-    def _admit(self, prim: Primitive, cell: int) -> None:
+    def _admit(self, prim: Primitive, cell: int, landing_gap: float) -> None:
         d = prim.direction
         key = tuple(float(v) for v in self._cells[d][cell])
         seq = self.overlay.next_seq()
         info = dict(prim.info)
-        info["adaptation"] = dict(info["adaptation"], seq=seq)
+        info["adaptation"] = dict(info["adaptation"], seq=seq, landing_gap=float(landing_gap))
         prim = dataclasses.replace(prim, info=info)
         self.overlay.entries.append(OverlayEntry(prim, key, seq))
         kept = self.overlay.of_cell(d, key)
@@ -719,33 +781,54 @@ class Adapter:
         self._jobs.append(lambda: self._rebuild(d))
 
     def _rebuild(self, direction: str) -> None:
-        """Recompute ``direction``'s correction arrays from the overlay (one job)."""
+        """Recompute ``direction``'s correction arrays and averaged trajectories from the
+        overlay (one job)."""
         lk = self.config.lookup
-        queries, weights, residuals = [], [], []
+        queries, weights, residuals, taus = [], [], [], []
         cells = {e.cell for e in self.overlay.entries if e.direction == direction}
         for cell in sorted(cells):
             entries = self.overlay.of_cell(direction, cell)[-int(lk.cap):]
             w = flip_weights(len(entries), lk.forgetting)
             for entry, wj in zip(entries, w, strict=True):
-                info = entry.primitive.info["adaptation"]
-                p = entry.primitive
-                outcome = np.asarray(info.get("outcome") or
-                                     [p.T, *p.displacement, *p.terminal_state], float)
-                predicted = info.get("library_prediction")
-                query = info.get("query", list(p.initial_state))
-                if predicted is None or len(predicted) != 7:
-                    pred = self.lookup.library_prediction(direction, query)
-                    predicted = [pred.T, *pred.displacement, *pred.terminal.tolist()]
-                queries.append([float(v) for v in query])
+                query, residual = self._residual(direction, entry.primitive)
+                queries.append(query)
                 weights.append(float(wj))
-                residuals.append(outcome - np.asarray(predicted, float))
+                residuals.append(residual)
+                taus.append(self._averaged_trajectory(entry.primitive))
         self.lookup.set_flips(direction, np.array(queries), np.array(weights),
-                              np.array(residuals), lk.prior_weight)
+                              np.array(residuals), lk.prior_weight, taus, lk.trajectory_gain)
+
+    def _residual(self, direction: str, p: Primitive) -> tuple[list[float], np.ndarray]:
+        """An admitted flip's query and its outcome minus the library's prediction there."""
+        info = p.info["adaptation"]
+        outcome = np.asarray(info.get("outcome") or
+                             [p.T, *p.displacement, *p.terminal_state], float)
+        predicted = info.get("library_prediction")
+        query = info.get("query", list(p.initial_state))
+        if predicted is None or len(predicted) != 7:
+            pred = self.lookup.library_prediction(direction, query)
+            predicted = [pred.T, *pred.displacement, *pred.terminal.tolist()]
+        return [float(v) for v in query], outcome - np.asarray(predicted, float)
+
+    def _averaged_trajectory(self, p: Primitive) -> np.ndarray | None:
+        """The flip's trajectory for the tracked reference's average (its own wheel-speed
+        offset taken out of the commands), None if it landed wider than trajectory_gap_max
+        (or was recorded before landing gaps were kept): its outcome only."""
+        info = p.info["adaptation"]
+        gap = info.get("landing_gap")
+        if not (isinstance(gap, int | float)
+                and abs(gap) <= self.config.lookup.trajectory_gap_max):
+            return None
+        tau = np.array(p.tau, float)
+        tau[:, 3] -= float(info.get("omega_offset", 0.0))
+        return tau
 
     # -- report ------------------------------------------------------------------------------
     def summary(self) -> dict[str, Any]:
         admitted = [e for e in self.events if e["admitted"]]
+        averaged = sum(1 for e in self.events if e["trajectory_share"] > 0.0)
         return {"recorded": len(self.events), "admitted": len(admitted), "error": self.error,
+                "references_averaged": averaged,
                 "overlay_entries": len(self.overlay.entries),
                 "omega_offset": dict(self.lookup.offset), "grip_ratio": self.grip,
                 "job_us": {"count": len(self.job_ns),
