@@ -166,6 +166,16 @@ def test_tracked_reference_averages_the_flips_that_landed_close():
     assert np.array_equal(look._averaged("ccw_to_cw", q, library), library)
     look.set_flips("ccw_to_cw", q[None, :], np.ones(1), resid, 0.05, [None], 1.0)
     assert np.array_equal(look._averaged("ccw_to_cw", q, library), library)
+    # smoothed: the estimator's noise in a recorded flip is averaged out, its offset kept
+    noisy = library + np.random.default_rng(0).normal(0.0, 0.1, library.shape) + 0.2
+    noisy = np.tile(noisy, (10, 1))
+    long = np.tile(library, (10, 1))
+    look.set_flips("ccw_to_cw", q[None, :], np.ones(1), resid, 0.05, [noisy], 1.0, 1)
+    raw = look._averaged("ccw_to_cw", q, long) - long
+    look.set_flips("ccw_to_cw", q[None, :], np.ones(1), resid, 0.05, [noisy], 1.0, 20)
+    smooth = look._averaged("ccw_to_cw", q, long) - long
+    assert smooth.std(axis=0).max() < 0.5 * raw.std(axis=0).min()
+    assert smooth.mean(axis=0) == pytest.approx(raw.mean(axis=0), abs=0.02)
 
 
 # --- persistence and bad input ----------------------------------------------------------------

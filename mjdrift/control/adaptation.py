@@ -68,6 +68,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.ndimage import uniform_filter1d
 
 from mjdrift.datadriven.reference import Prediction, _linear_prediction
 from mjdrift.geometry import wrap_angle
@@ -134,10 +135,14 @@ class LookupSettings:
     cap: float  # flips kept per cell (a whole number >= 1)
     trajectory_gain: float  # share of the flips' weight in the tracked trajectory, [0, 1]
     trajectory_gap_max: float  # m, |landing gap| of a flip whose trajectory is averaged in
+    trajectory_smoothing: float  # s, moving average of the flips' part of the reference
 
     def validate(self, where: str) -> None:
         if not self.prior_weight > 0:
             raise ParameterError(f"{where}.prior_weight: must be > 0, got {self.prior_weight}")
+        if not 0 <= self.trajectory_smoothing <= 1:
+            raise ParameterError(f"{where}.trajectory_smoothing: must be in [0, 1] s, got "
+                                 f"{self.trajectory_smoothing}")
         if not 0 <= self.trajectory_gain <= 1:
             raise ParameterError(f"{where}.trajectory_gain: must be in [0, 1], got "
                                  f"{self.trajectory_gain}")
@@ -372,6 +377,7 @@ class AdaptiveLookup:
         self.prior_weight = 1.0
         self.trajectory_gain = 0.0  # share of the flips' weight in the tracked reference
         self.last_share = 0.0  # gain x the flips' total share in the last reference averaged
+        self.smoothing_steps = 1  # control steps of the moving average of the flips' part
         self.offset = {d: 0.0 for d in DIRECTIONS}  # rad/s, added to the feedforward
         self.grip = 1.0  # g, the car's grip over the library's design (1: the library as is)
         self._root = 1.0  # sqrt(g)
@@ -414,7 +420,7 @@ class AdaptiveLookup:
     def set_flips(self, direction: str, queries: np.ndarray, weights: np.ndarray,
                   residuals: np.ndarray, prior_weight: float,
                   taus: list[np.ndarray | None] | None = None,
-                  trajectory_gain: float = 0.0) -> None:
+                  trajectory_gain: float = 0.0, smoothing_steps: int = 1) -> None:
         """Replace ``direction``'s correction data (one job: arrays built beforehand);
         ``taus``, row for row with ``queries``: the flips' trajectories (without their
         wheel-speed offset) for the tracked reference's average."""
@@ -424,6 +430,7 @@ class AdaptiveLookup:
         self._taus[direction] = list(taus) if taus is not None else []
         self.prior_weight = float(prior_weight)
         self.trajectory_gain = float(trajectory_gain)
+        self.smoothing_steps = max(1, int(smoothing_steps))
 
     def _shares(self, direction: str, state) -> np.ndarray | None:
         """w_j k_j(q) / (prior_weight + sum_j w_j k_j(q)) of every flip of ``direction`` at
@@ -451,8 +458,9 @@ class AdaptiveLookup:
         """``tau`` (the library's reference for the car, n x 5) averaged with the flips
         driven near ``state``, sample for sample from the switch: tau + gain x
         sum_j share_j (tau_j - tau), each flip's difference held at its last sample beyond
-        its hand-over (the tail the late hand-over rarely reaches). The same shares as the
-        prediction's correction, so the reference tracked is the one whose outcome the
+        its hand-over (the tail the late hand-over rarely reaches), the flips' part smoothed
+        over ``smoothing_steps`` control steps (centred moving average). The same shares as
+        the prediction's correction, so the reference tracked is the one whose outcome the
         planner predicted."""
         self.last_share = 0.0
         shares = self._shares(direction, state)
@@ -460,17 +468,19 @@ class AdaptiveLookup:
         if shares is None or not taus or self.trajectory_gain == 0.0:
             return tau
         n = len(tau)
-        blended = tau.copy()
+        total = np.zeros_like(tau)
         for share, flip in zip(shares, taus, strict=True):
             if flip is None or share < 1e-4:  # landed wide, or far from the state
                 continue
             self.last_share += self.trajectory_gain * float(share)
             m = min(n, len(flip))
             diff = flip[:m] - tau[:m]
-            blended[:m] += (self.trajectory_gain * share) * diff
+            total[:m] += (self.trajectory_gain * share) * diff
             if m < n:
-                blended[m:] += (self.trajectory_gain * share) * diff[-1]
-        return blended
+                total[m:] += (self.trajectory_gain * share) * diff[-1]
+        if self.smoothing_steps > 1:  # the estimator's noise in the recorded flips
+            total = uniform_filter1d(total, self.smoothing_steps, axis=0, mode="nearest")
+        return tau + total
 
     def predict(self, direction: str, state) -> Prediction:
         pred = self._unscaled(self._base.predict(direction, self._scaled(state)))
@@ -796,7 +806,8 @@ class Adapter:
                 residuals.append(residual)
                 taus.append(self._averaged_trajectory(entry.primitive))
         self.lookup.set_flips(direction, np.array(queries), np.array(weights),
-                              np.array(residuals), lk.prior_weight, taus, lk.trajectory_gain)
+                              np.array(residuals), lk.prior_weight, taus, lk.trajectory_gain,
+                              int(round(lk.trajectory_smoothing / self.limits.control_dt)))
 
     def _residual(self, direction: str, p: Primitive) -> tuple[list[float], np.ndarray]:
         """An admitted flip's query and its outcome minus the library's prediction there."""
