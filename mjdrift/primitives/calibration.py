@@ -17,9 +17,11 @@ scales, ``primitive.toml``, judge every distance here):
    point without the steady arrival, is tracked, and the switch is its step nearest the grid
    point; its target is moved against its miss and solved again (``approach_*``), the nearest
    pass over all solves kept. The reached state and its gap from the grid point are recorded
-   (``reached_state``, ``reached_gap``). Every run is deterministic, so later rollouts replay
-   the guide to the same switch step (restoring an mjData snapshot would also have to restore
-   the controllers and filters).
+   (``reached_state``, ``reached_gap``). Every rollout starts from that switch state: the
+   simulator is snapshot there (:meth:`~mjdrift.sim.simulator.Simulator.snapshot`: all of
+   mjData and the episode's Python side; the guide's controllers play no part after the
+   switch) and restored for each, the same bits as replaying the deterministic guide
+   (which a simulator with pose noise still does: its estimator is not snapshot).
    (c) *Rescue* (only where (a)-(b) fall short): a switch farther from the grid point than
    ``gap_goal_*`` in any of (r, beta, V) (e.g. a |beta| 0.7 drift the car does not hold, or a
    grid point the approach cannot reach from that drift) tries other drifts, the grid point's
@@ -112,7 +114,7 @@ from mjdrift.primitives.learning import (
 from mjdrift.primitives.library import MAX_GRID_GAP
 from mjdrift.primitives.primitive import Primitive, displacement_from_poses, path_deviation
 from mjdrift.primitives.target import scaled_distance, target_for, target_radius
-from mjdrift.sim.simulator import SimulationError, Simulator, reduced_from_full
+from mjdrift.sim.simulator import SimSnapshot, SimulationError, Simulator, reduced_from_full
 
 if TYPE_CHECKING:  # trajopt (CasADi) is imported only when a re-solve needs it
     from mjdrift.design.bicycle import BicycleParams
@@ -527,12 +529,24 @@ class GuideOutcome:
     rescue: list[dict] = field(default_factory=list)
     rescued: bool = False
     _used: bool = field(default=False, repr=False)
+    _switch: SimSnapshot | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        # Taken now, while ``sim`` is still at the switch.
+        if not self.sim.noise:
+            self._switch = self.sim.snapshot()
 
     def fresh_sim(self) -> Simulator:
-        """The car at the switch: ``sim`` the first time, then the deterministic guide run
-        again (each rollout starts from the same switch state)."""
+        """The car at the switch (each rollout starts from the same switch state): ``sim`` the
+        first time, then ``sim`` restored to its snapshot at the switch, the same bits as
+        the deterministic guide run again (under pose noise, which a snapshot does not
+        capture, that run again in a new simulator). The simulator of the last call is
+        reset by the next: a caller must be done with it."""
         if not self._used:
             self._used = True
+            return self.sim
+        if self._switch is not None:
+            self.sim.restore(self._switch)
             return self.sim
         assert self.replay is not None
         return self.replay()

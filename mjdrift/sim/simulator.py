@@ -9,9 +9,12 @@ target schedule. Frames and units: :mod:`mjdrift.sim.physics`.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
+import mujoco
 import numpy as np
 
 from mjdrift.params import Params, load_params
@@ -39,13 +42,44 @@ class StepResult:
     measured: np.ndarray  # full state the controller sees (estimate under noise)
 
 
+@dataclass(frozen=True)
+class SimSnapshot:
+    """A :class:`Simulator`'s whole state at one control step, for :meth:`Simulator.restore`
+    on the simulator it was taken from: ``data`` a copy of every mjData field (state, actuator
+    activations and delay histories, warm start, warning counts, time), ``episode`` the
+    Python side of the episode (the environment's, task's, car's and sensor's attributes)
+    and ``shared`` what ``episode`` refers to without owning it (the simulator's own objects
+    and the views into its mjData)."""
+
+    owner: Simulator
+    data: mujoco.MjData
+    episode: tuple[dict[str, Any], ...]
+    shared: tuple[Any, ...]
+
+
+def _backed_by_mujoco(value: Any) -> bool:
+    """A numpy array whose memory is not numpy's (a view into mjData or mjModel): restoring
+    the mjData copy restores it, and it must stay the same view."""
+    base = value
+    while isinstance(base, np.ndarray):
+        base = base.base
+    return base is not None and isinstance(value, np.ndarray)
+
+
+def _copied(episode: tuple[dict[str, Any], ...], shared: tuple[Any, ...]
+            ) -> tuple[dict[str, Any], ...]:
+    """A deep copy of ``episode`` that refers to ``shared``'s objects themselves."""
+    return copy.deepcopy(episode, {id(v): v for v in shared})
+
+
 class Simulator:
     """The car at the control rate: reset, step(delta, omega), read state; fails loudly.
 
     ``noise`` adds motion-capture pose noise and makes ``measured`` an estimate (as on the
     paper's real car; ``estimator`` the sensor's estimator factory, default the pose filter of
     :mod:`mjdrift.sim.estimation`); otherwise the controller sees the true state.
-    Deterministic for a given seed.
+    Deterministic for a given seed. :meth:`snapshot` and :meth:`restore` return it to an
+    earlier step (without noise), bit for bit as if it had been run there again.
     """
 
     def __init__(self, params: Params | None = None, perturbation: Perturbation = NOMINAL, *,
@@ -115,6 +149,48 @@ class Simulator:
         self.env.step((delta, omega))
         if self.task.error is not None:
             raise self.task.error
+        return self.task.sensor.true
+
+    # --- snapshots -----------------------------------------------------------------------
+    def _holders(self) -> tuple[Any, ...]:
+        """The objects whose attributes carry the episode's Python-side state."""
+        task = self.task
+        return (self.env, task, task.car, task.sensor)
+
+    def _shared(self) -> tuple[Any, ...]:
+        """What the episode's state refers to but a snapshot must not copy: the holders, the
+        physics, MuJoCo's structs and the views into them."""
+        holders = self._holders()
+        keep = [*holders, self, self.physics, self.physics.model, self.physics.data,
+                self.model, self.data]
+        for holder in holders:
+            keep += [v for v in vars(holder).values() if _backed_by_mujoco(v)]
+        return tuple(keep)
+
+    def snapshot(self) -> SimSnapshot:
+        """The simulator as it is now, for :meth:`restore`: every later step from the restored
+        snapshot gives the same bits as the run that reached it (the same calls again from
+        :meth:`reset`), at the cost of one mjData copy.
+
+        Not under ``noise``: the estimator's state is not captured (ValueError)."""
+        if self.task.sensor.noise:
+            raise ValueError("a simulator with pose noise cannot be snapshot: its estimator's "
+                             "state is not captured (replay the run instead)")
+        shared = self._shared()
+        episode = tuple(dict(vars(h)) for h in self._holders())
+        return SimSnapshot(self, copy.copy(self.data), _copied(episode, shared), shared)
+
+    def restore(self, snapshot: SimSnapshot) -> np.ndarray:
+        """Return to ``snapshot`` (taken from this simulator; it stays usable for more
+        restores). Returns the full state."""
+        if snapshot.owner is not self:
+            raise ValueError("a snapshot restores only the simulator it was taken from")
+        mujoco.mj_copyData(self.data, self.model, snapshot.data)
+        # A copy each time: the run from here changes the mutable parts (lists, generators).
+        episode = _copied(snapshot.episode, snapshot.shared)
+        for holder, attributes in zip(self._holders(), episode, strict=True):
+            vars(holder).clear()
+            vars(holder).update(attributes)
         return self.task.sensor.true
 
     # --- convenience reads ---------------------------------------------------------------
