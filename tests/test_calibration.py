@@ -132,10 +132,31 @@ def test_guide_approach_reaches_a_grid_point_that_is_no_steady_drift(params, con
     assert guide.distance < 0.25 * guide.drift_distance
     assert np.all(np.abs(guide.reached_state - point) <= [0.08, 0.05, 0.08])
     assert guide.approach_history and all("trajopt" in h for h in guide.approach_history)
-    # Every rollout starts from the same switch state (the guide is replayed).
-    again = guide.fresh_sim(), guide.fresh_sim()
-    np.testing.assert_array_equal(again[0].measured, again[1].measured)
-    np.testing.assert_allclose(again[1].measured_reduced_state(), guide.reached_state)
+    # Every rollout starts from the same switch state: the simulator is restored to its
+    # snapshot there (the approach itself resumed from the drift's snapshot), the same bits
+    # as the guide replayed from its reset in a new simulator.
+    first = guide.fresh_sim()
+    switch = first.measured.copy()
+    np.testing.assert_allclose(first.measured_reduced_state(), guide.reached_state)
+    commands = [(-0.3, 60.0)] * 80 + [(0.2, 90.0)] * 40
+    ran = [first.step(*c).measured.copy() for c in commands]
+    again = guide.fresh_sim()
+    np.testing.assert_array_equal(again.measured, switch)
+    replayed = guide.replay()
+    assert replayed is not again
+    for sim in (again, replayed):
+        np.testing.assert_array_equal([sim.step(*c).measured.copy() for c in commands], ran)
+
+
+def test_a_guide_under_noise_is_replayed_for_each_rollout(params, config, design):
+    """Pose noise: the estimator is not snapshot, so every rollout gets the guide run again."""
+    guide = run_guide(GRID_POINT, "ccw_to_cw", params, config, design=design, noise=True)
+    first = guide.fresh_sim()
+    switch = first.measured.copy()
+    first.step(-0.3, 60.0)
+    again = guide.fresh_sim()
+    assert again is not first
+    np.testing.assert_array_equal(again.measured, switch)
 
 
 # --- end to end -----------------------------------------------------------------------------

@@ -375,9 +375,17 @@ def drift_acceleration(design: Design, beta: float) -> float:
     """|r V| (m/s^2) of the design model's steady drift at sideslip ``beta`` (rad) on a 1 m
     circle: the lateral acceleration of a sustained drift of this car (nearly independent of
     the radius), which places the guide's circle."""
+    return _drift_acceleration(design.bike, abs(float(beta)))
+
+
+@functools.lru_cache(maxsize=64)
+def _drift_acceleration(bike: BicycleParams, beta: float) -> float:
+    """:func:`drift_acceleration` of a (frozen, hashable) bicycle model, once per process:
+    the equilibrium solve (~17 ms) is a pure function of its arguments, and every guide run
+    places its drift with it."""
     from mjdrift.design.bicycle import drift_equilibrium
 
-    eq = drift_equilibrium(design.bike, abs(beta), R=1.0)
+    eq = drift_equilibrium(bike, beta, R=1.0)
     return abs(eq.r * eq.V)
 
 
@@ -436,7 +444,8 @@ def _drift_reset(sim: Simulator, controller: SustainedDriftController, circle: C
 def _run_guide(params: Params, seed: int, circle: Circle, beta_mag: float,
                grid_point: np.ndarray, config: CalibrationConfig, design: Design,
                noise: bool = False, *, approach: Primitive | None = None, start: int = 0,
-               stop_at: int | None = None, metric: Callable[[np.ndarray], float] | None = None
+               stop_at: int | None = None, metric: Callable[[np.ndarray], float] | None = None,
+               resume: SimSnapshot | None = None
                ) -> tuple[Simulator, int, float, np.ndarray, bool]:
     """Run the guide from its reset: the sustained drift, and with ``approach`` that reference
     tracked from control step ``start`` on. Returns (sim, step, distance, reduced state,
@@ -445,12 +454,23 @@ def _run_guide(params: Params, seed: int, circle: Circle, beta_mag: float,
     it, ``settled`` False), or during the approach. With ``stop_at``: stop after that many
     control steps instead. ``metric`` (of the reduced state) picks the approach's step instead
     of the scaled distance (which is still the distance returned).
-    ``noise``: the controllers see the Kalman estimate from noisy poses (seeded)."""
+    ``noise``: the controllers see the Kalman estimate from noisy poses (seeded).
+    ``resume``: the run's snapshot at step ``start`` (taken by a run with ``stop_at=start``),
+    restored instead of driving the drift there again, with the same result; only for a run
+    that leaves the drift at ``start`` (an approach, or ``stop_at=start``), as the drift
+    controller's own state is not in it."""
     g, scale = config.guide, design.trajopt.scale
-    sim = Simulator(params, seed=seed, noise=noise, estimator=_estimator(params, noise))
-    ctl = SustainedDriftController(params, circle, beta_mag, sim.wheel_radius)
-    _drift_reset(sim, ctl, circle, beta_mag,
-                 math.sqrt(drift_acceleration(design, beta_mag) * circle.radius))
+    if resume is None:
+        sim = Simulator(params, seed=seed, noise=noise, estimator=_estimator(params, noise))
+        ctl = SustainedDriftController(params, circle, beta_mag, sim.wheel_radius)
+        _drift_reset(sim, ctl, circle, beta_mag,
+                     math.sqrt(drift_acceleration(design, beta_mag) * circle.radius))
+        first_k = 0
+    else:
+        if approach is None and stop_at != start:
+            raise ValueError("a resumed guide run must leave the drift where it resumes")
+        sim, first_k = resume.owner, start
+        sim.restore(resume)
     dt = sim.control_dt
     hold_steps = int(round(g.settle_hold / dt))
     window_steps = max(1, int(round(g.window / dt)))
@@ -460,7 +480,7 @@ def _run_guide(params: Params, seed: int, circle: Circle, beta_mag: float,
     best_k, best_d, best_x = 0, math.inf, np.full(3, np.nan)
     best_key = math.inf
     late: tuple[int, np.ndarray | None, float] = (0, None, math.inf)  # unsettled fallback
-    for k in range(max_steps + 1):
+    for k in range(first_k, max_steps + 1):
         x = sim.measured_reduced_state()
         d = scaled_distance(x, grid_point, scale)
         if stop_at is not None and k == stop_at:
@@ -497,6 +517,35 @@ def _run_guide(params: Params, seed: int, circle: Circle, beta_mag: float,
         return sim, late[0], late[2], late[1], False
     raise GuideTimeout(f"guide timeout: no settled drift on R = {circle.radius:.2f} m at "
                        f"|beta| {beta_mag:.2f} rad within {g.timeout:g} s")
+
+
+class _GuideRun:
+    """One guide drift (the arguments of :func:`_run_guide` before ``noise``, and ``noise``),
+    run as :func:`_run_guide` does. A run that leaves the drift at a step ``start`` (an
+    approach, or the switch of the drift's own state) restores a snapshot of the drift there,
+    taken by the first such run (which drives the drift to it once): every later approach
+    from that state skips the seconds of drift before it, with the same bits. Under noise
+    every run starts from the reset (a snapshot does not capture the estimator)."""
+
+    def __init__(self, *args: Any, noise: bool = False):
+        self.args, self.noise = (*args, noise), noise
+        self._at: dict[int, SimSnapshot] = {}  # control step -> the drift's snapshot there
+
+    def __call__(self, *, approach: Primitive | None = None, start: int = 0,
+                 stop_at: int | None = None,
+                 metric: Callable[[np.ndarray], float] | None = None
+                 ) -> tuple[Simulator, int, float, np.ndarray, bool]:
+        if self.noise or start <= 0 or (approach is None and stop_at != start):
+            return self.replay(approach=approach, start=start, stop_at=stop_at, metric=metric)
+        if start not in self._at:
+            sim = _run_guide(*self.args, stop_at=start)[0]
+            self._at[start] = sim.snapshot()
+        return _run_guide(*self.args, approach=approach, start=start, stop_at=stop_at,
+                          metric=metric, resume=self._at[start])
+
+    def replay(self, **kwargs: Any) -> tuple[Simulator, int, float, np.ndarray, bool]:
+        """The run from the reset, in a new simulator (:func:`_run_guide`'s keywords)."""
+        return _run_guide(*self.args, **kwargs)
 
 
 @dataclass
@@ -600,8 +649,7 @@ def guides(grid_point: Any, direction: str, params: Params | None = None,
     radius = guide_radius(grid, g, design)
     circle = Circle((0.0, 0.0), radius, circle_dir)
     beta_mag = abs(float(grid[1]))
-    run = functools.partial(_run_guide, params, seed, circle, beta_mag, grid, config, design,
-                            noise)
+    run = _GuideRun(params, seed, circle, beta_mag, grid, config, design, noise=noise)
     _, drift_k, drift_d, drift_x, settled = run()
     first = _Pass(run, radius, circle, beta_mag, drift_k, drift_x, drift_d, settled, None,
                   drift_k, drift_d, drift_x)
@@ -638,13 +686,13 @@ def guides(grid_point: Any, direction: str, params: Params | None = None,
 
 
 def _outcome(p: _Pass, record: list[dict], rescued: bool = False) -> GuideOutcome:
-    """The car at ``p``'s switch (the guide replayed to it), with the rescue ``record`` so
-    far."""
-    replay = functools.partial(p.run, approach=p.approach, start=p.drift_k, stop_at=p.k)
-    sim, _, dist, _, _ = replay()
+    """The car at ``p``'s switch (the guide run to it again), with the rescue ``record`` so
+    far; its ``replay`` runs the guide from the reset."""
+    to_switch = {"approach": p.approach, "start": p.drift_k, "stop_at": p.k}
+    sim, _, dist, _, _ = p.run(**to_switch)
     return GuideOutcome(sim, p.k, sim.measured_reduced_state(), dist, p.radius, p.circle,
                         p.drift_x, p.drift_d, p.approach, p.history, p.settled,
-                        lambda: replay()[0], p.beta, list(record), rescued)
+                        lambda: p.run.replay(**to_switch)[0], p.beta, list(record), rescued)
 
 
 def _goal_excess(x: np.ndarray, grid: np.ndarray, goal: np.ndarray) -> float:
@@ -654,11 +702,11 @@ def _goal_excess(x: np.ndarray, grid: np.ndarray, goal: np.ndarray) -> float:
 
 @dataclass
 class _Pass:
-    """One guide drift and its best pass: ``run`` replays it (see :func:`_run_guide`); the
+    """One guide drift and its best pass: ``run`` runs it again (see :class:`_GuideRun`); the
     switch is step ``k`` (reduced state ``x``, scaled distance ``d``) of the drift alone or of
     ``approach`` tracked from the drift's step ``drift_k``."""
 
-    run: Callable[..., tuple[Simulator, int, float, np.ndarray, bool]]
+    run: _GuideRun
     radius: float
     circle: Circle
     beta: float
@@ -735,8 +783,7 @@ def _rescue_passes(grid: np.ndarray, params: Params, seed: int, config: Calibrat
                                   int(g.rescue_radii)):
             radius = float(radius)
             circle = Circle((0.0, 0.0), radius, circle_dir)
-            run = functools.partial(_run_guide, params, seed, circle, beta_mag, grid, config,
-                                    design, noise)
+            run = _GuideRun(params, seed, circle, beta_mag, grid, config, design, noise=noise)
             entry: dict[str, Any] = {"beta": beta_mag, "radius": radius}
             try:
                 _, drift_k, drift_d, drift_x, settled = run()
