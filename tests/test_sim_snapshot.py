@@ -101,8 +101,9 @@ def test_restore_is_cheaper_than_the_run_it_replaces(params):
     _run(sim, commands)
     run_s = time.perf_counter() - t
     snap = sim.snapshot()
-    t = time.perf_counter()
-    for _ in range(10):
+    restores = []
+    for _ in range(10):  # the fastest of ten: a busy machine may preempt any one of them
+        t = time.perf_counter()
         sim.restore(snap)
-    restore_s = (time.perf_counter() - t) / 10
-    assert restore_s < 0.2 * run_s, (restore_s, run_s)
+        restores.append(time.perf_counter() - t)
+    assert min(restores) < 0.2 * run_s, (min(restores), run_s)

@@ -559,7 +559,8 @@ class GuideOutcome:
     ``drift_settled`` False when the drift never settled and its state nearest the grid point
     in the last window before the timeout was taken instead; ``beta`` the guide drift's
     |beta|; ``rescue`` the rescue guides tried (empty when the first guide met the goal),
-    ``rescued`` True for a rescue guide's pass.
+    ``rescued`` True for a rescue guide's pass; ``replay`` runs the guide to the switch again
+    from its reset, in a new simulator (what :meth:`fresh_sim` does under pose noise).
     """
 
     sim: Simulator
