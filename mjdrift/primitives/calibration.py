@@ -17,9 +17,11 @@ scales, ``primitive.toml``, judge every distance here):
    point without the steady arrival, is tracked, and the switch is its step nearest the grid
    point; its target is moved against its miss and solved again (``approach_*``), the nearest
    pass over all solves kept. The reached state and its gap from the grid point are recorded
-   (``reached_state``, ``reached_gap``). Every run is deterministic, so later rollouts replay
-   the guide to the same switch step (restoring an mjData snapshot would also have to restore
-   the controllers and filters).
+   (``reached_state``, ``reached_gap``). Every rollout starts from that switch state: the
+   simulator is snapshot there (:meth:`~mjdrift.sim.simulator.Simulator.snapshot`: all of
+   mjData and the episode's Python side; the guide's controllers play no part after the
+   switch) and restored for each, the same bits as replaying the deterministic guide
+   (which a simulator with pose noise still does: its estimator is not snapshot).
    (c) *Rescue* (only where (a)-(b) fall short): a switch farther from the grid point than
    ``gap_goal_*`` in any of (r, beta, V) (e.g. a |beta| 0.7 drift the car does not hold, or a
    grid point the approach cannot reach from that drift) tries other drifts, the grid point's
@@ -112,7 +114,7 @@ from mjdrift.primitives.learning import (
 from mjdrift.primitives.library import MAX_GRID_GAP
 from mjdrift.primitives.primitive import Primitive, displacement_from_poses, path_deviation
 from mjdrift.primitives.target import scaled_distance, target_for, target_radius
-from mjdrift.sim.simulator import SimulationError, Simulator, reduced_from_full
+from mjdrift.sim.simulator import SimSnapshot, SimulationError, Simulator, reduced_from_full
 
 if TYPE_CHECKING:  # trajopt (CasADi) is imported only when a re-solve needs it
     from mjdrift.design.bicycle import BicycleParams
@@ -373,9 +375,17 @@ def drift_acceleration(design: Design, beta: float) -> float:
     """|r V| (m/s^2) of the design model's steady drift at sideslip ``beta`` (rad) on a 1 m
     circle: the lateral acceleration of a sustained drift of this car (nearly independent of
     the radius), which places the guide's circle."""
+    return _drift_acceleration(design.bike, abs(float(beta)))
+
+
+@functools.lru_cache(maxsize=64)
+def _drift_acceleration(bike: BicycleParams, beta: float) -> float:
+    """:func:`drift_acceleration` of a (frozen, hashable) bicycle model, once per process:
+    the equilibrium solve (~17 ms) is a pure function of its arguments, and every guide run
+    places its drift with it."""
     from mjdrift.design.bicycle import drift_equilibrium
 
-    eq = drift_equilibrium(design.bike, abs(beta), R=1.0)
+    eq = drift_equilibrium(bike, beta, R=1.0)
     return abs(eq.r * eq.V)
 
 
@@ -434,7 +444,8 @@ def _drift_reset(sim: Simulator, controller: SustainedDriftController, circle: C
 def _run_guide(params: Params, seed: int, circle: Circle, beta_mag: float,
                grid_point: np.ndarray, config: CalibrationConfig, design: Design,
                noise: bool = False, *, approach: Primitive | None = None, start: int = 0,
-               stop_at: int | None = None, metric: Callable[[np.ndarray], float] | None = None
+               stop_at: int | None = None, metric: Callable[[np.ndarray], float] | None = None,
+               resume: SimSnapshot | None = None
                ) -> tuple[Simulator, int, float, np.ndarray, bool]:
     """Run the guide from its reset: the sustained drift, and with ``approach`` that reference
     tracked from control step ``start`` on. Returns (sim, step, distance, reduced state,
@@ -443,12 +454,23 @@ def _run_guide(params: Params, seed: int, circle: Circle, beta_mag: float,
     it, ``settled`` False), or during the approach. With ``stop_at``: stop after that many
     control steps instead. ``metric`` (of the reduced state) picks the approach's step instead
     of the scaled distance (which is still the distance returned).
-    ``noise``: the controllers see the Kalman estimate from noisy poses (seeded)."""
+    ``noise``: the controllers see the Kalman estimate from noisy poses (seeded).
+    ``resume``: the run's snapshot at step ``start`` (taken by a run with ``stop_at=start``),
+    restored instead of driving the drift there again, with the same result; only for a run
+    that leaves the drift at ``start`` (an approach, or ``stop_at=start``), as the drift
+    controller's own state is not in it."""
     g, scale = config.guide, design.trajopt.scale
-    sim = Simulator(params, seed=seed, noise=noise, estimator=_estimator(params, noise))
-    ctl = SustainedDriftController(params, circle, beta_mag, sim.wheel_radius)
-    _drift_reset(sim, ctl, circle, beta_mag,
-                 math.sqrt(drift_acceleration(design, beta_mag) * circle.radius))
+    if resume is None:
+        sim = Simulator(params, seed=seed, noise=noise, estimator=_estimator(params, noise))
+        ctl = SustainedDriftController(params, circle, beta_mag, sim.wheel_radius)
+        _drift_reset(sim, ctl, circle, beta_mag,
+                     math.sqrt(drift_acceleration(design, beta_mag) * circle.radius))
+        first_k = 0
+    else:
+        if approach is None and stop_at != start:
+            raise ValueError("a resumed guide run must leave the drift where it resumes")
+        sim, first_k = resume.owner, start
+        sim.restore(resume)
     dt = sim.control_dt
     hold_steps = int(round(g.settle_hold / dt))
     window_steps = max(1, int(round(g.window / dt)))
@@ -458,7 +480,7 @@ def _run_guide(params: Params, seed: int, circle: Circle, beta_mag: float,
     best_k, best_d, best_x = 0, math.inf, np.full(3, np.nan)
     best_key = math.inf
     late: tuple[int, np.ndarray | None, float] = (0, None, math.inf)  # unsettled fallback
-    for k in range(max_steps + 1):
+    for k in range(first_k, max_steps + 1):
         x = sim.measured_reduced_state()
         d = scaled_distance(x, grid_point, scale)
         if stop_at is not None and k == stop_at:
@@ -497,6 +519,35 @@ def _run_guide(params: Params, seed: int, circle: Circle, beta_mag: float,
                        f"|beta| {beta_mag:.2f} rad within {g.timeout:g} s")
 
 
+class _GuideRun:
+    """One guide drift (the arguments of :func:`_run_guide` before ``noise``, and ``noise``),
+    run as :func:`_run_guide` does. A run that leaves the drift at a step ``start`` (an
+    approach, or the switch of the drift's own state) restores a snapshot of the drift there,
+    taken by the first such run (which drives the drift to it once): every later approach
+    from that state skips the seconds of drift before it, with the same bits. Under noise
+    every run starts from the reset (a snapshot does not capture the estimator)."""
+
+    def __init__(self, *args: Any, noise: bool = False):
+        self.args, self.noise = (*args, noise), noise
+        self._at: dict[int, SimSnapshot] = {}  # control step -> the drift's snapshot there
+
+    def __call__(self, *, approach: Primitive | None = None, start: int = 0,
+                 stop_at: int | None = None,
+                 metric: Callable[[np.ndarray], float] | None = None
+                 ) -> tuple[Simulator, int, float, np.ndarray, bool]:
+        if self.noise or start <= 0 or (approach is None and stop_at != start):
+            return self.replay(approach=approach, start=start, stop_at=stop_at, metric=metric)
+        if start not in self._at:
+            sim = _run_guide(*self.args, stop_at=start)[0]
+            self._at[start] = sim.snapshot()
+        return _run_guide(*self.args, approach=approach, start=start, stop_at=stop_at,
+                          metric=metric, resume=self._at[start])
+
+    def replay(self, **kwargs: Any) -> tuple[Simulator, int, float, np.ndarray, bool]:
+        """The run from the reset, in a new simulator (:func:`_run_guide`'s keywords)."""
+        return _run_guide(*self.args, **kwargs)
+
+
 @dataclass
 class GuideOutcome:
     """The car at the switch: ``sim`` is ready to be stepped from ``switch_step``.
@@ -508,7 +559,8 @@ class GuideOutcome:
     ``drift_settled`` False when the drift never settled and its state nearest the grid point
     in the last window before the timeout was taken instead; ``beta`` the guide drift's
     |beta|; ``rescue`` the rescue guides tried (empty when the first guide met the goal),
-    ``rescued`` True for a rescue guide's pass.
+    ``rescued`` True for a rescue guide's pass; ``replay`` runs the guide to the switch again
+    from its reset, in a new simulator (what :meth:`fresh_sim` does under pose noise).
     """
 
     sim: Simulator
@@ -527,12 +579,24 @@ class GuideOutcome:
     rescue: list[dict] = field(default_factory=list)
     rescued: bool = False
     _used: bool = field(default=False, repr=False)
+    _switch: SimSnapshot | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        # Taken now, while ``sim`` is still at the switch.
+        if not self.sim.noise:
+            self._switch = self.sim.snapshot()
 
     def fresh_sim(self) -> Simulator:
-        """The car at the switch: ``sim`` the first time, then the deterministic guide run
-        again (each rollout starts from the same switch state)."""
+        """The car at the switch (each rollout starts from the same switch state): ``sim`` the
+        first time, then ``sim`` restored to its snapshot at the switch, the same bits as
+        the deterministic guide run again (under pose noise, which a snapshot does not
+        capture, that run again in a new simulator). The simulator of the last call is
+        reset by the next: a caller must be done with it."""
         if not self._used:
             self._used = True
+            return self.sim
+        if self._switch is not None:
+            self.sim.restore(self._switch)
             return self.sim
         assert self.replay is not None
         return self.replay()
@@ -586,8 +650,7 @@ def guides(grid_point: Any, direction: str, params: Params | None = None,
     radius = guide_radius(grid, g, design)
     circle = Circle((0.0, 0.0), radius, circle_dir)
     beta_mag = abs(float(grid[1]))
-    run = functools.partial(_run_guide, params, seed, circle, beta_mag, grid, config, design,
-                            noise)
+    run = _GuideRun(params, seed, circle, beta_mag, grid, config, design, noise=noise)
     _, drift_k, drift_d, drift_x, settled = run()
     first = _Pass(run, radius, circle, beta_mag, drift_k, drift_x, drift_d, settled, None,
                   drift_k, drift_d, drift_x)
@@ -624,13 +687,13 @@ def guides(grid_point: Any, direction: str, params: Params | None = None,
 
 
 def _outcome(p: _Pass, record: list[dict], rescued: bool = False) -> GuideOutcome:
-    """The car at ``p``'s switch (the guide replayed to it), with the rescue ``record`` so
-    far."""
-    replay = functools.partial(p.run, approach=p.approach, start=p.drift_k, stop_at=p.k)
-    sim, _, dist, _, _ = replay()
+    """The car at ``p``'s switch (the guide run to it again), with the rescue ``record`` so
+    far; its ``replay`` runs the guide from the reset."""
+    to_switch = {"approach": p.approach, "start": p.drift_k, "stop_at": p.k}
+    sim, _, dist, _, _ = p.run(**to_switch)
     return GuideOutcome(sim, p.k, sim.measured_reduced_state(), dist, p.radius, p.circle,
                         p.drift_x, p.drift_d, p.approach, p.history, p.settled,
-                        lambda: replay()[0], p.beta, list(record), rescued)
+                        lambda: p.run.replay(**to_switch)[0], p.beta, list(record), rescued)
 
 
 def _goal_excess(x: np.ndarray, grid: np.ndarray, goal: np.ndarray) -> float:
@@ -640,11 +703,11 @@ def _goal_excess(x: np.ndarray, grid: np.ndarray, goal: np.ndarray) -> float:
 
 @dataclass
 class _Pass:
-    """One guide drift and its best pass: ``run`` replays it (see :func:`_run_guide`); the
+    """One guide drift and its best pass: ``run`` runs it again (see :class:`_GuideRun`); the
     switch is step ``k`` (reduced state ``x``, scaled distance ``d``) of the drift alone or of
     ``approach`` tracked from the drift's step ``drift_k``."""
 
-    run: Callable[..., tuple[Simulator, int, float, np.ndarray, bool]]
+    run: _GuideRun
     radius: float
     circle: Circle
     beta: float
@@ -721,8 +784,7 @@ def _rescue_passes(grid: np.ndarray, params: Params, seed: int, config: Calibrat
                                   int(g.rescue_radii)):
             radius = float(radius)
             circle = Circle((0.0, 0.0), radius, circle_dir)
-            run = functools.partial(_run_guide, params, seed, circle, beta_mag, grid, config,
-                                    design, noise)
+            run = _GuideRun(params, seed, circle, beta_mag, grid, config, design, noise=noise)
             entry: dict[str, Any] = {"beta": beta_mag, "radius": radius}
             try:
                 _, drift_k, drift_d, drift_x, settled = run()
