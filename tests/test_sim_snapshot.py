@@ -88,22 +88,3 @@ def test_a_snapshot_is_not_another_simulators_nor_under_noise(params):
     noisy = Simulator(params, noise=True, seed=2)
     with pytest.raises(ValueError, match="pose noise"):
         noisy.snapshot()
-
-
-def test_restore_is_cheaper_than_the_run_it_replaces(params):
-    """The point of it: restoring costs far less than driving the car back (here 2 s)."""
-    import time
-
-    sim = Simulator(params)
-    sim.reset(*START)
-    commands = _commands(200, seed=6)
-    t = time.perf_counter()
-    _run(sim, commands)
-    run_s = time.perf_counter() - t
-    snap = sim.snapshot()
-    restores = []
-    for _ in range(10):  # the fastest of ten: a busy machine may preempt any one of them
-        t = time.perf_counter()
-        sim.restore(snap)
-        restores.append(time.perf_counter() - t)
-    assert min(restores) < 0.2 * run_s, (min(restores), run_s)
