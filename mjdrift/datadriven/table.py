@@ -603,6 +603,10 @@ class LookupTable:
         # blended predictions of every control step (no trajectory needed there).
         self._outcomes = {d: np.array([[p.T, *p.displacement, *p.terminal_state]
                                        for p, *_ in self._entries[d]]) for d in DIRECTIONS}
+        # Per (direction, entry), filled at first use: the entry's unit time grid and its
+        # channels as contiguous rows, so a switch's blend (one control step) does not rebuild
+        # them: 0.75 ms -> ~0.3 ms per blend.
+        self._channels: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
 
     def _make_entries(self, d: str, a: dict, dt: float) -> list[tuple[Primitive, tuple, bool,
                                                                        float]]:
@@ -718,16 +722,26 @@ class LookupTable:
         w = np.array([wi for _, wi in corners])
         grid = np.linspace(0.0, 1.0, T)
         tau = np.zeros((T, prims[0].tau.shape[1]))
-        for wi, p in zip(w, prims, strict=True):
-            src = np.linspace(0.0, 1.0, p.T)
-            tau += wi * np.column_stack([np.interp(grid, src, p.tau[:, c])
-                                         for c in range(p.tau.shape[1])])
+        for wi, (i, _) in zip(w, corners, strict=True):
+            src, rows = self._entry_channels(direction, i)
+            for c, row in enumerate(rows):
+                tau[:, c] += wi * np.interp(grid, src, row)
         return Primitive(direction=direction, kind=self.kind, dt=prims[0].dt, tau=tau,
                          dx_b=disp[0], dy_b=disp[1], dpsi=disp[2],
                          grid_point=tuple(float(v) for v in state),
                          info={"method": "table (blended)",
                                "table_indices": [i for i, _ in corners],
                                "table_weights": w.tolist()})
+
+    def _entry_channels(self, direction: str, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """Entry ``index``'s unit time grid (T,) and its channels as rows (channels, T)."""
+        key = (direction, index)
+        cached = self._channels.get(key)
+        if cached is None:
+            tau = self._entries[direction][index][0].tau
+            cached = (np.linspace(0.0, 1.0, len(tau)), np.ascontiguousarray(tau.T))
+            self._channels[key] = cached
+        return cached
 
     def weights(self, direction: str, index: tuple[int, int, int]) -> np.ndarray:
         """Weights of grid point ``index`` over the candidate primitives it was built on (the
