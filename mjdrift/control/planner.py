@@ -92,6 +92,10 @@ class PlannerDriver:
         self._pending: dict | None = None  # the last hand-over, until its drift settles
         self._reduced_mean: np.ndarray | None = None
         self._prev_prediction: tuple = ()
+        # (prediction, reference) made ready on the step before a possible switch: a table
+        # blend costs ~0.3 ms, which the switch step (also building the tracker) cannot spare
+        # within 1 ms; the reference of a table prediction does not depend on the state.
+        self._ready: tuple | None = None
         # The approach: the sideslip magnitude offset (rad) held on the last stretch before
         # an inertia drift, per direction, learned from the landings (see _approach_step).
         self._offset = {d: params.planner.approach_offset for d in ("ccw_to_cw", "cw_to_ccw")}
@@ -246,6 +250,11 @@ class PlannerDriver:
         self._best_seen = min(self._best_seen, e_hat)
         self._armed, self._e_prev = True, e_hat
         self._prev_prediction = (errors, pred)
+        if (self.p.switch_at_minimum and e_hat <= self._threshold()
+                and getattr(pred, "query", None) is not None):
+            # The next step may switch on this prediction: its reference, now.
+            # (A table prediction's reference is its query's blend: the state is not used.)
+            self._ready = (pred, self.primitives.reference(self.direction(), pred.query, pred))
         return command
 
     def _threshold(self) -> float:
@@ -266,7 +275,11 @@ class PlannerDriver:
         x, y, psi, xdot, ydot, psidot = state
         reduced = (psidot, wrap_angle(math.atan2(ydot, xdot) - psi), math.hypot(xdot, ydot))
         direction = self.direction()
-        reference = self.primitives.reference(direction, reduced, pred)
+        ready, self._ready = self._ready, None
+        if ready is not None and ready[0] is pred:
+            reference = ready[1]
+        else:
+            reference = self.primitives.reference(direction, reduced, pred)
         self._tracker = PrimitiveTracker(self.params, self._tracking_gains, reference,
                                          self.p.tracking_yaw_gain, self.p.tracking_error_filter)
         self.references.append(reference)
