@@ -250,7 +250,9 @@ class PlannerDriver:
         self._best_seen = min(self._best_seen, e_hat)
         self._armed, self._e_prev = True, e_hat
         self._prev_prediction = (errors, pred)
-        if (self.p.switch_at_minimum and e_hat <= self._threshold()
+        # Not while adapting: the grip estimate moves every step, so a reference made one step
+        # early is not the one the switch step would make (runs with --adapt would change).
+        if (self.p.switch_at_minimum and self.adapter is None and e_hat <= self._threshold()
                 and getattr(pred, "query", None) is not None):
             # The next step may switch on this prediction: its reference, now.
             # (A table prediction's reference is its query's blend: the state is not used.)
