@@ -150,8 +150,9 @@ def test_dry_run_writes_no_model_file(tmp_path):
     target = tmp_path / "never.toml"
     plan = ident.tiny_plan()
     results = experiments.collect(plan, workers=1, progress=False)
+    # One fit start: this test is about the files written, not the fit (a third of the time).
     main_args = dict(workers=1, bicycle_path=None, plot=False, results=results,
-                     log=lambda _msg: None)
+                     log=lambda _msg: None, starts=ident.default_starts(0.37)[:1])
     report = ident.identify(plan, tmp_path, **main_args)
     assert not target.exists() and "bicycle_file" not in report
     assert (tmp_path / "identification.json").exists()
