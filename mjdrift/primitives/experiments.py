@@ -74,39 +74,95 @@ def _start_drift(sim: Simulator, beta: float, radius: float, direction: str, gri
     return ctl
 
 
-class _Logger:
-    """Per-control-step log: time, reduced state, actual and commanded inputs, circle errors."""
+# Columns of the optional chassis log (``collect(..., chassis=True)``): the sprung mass's
+# attitude (rad) and rates (rad/s, body frame; CarPhysics.chassis_attitude) and the four tyre
+# contact normal forces (N; CarPhysics.tyre_normal_forces).  Diagnostics: the fit does not read
+# them, and a run without them logs exactly what it always did.
+# After them, per wheel (FL, FR, RL, RR) the wheel speed (rad/s) and suspension travel (m,
+# + up) and per knuckle (left, right) the steering angle (rad): what the design model lumps
+# into one omega, one delta and a rigid body; last the floor's force on each tyre along the
+# chassis x and y axes (N) and its moment about the vertical through the CoM (N m).
+CHASSIS_CHANNELS = ("roll", "pitch", "roll_rate", "pitch_rate",
+                    "fz_fl", "fz_fr", "fz_rl", "fz_rr",
+                    "omega_fl", "omega_fr", "omega_rl", "omega_rr",
+                    "susp_fl", "susp_fr", "susp_rl", "susp_rr",
+                    "steer_left", "steer_right",
+                    "fx_fl", "fx_fr", "fx_rl", "fx_rr", "fy_fl", "fy_fr", "fy_rl", "fy_rr",
+                    "mz_fl", "mz_fr", "mz_rl", "mz_rr")  # fmt: skip
 
-    def __init__(self, sim: Simulator):
+
+class _Logger:
+    """Per-control-step log: time, reduced state, actual and commanded inputs, circle errors;
+    with ``chassis`` also the :data:`CHASSIS_CHANNELS`."""
+
+    def __init__(self, sim: Simulator, chassis: bool = False):
         self.sim = sim
         self.rows: list[list[float]] = []
+        self.chassis = chassis
+        self.chassis_rows: list[np.ndarray] = []
+        if chassis:
+            _average_tyre_forces(sim.physics)
 
     def log(self, command: tuple[float, float], errors: tuple[float, float, float]) -> None:
         ph = self.sim.physics
         r, beta, v = self.sim.reduced_state()
         self.rows.append([self.sim.time, r, beta, v, float(ph.steer_angles().mean()),
                           float(ph.wheel_speeds().mean()), command[0], command[1], *errors])
+        if self.chassis:
+            # Contact forces chatter from one physics step to the next (wheel hop): the mean
+            # over the control period's steps, not the last step's value.
+            f = ph.fz_sum / max(ph.fz_count, 1)
+            ph.fz_sum, ph.fz_count = np.zeros((4, 4)), 0
+            self.chassis_rows.append(np.concatenate([ph.chassis_attitude(), f[:, 2],
+                                                     ph.wheel_speeds(),
+                                                     ph.suspension_travel(),
+                                                     ph.steer_angles(), f[:, 0], f[:, 1],
+                                                     f[:, 3]]))
 
     def arrays(self) -> dict[str, np.ndarray]:
         a = np.array(self.rows, dtype=float).reshape(-1, 11)
-        return {"t": a[:, 0], "state": a[:, 1:4], "inputs": a[:, 4:6], "command": a[:, 6:8],
-                "errors": a[:, 8:11]}
+        out = {"t": a[:, 0], "state": a[:, 1:4], "inputs": a[:, 4:6], "command": a[:, 6:8],
+               "errors": a[:, 8:11]}
+        if self.chassis:
+            out["chassis"] = np.array(self.chassis_rows, dtype=float).reshape(
+                -1, len(CHASSIS_CHANNELS))
+        return out
+
+
+def _average_tyre_forces(physics: Any) -> None:
+    """Make ``physics.step(n)`` take its n physics steps one at a time (the same steps) and
+    add up the tyre normal forces after each into ``fz_sum`` / ``fz_count``.  Only for the
+    chassis log: installed once on the instance, the class' step is untouched."""
+    if getattr(physics, "fz_sum", None) is not None:
+        return
+    physics.fz_sum, physics.fz_count = np.zeros((4, 4)), 0
+    one_step = physics.step
+
+    def step(nstep: int = 1) -> None:
+        for _ in range(nstep):
+            one_step(1)
+            physics.fz_sum = physics.fz_sum + physics.tyre_contact_forces()
+            physics.fz_count += 1
+
+    physics.step = step
 
 
 def run_experiment(spec: EquilibriumSpec | TransientSpec, params_path: str | None = None,
-                   friction_scale: float = 1.0, grip: float | None = None) -> dict[str, Any]:
+                   friction_scale: float = 1.0, grip: float | None = None,
+                   chassis: bool = False) -> dict[str, Any]:
     """Run one experiment in this process's simulator (``params_path``, tyre friction times
     ``friction_scale``), its drifts started at lateral acceleration ``grip`` g (None: the
     parameter file's friction); returns a picklable result dict with ``name``, ``spec``,
     ``kind``, the log arrays (see :class:`_Logger`) and ``stopped`` (why a run ended early,
-    or None)."""
+    or None); with ``chassis`` also ``chassis``, the :data:`CHASSIS_CHANNELS` per logged
+    step."""
     sim = _simulator(params_path, friction_scale)
     if grip is None:
         grip = load_params(params_path).tyre.friction
     if isinstance(spec, EquilibriumSpec):
-        out = _run_equilibrium(sim, spec, grip)
+        out = _run_equilibrium(sim, spec, grip, chassis)
     else:
-        out = _run_transient(sim, spec, grip)
+        out = _run_transient(sim, spec, grip, chassis)
     out.update(name=spec.name, spec=dataclasses.asdict(spec),
                kind="equilibrium" if isinstance(spec, EquilibriumSpec) else spec.kind)
     return out
@@ -117,9 +173,10 @@ def _errors(ctl: SustainedDriftController) -> tuple[float, float, float]:
     return (st.e_slip, st.e_pos, st.e_dir)
 
 
-def _run_equilibrium(sim: Simulator, spec: EquilibriumSpec, grip: float) -> dict[str, Any]:
+def _run_equilibrium(sim: Simulator, spec: EquilibriumSpec, grip: float,
+                     chassis: bool = False) -> dict[str, Any]:
     ctl = _start_drift(sim, spec.beta, spec.radius, spec.direction, grip)
-    log = _Logger(sim)
+    log = _Logger(sim, chassis)
     stopped = None
     try:
         for _ in range(int(round(spec.duration / sim.control_dt))):
@@ -137,11 +194,12 @@ def _ou_step(x: float, tau: float, sd: float, dt: float, rng: np.random.Generato
     return a * x + sd * math.sqrt(1.0 - a * a) * rng.standard_normal()
 
 
-def _run_transient(sim: Simulator, spec: TransientSpec, grip: float) -> dict[str, Any]:
+def _run_transient(sim: Simulator, spec: TransientSpec, grip: float,
+                   chassis: bool = False) -> dict[str, Any]:
     dt = sim.control_dt
     ctl = _start_drift(sim, spec.beta, spec.radius, spec.direction, grip)
     rng = np.random.default_rng(spec.seed)
-    log = _Logger(sim)
+    log = _Logger(sim, chassis)
     n_settle = int(round(spec.settle / dt))
     n_pre = int(round(spec.pre / dt))
     n_run = int(round(spec.duration / dt))
@@ -232,9 +290,11 @@ def _run_flip(sim: Simulator, spec: TransientSpec, ctl: SustainedDriftController
     return None
 
 
-def collect(plan: Plan, workers: int = 2, progress: bool = True) -> list[dict[str, Any]]:
+def collect(plan: Plan, workers: int = 2, progress: bool = True, *, chassis: bool = False
+            ) -> list[dict[str, Any]]:  # fmt: skip
     """Run every experiment of ``plan`` (longest first, over ``workers`` processes) and return
-    the results in plan order.  ``workers`` <= 1 runs in this process.
+    the results in plan order.  ``workers`` <= 1 runs in this process; ``chassis`` adds the
+    chassis log (:data:`CHASSIS_CHANNELS`) to every result.
 
     The equilibria run first, started at the plan's :attr:`Plan.prior_grip`; the transients
     then start at the grip those equilibria measured (:func:`measured_grip`), so a car with
@@ -259,7 +319,7 @@ def collect(plan: Plan, workers: int = 2, progress: bool = True) -> list[dict[st
                                        params.sim.control_dt) for i in range(n_eq)]
                 grip = measured_grip(points, params.sim.gravity) or plan.prior_grip
             order = sorted(range(len(specs)), key=lambda k: -specs[k].sim_seconds)
-            jobs = [(offset + k, specs[k], plan.params_path, plan.friction_scale, grip)
+            jobs = [(offset + k, specs[k], plan.params_path, plan.friction_scale, grip, chassis)
                     for k in order]
             done = map(_run_indexed, jobs) if pool is None else pool.imap_unordered(
                 _run_indexed, jobs)
@@ -273,9 +333,10 @@ def collect(plan: Plan, workers: int = 2, progress: bool = True) -> list[dict[st
     return [results[i] for i in sorted(results)]
 
 
-def _run_indexed(job: tuple[int, Any, str | None, float, float]) -> tuple[int, dict[str, Any]]:
-    i, spec, path, friction_scale, grip = job
-    return i, run_experiment(spec, path, friction_scale, grip)
+def _run_indexed(job: tuple[int, Any, str | None, float, float, bool]
+                 ) -> tuple[int, dict[str, Any]]:  # fmt: skip
+    i, spec, path, friction_scale, grip, chassis = job
+    return i, run_experiment(spec, path, friction_scale, grip, chassis)
 
 
 def identify_car(plan: Plan, out_dir: str | Path, *, workers: int = 2, progress: bool = True,

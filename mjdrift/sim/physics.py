@@ -304,6 +304,59 @@ class CarPhysics(dm_mujoco.Physics):
         _, x, y, _ = self.raw_data.qpos[self.root_qpos + 3 : self.root_qpos + 7]
         return math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (x * x + y * y))))
 
+    def chassis_attitude(self) -> np.ndarray:
+        """(roll, pitch, roll rate, pitch rate) of the chassis: Z-Y-X Euler angles (rad; roll
+        about the chassis x axis, + left side up; pitch about its y axis, + nose down) and the
+        body-frame angular velocity about x and y (rad/s). A read for diagnostics only."""
+        w, a, b, c = self.raw_data.qpos[self.root_qpos + 3 : self.root_qpos + 7]
+        roll = math.atan2(2.0 * (b * c + w * a), 1.0 - 2.0 * (a * a + b * b))
+        pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * b - a * c))))
+        wx, wy = self.raw_data.qvel[self.root_qvel + 3 : self.root_qvel + 5]
+        return np.array([roll, pitch, float(wx), float(wy)])
+
+    def suspension_travel(self) -> np.ndarray:
+        """Slide-joint position of each corner (m, + up): FL, FR, RL, RR. Diagnostics."""
+        m = self.raw_model
+        adr = [int(m.joint("susp_" + n.removeprefix("wheel_")).qposadr[0]) for n in WHEEL_JOINTS]
+        return self.raw_data.qpos[adr]
+
+    def tyre_normal_forces(self) -> np.ndarray:
+        """Contact normal force on each tyre (N): FL, FR, RL, RR, summed over its contacts
+        (0 when a wheel is in the air). Read after a step: MuJoCo's constraint forces of the
+        last step's contacts. A read for diagnostics only."""
+        return self.tyre_contact_forces()[:, 2]
+
+    def tyre_contact_forces(self) -> np.ndarray:
+        """Floor force on each tyre (4, 4): rows FL, FR, RL, RR; columns the force along the
+        chassis x and y axes projected on the floor, the normal force (N) and the force's
+        moment about the vertical through the car's CoM (N m). Read after a step (the last
+        step's contacts). A read for diagnostics only."""
+        m, d = self.raw_model, self.raw_data
+        if not hasattr(self, "_tyre_geoms"):
+            self._tyre_geoms = [int(m.geom(TYRE_PREFIX + n.removeprefix("wheel_")).id)
+                                for n in WHEEL_JOINTS]
+        chassis = int(m.body(CHASSIS).id)
+        com = d.subtree_com[chassis]
+        yaw = self.yaw()
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        out = np.zeros((4, 4))
+        f6 = np.zeros(6)
+        for i in range(d.ncon):
+            con = d.contact[i]
+            for k, g in enumerate(self._tyre_geoms):
+                if g not in (con.geom1, con.geom2):
+                    continue
+                mujoco.mj_contactForce(m, d, i, f6)
+                # Contact frame rows: normal, two tangents; mj_contactForce gives the force
+                # of geom1 on geom2, so flip it when the tyre is geom1.
+                f = con.frame.reshape(3, 3).T @ f6[:3] * (-1.0 if con.geom1 == g else 1.0)
+                dx, dy = con.pos[0] - com[0], con.pos[1] - com[1]
+                out[k, 0] += cy * f[0] + sy * f[1]
+                out[k, 1] += -sy * f[0] + cy * f[1]
+                out[k, 2] += abs(f6[0])
+                out[k, 3] += dx * f[1] - dy * f[0]
+        return out
+
     def com_state(self, qpos: list[float],
                   qvel: list[float]) -> tuple[float, float, float, float, float, float]:
         """The CoM full state of :meth:`full_state` from ``qpos`` and ``qvel`` read as lists of
