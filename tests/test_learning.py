@@ -140,3 +140,19 @@ def test_calibration_learns_a_shipped_flip_onto_the_next_circle(params):
     assert start_gap > 0.3
     assert abs(gap) <= abs(start_gap)
     assert res.real.landing_gap(1.0) == pytest.approx(gap)
+
+
+def test_a_start_refused_for_its_speed_is_recorded_as_json_null():
+    """Calibration's residual of a rollout that loses its speed is infinite; its record goes
+    into the primitive file and the build state, which are strict JSON."""
+    import json
+    from types import SimpleNamespace
+
+    from mjdrift.primitives.calibration import _learning_info
+
+    ref = _reference()
+    learned = learn_feedforward(ref, lambda r: (np.full(3, np.inf), None), CONFIG, 200.0, 0.45)
+    assert learned.start_objective == np.inf
+    record = _learning_info(SimpleNamespace(config=SimpleNamespace(learning=CONFIG)), learned)
+    assert record["objective_start"] is None and record["residual_start"] == [None] * 3
+    json.dumps(record, allow_nan=False)

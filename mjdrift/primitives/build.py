@@ -580,7 +580,9 @@ def _result_saver(out: Path, state: dict[str, Any],
             stale = out / "real" / name
             if stale.is_file():
                 stale.unlink()
-        state[name] = {
+        # json_ready: a value a failed rollout leaves infinite is written as null, never a
+        # crash of the build after the rollout's work.
+        state[name] = json_ready({
             "ideal_sha256": sha, "direction": res.direction,
             "grid_point": list(res.grid_point), "accepted": bool(res.accepted),
             "reason": res.reason, "terminal_error": res.terminal_error,
@@ -593,7 +595,7 @@ def _result_saver(out: Path, state: dict[str, Any],
             "landing_gap": res.info.get("landing_gap"),
             "path_deviation": res.info.get("path_deviation"),
             **_learning_summary(res.info.get("learning")),
-        }
+        })
         _atomic_json(state_path, state)
 
     return on_result

@@ -1143,11 +1143,13 @@ def _learning_info(cal: _Calibration, learned: LearnedFeedforward | None) -> dic
     """Step 4b's record: the objective before and after, the weights, every improvement."""
     if learned is None:
         return {"enabled": False}
-    return {"enabled": True, "improved": learned.improved, "rollouts": learned.rollouts,
-            "bases": int(cal.config.learning.bases), "objective_start": learned.start_objective,
-            "objective": learned.objective, "residual_start": learned.start_residual.tolist(),
-            "residual": learned.residual.tolist(), "weights": learned.weights.tolist(),
-            "history": [dataclasses.asdict(step) for step in learned.history]}
+    # A start that acceptance refuses for its speed has an infinite residual: JSON null.
+    return json_ready({
+        "enabled": True, "improved": learned.improved, "rollouts": learned.rollouts,
+        "bases": int(cal.config.learning.bases), "objective_start": learned.start_objective,
+        "objective": learned.objective, "residual_start": learned.start_residual.tolist(),
+        "residual": learned.residual.tolist(), "weights": learned.weights.tolist(),
+        "history": [dataclasses.asdict(step) for step in learned.history]})
 
 
 def _iterate(cal: _Calibration, guide: GuideOutcome, first: _Rollout
