@@ -64,6 +64,22 @@ def _stop(proc, signum, within=8.0):
     return proc.returncode, out, err, time.monotonic() - t0
 
 
+def _wait_until_blocked(pid: int, timeout: float = 20.0) -> None:
+    """Return once the main thread of process ``pid`` is blocked in the kernel (state S in
+    /proc/PID/task/PID/stat) at two reads 50 ms apart: out of Python's bytecode, in a call."""
+    stat = Path(f"/proc/{pid}/task/{pid}/stat")
+    if not stat.exists():
+        pytest.skip("needs /proc to see the child's main thread")
+    t_end, seen = time.monotonic() + timeout, 0
+    while time.monotonic() < t_end:
+        # The state follows the parenthesised command name, which may itself hold spaces.
+        seen = seen + 1 if stat.read_text().rsplit(")", 1)[1].split()[0] == "S" else 0
+        if seen == 2:
+            return
+        time.sleep(0.05)
+    pytest.fail(f"process {pid}'s main thread never blocked in {timeout:g} s")
+
+
 def _one_line(err: str) -> str:
     lines = err.strip().splitlines()
     assert len(lines) == 1, err
@@ -739,7 +755,14 @@ def test_the_watchdog_line_reaches_stderr_while_it_is_redirected():
     """)
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    assert proc.stdout.readline().strip() == "ready"
+    line = proc.stdout.readline().strip()
+    if line != "ready":
+        out, err = proc.communicate(timeout=20)
+        pytest.fail(f"child not ready: rc {proc.returncode}, stdout {line + out!r}, "
+                    f"stderr {err[-2000:]!r}")
+    # Signalled between print() and the sleep, the main thread's handler would still run
+    # (the mask only keeps the signal's C handler off that thread): wait for the sleep.
+    _wait_until_blocked(proc.pid)
     rc, _, err, seconds = _stop(proc, signal.SIGINT)
     assert rc == 130 and seconds < interrupts.GRACE_S + 3, (rc, seconds, err)
     line = _one_line(err)
