@@ -52,6 +52,7 @@ from mjdrift.design.identification import (
     DOUBLE_TRACK,
     STRUCTURES,
     default_plan,
+    default_starts,
     tiny_plan,
 )
 from mjdrift.params import BICYCLE_FILE
@@ -111,7 +112,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     parser.add_argument("--steady-weight", type=float, default=1.0,
                         help="weight of the steady-state residuals relative to the transients")
     parser.add_argument("--tiny", action="store_true",
-                        help="a few-second smoke-test plan (2 equilibria, 1 step)")
+                        help="a smoke test: 2 equilibria, 1 step, the fit from one start")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
@@ -200,9 +201,11 @@ def _identify(args: argparse.Namespace, plan, out: Path) -> None:
     try:
         if staged_bicycle is not None:
             staged_bicycle.parent.mkdir(parents=True, exist_ok=True)
+        # --tiny checks the pipeline, not the fit: one start (the fits are most of its time).
+        starts = default_starts(plan.prior_grip)[:1] if args.tiny else None
         identify_car(plan, staging, workers=args.workers, bicycle_path=staged_bicycle,
                      bicycle_record=bicycle, structure=args.structure,
-                     fit_inertia=args.fit_inertia,
+                     fit_inertia=args.fit_inertia, starts=starts,
                      steady_weight=args.steady_weight,
                      progress=not args.no_progress and sys.stderr.isatty(), log=log)
         moves = [] if staged_bicycle is None else [(staged_bicycle, bicycle)]
