@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(data.segments)} transient runs ({len(split.idx['fit'])} fit, "
           f"{len(split.idx['held out'])} held-out samples); 1 - R^2 bands: "
           + ", ".join(f"{lo:g}-{hi:g} Hz" for lo, hi in BANDS))
-    pf = lambda x: rc.prefiltered(x, data)  # noqa: E731
+    pf = data.prefiltered
     model = data.predict(p)[:, 0]
     print("design model:                               " + split.score(model))
     rdot_fz = rc.rdot_with_loads(data.state, data.inputs, fz, p)
@@ -157,9 +157,7 @@ def main(argv: list[str] | None = None) -> int:
         leak = rc.raw_content_above(r, data, cutoff)
         print(f"design model against measured rdot without raw content >= {cutoff:g} Hz: "
               + split.score(model, data.deriv[:, 0] - leak))
-    front = 0.5 * bk.normal_loads(p)[0]
-    rear = 0.5 * bk.normal_loads(p)[1]
-    static = np.array([front, front, rear, rear])
+    static = np.array(bk.load_transfer(p)[0])
     v = data.valid
     period = cols("fz_fl", "fz_fr", "fz_rl", "fz_rr")  # each 10 ms period's mean
     print("control periods with a wheel's mean load below 20 % of static (FL, FR, RL, RR): "

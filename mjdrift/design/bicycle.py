@@ -55,6 +55,7 @@ __all__ = [
     "magic_formula",
     "friction_limit",
     "normal_loads",
+    "load_transfer",
     "wheel_force",
     "tyre_forces",
     "reduced_dynamics",
@@ -507,10 +508,9 @@ def _double_track(ops: SimpleNamespace, vxb: Any, vyb: Any, r: Any, delta: Any, 
     resultant solves a 2x2 linear system, in closed form here."""
     cd, sd = ops.cos(delta), ops.sin(delta)
     half = 0.5 * p.track
-    fz_f, fz_r = normal_loads(p)
     px = [p.lf, p.lf, -p.lr, -p.lr]
     py = [half, -half, half, -half]
-    fz0 = [0.5 * fz_f, 0.5 * fz_f, 0.5 * fz_r, 0.5 * fz_r]
+    fz0, kx, ky = load_transfer(p)
     ux, uy, wx, wy = [], [], [], []
     for i in range(4):
         vx, vy = vxb - r * py[i], vyb + r * px[i]  # contact velocity, body frame
@@ -525,9 +525,6 @@ def _double_track(ops: SimpleNamespace, vxb: Any, vyb: Any, r: Any, delta: Any, 
             uy.append(fy)
         wx.append(fx)
         wy.append(fy)
-    kx = [-0.5 * p.cg_height / p.wheelbase] * 2 + [0.5 * p.cg_height / p.wheelbase] * 2
-    ky = [0.0] * 4 if p.track == 0 else [-0.5 * p.cg_height / p.track,
-                                         0.5 * p.cg_height / p.track] * 2  # fmt: skip
     a11 = 1.0 - sum(ux[i] * kx[i] for i in range(4))
     a12 = -sum(ux[i] * ky[i] for i in range(4))
     a21 = -sum(uy[i] * kx[i] for i in range(4))
@@ -539,6 +536,19 @@ def _double_track(ops: SimpleNamespace, vxb: Any, vyb: Any, r: Any, delta: Any, 
     fy_total = (a11 * b2 - a21 * b1) / det
     fz = [fz0[i] + kx[i] * fx_total + ky[i] * fy_total for i in range(4)]
     return _Wheels(ux, uy, wx, wy, fz, px, py)
+
+
+def load_transfer(p: BicycleParams) -> tuple[list[float], list[float], list[float]]:
+    """The double track's wheel loads (FL, FR, RL, RR) as ``Fz_i = fz0_i + kx_i Fx + ky_i Fy``
+    for a body-frame force resultant (Fx, Fy) (N; m times the CoM acceleration): the static
+    loads ``fz0`` (N) and the gains ``kx``, ``ky`` (1; the front axle unloads by Fx h / L, the
+    left side by Fy h / track, half on each wheel)."""
+    fz_f, fz_r = normal_loads(p)
+    fz0 = [0.5 * fz_f, 0.5 * fz_f, 0.5 * fz_r, 0.5 * fz_r]
+    kx = [-0.5 * p.cg_height / p.wheelbase] * 2 + [0.5 * p.cg_height / p.wheelbase] * 2
+    ky = [0.0] * 4 if p.track == 0 else [-0.5 * p.cg_height / p.track,
+                                         0.5 * p.cg_height / p.track] * 2  # fmt: skip
+    return fz0, kx, ky
 
 
 def _body_wrench(ops: SimpleNamespace, vxb: Any, vyb: Any, r: Any, delta: Any, omega: Any,

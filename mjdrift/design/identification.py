@@ -555,12 +555,16 @@ class TransientData:
 
     def predict(self, p: bk.BicycleParams) -> np.ndarray:
         """Prefiltered model derivatives (N, 3) at the logged states and inputs."""
-        out = np.zeros_like(self.deriv)
         if len(self.state) == 0:
-            return out
-        f = bk.reduced_dynamics(self.state, self.inputs, p)
+            return np.zeros_like(self.deriv)
+        return self.prefiltered(bk.reduced_dynamics(self.state, self.inputs, p))
+
+    def prefiltered(self, x: np.ndarray, deriv: int = 0) -> np.ndarray:
+        """``x`` (N, ...), aligned with the samples, through the Savitzky-Golay prefilter run
+        by run (``deriv`` 1: its time derivative, per second): what the fit compares."""
+        out = np.zeros_like(np.asarray(x, float))
         for a, b in self.segments:
-            out[a:b] = _smooth(f[a:b], self.window, self.order, 0, self.dt)
+            out[a:b] = prefilter(x[a:b], self.window, self.order, deriv, self.dt)
         return out
 
     def subset(self, keep: Iterable[int]) -> TransientData:
@@ -576,8 +580,16 @@ class TransientData:
                              self.dt, self.window, self.order)  # fmt: skip
 
 
-def _smooth(x: np.ndarray, window: int, order: int, deriv: int, dt: float) -> np.ndarray:
+def prefilter(x: np.ndarray, window: int, order: int, deriv: int, dt: float) -> np.ndarray:
+    """One run's samples ``x`` (N, ...) through the fit's Savitzky-Golay prefilter (``window``
+    samples, polynomial ``order``; ``deriv`` 1: the time derivative at sample period ``dt``)."""
     return savgol_filter(x, window, order, deriv=deriv, delta=dt, axis=0, mode="interp")
+
+
+def is_fit_run(result: dict[str, Any], window: int = SG_WINDOW) -> bool:
+    """Whether :func:`transient_data` takes ``result``: a transient run at least three
+    prefilter windows long (equilibria are fitted as steady points)."""
+    return result["kind"] != "equilibrium" and len(result["state"]) >= 3 * window
 
 
 def transient_data(results: Iterable[dict[str, Any]], dt: float, window: int = SG_WINDOW,
@@ -588,12 +600,10 @@ def transient_data(results: Iterable[dict[str, Any]], dt: float, window: int = S
     start = 0
     half = window // 2
     for res in results:
-        if res["kind"] == "equilibrium":
+        if not is_fit_run(res, window):
             continue
         x = res["state"].copy()
         n = len(x)
-        if n < 3 * window:
-            continue
         x[:, 1] = np.unwrap(x[:, 1])
         valid = np.zeros(n, bool)
         valid[half : n - half] = True
@@ -601,7 +611,7 @@ def transient_data(results: Iterable[dict[str, Any]], dt: float, window: int = S
         valid &= (x[:, 2] >= V_MIN) & (np.abs(x[:, 1]) <= BETA_MAX)
         states.append(x)
         inputs.append(res["inputs"])
-        derivs.append(_smooth(x, window, order, 1, dt))
+        derivs.append(prefilter(x, window, order, 1, dt))
         valids.append(valid)
         segs.append((start, start + n))
         names.append(res["name"])

@@ -2,7 +2,8 @@
 against chassis signals MuJoCo logs beside the identification runs (diagnostics, not the fit).
 
 The residual of :mod:`mjdrift.design.identification` is prefiltered (Savitzky-Golay); every
-signal here gets the same filter (:func:`prefiltered`), so both sides see the same pass band.
+signal here gets the same filter (:meth:`TransientData.prefiltered`), so both sides see the
+same pass band.
 Bands are split per run by FFT over its valid samples, as ``residual_bands`` splits 1 - R^2.
 Units: SI; frequencies in Hz; signals are arrays (N,) or (N, k) aligned with a
 :class:`~mjdrift.design.identification.TransientData`'s samples.
@@ -14,14 +15,13 @@ from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
-from scipy.signal import bilinear, csd, lfilter, lfilter_zi, savgol_filter, welch
+from scipy.signal import bilinear, csd, lfilter, lfilter_zi, welch
 
 from mjdrift.design import bicycle as bk
-from mjdrift.design.identification import TransientData
+from mjdrift.design.identification import TransientData, is_fit_run, prefilter
 
 __all__ = [
     "stack_extra",
-    "prefiltered",
     "band_limited",
     "explained_share",
     "coherence",
@@ -38,21 +38,10 @@ def stack_extra(results: Iterable[dict[str, Any]], key: str, window: int) -> np.
     """``result[key]`` (N_run, k) of the transient runs, stacked in the order and with the
     same rule as :func:`~mjdrift.design.identification.transient_data` (equilibria and runs
     shorter than three filter windows left out), so row i belongs to that data's sample i."""
-    parts = [np.asarray(res[key], float) for res in results
-             if res["kind"] != "equilibrium" and len(res["state"]) >= 3 * window]
+    parts = [np.asarray(res[key], float) for res in results if is_fit_run(res, window)]
     if not parts:
         return np.zeros((0, 0))
     return np.concatenate(parts)
-
-
-def prefiltered(x: np.ndarray, data: TransientData, deriv: int = 0) -> np.ndarray:
-    """``x`` (N, ...) through ``data``'s Savitzky-Golay prefilter, run by run (``deriv`` 1: its
-    time derivative, per second)."""
-    out = np.zeros_like(np.asarray(x, float))
-    for a, b in data.segments:
-        out[a:b] = savgol_filter(x[a:b], data.window, data.order, deriv=deriv, delta=data.dt,
-                                 axis=0, mode="interp")
-    return out
 
 
 def band_limited(x: np.ndarray, data: TransientData, lo: float, hi: float) -> np.ndarray:
@@ -152,11 +141,9 @@ def transfer_loads(ax: np.ndarray, ay: np.ndarray, p: bk.BicycleParams) -> np.nd
     """Wheel loads (N, 4: FL, FR, RL, RR; N) of the double-track model's load transfer for
     the body-frame CoM acceleration (ax, ay) (m/s^2) given, not solved for: the front unloads
     by m ax h / L, the left side by m ay h / track, half on each wheel."""
-    fz_f, fz_r = bk.normal_loads(p)
-    kx = 0.5 * p.mass * p.cg_height / p.wheelbase
-    ky = 0.5 * p.mass * p.cg_height / p.track
-    return np.column_stack([0.5 * fz_f - kx * ax - ky * ay, 0.5 * fz_f - kx * ax + ky * ay,
-                            0.5 * fz_r + kx * ax - ky * ay, 0.5 * fz_r + kx * ax + ky * ay])
+    fz0, kx, ky = bk.load_transfer(p)
+    fx, fy = p.mass * np.asarray(ax, float), p.mass * np.asarray(ay, float)
+    return np.column_stack([fz0[i] + kx[i] * fx + ky[i] * fy for i in range(4)])
 
 
 def raw_content_above(r: np.ndarray, data: TransientData, cutoff: float) -> np.ndarray:
@@ -171,6 +158,5 @@ def raw_content_above(r: np.ndarray, data: TransientData, cutoff: float) -> np.n
         spec = np.fft.rfft(acc)
         spec[np.fft.rfftfreq(len(acc), data.dt) < cutoff] = 0.0
         part = np.concatenate([[0.0], np.cumsum(np.fft.irfft(spec, n=len(acc))) * data.dt])
-        out[a:b] = savgol_filter(part, data.window, data.order, deriv=1, delta=data.dt,
-                                 mode="interp")
+        out[a:b] = prefilter(part, data.window, data.order, 1, data.dt)
     return out
