@@ -273,6 +273,7 @@ class PlannerParams:
     wait_for_settled: bool  # leave a circle only once the last hand-over's drift has settled
     switch_at_minimum: bool  # switch at the first local minimum of e_hat below eps_end
     fallback: bool  # after a revolution with no e_hat below eps_end, lower the bar
+    grip_similarity: bool  # use the library through the car's estimated grip ([grip])
 
     def validate(self, where: str) -> None:
         _positive(self, where, "init_e_pos", "init_e_slip", "init_e_dir", "end_error",
@@ -287,6 +288,28 @@ class PlannerParams:
                                  f"approach_max {self.approach_max}")
         if self.handover_min_fraction > 1:
             raise ParameterError(f"{where}.handover_min_fraction: must be in [0, 1]")
+
+
+@dataclass(frozen=True)
+class GripParams:
+    """The estimate of the car's grip relative to the library's design (params.toml [grip],
+    :mod:`mjdrift.control.grip`), used by ``[planner] grip_similarity`` and ``--adapt``."""
+
+    # |value| <= these (a plausible bound, checked by build_section)
+    LIMITS: ClassVar[dict[str, float]] = {"time_constant": 600.0, "settle_time": 600.0,
+                                          "min_ratio": 1.0, "max_ratio": 10.0}
+
+    time_constant: float  # s, low-pass of the sustained drift's lateral acceleration
+    settle_time: float  # s after the entry or a hand-over whose samples do not count
+    min_ratio: float  # the ratio is clipped to [min_ratio, max_ratio]
+    max_ratio: float
+
+    def validate(self, where: str) -> None:
+        if not self.time_constant > 0 or not self.settle_time >= 0:
+            raise ParameterError(f"{where}: time_constant must be > 0 s and settle_time >= 0 s")
+        if not 0 < self.min_ratio <= 1 <= self.max_ratio:
+            raise ParameterError(f"{where}: need 0 < min_ratio <= 1 <= max_ratio, got "
+                                 f"{self.min_ratio}, {self.max_ratio}")
 
 
 @dataclass(frozen=True)
@@ -323,6 +346,7 @@ class Params:
     entry: EntryParams
     settle: SettleParams
     planner: PlannerParams
+    grip: GripParams
     delay_compensation: DelayCompensationParams
     source: str = "<memory>"
     overrides: tuple[tuple[str, str, Any], ...] = ()
@@ -349,6 +373,7 @@ _SECTIONS = {
     "entry": EntryParams,
     "settle": SettleParams,
     "planner": PlannerParams,
+    "grip": GripParams,
     "delay_compensation": DelayCompensationParams,
 }
 

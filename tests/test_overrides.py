@@ -150,7 +150,7 @@ def test_set_later_wins():
 
 @pytest.mark.parametrize("assignment, match", [
     ("plannr.dwell=0.5",
-     r"unknown section \[plannr\] \(known: sim, tyre, .*planner, delay_compensation\)"),
+     r"unknown section \[plannr\] \(known: sim, tyre, .*planner, grip, delay_compensation\)"),
     ("planner.dwel=0.5", r"unknown key planner\.dwel \(known keys of \[planner\]: dwell, "),
     ("schema_version.x=2", r"unknown section \[schema_version\]"),
 ])

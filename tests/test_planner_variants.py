@@ -6,7 +6,8 @@ import pytest
 from mjdrift.control.planner_variants import load_additions, planner_overlay, variant_overlay
 from mjdrift.params import ParameterError, load_params
 
-NAMES = ("dwell", "approach", "local_minimum", "fallback", "late_handover", "state_filter")
+NAMES = ("dwell", "approach", "local_minimum", "fallback", "late_handover", "state_filter",
+         "grip_similarity")
 
 
 def test_every_addition_is_listed_and_tuned_is_the_parameter_file():
@@ -18,8 +19,9 @@ def test_every_addition_is_listed_and_tuned_is_the_parameter_file():
 def test_paper_switches_every_addition_off():
     p = load_params(overlay=variant_overlay("paper")).planner
     tuned = load_params().planner
-    assert tuned.switch_at_minimum and tuned.fallback and tuned.wait_for_settled
-    assert not (p.switch_at_minimum or p.fallback or p.wait_for_settled)
+    assert (tuned.switch_at_minimum and tuned.fallback and tuned.wait_for_settled
+            and tuned.grip_similarity)
+    assert not (p.switch_at_minimum or p.fallback or p.wait_for_settled or p.grip_similarity)
     assert (p.dwell, p.approach_offset, p.approach_gain, p.handover_min_fraction,
             p.state_filter, p.tracking_yaw_gain, p.tracking_rate_scale,
             p.tracking_error_filter) == (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0)

@@ -4,13 +4,13 @@ The planner (:class:`~mjdrift.control.planner.PlannerDriver`) calls the hooks of
 :class:`Adapter` when one is attached (:func:`attach`); without one nothing changes.
 docs/adaptation.md has the measurements behind every rule.
 
-0. **Grip similarity** (:meth:`Adapter.observe`, :class:`AdaptiveLookup`): the car's grip
-   over the library's design, g = a / (V_t |r_t|), from the low-passed lateral acceleration
-   a = V |r| (m/s^2) of its sustained drift and the library's target drift (r_t rad/s, V_t
-   m/s). On circles of the same radius speeds scale with sqrt(g) and times with 1/sqrt(g):
-   queries are made at (r, beta, V) -> (r / sqrt(g), beta, V / sqrt(g)); the tracked
-   reference is resampled to 1/sqrt(g) of its duration with r, V, omega x sqrt(g); predicted
-   T / sqrt(g), terminal (r, V) x sqrt(g), displacement unchanged.
+0. **Grip similarity** (:meth:`Adapter.observe`, :class:`AdaptiveLookup`; with ``params.toml
+   [planner] grip_similarity``): the car's grip over the library's design, g
+   (:class:`~mjdrift.control.grip.GripEstimate`), and the library used through the similarity
+   of drifts on the same circles (:mod:`mjdrift.datadriven.similarity`): queries
+   (r / sqrt(g), beta, V / sqrt(g)); the tracked reference resampled to 1/sqrt(g) of its
+   duration with r, V, omega x sqrt(g); predicted T / sqrt(g), terminal (r, V) x sqrt(g),
+   displacement unchanged.
 1. **Record** (:meth:`Adapter.on_switch`, :meth:`Adapter.on_step`): every executed inertia
    drift, from the state the controller sees (the estimator's under sensing; never the
    simulator's truth): the reduced state (r rad/s, beta rad, V m/s) and the command
@@ -70,13 +70,21 @@ from typing import Any
 import numpy as np
 from scipy.ndimage import uniform_filter1d
 
+from mjdrift.control.grip import GripEstimate, target_lateral_acceleration
 from mjdrift.datadriven.reference import Prediction, _linear_prediction
+from mjdrift.datadriven.similarity import (
+    car_state,
+    library_state,
+    prediction_for_car,
+    trajectory_for_car,
+)
 from mjdrift.geometry import wrap_angle
-from mjdrift.params import CONFIG_DIR, ParameterError, load_sections, read_toml
+from mjdrift.params import CONFIG_DIR, GripParams, ParameterError, load_sections, read_toml
 from mjdrift.primitives import library as lib
 from mjdrift.primitives.overlay import Overlay, OverlayEntry, manifest_sha256
 from mjdrift.primitives.primitive import DIRECTIONS, Primitive
 from mjdrift.primitives.target import (
+    library_target,
     load_primitive_target,
     scaled_distance,
     target_for,
@@ -106,24 +114,6 @@ class AdmissionSettings:
         if not (math.isfinite(self.min_speed) and self.min_speed >= 0):
             raise ParameterError(f"{where}.min_speed: must be a number >= 0 m/s, got "
                                  f"{self.min_speed}")
-
-
-@dataclass(frozen=True)
-class GripSettings:
-    """``[grip]``: the similarity of the library to a car of other grip (module doc, step 0)."""
-
-    enabled: bool
-    time_constant: float  # s, low-pass of the sustained drift's lateral acceleration
-    settle_time: float  # s after a hand-over or the entry not counted
-    min_ratio: float  # clip of g
-    max_ratio: float
-
-    def validate(self, where: str) -> None:
-        if not self.time_constant > 0 or not self.settle_time >= 0:
-            raise ParameterError(f"{where}: time_constant must be > 0 s and settle_time >= 0 s")
-        if not 0 < self.min_ratio <= 1 <= self.max_ratio <= 10:
-            raise ParameterError(f"{where}: need 0 < min_ratio <= 1 <= max_ratio <= 10, got "
-                                 f"{self.min_ratio}, {self.max_ratio}")
 
 
 @dataclass(frozen=True)
@@ -188,7 +178,6 @@ class AdaptationConfig:
     """Everything in ``adaptation.toml``."""
 
     admission: AdmissionSettings
-    grip: GripSettings
     lookup: LookupSettings
     correction: CorrectionSettings
     budget: BudgetSettings
@@ -196,7 +185,6 @@ class AdaptationConfig:
 
     def as_dict(self) -> dict[str, Any]:
         return {"admission": dataclasses.asdict(self.admission),
-                "grip": dataclasses.asdict(self.grip),
                 "lookup": dataclasses.asdict(self.lookup),
                 "correction": dataclasses.asdict(self.correction),
                 "budget": dataclasses.asdict(self.budget), "source": self.source}
@@ -205,11 +193,11 @@ class AdaptationConfig:
 def load_adaptation_config(path: str | Path | None = None) -> AdaptationConfig:
     """Read and check ``adaptation.toml`` (default: the packaged one); ParameterError."""
     path = Path(path) if path is not None else ADAPTATION_FILE
-    sections = load_sections(path, {"admission": AdmissionSettings, "grip": GripSettings,
+    sections = load_sections(path, {"admission": AdmissionSettings,
                                     "lookup": LookupSettings,
                                     "correction": CorrectionSettings,
                                     "budget": BudgetSettings})
-    return AdaptationConfig(sections["admission"], sections["grip"], sections["lookup"],
+    return AdaptationConfig(sections["admission"], sections["lookup"],
                             sections["correction"], sections["budget"], str(path))
 
 
@@ -243,12 +231,8 @@ class Acceptance:
             raise ParameterError(f"{path}[acceptance]: {exc}") from None
         if min_speed is not None:
             values[1] = float(min_speed)
-        packaged = load_primitive_target()
-        try:
-            target = tuple(float(v) for v in provenance["inputs"]["trajopt"]["target"])
-        except (KeyError, TypeError, ValueError):
-            target = packaged.target
-        scale = lib.recorded_metric(provenance) or packaged.scale
+        target = library_target(provenance)
+        scale = lib.recorded_metric(provenance) or load_primitive_target().scale
         return cls(*values, target, tuple(scale), target_radius(target))  # type: ignore[arg-type]
 
 
@@ -388,15 +372,12 @@ class AdaptiveLookup:
 
     def car_state(self, state) -> tuple[float, float, float]:
         """The inverse of the similarity: a library-side state for the car, (r, V) x sqrt(g)."""
-        r, beta, v = (float(x) for x in state)
-        k = self._root
-        return (r * k, beta, v * k)
+        return car_state(state, self._root)
 
     def _scaled(self, state) -> tuple[float, float, float]:
         """The library state equivalent to the car's ``state``: (r, V) / sqrt(g)."""
-        r, beta, v = (float(x) for x in state)
-        k = self._root
-        return (r / k, beta, v / k)
+        return library_state(state, self._root)
+
     def __getattr__(self, name):  # primitives, table, method, solvers, ...
         return getattr(self._base, name)
 
@@ -410,12 +391,7 @@ class AdaptiveLookup:
     def _unscaled(self, pred: Prediction) -> Prediction:
         """A library prediction made at the scaled state, for the car: T / sqrt(g), terminal
         (r, V) x sqrt(g); the displacement is the library's (same circles)."""
-        k = self._root
-        if k == 1.0:
-            return pred
-        r, beta, v = pred.terminal.tolist()
-        return dataclasses.replace(pred, T=max(2, int(round(pred.T / k))),
-                                   terminal=np.array((r * k, beta, v * k)))
+        return prediction_for_car(pred, self._root)
 
     def set_flips(self, direction: str, queries: np.ndarray, weights: np.ndarray,
                   residuals: np.ndarray, prior_weight: float,
@@ -504,18 +480,7 @@ class AdaptiveLookup:
         at = self.car_state(query) if query is not None else state
         if offset == 0.0 and k == 1.0 and self._shares(direction, at) is None:
             return ref
-        tau = ref.tau
-        if k != 1.0:
-            # Time x 1/sqrt(g) (resampled at the control period, first and last sample kept),
-            # r, V and the wheel speed x sqrt(g); beta and steering as they are.
-            n = max(2, int(round((ref.T - 1) / k)) + 1)
-            u = np.linspace(0.0, ref.T - 1.0, n)
-            grid = np.arange(ref.T, dtype=float)
-            tau = np.column_stack([np.interp(u, grid, tau[:, c]) for c in range(5)])
-            tau[:, (0, 2, 3)] *= k
-        else:
-            tau = tau.copy()
-        tau = self._averaged(direction, at, tau)
+        tau = self._averaged(direction, at, trajectory_for_car(ref.tau, k))
         tau[:, 3] = np.clip(tau[:, 3] + offset, 0.0, self._omega_max)
         return dataclasses.replace(ref, tau=tau)
 
@@ -549,7 +514,9 @@ class Adapter:
 
     def __init__(self, primitives, library: lib.Library, config: AdaptationConfig,
                  overlay: Overlay, omega_max: float, run_info: dict[str, Any] | None = None,
-                 acceptance: Acceptance | None = None):
+                 acceptance: Acceptance | None = None, grip: GripParams | None = None):
+        """``grip``: the estimate's settings (params.toml [grip]) with the grip similarity,
+        None without it (``[planner] grip_similarity = false``)."""
         self.config = config
         self.library = library
         self.acceptance = acceptance or Acceptance.of_library(library.provenance,
@@ -573,14 +540,6 @@ class Adapter:
         self.job_ns: list[int] = []  # wall time of every bookkeeping job (ns)
         self.error: str | None = None  # what stopped the adaptation (a failed job)
         self.corrections = {d: CorrectionState() for d in DIRECTIONS}
-        # The grip estimate: the library's target lateral acceleration V_t |r_t| (m/s^2), the
-        # low-passed one of the car's sustained drift, and the time before which samples do
-        # not count (the entry's or a hand-over's settling).
-        r_t, _, v_t = self.acceptance.target
-        self._a_target = abs(r_t) * v_t
-        self._a_mean: float | None = None
-        self._count_from = -math.inf
-        self._t_last: float | None = None
         # The last two sustained-drift states seen (observe): with switch_at_minimum the
         # switch's prediction was made one step before the switch, from the earlier one.
         self._before = self._now = None
@@ -592,10 +551,14 @@ class Adapter:
                 limit = config.correction.offset_max
                 self.corrections[d] = CorrectionState(min(max(float(value), -limit), limit))
                 self.lookup.offset[d] = self.corrections[d].offset
+        # The grip estimate (None: the library as it is), from an overlay's ratio if it has one.
         start = overlay.car.get("grip_ratio") if isinstance(overlay.car, dict) else None
-        if config.grip.enabled and isinstance(start, int | float) and math.isfinite(start):
-            self._a_mean = float(start) * self._a_target
-            self.lookup.set_grip(self._clip_grip(float(start)))
+        start = float(start) if isinstance(start, int | float) and math.isfinite(start) else None
+        self.estimate = None if grip is None else GripEstimate(
+            grip, target_lateral_acceleration(self.acceptance.target), self.limits.control_dt,
+            start)
+        if self.estimate is not None:
+            self.lookup.set_grip(self.estimate.ratio)
         for d in DIRECTIONS:
             self._rebuild(d)
 
@@ -644,30 +607,13 @@ class Adapter:
         tau, poses = self._rows[:flip.count].copy(), self._poses[:flip.count].copy()
         self._jobs.append(lambda: self._make_candidate(flip, tau, poses))
 
-    def _clip_grip(self, g: float) -> float:
-        gs = self.config.grip
-        return min(max(g, gs.min_ratio), gs.max_ratio)
-
     def observe(self, state, t: float) -> None:
         """A sustained-drift step (the state the controller saw, time s): the grip estimate
         (a few float operations); its time constant keeps it within a fraction of a per cent
         over an approach."""
         self._before, self._now = self._now, state
-        gs = self.config.grip
-        if not gs.enabled:
-            return
-        if self._t_last is None or t - self._t_last > 0.05:  # a gap: the entry or a flip
-            self._count_from = t + gs.settle_time
-        self._t_last = t
-        if t < self._count_from:
-            return
-        a = math.hypot(float(state[3]), float(state[4])) * abs(float(state[5]))
-        if self._a_mean is None:
-            self._a_mean = a
-        else:
-            dt = self.limits.control_dt
-            self._a_mean += min(1.0, dt / gs.time_constant) * (a - self._a_mean)
-        self.lookup.set_grip(self._clip_grip(self._a_mean / self._a_target))
+        if self.estimate is not None:
+            self.lookup.set_grip(self.estimate.observe(state, t))
 
     @property
     def grip(self) -> float:
@@ -860,10 +806,14 @@ def attach(driver, library_dir: str | Path, config: AdaptationConfig | None = No
     config = config if config is not None else load_adaptation_config()
     if overlay is None:
         overlay = Overlay(Path(library_dir).resolve(), manifest_sha256(library_dir))
-    overlay.rule = config.as_dict()
-    adapter = Adapter(driver.primitives, library, config, overlay,
-                      driver.params.drive.omega_max, run_info)
+    similarity = bool(driver.p.grip_similarity)
+    grip = driver.params.grip if similarity else None
+    overlay.rule = {**config.as_dict(),
+                    "grip": {"similarity": similarity, **dataclasses.asdict(driver.params.grip)}}
+    # The adapter's lookup replaces the planner's own grip similarity (it has its own).
+    adapter = Adapter(driver.library_set, library, config, overlay,
+                      driver.params.drive.omega_max, run_info, grip=grip)
     adapter.predicted_one_step_early = bool(driver.p.switch_at_minimum)
-    driver.primitives = adapter.lookup
+    driver.primitives, driver.grip = adapter.lookup, None
     driver.adapter = adapter
     return adapter

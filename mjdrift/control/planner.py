@@ -36,11 +36,14 @@ import numpy as np
 
 from mjdrift.control.controllers import ModeEvent
 from mjdrift.control.entry import EntryManoeuvre
+from mjdrift.control.grip import GripEstimate, target_lateral_acceleration
 from mjdrift.control.settle import SettleMonitor
 from mjdrift.control.tracking import PrimitiveTracker, TrackingGains
 from mjdrift.datadriven.reference import PrimitiveSet
+from mjdrift.datadriven.similarity import GripSimilarity
 from mjdrift.geometry import body_to_world, drift_errors_on, lateral_acceleration, wrap_angle
 from mjdrift.params import Params, SettleParams
+from mjdrift.primitives.target import load_primitive_target
 from mjdrift.tasks import Task
 
 
@@ -56,7 +59,16 @@ class PlannerDriver:
         self.task = task
         self.params = params
         self.p = params.planner
+        self.library_set = primitives  # the library's set; ``primitives`` is what predicts
         self.primitives = primitives
+        # [planner] grip_similarity: the library seen through the grip the car shows on the
+        # circles (mjdrift.control.grip, mjdrift.datadriven.similarity).
+        self.grip: GripEstimate | None = None
+        if self.p.grip_similarity:
+            target = getattr(primitives, "target", None) or load_primitive_target().target
+            self.grip = GripEstimate(params.grip, target_lateral_acceleration(target),
+                                     params.sim.control_dt)
+            self.primitives = GripSimilarity(primitives)
         self.gains = gains
         # The planner's tracker: calibration's law with its yaw-rate gain scaled
         # ([planner] tracking_rate_scale), its errors low-passed (tracking_error_filter) and
@@ -184,6 +196,8 @@ class PlannerDriver:
         if self.mode == "sustained":
             if self.adapter is not None:
                 self.adapter.work(state, t)
+            elif self.grip is not None:
+                self.primitives.set_grip(self.grip.observe(state, t))
             return self._sustained(state, t)
         return self._inertia(state, t)
 
@@ -301,6 +315,8 @@ class PlannerDriver:
             "threshold": self._threshold(),
             "T": reference.T, "settled": False,
         }
+        if self.grip is not None:
+            record["grip_ratio"] = float(pred.grip)
         self.transitions.append(record)
         record["approach_offset"] = self._offset[direction]
         self._approach_since = None

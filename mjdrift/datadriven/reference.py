@@ -34,6 +34,7 @@ import numpy as np
 from mjdrift.datadriven import REFERENCE_METHODS, DataDrivenConfig, load_datadriven_config
 from mjdrift.datadriven.weights import WeightSolver
 from mjdrift.primitives.primitive import DIRECTIONS, Primitive
+from mjdrift.primitives.target import library_target
 
 if TYPE_CHECKING:
     from mjdrift.datadriven.barycenter import ChannelScaler
@@ -56,6 +57,7 @@ class Prediction:
     terminal: np.ndarray  # (r, beta, V) at the end
     entry: Primitive | None = None  # the primitive predicted from (table and nearest methods)
     query: tuple[float, float, float] | None = None  # the state a table blend was made for
+    grip: float = 1.0  # the car's grip ratio it was made for (mjdrift.datadriven.similarity)
 
 
 class ReferenceMethod(ABC):
@@ -226,11 +228,15 @@ class PrimitiveSet:
     :class:`~mjdrift.datadriven.table.LookupTable` of the same library)."""
 
     def __init__(self, primitives: dict[str, list[Primitive]], method: str = "online",
-                 config: DataDrivenConfig | None = None, table=None):
+                 config: DataDrivenConfig | None = None, table=None,
+                 target: tuple[float, float, float] | None = None):
+        """``target``: the ccw_to_cw target drift (r, beta, V) the library was designed for
+        (:func:`~mjdrift.primitives.target.library_target`), None if unknown."""
         if method not in METHODS:
             raise ValueError(f"reference method must be one of {METHODS}, got {method!r}")
         self.method = method
         self.table = table
+        self.target = None if target is None else tuple(float(v) for v in target)
         self.config = config if config is not None else load_datadriven_config()
         self.primitives: dict[str, list[Primitive]] = {}
         self.solvers: dict[str, WeightSolver] = {}
@@ -262,7 +268,8 @@ class PrimitiveSet:
     @classmethod
     def from_library(cls, library, method: str = "online",
                      config: DataDrivenConfig | None = None, table=None) -> PrimitiveSet:
-        return cls({d: library.primitives(d) for d in DIRECTIONS}, method, config, table)
+        return cls({d: library.primitives(d) for d in DIRECTIONS}, method, config, table,
+                   library_target(library.provenance))
 
     def predict(self, direction: str, state) -> Prediction:
         """Weights for reduced ``state`` (r, beta, V) and the tracked reference's outcome.

@@ -14,7 +14,7 @@ from statistics import median
 from mjdrift.primitives import library as lib
 from mjdrift.primitives.build import library_staleness
 from mjdrift.primitives.primitive import DIRECTIONS, path_deviation
-from mjdrift.primitives.target import load_primitive_target, target_radius
+from mjdrift.primitives.target import library_target, target_radius
 
 __all__ = ["check_library"]
 
@@ -22,10 +22,7 @@ __all__ = ["check_library"]
 def _target_radius(provenance: dict) -> float:
     """m, the circle of the library's target drift |V / r| (its recorded design target, else
     the packaged primitive.toml's): the tasks' circles the primitives are built for."""
-    try:
-        return target_radius(provenance["inputs"]["trajopt"]["target"])
-    except (KeyError, TypeError, ValueError):
-        return target_radius(load_primitive_target().target)
+    return target_radius(library_target(provenance))
 
 
 def _table_summary(directory: Path) -> str:

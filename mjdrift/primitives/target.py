@@ -62,6 +62,16 @@ def load_primitive_target(path: str | Path | None = None) -> PrimitiveTarget:
                            str(path))
 
 
+def library_target(provenance: Any) -> tuple[float, float, float]:
+    """The ccw_to_cw target drift (r, beta, V) a library was designed for: the optimiser's
+    target its provenance records, else the packaged primitive.toml's."""
+    try:
+        r, beta, v = (float(x) for x in provenance["inputs"]["trajopt"]["target"])
+    except (KeyError, TypeError, ValueError):
+        return load_primitive_target().target
+    return (r, beta, v)
+
+
 def target_for(direction: str, target: Any) -> np.ndarray:
     """The terminal (r, beta, V) of a ``direction`` primitive whose ccw_to_cw target is
     ``target``."""
