@@ -73,6 +73,7 @@ from scipy.ndimage import uniform_filter1d
 from mjdrift.control.grip import GripEstimate, target_lateral_acceleration
 from mjdrift.datadriven.reference import Prediction, _linear_prediction
 from mjdrift.datadriven.similarity import (
+    GripSimilarity,
     car_state,
     library_state,
     prediction_for_car,
@@ -341,15 +342,16 @@ def correction_step(state: CorrectionState, gap: float, settings: CorrectionSett
 # --- the lookup ------------------------------------------------------------------------------
 
 
-class AdaptiveLookup:
+class AdaptiveLookup(GripSimilarity):
     """The planner's primitive set while adapting: the library's
     (:class:`~mjdrift.datadriven.reference.PrimitiveSet`, unchanged) with the overlay's
     correction on every prediction (module doc, step 3), its flips averaged into every
     tracked reference (step 3) and the wheel-speed offset on every reference (step 4).
-    Everything else is the library set's."""
+    Everything else is the library set's, seen through the grip similarity with the current
+    ratio (also for a reference: the recorded flips' kernel is centred on the car's state)."""
 
     def __init__(self, base, scale: tuple[float, float, float]):
-        self._base = base
+        super().__init__(base)
         self._scale = tuple(float(v) for v in scale)
         # Per direction: flip queries (n, 3), forgetting weights (n,), residual rows (n, 7).
         self._queries: dict[str, np.ndarray] = {d: np.zeros((0, 3)) for d in DIRECTIONS}
@@ -363,12 +365,6 @@ class AdaptiveLookup:
         self.last_share = 0.0  # gain x the flips' total share in the last reference averaged
         self.smoothing_steps = 1  # control steps of the moving average of the flips' part
         self.offset = {d: 0.0 for d in DIRECTIONS}  # rad/s, added to the feedforward
-        self.grip = 1.0  # g, the car's grip over the library's design (1: the library as is)
-        self._root = 1.0  # sqrt(g)
-
-    def set_grip(self, ratio: float) -> None:
-        self.grip = float(ratio)
-        self._root = math.sqrt(self.grip)
 
     def car_state(self, state) -> tuple[float, float, float]:
         """The inverse of the similarity: a library-side state for the car, (r, V) x sqrt(g)."""
@@ -378,14 +374,11 @@ class AdaptiveLookup:
         """The library state equivalent to the car's ``state``: (r, V) / sqrt(g)."""
         return library_state(state, self._root)
 
-    def __getattr__(self, name):  # primitives, table, method, solvers, ...
-        return getattr(self._base, name)
-
     def library_prediction(self, direction: str, state) -> Prediction:
         """The library's own prediction (the linear averages of its weights) for the car's
         ``state``, through the grip similarity."""
-        pred = _linear_prediction(self._base, direction, self._scaled(state),
-                                  record_query=self._base.method == "table")
+        pred = _linear_prediction(self.base, direction, self._scaled(state),
+                                  record_query=self.base.method == "table")
         return self._unscaled(pred)
 
     def _unscaled(self, pred: Prediction) -> Prediction:
@@ -459,7 +452,7 @@ class AdaptiveLookup:
         return tau + total
 
     def predict(self, direction: str, state) -> Prediction:
-        pred = self._unscaled(self._base.predict(direction, self._scaled(state)))
+        pred = self._unscaled(self.base.predict(direction, self._scaled(state)))
         c = self.correction(direction, state)
         if c is None:
             return pred
@@ -472,7 +465,7 @@ class AdaptiveLookup:
 
     def reference(self, direction: str, state, prediction: Prediction | None = None
                   ) -> Primitive:
-        ref = self._base.reference(direction, self._scaled(state), prediction)
+        ref = self.base.reference(direction, self._scaled(state), prediction)
         self.last_share = 0.0
         offset, k = self.offset[direction], self._root
         # The car's state the switch's prediction was made from (the flips' kernel centre).

@@ -22,6 +22,11 @@ Modes (the driver interface of :class:`mjdrift.control.controllers.Driver`):
   against circle k+1 is below eps_slip (after a minimum fraction of the primitive) or when the
   primitive is exhausted, and the sustained-drift controller takes over on circle k+1.
 
+With ``grip_similarity`` the library is used through the grip the car shows on the circles
+(:class:`~mjdrift.control.grip.GripEstimate` on every sustained-drift step,
+:class:`~mjdrift.datadriven.similarity.GripSimilarity`): a car with g times the library's
+grip is predicted and driven as the library's flips sqrt(g) times faster (docs/tuning.md).
+
 Every switch is logged (``events``) with its predicted errors and, at the hand-over, the
 actual ones. A hand-over *succeeded* when the drift on the new circle then settles (errors
 below eps_init for the ``[settle]`` hold time) before the next switch.

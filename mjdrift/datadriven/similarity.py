@@ -32,14 +32,19 @@ def car_state(state, root: float) -> tuple[float, float, float]:
     return (r * root, beta, v * root)
 
 
-def prediction_for_car(pred: Prediction, root: float) -> Prediction:
+def prediction_for_car(pred: Prediction, root: float, grip: float | None = None
+                       ) -> Prediction:
     """A library prediction made at the library state, for the car: T / root samples,
-    terminal (r, V) x root; the displacement is the library's."""
+    terminal (r, V) x root; the displacement is the library's. ``grip``: the ratio to record
+    in it (``Prediction.grip``), None to leave it."""
     if root == 1.0:
         return pred
     r, beta, v = pred.terminal.tolist()
-    return dataclasses.replace(pred, T=max(2, int(round(pred.T / root))),
-                               terminal=np.array((r * root, beta, v * root)))
+    changes = {"T": max(2, int(round(pred.T / root))),
+               "terminal": np.array((r * root, beta, v * root))}
+    if grip is not None:
+        changes["grip"] = grip
+    return dataclasses.replace(pred, **changes)
 
 
 def trajectory_for_car(tau: np.ndarray, root: float) -> np.ndarray:
@@ -80,9 +85,8 @@ class GripSimilarity:
 
     def predict(self, direction: str, state) -> Prediction:
         root = self._root
-        pred = prediction_for_car(self.base.predict(direction, library_state(state, root)),
-                                  root)
-        return pred if root == 1.0 else dataclasses.replace(pred, grip=self.grip)
+        return prediction_for_car(self.base.predict(direction, library_state(state, root)),
+                                  root, self.grip)
 
     def reference(self, direction: str, state, prediction: Prediction | None = None
                   ) -> Primitive:
