@@ -143,7 +143,7 @@ def test_lookup_correction_follows_the_flips_near_their_query():
     assert abs(far[1]) < 0.01
     assert look.correction("cw_to_ccw", q) is None
     look.set_grip(0.81)
-    assert look._scaled((1.8, -1.0, 1.8)) == pytest.approx((2.0, -1.0, 2.0))
+    assert look.library_state((1.8, -1.0, 1.8)) == pytest.approx((2.0, -1.0, 2.0))
 
 
 def test_tracked_reference_averages_the_flips_that_landed_close():

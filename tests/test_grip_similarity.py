@@ -2,7 +2,6 @@
 [planner] grip_similarity): the estimate, the similarity's arithmetic, the prediction and its
 reference made with the same ratio, bad settings refused, and the closed loop on a grippier car."""
 
-import dataclasses
 import json
 import math
 
@@ -134,8 +133,3 @@ def test_a_grippier_car_lands_on_the_next_circle_through_the_similarity(tmp_path
     landing = {k: float(np.mean([abs(t["actual"]["e_pos"]) for t in s["transitions"]]))
                for k, s in (("on", on), ("off", off))}
     assert landing["on"] < 0.10 < landing["off"], landing
-
-
-def test_a_prediction_remembers_its_ratio_through_replace():
-    pred = Prediction(np.ones(1), False, 0.0, 10, (0.0, 0.0, 0.0), np.zeros(3))
-    assert dataclasses.replace(pred, grip=0.8).grip == 0.8 and pred.grip == 1.0

@@ -72,13 +72,7 @@ from scipy.ndimage import uniform_filter1d
 
 from mjdrift.control.grip import GripEstimate, target_lateral_acceleration
 from mjdrift.datadriven.reference import Prediction, _linear_prediction
-from mjdrift.datadriven.similarity import (
-    GripSimilarity,
-    car_state,
-    library_state,
-    prediction_for_car,
-    trajectory_for_car,
-)
+from mjdrift.datadriven.similarity import GripSimilarity, trajectory_for_car
 from mjdrift.geometry import wrap_angle
 from mjdrift.params import CONFIG_DIR, GripParams, ParameterError, load_sections, read_toml
 from mjdrift.primitives import library as lib
@@ -366,25 +360,12 @@ class AdaptiveLookup(GripSimilarity):
         self.smoothing_steps = 1  # control steps of the moving average of the flips' part
         self.offset = {d: 0.0 for d in DIRECTIONS}  # rad/s, added to the feedforward
 
-    def car_state(self, state) -> tuple[float, float, float]:
-        """The inverse of the similarity: a library-side state for the car, (r, V) x sqrt(g)."""
-        return car_state(state, self._root)
-
-    def _scaled(self, state) -> tuple[float, float, float]:
-        """The library state equivalent to the car's ``state``: (r, V) / sqrt(g)."""
-        return library_state(state, self._root)
-
     def library_prediction(self, direction: str, state) -> Prediction:
         """The library's own prediction (the linear averages of its weights) for the car's
         ``state``, through the grip similarity."""
-        pred = _linear_prediction(self.base, direction, self._scaled(state),
+        pred = _linear_prediction(self.base, direction, self.library_state(state),
                                   record_query=self.base.method == "table")
-        return self._unscaled(pred)
-
-    def _unscaled(self, pred: Prediction) -> Prediction:
-        """A library prediction made at the scaled state, for the car: T / sqrt(g), terminal
-        (r, V) x sqrt(g); the displacement is the library's (same circles)."""
-        return prediction_for_car(pred, self._root)
+        return self.prediction_for_car(pred)
 
     def set_flips(self, direction: str, queries: np.ndarray, weights: np.ndarray,
                   residuals: np.ndarray, prior_weight: float,
@@ -452,7 +433,7 @@ class AdaptiveLookup(GripSimilarity):
         return tau + total
 
     def predict(self, direction: str, state) -> Prediction:
-        pred = self._unscaled(self.base.predict(direction, self._scaled(state)))
+        pred = self.prediction_for_car(self.base.predict(direction, self.library_state(state)))
         c = self.correction(direction, state)
         if c is None:
             return pred
@@ -465,7 +446,7 @@ class AdaptiveLookup(GripSimilarity):
 
     def reference(self, direction: str, state, prediction: Prediction | None = None
                   ) -> Primitive:
-        ref = self.base.reference(direction, self._scaled(state), prediction)
+        ref = self.base.reference(direction, self.library_state(state), prediction)
         self.last_share = 0.0
         offset, k = self.offset[direction], self._root
         # The car's state the switch's prediction was made from (the flips' kernel centre).
@@ -659,7 +640,7 @@ class Adapter:
         c, s = math.cos(psi0), math.sin(psi0)
         start = tau[0, :3]
         # The cell: the library grid point nearest to the start's similar state (grip).
-        similar = np.asarray(self.lookup._scaled(start))
+        similar = np.asarray(self.lookup.library_state(start))
         dist = np.linalg.norm((self._cells[flip.direction] - similar)
                               / np.asarray(self.acceptance.scale), axis=1)
         cell = int(np.argmin(dist))

@@ -83,10 +83,20 @@ class GripSimilarity:
     def __getattr__(self, name):  # primitives, table, method, solvers, ...
         return getattr(self.base, name)
 
+    def library_state(self, state) -> tuple[float, float, float]:
+        """The library state equivalent to the car's ``state`` at the current ratio."""
+        return library_state(state, self._root)
+
+    def car_state(self, state) -> tuple[float, float, float]:
+        """The car's state equivalent to a library ``state`` at the current ratio."""
+        return car_state(state, self._root)
+
+    def prediction_for_car(self, pred: Prediction) -> Prediction:
+        """A library prediction for the car at the current ratio (recorded in it)."""
+        return prediction_for_car(pred, self._root, self.grip)
+
     def predict(self, direction: str, state) -> Prediction:
-        root = self._root
-        return prediction_for_car(self.base.predict(direction, library_state(state, root)),
-                                  root, self.grip)
+        return self.prediction_for_car(self.base.predict(direction, self.library_state(state)))
 
     def reference(self, direction: str, state, prediction: Prediction | None = None
                   ) -> Primitive:
