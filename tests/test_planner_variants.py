@@ -7,7 +7,7 @@ from mjdrift.control.planner_variants import load_additions, planner_overlay, va
 from mjdrift.params import ParameterError, load_params
 
 NAMES = ("dwell", "approach", "local_minimum", "fallback", "late_handover", "state_filter",
-         "grip_similarity")
+         "grip_similarity", "landing_bias")
 
 
 def test_every_addition_is_listed_and_tuned_is_the_parameter_file():
@@ -24,7 +24,9 @@ def test_paper_switches_every_addition_off():
     assert not (p.switch_at_minimum or p.fallback or p.wait_for_settled or p.grip_similarity)
     assert (p.dwell, p.approach_offset, p.approach_gain, p.handover_min_fraction,
             p.state_filter, p.tracking_yaw_gain, p.tracking_rate_scale,
-            p.tracking_error_filter) == (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+            p.tracking_error_filter, p.landing_bias_gain) == (
+        0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0)
+    assert tuned.landing_bias_gain > 0
     # What the machine shares with tuned is untouched: the thresholds of its own rules.
     assert (p.end_error, p.handover_e_slip, p.init_e_pos) == (
         tuned.end_error, tuned.handover_e_slip, tuned.init_e_pos)
