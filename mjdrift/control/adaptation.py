@@ -71,6 +71,7 @@ import numpy as np
 from scipy.ndimage import uniform_filter1d
 
 from mjdrift.control.grip import GripEstimate, target_lateral_acceleration
+from mjdrift.control.landing_bias import LandingBias
 from mjdrift.datadriven.reference import Prediction, _linear_prediction
 from mjdrift.datadriven.similarity import GripSimilarity, trajectory_for_car
 from mjdrift.geometry import wrap_angle
@@ -789,5 +790,9 @@ def attach(driver, library_dir: str | Path, config: AdaptationConfig | None = No
                       driver.params.drive.omega_max, run_info, grip=grip)
     adapter.predicted_one_step_early = bool(driver.p.switch_at_minimum)
     driver.primitives, driver.grip = adapter.lookup, None
+    # The lookup's prediction correction already learns the flips' misses (per cell, from the
+    # recorded flips): the planner's landing bias on top would count them twice (figure8 20
+    # laps with --adapt: x0.8 0.028 -> 0.035 m, x1.2 0.023 -> 0.025 m with both).
+    driver.landing_bias = LandingBias(0.0, driver.p.landing_bias_max)
     driver.adapter = adapter
     return adapter
