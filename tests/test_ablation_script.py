@@ -26,7 +26,7 @@ def test_the_cases_and_the_variants():
         *(f"noise_s{s}" for s in range(5))]
     assert all(c.reference == "table" for c in config.cases)
     names = ablation.variants()
-    assert names[:2] == ["tuned", "paper"] and len(names) == 2 + 2 * 7
+    assert names[:2] == ["tuned", "paper"] and len(names) == 2 + 2 * 8
     assert "tuned-approach" in names and "paper+approach" in names
 
 
@@ -35,12 +35,12 @@ def test_a_subset_keeps_the_indices_of_the_whole():
     whole = {s.name: s.index for s in ablation.samples(config, ablation.variants(),
                                                        [c.name for c in config.cases])}
     part = ablation.samples(config, ["paper+dwell"], ["delay40"])
-    assert len(whole) == 16 * 11 and len(set(whole.values())) == len(whole)
+    assert len(whole) == 18 * 11 and len(set(whole.values())) == len(whole)
     assert [(s.name, s.planner) for s in part] == [("paper+dwell/delay40", "paper+dwell")]
     assert part[0].index == whole["paper+dwell/delay40"]
-    # A combination outside the sixteen comes after them.
+    # A combination outside the eighteen comes after them.
     (combo,) = ablation.samples(config, ["tuned-dwell-approach"], ["delay40"])
-    assert combo.index == 16 * 11 + 5 and combo.planner == "tuned-dwell-approach"
+    assert combo.index == 18 * 11 + 5 and combo.planner == "tuned-dwell-approach"
 
 
 def test_the_table_from_finished_rows(tmp_path, capsys):

@@ -136,7 +136,8 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     parser.add_argument("--overwrite", action="store_true",
                         help="delete the outputs in --out first and run everything afresh")
     parser.add_argument("--variants", nargs="+", metavar="NAME", default=None,
-                        help="only these planner variants (default: the 16 of the ablation; "
+                        help="only these planner variants (default: tuned, paper and each "
+                             "addition off from tuned and on from paper; "
                              "any 'tuned-A-B' or 'paper+A+B' is accepted, e.g. tuned paper "
                              "tuned-approach paper+dwell+approach)")
     parser.add_argument("--cases", nargs="+", metavar="NAME", default=None,
