@@ -276,9 +276,13 @@ def test_closed_loop_adapts_to_less_grip(tmp_path, capsys):
     assert 0.75 <= report["grip_ratio"] <= 0.85
     assert report["admitted"] >= 3 and report["error"] is None
     assert all(abs(f["landing_gap"]) < 0.05 for f in report["flips"][2:])
-    # the later flips were tracked with the close-landed ones averaged in
+    # the later flips were tracked with the close-landed ones averaged in: from the first
+    # flip that had a close-landed one of its direction to average (the 4th or 5th here,
+    # depending on how close the first flips land), every one
     assert report["references_averaged"] >= 2
-    assert all(0 < f["trajectory_share"] <= 1 for f in report["flips"][3:])
+    shares = [f["trajectory_share"] for f in report["flips"]]
+    first = next((i for i, share in enumerate(shares) if share > 0), len(shares))
+    assert first <= 4 and all(0 < share <= 1 for share in shares[first:]), shares
     assert "admitted flips" in check_overlay(overlay)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["bounded"] and summary["transitions_succeeded"] == 6

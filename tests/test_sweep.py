@@ -262,6 +262,9 @@ BAD = [
     ({"delay": {"ms": [10, 900]}}, "[delay] ms[1]"),
     ({"noise": {"probability": 1.5}}, "[noise] probability"),
     ({"controller": {"name": "autopilot"}}, "[controller] name"),
+    ({"controller": {"name": "planner", "planner": "papr"}}, "[controller] planner"),
+    ({"controller": {"name": "planner", "planner": "tuned-warp"}}, "[controller] planner"),
+    ({"controller": {"name": "sustained", "planner": "paper"}}, "[controller] planner"),
     ({"sweep": {"tasks": ["figure9"], "laps": 1}}, "[sweep] tasks[0]"),
     ({"sweep": {"tasks": ["figure8"], "start": ["flying"]}}, "[sweep] start[0]"),
     ({"sweep": {"laps": 1}}, "[sweep] tasks"),
@@ -310,6 +313,13 @@ def test_every_controller_and_reference_is_accepted_and_shipped_configs_load():
         (10.0, 40.0, (("mocap", 1.0),))
     assert {default.sample(i).sensing for i in range(20)} == {"mocap"}
     assert load_sweep_config(SWEEPS_DIR / "robustness.toml").fixed
+    # The held-out runs share no noise seed with the ablation's, on which the planner's
+    # tolerances were chosen.
+    heldout = load_sweep_config(SWEEPS_DIR / "heldout.toml")
+    ablation = load_sweep_config(SWEEPS_DIR / "ablation.toml")
+    assert heldout.fixed and heldout.planner == "paper" and len(heldout.cases) == 17
+    seeds = [{c.seed for c in config.cases if c.noise} for config in (heldout, ablation)]
+    assert seeds[0] and seeds[1] and not seeds[0] & seeds[1]
     assert default.goal == 0.98
 
 
@@ -481,6 +491,28 @@ def _row_json(sample):
     from mjdrift.analysis.sweep import error_row
 
     return error_row(sample, "error: x").to_json()
+
+
+def test_a_planner_variant_reaches_every_run_and_the_report():
+    """[controller] planner: the variant of every sample and case (the ablation's own
+    replaces it), its overlay loaded under the file's [params], named in report.md."""
+    from mjdrift.analysis.sweep import report_markdown, sample_params
+    from mjdrift.params import load_params
+
+    config = sweep_config_from_dict(_config(controller={"name": "planner",
+                                                        "planner": "paper+dwell"},
+                                            params={"planner": {"end_error": 0.9}}))
+    assert {config.sample(i).planner for i in range(4)} == {"paper+dwell"}
+    params = sample_params(config.sample(0)).planner
+    assert (params.end_error, params.switch_at_minimum, params.dwell) == (
+        0.9, False, load_params().planner.dwell)
+    assert "(table reference, planner paper+dwell)" in report_markdown(config, [])
+    cases = _config(case=[{"name": "a"}], controller={"planner": "paper"})
+    for key in ("friction", "delay", "noise"):
+        cases.pop(key)
+    cases["sweep"].pop("runs")
+    assert sweep_config_from_dict(cases).cases[0].planner == "paper"
+    assert sweep_config_from_dict(_config()).sample(0).planner == "tuned"
 
 
 def test_a_run_loads_params_with_the_overrides():

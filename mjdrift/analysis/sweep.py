@@ -728,8 +728,9 @@ def _describe(config: SweepConfig) -> list[str]:
                 f"{c.name}: {c.overrides_text()}" for c in changed) + ".")
         return lines
     tasks = ", ".join(Path(t).name for t in config.tasks)
+    variant = "" if config.planner == "tuned" else f", planner {config.planner}"
     lines = [f"Tasks {tasks}, {config.laps} laps, controller {config.controller} "
-             f"({config.reference} reference), start {' / '.join(config.start)}"
+             f"({config.reference} reference{variant}), start {' / '.join(config.start)}"
              f"{'' if config.max_time_s is None else f', time limit {config.max_time_s} s'}."]
     fr = "; ".join(f"x U[{f.low}, {f.high}] with the {f.library} library"
                    + ("" if len(config.friction) == 1 else f" (weight {f.weight})")

@@ -8,8 +8,10 @@ describes either a distribution to sample or a fixed list of named runs:
   per sample), ``laps``, ``start`` (a list of "rest" / "drift", one drawn per sample) and
   optionally ``max_time_s`` (simulated time limit of a run; default ``metrics.toml``).
 - ``[controller]``: ``name`` (one of ``mjdrift.controllers.CONTROLLERS``: planner,
-  sustained, no_planner, model_inversion, ...) and ``reference`` (online, table, linear,
-  nearest; default table, the real-time one).
+  sustained, no_planner, model_inversion, ...), ``reference`` (online, table, linear,
+  nearest; default table, the real-time one) and, for the planner, ``planner`` (its variant,
+  as ``mjdrift run --planner`` and ``mjdrift ablation --variants``: "tuned", the default,
+  "paper", or e.g. "paper+dwell"; :mod:`mjdrift.control.planner_variants`).
 - ``[[friction]]`` (one table per range): ``scale = [low, high]`` (uniform), ``library``
   ("nominal" = the shipped library, the name of a shipped library folder such as
   "friction_0.8", or a library folder relative to the sweep file) and ``weight`` (the chance
@@ -245,6 +247,7 @@ class SweepConfig:
     start: tuple[str, ...]
     controller: str
     reference: str
+    planner: str = "tuned"  # the planner variant of every run
     friction: tuple[FrictionRange, ...] = (FrictionRange(1.0, 1.0),)
     delay_ms: Range | None = None
     noise_probability: float = 0.0
@@ -320,7 +323,8 @@ class SweepConfig:
         p = self.placement
         return Sample(
             index=index, name=f"s{index:05d}", task=task, laps=self.laps,
-            controller=self.controller, reference=self.reference, library=friction.library,
+            controller=self.controller, reference=self.reference, planner=self.planner,
+            library=friction.library,
             noise=noise,
             seed=(drawn_seed if self.noise_seed is None else self.noise_seed) if noise else 0,
             start=self.start[_pick(u["start"], [1.0] * len(self.start))],
@@ -471,7 +475,7 @@ class _Reader:
 
 
 SWEEP_KEYS = ("name", "runs", "seed", "tasks", "laps", "start", "max_time_s")
-CONTROLLER_KEYS = ("name", "reference")
+CONTROLLER_KEYS = ("name", "reference", "planner")
 CASE_KEYS = ("name", "task", "laps", "controller", "reference", "library", "friction_scale",
              "delay_ms", "noise", "sensing", "noise_scale", "seed", "start", "rotation_deg",
              "translation_m", "max_time_s", "params")
@@ -557,12 +561,24 @@ def _sweep_section(r: _Reader, sweep: dict[str, Any], source: str
 
 
 def _controller_section(r: _Reader, data: dict[str, Any]) -> dict[str, Any]:
-    """The SweepConfig fields of [controller]: controller, reference."""
+    """The SweepConfig fields of [controller]: controller, reference, planner."""
+    from mjdrift.control.planner_variants import variant_overlay
+
     ctl = r.keys(data.get("controller", {}), "[controller]", CONTROLLER_KEYS)
     controller = r.string(ctl.get("name", "planner"), "[controller] name", controller_names())
     reference = r.string(ctl.get("reference", "table"), "[controller] reference",
                          reference_names())
-    return dict(controller=controller, reference=reference)
+    planner = ctl.get("planner", "tuned")
+    if not isinstance(planner, str):
+        raise r.fail("[controller] planner", f"must be a planner variant name, got {planner!r}")
+    try:
+        variant_overlay(planner)
+    except ValueError as err:
+        raise r.fail("[controller] planner", str(err)) from None
+    if planner != "tuned" and controller != "planner":
+        raise r.fail("[controller] planner", f"names a variant of the planner, but the "
+                                             f"controller is {controller!r}")
+    return dict(controller=controller, reference=reference, planner=planner)
 
 
 def _report_sections(r: _Reader, data: dict[str, Any]) -> dict[str, Any]:
@@ -833,6 +849,7 @@ def _case(r: _Reader, table: Any, index: int, common: dict) -> Sample:
                             f"{where} controller", controller_names()),
         reference=r.string(table.get("reference", common["reference"]), f"{where} reference",
                            reference_names()),
+        planner=common["planner"],
         library=r.library(table.get("library", NOMINAL), f"{where} library"),
         friction_scale=r.number(table.get("friction_scale", 1.0), f"{where} friction_scale",
                                 positive=True),

@@ -144,7 +144,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     p = OneLineParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("--config", type=Path, default=None, metavar="SWEEP.toml",
                    help="sweep file, or the name of a shipped one (default, robustness, "
-                        "ablation, envelope; default: default, the 200-run sweep)")
+                        "ablation, envelope, heldout; default: default, the 200-run sweep)")
     p.add_argument("--runs", type=int, default=None, metavar="N",
                    help="number of samples (default: the config's)")
     p.add_argument("--seed", type=int, default=None, metavar="S",
