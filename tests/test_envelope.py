@@ -181,7 +181,7 @@ def test_a_case_may_scale_its_noise():
 
 def test_an_unknown_config_name_lists_the_shipped_ones():
     with pytest.raises(SweepConfigError, match=r"not found: envelop \(shipped, by name: "
-                                               r"ablation, default, envelope, robustness"):
+                                               r"ablation, default, envelope, heldout, robustness"):
         load_sweep_config("envelop")
 
 
