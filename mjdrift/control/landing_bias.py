@@ -2,12 +2,13 @@
 
 The planner predicts where an inertia drift ends from the library (the weighted average of
 the primitives' end poses, the paper's Definition 2), but the car tracking the averaged
-primitive does not drive exactly the primitives it averages, and it hands over before the
-primitive's end. On the nominal car both add up to a steady miss: each flip lands 0.08-0.13 m
-further out of the next circle than predicted, always the same way (measured,
-docs/tuning.md). This keeps, per direction of flip, a running mean of that miss in e_pos (m,
-> 0 outside the next circle) and adds it to the next predictions, so the planner chooses the
-moment whose *corrected* landing is best.
+primitive does not drive exactly the primitives it averages (the averaged reference itself
+ends where predicted; the hand-over at 85 % of the flip moves the landing by 0.003-0.013 m
+only). On the nominal car that is a steady miss: each flip lands 0.08-0.13 m further out of
+the next circle than predicted, always the same way (measured, docs/tuning.md). This keeps,
+per direction of flip, a running mean of that miss in e_pos (m, > 0 outside the next circle)
+and adds it to the next predictions, so the planner chooses the moment whose *corrected*
+landing is best.
 """
 
 from __future__ import annotations

@@ -24,8 +24,8 @@ Modes (the driver interface of :class:`mjdrift.control.controllers.Driver`):
 
 With ``landing_bias_gain`` > 0 each hand-over's e_pos miss of its prediction is learned per
 direction (:class:`~mjdrift.control.landing_bias.LandingBias`) and added to the predicted
-e_pos: the car tracking the averaged primitive and handing over before its end lands further
-out than the library's end poses say, and this lets the switch be chosen on that.
+e_pos: the car tracking the averaged primitive lands further out than the library's end
+poses say, and this lets the switch be chosen on where it really lands.
 
 With ``grip_similarity`` the library is used through the grip the car shows on the circles
 (:class:`~mjdrift.control.grip.GripEstimate` on every sustained-drift step,
