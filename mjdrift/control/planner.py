@@ -158,12 +158,13 @@ class PlannerDriver:
         x, y, psi = (float(state[0]), float(state[1]), float(state[2]))
         if self._reduced_mean is None:
             self._filter_reduced(state)
-        pred = self.primitives.predict(self.direction(), self._reduced_mean)
+        direction = self.direction()
+        pred = self.primitives.predict(direction, self._reduced_mean)
         dx, dy, dpsi = pred.displacement
         xe, ye, psie = body_to_world((x, y, psi), dx, dy, dpsi)
         nxt = self.task.next_index(self.target_index)
         e_slip, e_pos, e_dir = self._errors_on[nxt](xe, ye, psie, float(pred.terminal[1]))
-        e_pos = self.landing_bias.corrected(self.direction(), e_pos)
+        e_pos = self.landing_bias.corrected(direction, e_pos)
         p = self.p
         e_hat = math.sqrt((e_slip / p.scale_e_slip) ** 2 + (e_pos / p.scale_e_pos) ** 2
                           + (e_dir / p.scale_e_dir) ** 2)
