@@ -11,6 +11,8 @@ by band (0-2, 2-4, >4 Hz) of:
 
 - the design model as fitted;
 - the same model given MuJoCo's measured wheel loads instead of its quasi-static ones;
+- a Coulomb tyre (the parameter file's friction) given those loads, and given them low-passed
+  at 4 and 8 Hz (which band of the loads the yaw acceleration needs);
 - the same model with its load transfer lagged by a second-order filter of the measured body
   acceleration, natural frequency and damping fitted (the roll/pitch hypothesis' model);
 - MuJoCo's own tyre contact yaw moment over the yaw inertia (no model at all);
@@ -24,6 +26,7 @@ cached in DIR/results.pkl (delete it to run MuJoCo again).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pickle
 import sys
@@ -36,6 +39,7 @@ from scipy.signal import welch
 from mjdrift.design import bicycle as bk
 from mjdrift.design import identification as ident
 from mjdrift.design import residual_cause as rc
+from mjdrift.params import load_params
 from mjdrift.primitives.experiments import CHASSIS_CHANNELS, collect
 
 HIGH = (4.0, np.inf)  # Hz: the band the design model misses
@@ -59,6 +63,16 @@ def _centred(x: np.ndarray, data: ident.TransientData) -> np.ndarray:
     out = x.copy()
     for a, b in data.segments:
         out[a : b - 1] = 0.5 * (x[a : b - 1] + x[a + 1 : b])
+    return out
+
+
+def _low_passed(x: np.ndarray, data: ident.TransientData, cutoff: float) -> np.ndarray:
+    """``x`` (N, k) without its content at or above ``cutoff`` Hz, run by run (FFT mask)."""
+    out = np.zeros_like(x)
+    for a, b in data.segments:
+        spec = np.fft.rfft(x[a:b], axis=0)
+        spec[np.fft.rfftfreq(b - a, data.dt) >= cutoff] = 0.0
+        out[a:b] = np.fft.irfft(spec, n=b - a, axis=0)
     return out
 
 
@@ -119,6 +133,17 @@ def main(argv: list[str] | None = None) -> int:
     print("design model:                               " + split.score(model))
     rdot_fz = rc.rdot_with_loads(data.state, data.inputs, fz, p)
     print("... given MuJoCo's measured wheel loads:    " + split.score(pf(rdot_fz)))
+    # MuJoCo's tyre is Coulomb (every tyre's force is the friction times its load once it
+    # slides): with it, how much of the residual do the loads carry, and in which band?
+    mu = load_params().tyre.friction
+    coulomb = dataclasses.replace(p, B=60.0, C=1.0, D=mu, E=0.0, B_rear=60.0, C_rear=1.0,
+                                  D_rear=mu, E_rear=0.0)
+    print(f"a Coulomb tyre (mu {mu:g}) given the measured loads: " + split.score(
+        pf(rc.rdot_with_loads(data.state, data.inputs, fz, coulomb))))
+    for cutoff in (4.0, 8.0):
+        low = _low_passed(fz, data, cutoff)
+        print(f"  ... the loads low-passed at {cutoff:g} Hz:         " + split.score(
+            pf(rc.rdot_with_loads(data.state, data.inputs, low, coulomb))))
     ax, ay = rc.body_acceleration(data.state, data.deriv)
 
     def lagged(z: np.ndarray) -> np.ndarray:

@@ -294,8 +294,10 @@ def test_identification_inside_the_build(tmp_path, quick, other_bicycle, monkeyp
     stand-in for identify_car(), which takes a minute; its own tests are elsewhere)."""
     calls = []
 
-    def fake_identify(plan, out_dir, *, bicycle_path, **kwargs):
+    def fake_identify(plan, out_dir, *, bicycle_path, structure, **kwargs):
         calls.append(plan)
+        # The shipped libraries are planned on the paper's bicycle, not identify's default.
+        assert structure == "bicycle"
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         shutil.copy(other_bicycle, bicycle_path)
         return {}

@@ -4,7 +4,8 @@ optimisation) -> calibration on the MuJoCo car -> library on disk -> lookup tabl
 **Design model.** The packaged ``bicycle.toml``; or ``bicycle`` (a file written by ``mjdrift
 identify``); or, for a car with ``friction_scale`` != 1 and no file, the model identified on
 that car in this build (:func:`mjdrift.primitives.experiments.identify_car` on the perturbed
-car, into ``<out>/identification/``, reused on resume while the car and the plan are the same). The
+car with the structure :data:`LIBRARY_STRUCTURE`, into ``<out>/identification/``, reused on
+resume while the car and the plan are the same). The
 friction scale changes only the MuJoCo car (params.toml tyre friction times F): nothing
 multiplies the design model or the calibration settings by it.
 
@@ -92,6 +93,11 @@ FIGURE_FILE = "calibration.png"
 IDENTIFICATION_DIR = "identification"  # the design model identified in a build, in <out>
 _IDENTIFIED_RECORD = "design.json"  # what it was identified on (written last: the resume key)
 BUILDER = "mjdrift calibrate (mjdrift.primitives.build)"
+# The structure of a design model identified inside a build: the paper's bicycle, as the
+# packaged bicycle.toml and the shipped x0.8 / x1.2 libraries' own models. The double track
+# fits the car better (mjdrift identify's default), but its libraries were measured more
+# sensitive to grip (docs/results.md, "The double-track library, calibrated with the learning").
+LIBRARY_STRUCTURE = "bicycle"
 
 # The params.toml sections the calibration reads: sim (periods, gravity), tyre (friction of the
 # car's wheel contacts), steering and drive (actuators; trajopt's delta and omega bounds too),
@@ -393,7 +399,8 @@ def _identified_design(out: Path, friction_scale: float, params: Params, resume:
     from mjdrift.primitives import experiments
 
     experiments.identify_car(plan, where, workers=workers, bicycle_path=bicycle_path,
-                             progress=progress, log=lambda text: log("  " + text))
+                             structure=LIBRARY_STRUCTURE, progress=progress,
+                             log=lambda text: log("  " + text))
     sha = file_sha256(bicycle_path)
     _atomic_json(record_path, {"identified_on": identified_on, "bicycle_sha256": sha})
     return DesignModel(load_bicycle(bicycle_path), IDENTIFIED, str(bicycle_path), sha,
