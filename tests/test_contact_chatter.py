@@ -18,10 +18,13 @@ def _script():
 def test_a_held_drift_logs_every_physics_step_and_the_car_carries_its_weight():
     """20 s of the identification's drift: 10 s of 1 kHz loads on four tyres whose mean adds
     up to the car's weight (the chatter moves load in time, not away), the drift held."""
+    from mjdrift.design.identification import vehicle_constants
+
+    weight = vehicle_constants().mass * vehicle_constants().gravity
     fz, state, inputs = _script().held_drift_loads(1.0, 1.0, "cw")
     assert fz.shape[1] == 4 and len(fz) >= 9000
     assert np.all(fz >= 0.0)
-    assert abs(fz.mean(axis=0).sum() - 3.04 * 9.81) < 0.05 * 3.04 * 9.81
+    assert abs(fz.mean(axis=0).sum() - weight) < 0.05 * weight
     assert abs(state[:, 1].mean() - 1.0) < 0.05 and abs(state[:, 0].mean() + 1.9) < 0.1
 
 
