@@ -18,9 +18,11 @@
       </default>
       <default class="tyre">
         <!-- Sphere tyres: one clean point contact per wheel, no edge chatter. priority makes
-             the tyre's friction the contact's friction whatever the floor says. -->
+             the tyre's friction the contact's friction whatever the floor says. solref 0.03 s:
+             a sliding soft contact is pushed off the floor, less the softer its reference
+             (0.01 s: a tyre under 20 % of its load 86 % of the physics steps, 0.03 s: 65 %). -->
         <geom type="sphere" size="0.05" group="3" contype="1" conaffinity="0" condim="3"
-              priority="1" friction="0.37 0.005 0.0001" solref="0.01 1" solimp="0.9 0.95 0.001"
+              priority="1" friction="0.37 0.005 0.0001" solref="0.03 1" solimp="0.9 0.95 0.001"
               mass="0.08"/>
       </default>
       <default class="suspension">

@@ -91,7 +91,8 @@ OUTPUTS: dict[str, tuple[str, ...]] = {
     "evaluate": ("inertia_report.json", "average.png", "tracking.png"),
     "identify": ("identification.json", "identification.png"),
     "calibrate": ("manifest.json", "README.md", "calibration_state.json",
-                  "calibration_report.json", "calibration.png", "ideal/", "real/", "table/"),
+                  "calibration_report.json", "calibration.png", "identification/", "ideal/",
+                  "real/", "table/"),
     # sweep, robustness and ablation (one machinery; the runs' folders are named by the rows,
     # see mjdrift.cli.sweep.SweepFolder)
     "sweep": ("results.jsonl", "sweep.json", "sweep.lock", "report.md", "success.png",

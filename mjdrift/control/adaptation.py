@@ -793,6 +793,6 @@ def attach(driver, library_dir: str | Path, config: AdaptationConfig | None = No
     # The lookup's prediction correction already learns the flips' misses (per cell, from the
     # recorded flips): the planner's landing bias on top would count them twice (figure8 20
     # laps with --adapt: x0.8 0.028 -> 0.035 m, x1.2 0.023 -> 0.025 m with both).
-    driver.landing_bias = LandingBias(0.0, driver.p.landing_bias_max)
+    driver.landing_bias = LandingBias(0.0, driver.p.landing_bias_max, driver.p.landing_bias_max_dir)
     driver.adapter = adapter
     return adapter

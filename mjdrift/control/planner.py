@@ -22,10 +22,10 @@ Modes (the driver interface of :class:`mjdrift.control.controllers.Driver`):
   against circle k+1 is below eps_slip (after a minimum fraction of the primitive) or when the
   primitive is exhausted, and the sustained-drift controller takes over on circle k+1.
 
-With ``landing_bias_gain`` > 0 each hand-over's e_pos miss of its prediction is learned per
-direction (:class:`~mjdrift.control.landing_bias.LandingBias`) and added to the predicted
-e_pos: the car tracking the averaged primitive lands further out than the library's end
-poses say, and this lets the switch be chosen on where it really lands.
+With ``landing_bias_gain`` > 0 each hand-over's e_pos and e_dir miss of its prediction is
+learned per direction (:class:`~mjdrift.control.landing_bias.LandingBias`) and added to the
+predicted errors: the car tracking the averaged primitive does not land where the library's
+end poses say, and this lets the switch be chosen on where it really lands.
 
 With ``grip_similarity`` the library is used through the grip the car shows on the circles
 (:class:`~mjdrift.control.grip.GripEstimate` on every sustained-drift step,
@@ -123,7 +123,8 @@ class PlannerDriver:
         # an inertia drift, per direction, learned from the landings (see _approach_step).
         self._offset = {d: params.planner.approach_offset for d in ("ccw_to_cw", "cw_to_ccw")}
         # The landing's learned miss of its prediction (mjdrift.control.landing_bias).
-        self.landing_bias = LandingBias(self.p.landing_bias_gain, self.p.landing_bias_max)
+        self.landing_bias = LandingBias(self.p.landing_bias_gain, self.p.landing_bias_max,
+                                        self.p.landing_bias_max_dir)
         self._approach_since: float | None = None  # time the offset was applied
         self._approach_calm = False  # calm at least once since the ramp ended
         self._approach_ramped = False  # the full offset is in the reference
@@ -165,6 +166,7 @@ class PlannerDriver:
         nxt = self.task.next_index(self.target_index)
         e_slip, e_pos, e_dir = self._errors_on[nxt](xe, ye, psie, float(pred.terminal[1]))
         e_pos = self.landing_bias.corrected(direction, e_pos)
+        e_dir = self.landing_bias.corrected_dir(direction, e_dir)
         p = self.p
         e_hat = math.sqrt((e_slip / p.scale_e_slip) ** 2 + (e_pos / p.scale_e_pos) ** 2
                           + (e_dir / p.scale_e_dir) ** 2)
@@ -334,6 +336,7 @@ class PlannerDriver:
             record["grip_ratio"] = float(pred.grip)
         if self.landing_bias.gain > 0:
             record["landing_bias"] = self.landing_bias.bias[direction]
+            record["landing_bias_e_dir"] = self.landing_bias.dir_bias[direction]
         self.transitions.append(record)
         record["approach_offset"] = self._offset[direction]
         self._approach_since = None
@@ -364,6 +367,7 @@ class PlannerDriver:
                                                                tracker.yaw_travel)
             self._learn_offset(record["direction"], e_pos)
             self.landing_bias.learn(record["direction"], record["predicted"]["e_pos"], e_pos)
+            self.landing_bias.learn_dir(record["direction"], record["predicted"]["e_dir"], e_dir)
             if self.adapter is not None:
                 self.adapter.on_handover(record)
             self.sustained.set_target(circle, self.task.beta_ref)

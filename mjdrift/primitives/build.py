@@ -234,10 +234,11 @@ def _car(friction_scale: float) -> Params:
 
 
 def _identified_on(plan: Plan, params: Params) -> dict[str, Any]:
-    """What an identified design model depends on: the car and the plan (not where the
-    parameter file lies: its values are the car's)."""
+    """What an identified design model depends on: the car (its parameter values and its
+    MJCF files) and the plan (not where the parameter file lies: its values are the car's)."""
     plan_values = {k: v for k, v in plan.to_dict().items() if k != "params_path"}
-    return json_ready({"car": car_values(params), "plan": plan_values})
+    return json_ready({"car": car_values(params), "models": lib.model_hashes(),
+                       "plan": plan_values})
 
 
 def current_inputs(provenance: dict[str, Any] | None = None, *,

@@ -230,13 +230,14 @@ def default_provenance() -> dict[str, Any]:
     """Hashes of the models (``model_sha256``, checked on every load) and tool versions
     (JSON-ready)."""
     return {
-        "model_sha256": _model_hashes(),
+        "model_sha256": model_hashes(),
         "versions": {name: package_version(name)
                      for name in ("mjdrift", "mujoco", "casadi", "numpy")},
     }
 
 
-def _model_hashes() -> dict[str, str]:
+def model_hashes() -> dict[str, str]:
+    """sha256 of the car and scene models by file name (``rc_car.xml``, ``scene.xml``)."""
     return {path.name: _sha256_file(path) for path in MODEL_FILES}
 
 
@@ -355,7 +356,7 @@ def _read_manifest(directory: Path) -> dict[str, Any]:
         if not isinstance(manifest.get(key), kind):
             raise LibraryError(f"{path}: '{key}' missing or not a {kind.__name__}; {FIX}")
     recorded = manifest["provenance"].get("model_sha256")
-    current = _model_hashes()
+    current = model_hashes()
     if recorded != current:
         changed = sorted(
             name for name in current if not isinstance(recorded, dict)
