@@ -262,7 +262,7 @@ def other_bicycle(tmp_path_factory):
     tested)."""
     bike = bk.load_bicycle()
     path = tmp_path_factory.mktemp("design") / "bicycle.toml"
-    bk.save_bicycle(dataclasses.replace(bike, D=0.4), path, {"source": "test",
+    bk.save_bicycle(dataclasses.replace(bike, D=0.35), path, {"source": "test",
                                                               "friction_scale": 1.2})
     return path
 
@@ -275,7 +275,7 @@ def test_a_design_model_from_a_bicycle_file(tmp_path, quick, other_bicycle):
                                     "sha256": build.file_sha256(other_bicycle)}
     inputs = prov["inputs"]
     # The file's model as it is (nothing multiplies it by F), the car's friction scaled.
-    assert inputs["design"]["bicycle"]["D"] == 0.4
+    assert inputs["design"]["bicycle"]["D"] == 0.35
     assert inputs["car"]["tyre"]["friction"] == pytest.approx(
         1.2 * _params.load_params().tyre.friction)
     assert inputs["calibration"] == json.loads(json.dumps(build.json_ready(
@@ -313,13 +313,38 @@ def test_identification_inside_the_build(tmp_path, quick, other_bicycle, monkeyp
     prov = _manifest(tmp_path)["provenance"]
     assert prov["design_model"]["origin"] == build.IDENTIFIED
     design = prov["inputs"]["design"]
-    assert design["bicycle"]["D"] == 0.4
+    assert design["bicycle"]["D"] == 0.35
     assert design["identified_on"]["car"] == prov["inputs"]["car"]
     assert design["identified_on"]["plan"]["friction_scale"] == 1.2
     assert report["accepted"] + len(report["rejected"]) == 2
     # Resumed: the identification is reused (same car, same plan), so is everything else.
     again, log = _rerun(tmp_path, quick, friction_scale=1.2)
     assert len(calls) == 1 and "reusing the one identified" in log and again["resumed"] == 2
+    # The reuse key holds the car's MJCF: another model (its parameter values the same) does
+    # not reuse the identification.
+    key = build._identified_on(calls[0], calls[0].params())
+    assert design["identified_on"]["models"] == key["models"] == build.lib.model_hashes()
+    real_hashes = build.lib.model_hashes
+    monkeypatch.setattr(build.lib, "model_hashes",
+                        lambda: {**real_hashes(), "rc_car.xml": "0" * 64})
+    assert build._identified_on(calls[0], calls[0].params()) != key
+
+
+def test_a_fresh_build_deletes_the_identification_too(tmp_path):
+    """calibrate --overwrite starts afresh: the design model identified in the library's
+    folder goes with the rest, so it is identified again on the car as it is now."""
+    from mjdrift.cli import guard
+
+    (tmp_path / "identification").mkdir()
+    (tmp_path / "identification" / "bicycle.toml").write_text("stale")
+    (tmp_path / "manifest.json").write_text("{}")
+    (tmp_path / "calibration_state.json").write_text("{}")
+    (tmp_path / "notes.txt").write_text("the user's")
+    with guard.OutputFolder("calibrate", tmp_path, overwrite=True):
+        pass
+    assert not (tmp_path / "identification").exists()
+    assert not (tmp_path / "manifest.json").exists()
+    assert (tmp_path / "notes.txt").read_text() == "the user's"
 
 
 @pytest.mark.parametrize("argv, message", [
