@@ -70,9 +70,8 @@ def _run(tmp_path, name, *extra):
 
 def test_the_learned_miss_brings_the_landings_onto_the_next_circle(tmp_path):
     """The nominal car on its library, 4 laps of the 8-shape: without the bias its flips land
-    0.08 m from the next circle on average over the last four (the ccw_to_cw ones outside, the
-    cw_to_ccw ones inside, each direction the same way every time); with it the planner learns
-    each direction's miss and they land 0.02 m from the circle (measured, docs/tuning.md)."""
+    0.08 m from the next circle on average over the last four; with it the planner learns each
+    direction's miss and they land 0.02 m from the circle (measured, docs/tuning.md)."""
     on = _run(tmp_path, "on")
     off = _run(tmp_path, "off", "--set", "planner.landing_bias_gain=0")
     assert all("landing_bias" not in t for t in off)

@@ -4,8 +4,9 @@ The planner predicts where an inertia drift ends from the library (the weighted 
 the primitives' end poses, the paper's Definition 2), but the car tracking the averaged
 primitive does not drive exactly the primitives it averages (the averaged reference itself
 ends where predicted; the hand-over at 85 % of the flip moves the landing by 0.003-0.013 m
-only). On the nominal car that is a steady miss: each flip lands 0.08-0.13 m further out of
-the next circle than predicted, always the same way (measured, docs/tuning.md). This keeps,
+only). On the nominal car that is a steady miss, always the same way per direction of flip
+(with the tyre contact at 0.03 s ccw_to_cw lands 0.07-0.12 m outside what is predicted and
+cw_to_ccw 0.04-0.07 m inside; measured, docs/tuning.md). This keeps,
 per direction of flip, a running mean of that miss in e_pos (m, > 0 outside the next circle)
 and in e_dir (rad, the heading error against the next circle's tangent) and adds them to the
 next predictions, so the planner chooses the moment whose *corrected* landing is best. The
