@@ -30,29 +30,12 @@ def held_drift_loads(beta: float, radius: float, direction: str
     """(per-step normal loads (n, 4) N, reduced states (m, 3), inputs (m, 2)) of the second
     half of an equilibrium run of ``mjdrift identify``'s plan."""
     loads: list[np.ndarray] = []
-
-    def record_steps(physics) -> None:
-        # The experiments' chassis hook, replaced by one that keeps every step's loads: the
-        # control-period means it normally keeps hide the chatter this script measures.
-        one_step = physics.step
-
-        def step(nstep: int = 1) -> None:
-            for _ in range(nstep):
-                one_step(1)
-                loads.append(physics.tyre_contact_forces()[:, 2].copy())
-
-        physics.step = step
-        physics.fz_sum, physics.fz_count = np.zeros((4, 4)), 0
-
     spec = ident.EquilibriumSpec(beta=beta, radius=radius, direction=direction, duration=20.0,
                                  window=8.0)
-    saved = experiments._average_tyre_forces
-    experiments._average_tyre_forces = record_steps
-    try:
-        result = experiments.run_experiment(spec, None, 1.0, ident.default_plan().prior_grip,
-                                            True)
-    finally:
-        experiments._average_tyre_forces = saved
+    # Every step's loads: the control-period means the chassis log keeps hide the chatter.
+    result = experiments.run_experiment(
+        spec, None, 1.0, ident.default_plan().prior_grip, True,
+        on_physics_step=lambda physics: loads.append(physics.tyre_contact_forces()[:, 2].copy()))
     steps = np.array(loads)
     half = len(result["state"]) // 2
     return steps[len(steps) // 2:], result["state"][half:], result["inputs"][half:]

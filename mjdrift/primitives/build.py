@@ -5,7 +5,7 @@ optimisation) -> calibration on the MuJoCo car -> library on disk -> lookup tabl
 identify``); or, for a car with ``friction_scale`` != 1 and no file, the model identified on
 that car in this build (:func:`mjdrift.primitives.experiments.identify_car` on the perturbed
 car with the structure :data:`LIBRARY_STRUCTURE`, into ``<out>/identification/``, reused on
-resume while the car and the plan are the same). The
+resume while the car (its parameter values and MJCF files) and the plan are the same). The
 friction scale changes only the MuJoCo car (params.toml tyre friction times F): nothing
 multiplies the design model or the calibration settings by it.
 

@@ -93,15 +93,17 @@ CHASSIS_CHANNELS = ("roll", "pitch", "roll_rate", "pitch_rate",
 
 class _Logger:
     """Per-control-step log: time, reduced state, actual and commanded inputs, circle errors;
-    with ``chassis`` also the :data:`CHASSIS_CHANNELS`."""
+    with ``chassis`` also the :data:`CHASSIS_CHANNELS` (and ``on_physics_step(physics)``
+    called after every physics step, for diagnostics that need the steps themselves)."""
 
-    def __init__(self, sim: Simulator, chassis: bool = False):
+    def __init__(self, sim: Simulator, chassis: bool = False,
+                 on_physics_step: Callable[[Any], None] | None = None):
         self.sim = sim
         self.rows: list[list[float]] = []
         self.chassis = chassis
         self.chassis_rows: list[np.ndarray] = []
         if chassis:
-            _average_tyre_forces(sim.physics)
+            _average_tyre_forces(sim.physics, on_physics_step)
 
     def log(self, command: tuple[float, float], errors: tuple[float, float, float]) -> None:
         ph = self.sim.physics
@@ -129,10 +131,12 @@ class _Logger:
         return out
 
 
-def _average_tyre_forces(physics: Any) -> None:
+def _average_tyre_forces(physics: Any,
+                         on_step: Callable[[Any], None] | None = None) -> None:
     """Make ``physics.step(n)`` take its n physics steps one at a time (the same steps) and
-    add up the tyre normal forces after each into ``fz_sum`` / ``fz_count``.  Only for the
-    chassis log: installed once on the instance, the class' step is untouched."""
+    add up the tyre normal forces after each into ``fz_sum`` / ``fz_count`` (then call
+    ``on_step(physics)``, if given).  Only for the chassis log: installed once on the
+    instance, the class' step is untouched."""
     if getattr(physics, "fz_sum", None) is not None:
         return
     physics.fz_sum, physics.fz_count = np.zeros((4, 4)), 0
@@ -143,26 +147,29 @@ def _average_tyre_forces(physics: Any) -> None:
             one_step(1)
             physics.fz_sum = physics.fz_sum + physics.tyre_contact_forces()
             physics.fz_count += 1
+            if on_step is not None:
+                on_step(physics)
 
     physics.step = step
 
 
 def run_experiment(spec: EquilibriumSpec | TransientSpec, params_path: str | None = None,
                    friction_scale: float = 1.0, grip: float | None = None,
-                   chassis: bool = False) -> dict[str, Any]:
+                   chassis: bool = False,
+                   on_physics_step: Callable[[Any], None] | None = None) -> dict[str, Any]:
     """Run one experiment in this process's simulator (``params_path``, tyre friction times
     ``friction_scale``), its drifts started at lateral acceleration ``grip`` g (None: the
     parameter file's friction); returns a picklable result dict with ``name``, ``spec``,
     ``kind``, the log arrays (see :class:`_Logger`) and ``stopped`` (why a run ended early,
     or None); with ``chassis`` also ``chassis``, the :data:`CHASSIS_CHANNELS` per logged
-    step."""
+    step, and ``on_physics_step(physics)`` is called after every physics step of the log."""
     sim = _simulator(params_path, friction_scale)
     if grip is None:
         grip = load_params(params_path).tyre.friction
     if isinstance(spec, EquilibriumSpec):
-        out = _run_equilibrium(sim, spec, grip, chassis)
+        out = _run_equilibrium(sim, spec, grip, chassis, on_physics_step)
     else:
-        out = _run_transient(sim, spec, grip, chassis)
+        out = _run_transient(sim, spec, grip, chassis, on_physics_step)
     out.update(name=spec.name, spec=dataclasses.asdict(spec),
                kind="equilibrium" if isinstance(spec, EquilibriumSpec) else spec.kind)
     return out
@@ -174,9 +181,10 @@ def _errors(ctl: SustainedDriftController) -> tuple[float, float, float]:
 
 
 def _run_equilibrium(sim: Simulator, spec: EquilibriumSpec, grip: float,
-                     chassis: bool = False) -> dict[str, Any]:
+                     chassis: bool = False,
+                     on_physics_step: Callable[[Any], None] | None = None) -> dict[str, Any]:
     ctl = _start_drift(sim, spec.beta, spec.radius, spec.direction, grip)
-    log = _Logger(sim, chassis)
+    log = _Logger(sim, chassis, on_physics_step)
     stopped = None
     try:
         for _ in range(int(round(spec.duration / sim.control_dt))):
@@ -195,11 +203,12 @@ def _ou_step(x: float, tau: float, sd: float, dt: float, rng: np.random.Generato
 
 
 def _run_transient(sim: Simulator, spec: TransientSpec, grip: float,
-                   chassis: bool = False) -> dict[str, Any]:
+                   chassis: bool = False,
+                   on_physics_step: Callable[[Any], None] | None = None) -> dict[str, Any]:
     dt = sim.control_dt
     ctl = _start_drift(sim, spec.beta, spec.radius, spec.direction, grip)
     rng = np.random.default_rng(spec.seed)
-    log = _Logger(sim, chassis)
+    log = _Logger(sim, chassis, on_physics_step)
     n_settle = int(round(spec.settle / dt))
     n_pre = int(round(spec.pre / dt))
     n_run = int(round(spec.duration / dt))
