@@ -246,8 +246,8 @@ class PlannerParams:
         "handover_min_fraction": 1.0, "fallback_margin": 10.0, "approach_offset": math.pi / 2,
         "approach_time": 60.0, "approach_patience": 60.0, "approach_gain": 10.0,
         "approach_max": math.pi / 2, "tracking_yaw_gain": 100.0, "tracking_rate_scale": 10.0,
-        "tracking_error_filter": 10.0, "landing_bias_gain": 1.0, "landing_bias_max": 10.0,
-        "landing_bias_max_dir": math.pi}
+        "tracking_speed_scale": 100.0, "tracking_error_filter": 10.0, "landing_bias_gain": 1.0,
+        "landing_bias_max": 10.0, "landing_bias_max_dir": math.pi}
 
     dwell: float  # revolutions
     init_e_pos: float  # m
@@ -269,6 +269,7 @@ class PlannerParams:
     approach_max: float  # rad
     tracking_yaw_gain: float  # rad of steering per rad of yaw lag behind the primitive
     tracking_rate_scale: float  # fraction of calibration.toml k_r the planner's tracker uses
+    tracking_speed_scale: float  # multiple of calibration.toml k_V the planner's tracker uses
     tracking_error_filter: float  # s, time constant of the low-pass on its tracking errors
     landing_bias_gain: float  # fraction of each landing's miss learned into the prediction
     landing_bias_max: float  # m, |learned landing bias| limit
@@ -286,8 +287,8 @@ class PlannerParams:
         _non_negative(self, where, "dwell", "handover_min_fraction", "state_filter",
                       "fallback_margin", "approach_time", "approach_patience", "approach_gain",
                       "approach_max", "tracking_yaw_gain", "tracking_rate_scale",
-                      "tracking_error_filter", "landing_bias_gain", "landing_bias_max",
-                      "landing_bias_max_dir")
+                      "tracking_speed_scale", "tracking_error_filter", "landing_bias_gain",
+                      "landing_bias_max", "landing_bias_max_dir")
         if abs(self.approach_offset) > self.approach_max:
             raise ParameterError(f"{where}.approach_offset: |{self.approach_offset}| exceeds "
                                  f"approach_max {self.approach_max}")

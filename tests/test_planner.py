@@ -118,6 +118,19 @@ def test_tracker_gains_scale_only_the_yaw_rate_gain():
         negative.validate("[planner]")
 
 
+def test_tracker_speed_scale_multiplies_only_the_speed_gain():
+    gains = load_tracking_gains()
+    planner = _planner(tracking_speed_scale=25.0)
+    assert planner._tracking_gains.k_V == pytest.approx(25.0 * gains.k_V)
+    assert (planner._tracking_gains.k_r, planner._tracking_gains.k_beta) == (gains.k_r,
+                                                                            gains.k_beta)
+    assert planner.gains == gains
+    assert load_params().planner.tracking_speed_scale == 1.0  # the shipped libraries' law
+    negative = dataclasses.replace(load_params().planner, tracking_speed_scale=-1.0)
+    with pytest.raises(ParameterError, match="tracking_speed_scale"):
+        negative.validate("[planner]")
+
+
 def _on_circle(bearing, slip_error=0.0, speed=1.9):
     """A steady counter-clockwise drift state (beta -1) on the 8-shape's first circle, the
     car's yaw turned by ``slip_error`` (so |e_slip| is that)."""

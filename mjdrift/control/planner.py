@@ -17,8 +17,8 @@ Modes (the driver interface of :class:`mjdrift.control.controllers.Driver`):
   and their switches: :mod:`mjdrift.control.planner_variants`);
 - ``inertia`` towards circle k+1: the averaged primitive (by the reference method of the
   :class:`PrimitiveSet`) tracked with the feedforward/feedback law (yaw-rate gain scaled by
-  ``tracking_rate_scale``, its errors low-passed over ``tracking_error_filter``) plus yaw
-  feedback (``tracking_yaw_gain``); it ends when |e_slip|
+  ``tracking_rate_scale``, speed gain by ``tracking_speed_scale``, its errors low-passed over
+  ``tracking_error_filter``) plus yaw feedback (``tracking_yaw_gain``); it ends when |e_slip|
   against circle k+1 is below eps_slip (after a minimum fraction of the primitive) or when the
   primitive is exhausted, and the sustained-drift controller takes over on circle k+1.
 
@@ -81,11 +81,12 @@ class PlannerDriver:
                                      params.sim.control_dt)
             self.primitives = GripSimilarity(primitives)
         self.gains = gains
-        # The planner's tracker: calibration's law with its yaw-rate gain scaled
-        # ([planner] tracking_rate_scale), its errors low-passed (tracking_error_filter) and
-        # yaw feedback added (tracking_yaw_gain).
-        self._tracking_gains = dataclasses.replace(gains,
-                                                   k_r=gains.k_r * self.p.tracking_rate_scale)
+        # The planner's tracker: calibration's law with its yaw-rate and speed gains scaled
+        # ([planner] tracking_rate_scale, tracking_speed_scale), its errors low-passed
+        # (tracking_error_filter) and yaw feedback added (tracking_yaw_gain).
+        self._tracking_gains = dataclasses.replace(
+            gains, k_r=gains.k_r * self.p.tracking_rate_scale,
+            k_V=gains.k_V * self.p.tracking_speed_scale)
         self.dt = params.sim.control_dt
         self.settle_filter = settle_filter
         self.entry = EntryManoeuvre.for_task(task, params, wheel_radius)
