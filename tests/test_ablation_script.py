@@ -64,3 +64,16 @@ def test_bad_input_is_one_line(tmp_path, capsys):
     assert ablation.main(["--variants", "tuned-warp", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "unknown planner addition(s) warp" in err and err.count("\n") == 1
+
+
+def test_a_missing_case_library_is_one_line(tmp_path, capsys, monkeypatch):
+    from mjdrift.analysis import sweep_config
+
+    def missing(*args, **kwargs):
+        raise sweep_config.SweepConfigError("ablation.toml: [[case]] 'f08_own_lib' library: "
+                                            "'friction_0.8' is neither 'nominal', ...")
+
+    monkeypatch.setattr(ablation, "load_sweep_config", missing)
+    assert ablation.main(["--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "'friction_0.8'" in err and err.count("\n") == 1 and "Traceback" not in err

@@ -28,7 +28,12 @@ import sys
 from pathlib import Path
 
 from mjdrift import interrupts
-from mjdrift.analysis.sweep_config import SWEEPS_DIR, SweepConfig, load_sweep_config
+from mjdrift.analysis.sweep_config import (
+    SWEEPS_DIR,
+    SweepConfig,
+    SweepConfigError,
+    load_sweep_config,
+)
 from mjdrift.cli import (
     OneLineParser,
     UsageError,
@@ -154,7 +159,13 @@ def _main(argv: list[str] | None, prog: str) -> int:
     from mjdrift.cli.sweep import SweepFolder, interrupted
     from mjdrift.control.planner_variants import variant_overlay
 
-    config = load_config()
+    try:
+        # A case's library that is not there (a user's own primitives/ without the shipped
+        # x0.8 / x1.2 folders) is named in one line, not a traceback.
+        config = load_config()
+    except SweepConfigError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
     all_variants, all_cases = variants(), [c.name for c in config.cases]
     try:
         args = build_parser(prog).parse_args(argv)
