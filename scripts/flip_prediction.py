@@ -29,6 +29,7 @@ import numpy as np
 
 from mjdrift.datadriven.table import load_table
 from mjdrift.geometry import world_to_body
+from mjdrift.primitives.library import DEFAULT_DIR
 from mjdrift.primitives.primitive import Primitive, integrate_poses
 
 CHANNELS = ("r", "beta", "V", "omega", "delta")
@@ -62,9 +63,11 @@ def main(argv: list[str] | None = None) -> int:
     config = summary["config"]
     if config.get("controller") != "planner" or config.get("reference") != "table":
         _fail("needs a run of the planner with the table reference (mjdrift run's default)")
-    library = Path(config["library"]) if config.get("library") else None
-    table = load_table((library or Path(__file__).parents[1] / "primitives") / "table",
-                       library)
+    library = Path(config["library"]) if config.get("library") else DEFAULT_DIR
+    try:
+        table = load_table(library / "table", library)
+    except (OSError, ValueError) as exc:  # TableError and LibraryError among them
+        _fail(f"the run's library table does not load ({exc})")
     radius = float(config["task"]["radius"])
     t = log["t"]
     rows: dict[str, list[list[float]]] = {}
