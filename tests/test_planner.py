@@ -106,28 +106,19 @@ def test_approach_offset_beyond_its_limit_is_rejected():
         bad.validate("planner")
 
 
-def test_tracker_gains_scale_only_the_yaw_rate_gain():
+@pytest.mark.parametrize("scale, gain", [("tracking_rate_scale", "k_r"),
+                                         ("tracking_speed_scale", "k_V")])
+def test_each_tracker_scale_multiplies_only_its_own_gain(scale, gain):
     gains = load_tracking_gains()
-    planner = _planner(tracking_rate_scale=0.5)
-    assert planner._tracking_gains.k_r == pytest.approx(0.5 * gains.k_r)
-    assert (planner._tracking_gains.k_V, planner._tracking_gains.k_beta) == (gains.k_V,
-                                                                            gains.k_beta)
+    planner = _planner(**{scale: 0.5})
+    scaled = planner._tracking_gains
+    assert getattr(scaled, gain) == pytest.approx(0.5 * getattr(gains, gain))
+    others = {"k_r", "k_V", "k_beta"} - {gain}
+    assert all(getattr(scaled, k) == getattr(gains, k) for k in others)
     assert planner.gains == gains  # calibration's law itself is untouched
-    negative = dataclasses.replace(load_params().planner, tracking_rate_scale=-0.1)
-    with pytest.raises(ParameterError, match="tracking_rate_scale"):
-        negative.validate("[planner]")
-
-
-def test_tracker_speed_scale_multiplies_only_the_speed_gain():
-    gains = load_tracking_gains()
-    planner = _planner(tracking_speed_scale=25.0)
-    assert planner._tracking_gains.k_V == pytest.approx(25.0 * gains.k_V)
-    assert (planner._tracking_gains.k_r, planner._tracking_gains.k_beta) == (gains.k_r,
-                                                                            gains.k_beta)
-    assert planner.gains == gains
-    assert load_params().planner.tracking_speed_scale == 1.0  # the shipped libraries' law
-    negative = dataclasses.replace(load_params().planner, tracking_speed_scale=-1.0)
-    with pytest.raises(ParameterError, match="tracking_speed_scale"):
+    assert getattr(load_params().planner, scale) == 1.0  # the shipped libraries' law
+    negative = dataclasses.replace(load_params().planner, **{scale: -0.1})
+    with pytest.raises(ParameterError, match=scale):
         negative.validate("[planner]")
 
 
