@@ -234,3 +234,59 @@ def test_packaged_config_loads_and_bad_values_are_refused(tmp_path):
     bad.write_text(PRIMITIVE_FILE.read_text().replace("beta = 0.3 ", "beta = -0.3 "))
     with pytest.raises(ParameterError, match=r"\[scale\]: every scale must be > 0"):
         load_primitive_target(bad)
+
+
+# ---------------------------------------------------------------------------- locality
+
+
+def _weighted_qp(P, target, cost):
+    """Brute force: argmin sum(cost * lam^2), P^T lam = target, sum = 1, lam >= 0 (SLSQP)."""
+    n = len(P)
+    A = np.vstack([P.T, np.ones(n)])
+    b = np.append(target, 1.0)
+    res = minimize(lambda lam: float(np.sum(cost * lam * lam)), np.full(n, 1 / n),
+                   jac=lambda lam: 2 * cost * lam, bounds=[(0, None)] * n,
+                   constraints=[{"type": "eq", "fun": lambda lam: A @ lam - b,
+                                 "jac": lambda lam: A}],
+                   method="SLSQP", options={"ftol": 1e-15, "maxiter": 1000})
+    return res.x
+
+
+@pytest.mark.parametrize("locality", [0.5, 5.0])
+def test_local_weights_are_the_distance_weighted_optimum(locality):
+    P = _jittered_grid(5)
+    solver = WeightSolver(P, SCALES, locality=locality)
+    paper = WeightSolver(P, SCALES)
+    rng = np.random.default_rng(6)
+    for mu in rng.dirichlet(np.ones(len(P)), size=6):
+        p = P.T @ mu
+        result = solver.solve(p)
+        _check_constraints(P, result, p)
+        d2 = np.sum(((P - p) / np.asarray(SCALES)) ** 2, axis=1)
+        cost = 1.0 + locality * d2
+        best = _weighted_qp(P, p, cost)
+        assert cost @ result.weights ** 2 <= cost @ best ** 2 + 1e-9
+        # More of the weight on the near primitives than the paper's weights put there.
+        assert d2 @ result.weights < d2 @ paper.solve(p).weights
+
+
+def test_local_weights_of_an_outside_query_are_those_of_its_projection():
+    solver = WeightSolver(GRID, SCALES, locality=2.0)
+    paper = WeightSolver(GRID, SCALES)
+    p = np.array([2.6, -1.0, 1.9])  # beyond the grid's r
+    result, reference = solver.solve(p), paper.solve(p)
+    assert result.projected and result.distance == pytest.approx(reference.distance)
+    assert result.query_used == pytest.approx(reference.query_used)
+    _check_constraints(GRID, result, reference.query_used)
+
+
+def test_locality_zero_is_the_papers_weights_and_bad_values_are_refused(tmp_path):
+    config = load_datadriven_config()
+    assert config.weights.locality == 0.0
+    assert WeightSolver.from_config(GRID, config).locality == 0.0
+    with pytest.raises(ValueError, match="locality"):
+        WeightSolver(GRID, SCALES, locality=-1.0)
+    bad = tmp_path / "bad.toml"
+    bad.write_text(Path(config.source).read_text().replace("locality = 0.0", "locality = nan"))
+    with pytest.raises(ParameterError, match="locality"):
+        load_datadriven_config(bad)

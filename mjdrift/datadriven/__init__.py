@@ -53,10 +53,13 @@ class WeightParams:
     """Weight solver settings (``[weights]``)."""
 
     hull_tol: float  # scaled units: distance to the hull below which p counts as inside
+    locality: float = 0.0  # weight of d^2 in sum (1 + locality d^2) lambda^2; 0: the paper's
 
     def validate(self, where: str) -> None:
         if not 0 < self.hull_tol < 1e-3:
             raise ParameterError(f"{where}.hull_tol: must be in (0, 1e-3), got {self.hull_tol}")
+        if not 0 <= self.locality <= 1e3:
+            raise ParameterError(f"{where}.locality: must be in [0, 1000], got {self.locality}")
 
 
 @dataclass(frozen=True)

@@ -140,7 +140,12 @@ def load_table_config(path: str | Path | None = None) -> TableConfig:
 
 def _config_doc(dd: DataDrivenConfig, tc: TableConfig) -> dict[str, Any]:
     """The settings that determine the entries (not workers/chunk, which do not)."""
-    return {"metric": asdict(dd.metric), "weights": asdict(dd.weights),
+    weights = asdict(dd.weights)
+    if weights["locality"] == 0.0:
+        # The paper's weights, which every table built before the setting existed used: their
+        # recorded settings (and sha256) stay those of today's.
+        del weights["locality"]
+    return {"metric": asdict(dd.metric), "weights": weights,
             "barycenter": asdict(dd.barycenter),
             "table": {"points": int(tc.table.points), "margin": tc.table.margin}}
 

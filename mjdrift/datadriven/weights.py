@@ -5,6 +5,13 @@ and a query p, find
 
     lambda = argmin ||lambda||^2  s.t.  P^T lambda = p,  sum(lambda) = 1,  lambda >= 0.
 
+With ``locality`` l > 0 the objective is sum_i (1 + l d_i^2) lambda_i^2 instead, d_i the scaled
+distance of p_i from the query (from its projection when outside the hull): the same
+constraints, weight moved towards the nearer primitives (l = 0 is the paper's objective). It
+is solved as the minimum-norm problem of mu = sqrt(1 + l d^2) lambda (step 1 on the matrix
+A diag(1 + l d^2)^(-1/2), factored per query), after the paper's weights have given the
+target and the hull distance.
+
 Coordinates are first centred and divided by the metric scales (rad/s, rad, m/s). The equality
 constraints do not depend on that scaling, but the distance to the hull, and thus the projection
 of an outside query, does.
@@ -88,7 +95,7 @@ class WeightSolver:
     beta rad, V m/s). Everything that depends only on P is computed here, once."""
 
     def __init__(self, P, scales: MetricScales | tuple[float, float, float],
-                 hull_tol: float = 1e-9):
+                 hull_tol: float = 1e-9, locality: float = 0.0):
         P = np.asarray(P, dtype=float)
         if P.ndim != 2 or P.shape[1] != 3 or P.shape[0] < 1:
             raise ValueError(f"P must have shape (n >= 1, 3) of (r, beta, V), got {P.shape}")
@@ -100,6 +107,9 @@ class WeightSolver:
             raise ValueError(f"scales must be 3 positive finite numbers, got {scales!r}")
         if not (math.isfinite(hull_tol) and hull_tol > 0):
             raise ValueError(f"hull_tol must be positive, got {hull_tol!r}")
+        if not (math.isfinite(locality) and locality >= 0):
+            raise ValueError(f"locality must be a number >= 0, got {locality!r}")
+        self.locality = float(locality)
         self.points = P.copy()
         self.scale = scale
         self.hull_tol = float(hull_tol)
@@ -144,7 +154,7 @@ class WeightSolver:
     def from_config(cls, P, config: DataDrivenConfig | None = None) -> WeightSolver:
         """Solver with the metric scales and hull tolerance of ``datadriven.toml``."""
         config = config if config is not None else load_datadriven_config()
-        return cls(P, config.metric, config.weights.hull_tol)
+        return cls(P, config.metric, config.weights.hull_tol, config.weights.locality)
 
     # -- public ------------------------------------------------------------------------------
 
@@ -154,7 +164,19 @@ class WeightSolver:
 
     def solve(self, p) -> WeightsResult:
         """Minimum-norm convex weights of query ``p`` = (r rad/s, beta rad, V m/s); projects
-        ``p`` onto the hull first when it is outside (``projected=True``)."""
+        ``p`` onto the hull first when it is outside (``projected=True``); with ``locality``
+        the distance-weighted ones of the same target (module docstring)."""
+        result = self._solve_min_norm(p)
+        if self.locality == 0.0:
+            return result
+        target = np.append(self.scaled(result.query_used), 1.0)
+        lam = self._local(target)
+        if lam is None:  # the target is in the hull by construction: a numerical failure
+            raise RuntimeError(f"distance-weighted weights failed for {result.query_used}")
+        return self._result(lam, target, result.distance, np.asarray(p, dtype=float))
+
+    def _solve_min_norm(self, p) -> WeightsResult:
+        """The paper's minimum-norm weights (``solve`` with locality 0)."""
         p = np.asarray(p, dtype=float)
         if p.shape != (3,):
             raise ValueError(f"query must be (r, beta, V) of shape (3,), got shape {p.shape}")
@@ -200,28 +222,33 @@ class WeightSolver:
 
     def _min_norm(self, b: np.ndarray) -> np.ndarray | None:
         """Minimum-norm lambda >= 0 with A lambda = b, or None if there is none (LDP)."""
-        lam0 = self._pinv @ b
-        # Coplanar/collinear P: the pseudo-inverse silently drops the part of b outside the
-        # affine hull, so check that b is in it.
-        if self.rank < 4 and np.abs(self._A @ lam0 - b).max() > _AFFINE_TOL:
-            return None
-        k = self._null.shape[1]
-        if k == 0:  # affinely independent points: the solution is unique
-            lam = lam0
-        else:
-            E = self._ldp_E
-            E[k] = -_SLACK - lam0
-            u, _ = nnls(E, self._ldp_f)
-            r = E @ u - self._ldp_f
-            # -r[-1] = 1 / (1 + ||z||^2) when feasible, and ||z|| <= ~1 for convex weights,
-            # so a tiny value can only mean an infeasible LDP (NNLS residual zero).
-            if -r[k] < 1e-6:
-                return None
-            lam = lam0 + self._null @ (r[:k] / -r[k])
-        if lam.min() < -1e3 * _SLACK:  # far beyond the slack: infeasible (k = 0) or broken
+        lam = _least_norm(self._A, self._pinv, self._null, self.rank, self._ldp_E,
+                          self._ldp_f, b)
+        if lam is None:
             return None
         # Entries at round-off level are zeros of the exact solution: clean them so a vertex
         # query gives exactly (1, 0, ...). Shifts P^T lambda by < n * _ZERO * max|P| (scaled).
+        lam[lam < _ZERO] = 0.0
+        return lam / lam.sum()
+
+    def _local(self, b: np.ndarray) -> np.ndarray | None:
+        """The distance-weighted weights of scaled target ``b`` = [q; 1] (module docstring),
+        or None if step 1 finds none."""
+        root = np.sqrt(1.0 + self.locality * _add((self._Ps - b[:3]) ** 2, axis=1))
+        A = self._A / root  # columns scaled: A lambda = (A / root) mu with mu = root lambda
+        U, sv, Vt = np.linalg.svd(A, full_matrices=True)
+        rank = int(np.sum(sv > _RANK_RTOL * sv[0]))
+        pinv = (Vt[:rank].T / sv[:rank]) @ U[:, :rank].T
+        null = np.ascontiguousarray(Vt[rank:].T)
+        k = null.shape[1]
+        E = np.empty((k + 1, self.n))
+        E[:k] = null.T
+        f = np.zeros(k + 1)
+        f[k] = 1.0
+        mu = _least_norm(A, pinv, null, rank, E, f, b)
+        if mu is None:
+            return None
+        lam = mu / root
         lam[lam < _ZERO] = 0.0
         return lam / lam.sum()
 
@@ -302,6 +329,33 @@ class WeightSolver:
         used = self._center + target[:3] * self.scale if projected else p.copy()
         return WeightsResult(weights=lam, projected=projected, distance=distance,
                              query_used=used)
+
+
+def _least_norm(A: np.ndarray, pinv: np.ndarray, null: np.ndarray, rank: int, E: np.ndarray,
+                f: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """Minimum-norm x >= 0 with A x = b by step 1 of the module docstring (``pinv`` and
+    ``null`` of A, ``E`` the LDP matrix with null^T in its first rows, ``f`` = (0, ..., 1)),
+    before the round-off clean-up; None when there is none."""
+    x0 = pinv @ b
+    # A flat A: the pseudo-inverse silently drops the part of b outside its range, so check
+    # that b is in it.
+    if rank < 4 and np.abs(A @ x0 - b).max() > _AFFINE_TOL:
+        return None
+    k = null.shape[1]
+    if k == 0:  # affinely independent points: the solution is unique
+        x = x0
+    else:
+        E[k] = -_SLACK - x0
+        u, _ = nnls(E, f)
+        r = E @ u - f
+        # -r[-1] = 1 / (1 + ||z||^2) when feasible, and ||z|| <= ~1 for convex weights,
+        # so a tiny value can only mean an infeasible LDP (NNLS residual zero).
+        if -r[k] < 1e-6:
+            return None
+        x = x0 + null @ (r[:k] / -r[k])
+    if x.min() < -1e3 * _SLACK:  # far beyond the slack: infeasible (k = 0) or broken
+        return None
+    return x
 
 
 def min_norm_weights(P, p, scales: MetricScales | tuple[float, float, float],
