@@ -152,7 +152,7 @@ class WeightSolver:
 
     @classmethod
     def from_config(cls, P, config: DataDrivenConfig | None = None) -> WeightSolver:
-        """Solver with the metric scales and hull tolerance of ``datadriven.toml``."""
+        """Solver with the metric scales, hull tolerance and locality of ``datadriven.toml``."""
         config = config if config is not None else load_datadriven_config()
         return cls(P, config.metric, config.weights.hull_tol, config.weights.locality)
 
