@@ -224,12 +224,7 @@ class WeightSolver:
         """Minimum-norm lambda >= 0 with A lambda = b, or None if there is none (LDP)."""
         lam = _least_norm(self._A, self._pinv, self._null, self.rank, self._ldp_E,
                           self._ldp_f, b)
-        if lam is None:
-            return None
-        # Entries at round-off level are zeros of the exact solution: clean them so a vertex
-        # query gives exactly (1, 0, ...). Shifts P^T lambda by < n * _ZERO * max|P| (scaled).
-        lam[lam < _ZERO] = 0.0
-        return lam / lam.sum()
+        return None if lam is None else _cleaned(lam)
 
     def _local(self, b: np.ndarray) -> np.ndarray | None:
         """The distance-weighted weights of scaled target ``b`` = [q; 1] (module docstring),
@@ -246,11 +241,7 @@ class WeightSolver:
         f = np.zeros(k + 1)
         f[k] = 1.0
         mu = _least_norm(A, pinv, null, rank, E, f, b)
-        if mu is None:
-            return None
-        lam = mu / root
-        lam[lam < _ZERO] = 0.0
-        return lam / lam.sum()
+        return None if mu is None else _cleaned(mu / root)
 
     def _set_support(self, support: np.ndarray) -> None:
         """Start the next fast solve from ``support`` (a mask over the points), or from all
@@ -329,6 +320,14 @@ class WeightSolver:
         used = self._center + target[:3] * self.scale if projected else p.copy()
         return WeightsResult(weights=lam, projected=projected, distance=distance,
                              query_used=used)
+
+
+def _cleaned(lam: np.ndarray) -> np.ndarray:
+    """Weights with their round-off-level entries set to 0, renormalised: those are zeros of
+    the exact solution, so a vertex query gives exactly (1, 0, ...). Shifts P^T lambda by
+    < n * _ZERO * max|P| (scaled)."""
+    lam[lam < _ZERO] = 0.0
+    return lam / lam.sum()
 
 
 def _least_norm(A: np.ndarray, pinv: np.ndarray, null: np.ndarray, rank: int, E: np.ndarray,
